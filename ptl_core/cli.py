@@ -1,0 +1,74 @@
+"""The ``ptl`` command line: one thin subcommand per pipeline step.
+
+Each step lives in ``ptl_core.commands.<name>`` and exposes ``configure(parser)`` and ``run(args) -> int``;
+this module only dispatches, so adding a step never touches another step's code.
+Errors print as one line (``ptl: error: ...``) unless ``--debug`` is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+# name -> (module, one-line help); the order is the pipeline's order.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "synth": ("ptl_core.commands.synth", "generate the synthetic pocket time-lapse (demo data with truth)"),
+    "ingest": ("ptl_core.commands.ingest", "scan a photo folder into a project's catalog (EXIF, sessions)"),
+    "labels": ("ptl_core.commands.labels", "compute sun angles, calendar labels and cloud cover"),
+    "register": ("ptl_core.commands.register", "register every image into one plane (alignment graph)"),
+    "calibrate": ("ptl_core.commands.calibrate", "estimate lens intrinsics from checkerboard photos"),
+    "stitch": ("ptl_core.commands.stitch", "stitch one panorama per session in the common frame"),
+    "timelapse": ("ptl_core.commands.timelapse", "write the time-lapse video/GIF of the panoramas"),
+    "splat": ("ptl_core.commands.splat", "time splatting: train, render, relight, export"),
+    "run": ("ptl_core.commands.run", "the whole pipeline on a photo folder (or the demo data)"),
+}
+
+
+def build_parser(available_only: bool = True) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ptl",
+        description="pocket-timelapse: registered panoramic time-lapses from casual phone photos.",
+    )
+    parser.add_argument("--debug", action="store_true", help="show full tracebacks and debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="STEP")
+    for name, (module_name, help_text) in COMMANDS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if available_only and exc.name == module_name:
+                continue  # step not installed in this build
+            raise
+        p = sub.add_parser(name, help=help_text, description=(module.__doc__ or help_text).strip())
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+        module.configure(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    debug = "--debug" in argv
+    logging.basicConfig(level=logging.DEBUG if debug else logging.INFO, format="%(message)s")
+    for noisy in ("matplotlib", "PIL", "urllib3", "numba"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print("ptl: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        if debug:
+            raise
+        print(f"ptl {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
