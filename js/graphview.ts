@@ -1,0 +1,405 @@
+// AlignmentGraphView: the alignment graph of a project drawn with WebGL2 (ptl_widgets/graphview.py).
+// Drag to pan, wheel to zoom, click a node to see its image and path to the reference, ctrl/cmd-click to
+// toggle it in the selection, shift-drag to add a box of nodes to the selection. The selection is the
+// synced `selected` trait (image ids), so Python can act on it.
+
+import type { RenderProps } from "@anywidget/types";
+import { typedFrom, viridisCss } from "./lib/graph_gl";
+import { GraphRenderer, STATE_CLICKED, STATE_ON_PATH, STATE_SELECTED, type GraphData } from "./lib/graph_render";
+
+interface GraphModel {
+  node_ids: DataView;
+  node_xy: DataView;
+  node_value: DataView;
+  node_flags: DataView;
+  parent: DataView;
+  edge_nodes: DataView;
+  edge_usage: DataView;
+  edge_in_tree: DataView;
+  value_label: string;
+  legend: string[];
+  value_range: number[];
+  summary: string;
+  tree_only: boolean;
+  node_size: number;
+  height: number;
+  clicked: number;
+  selected: number[];
+  info: Record<string, unknown>;
+  image_jpeg: DataView;
+  warp_jpeg: DataView;
+  render_ms: number;
+  frame_ms: number;
+}
+
+const CSS = `
+.ptl-graph { font: 12px/1.4 system-ui, sans-serif; display: flex; gap: 8px; }
+.ptl-graph .main { flex: 1 1 auto; min-width: 300px; position: relative; }
+.ptl-graph canvas { width: 100%; display: block; border: 1px solid #ccc; cursor: grab; touch-action: none; }
+.ptl-graph .bar { display: flex; gap: 6px; align-items: center; margin-bottom: 4px; flex-wrap: wrap; }
+.ptl-graph .legend { display: flex; align-items: center; gap: 4px; }
+.ptl-graph .ramp { width: 120px; height: 10px; border: 1px solid #999; }
+.ptl-graph .box { position: absolute; border: 1px dashed #d0c; background: rgba(220,0,200,.08); pointer-events: none; }
+.ptl-graph .side { width: 280px; flex: 0 0 280px; overflow: auto; }
+.ptl-graph .side img { max-width: 100%; display: block; margin: 4px 0; }
+.ptl-graph table { border-collapse: collapse; } .ptl-graph td { padding: 0 6px 0 0; }
+.ptl-graph .key span { display: inline-block; width: 10px; height: 10px; border-radius: 50%; vertical-align: middle; }
+`;
+
+function jpegUrl(view: DataView | null | undefined, old: string | null): string | null {
+  if (old) URL.revokeObjectURL(old);
+  if (!view || view.byteLength === 0) return null;
+  const bytes = new Uint8Array(view.buffer as ArrayBuffer, view.byteOffset, view.byteLength).slice();
+  return URL.createObjectURL(new Blob([bytes], { type: "image/jpeg" }));
+}
+
+function render({ model, el }: RenderProps<GraphModel>): () => void {
+  const t0 = performance.now();
+  el.classList.add("ptl-graph");
+  const style = document.createElement("style");
+  style.textContent = CSS;
+  const main = document.createElement("div");
+  main.className = "main";
+  const bar = document.createElement("div");
+  bar.className = "bar";
+  const treeButton = document.createElement("button");
+  const fitButton = document.createElement("button");
+  fitButton.textContent = "fit";
+  const clearButton = document.createElement("button");
+  clearButton.textContent = "clear selection";
+  const legend = document.createElement("div");
+  legend.className = "legend";
+  const summary = document.createElement("span");
+  bar.append(treeButton, fitButton, clearButton, legend, summary);
+  const canvas = document.createElement("canvas");
+  const box = document.createElement("div");
+  box.className = "box";
+  box.style.display = "none";
+  main.append(bar, canvas, box);
+  const key = document.createElement("div");
+  key.className = "key";
+  key.innerHTML = `<span style="background:#444;width:16px;height:16px"></span> reference &nbsp;
+    <span style="border:2px solid #d11;background:#fff"></span> unregistered &nbsp;
+    <span style="border:2px solid #f50"></span> path &nbsp; <span style="border:2px solid #f0d"></span> selected<br>
+    edge width: images whose path uses the edge; components are laid out apart`;
+  main.append(key);
+  const side = document.createElement("div");
+  side.className = "side";
+  side.textContent = "Click a node.";
+  el.append(style, main, side);
+
+  let renderer: GraphRenderer;
+  try {
+    renderer = new GraphRenderer(canvas);
+  } catch (err) {
+    main.replaceChildren(document.createTextNode(`AlignmentGraphView needs WebGL2: ${err}`));
+    return () => undefined;
+  }
+  (canvas as unknown as Record<string, unknown>).ptlGraph = renderer; // for tests: world <-> screen
+
+  let data: GraphData;
+  let ids = new Float64Array(0);
+  let parent = new Int32Array(0);
+  let state = new Uint8Array(0);
+  let dirty = true;
+  let firstFrame = true;
+  let rafId = 0;
+
+  const resize = (): void => {
+    const dpr = window.devicePixelRatio || 1;
+    const w = Math.max(300, main.clientWidth || 640);
+    const h = model.get("height") || 520;
+    canvas.style.height = `${h}px`;
+    if (canvas.width !== Math.round(w * dpr) || canvas.height !== Math.round(h * dpr)) {
+      canvas.width = Math.round(w * dpr);
+      canvas.height = Math.round(h * dpr);
+      dirty = true;
+    }
+  };
+
+  const frame = (): void => {
+    rafId = requestAnimationFrame(frame);
+    if (!dirty) return;
+    dirty = false;
+    const f0 = performance.now();
+    renderer.draw();
+    renderer.finish();
+    const now = performance.now();
+    model.set("frame_ms", now - f0);
+    if (firstFrame) {
+      firstFrame = false;
+      model.set("render_ms", now - t0);
+    }
+    model.save_changes();
+    canvas.dataset.frames = String(Number(canvas.dataset.frames || 0) + 1);
+  };
+
+  const loadData = (): void => {
+    ids = typedFrom(Float64Array, model.get("node_ids"));
+    parent = typedFrom(Int32Array, model.get("parent"));
+    data = {
+      xy: typedFrom(Float32Array, model.get("node_xy")),
+      value: typedFrom(Float32Array, model.get("node_value")),
+      flags: typedFrom(Uint8Array, model.get("node_flags")),
+      edges: typedFrom(Uint32Array, model.get("edge_nodes")),
+      usage: typedFrom(Float32Array, model.get("edge_usage")),
+      inTree: typedFrom(Uint8Array, model.get("edge_in_tree")),
+    };
+    state = new Uint8Array(ids.length);
+    renderer.setData(data);
+    resize();
+    renderer.fit(data.xy);
+    updateState();
+    dirty = true;
+  };
+
+  const indexOf = new Map<number, number>();
+  const updateState = (): void => {
+    if (indexOf.size !== ids.length) {
+      indexOf.clear();
+      ids.forEach((id, i) => indexOf.set(id, i));
+    }
+    state.fill(0);
+    for (const id of model.get("selected") || []) {
+      const i = indexOf.get(id);
+      if (i !== undefined) state[i] |= STATE_SELECTED;
+    }
+    const clicked = indexOf.get(model.get("clicked"));
+    const path: number[] = [];
+    if (clicked !== undefined) {
+      // Walk the parent array here too, so the highlight appears before Python answers.
+      for (let i = clicked, guard = 0; i >= 0 && guard <= ids.length; i = parent[i], guard++) {
+        path.push(i);
+        state[i] |= STATE_ON_PATH;
+      }
+      state[clicked] |= STATE_CLICKED;
+    }
+    renderer.setPath(data, path);
+    renderer.setState(state);
+    dirty = true;
+  };
+
+  const updateLegend = (): void => {
+    const r = model.get("value_range") || [0, 1];
+    renderer.range = [r[0], r[1]];
+    const labels = model.get("legend") || ["", ""];
+    const stops = Array.from({ length: 8 }, (_, i) => viridisCss(i / 7)).join(",");
+    legend.innerHTML = "";
+    const name = document.createElement("b");
+    name.textContent = model.get("value_label");
+    const lo = document.createElement("span");
+    lo.textContent = labels[0] ?? "";
+    const ramp = document.createElement("div");
+    ramp.className = "ramp";
+    ramp.style.background = `linear-gradient(to right, ${stops})`;
+    const hi = document.createElement("span");
+    hi.textContent = labels[1] ?? "";
+    legend.append(name, lo, ramp, hi);
+    summary.textContent = model.get("summary");
+    dirty = true;
+  };
+
+  const updateTree = (): void => {
+    renderer.treeOnly = model.get("tree_only");
+    treeButton.textContent = renderer.treeOnly ? "show all verified edges" : "show shortest-path tree only";
+    dirty = true;
+  };
+
+  let imageUrl: string | null = null;
+  let warpUrl: string | null = null;
+  const updateInfo = (): void => {
+    const info = model.get("info") || {};
+    side.innerHTML = "";
+    if (!("image_id" in info)) {
+      side.textContent = "Click a node.";
+      return;
+    }
+    const title = document.createElement("div");
+    title.innerHTML = `<b></b><br>`;
+    (title.firstChild as HTMLElement).textContent = String(info.image);
+    const table = document.createElement("table");
+    const rows: [string, unknown][] = [
+      ["image id", info.image_id], ["session", info.session], ["time", info.time],
+      ["registered", info.registered], ["component", info.component], ["hops to reference", info.hops],
+    ];
+    for (const [k, v] of rows) {
+      const tr = table.insertRow();
+      tr.insertCell().textContent = k;
+      tr.insertCell().textContent = v === null || v === undefined ? "-" : String(v);
+    }
+    side.append(title, table);
+    imageUrl = jpegUrl(model.get("image_jpeg"), imageUrl);
+    if (imageUrl) {
+      const img = document.createElement("img");
+      img.src = imageUrl;
+      img.alt = "image";
+      side.append(img);
+    }
+    const path = (info.path as number[]) || [];
+    const inl = (info.path_inliers as number[]) || [];
+    if (path.length > 1) {
+      const p = document.createElement("div");
+      p.innerHTML = "<b>path to reference</b> (inliers per edge)";
+      const list = document.createElement("div");
+      list.className = "path";
+      list.textContent = path.map((id, k) => (k < inl.length ? `${id} -(${inl[k]})-> ` : `${id}`)).join("");
+      side.append(p, list);
+    }
+    warpUrl = jpegUrl(model.get("warp_jpeg"), warpUrl);
+    if (warpUrl) {
+      const cap = document.createElement("div");
+      cap.innerHTML = "<b>warped onto the reference</b> (50% blend)";
+      const img = document.createElement("img");
+      img.src = warpUrl;
+      img.alt = "warped";
+      side.append(cap, img);
+    }
+    if (info.error) {
+      const e = document.createElement("div");
+      e.style.color = "#b00";
+      e.textContent = String(info.error);
+      side.append(e);
+    }
+  };
+
+  // -- interaction ------------------------------------------------------------------------------------
+  const pick = (px: number, py: number): number => {
+    const dpr = window.devicePixelRatio || 1;
+    const radius = Math.max(8, renderer.nodeSize) * dpr;
+    let best = -1;
+    let bestD = radius * radius;
+    for (let i = 0; i < ids.length; i++) {
+      const [sx, sy] = renderer.worldToScreen(data.xy[2 * i], data.xy[2 * i + 1]);
+      const d = (sx - px) ** 2 + (sy - py) ** 2;
+      if (d < bestD) { bestD = d; best = i; }
+    }
+    return best;
+  };
+  const devicePos = (ev: PointerEvent | WheelEvent): [number, number] => {
+    const rect = canvas.getBoundingClientRect();
+    return [(ev.clientX - rect.left) * (canvas.width / rect.width), (ev.clientY - rect.top) * (canvas.height / rect.height)];
+  };
+  let drag: { x: number; y: number; cx: number; cy: number; box: boolean; moved: boolean } | null = null;
+  canvas.addEventListener("pointerdown", (ev) => {
+    canvas.setPointerCapture(ev.pointerId);
+    const [x, y] = devicePos(ev);
+    drag = { x, y, cx: renderer.center[0], cy: renderer.center[1], box: ev.shiftKey, moved: false };
+  });
+  canvas.addEventListener("pointermove", (ev) => {
+    if (!drag) return;
+    const [x, y] = devicePos(ev);
+    if (Math.abs(x - drag.x) + Math.abs(y - drag.y) > 4) drag.moved = true;
+    if (!drag.moved) return;
+    if (drag.box) {
+      const rect = canvas.getBoundingClientRect();
+      const k = rect.width / canvas.width;
+      box.style.display = "block";
+      box.style.left = `${canvas.offsetLeft + Math.min(x, drag.x) * k}px`;
+      box.style.top = `${canvas.offsetTop + Math.min(y, drag.y) * k}px`;
+      box.style.width = `${Math.abs(x - drag.x) * k}px`;
+      box.style.height = `${Math.abs(y - drag.y) * k}px`;
+    } else {
+      renderer.center = [drag.cx - (x - drag.x) / renderer.scale, drag.cy - (y - drag.y) / renderer.scale];
+      dirty = true;
+    }
+  });
+  canvas.addEventListener("pointerup", (ev) => {
+    if (!drag) return;
+    const [x, y] = devicePos(ev);
+    const d = drag;
+    drag = null;
+    box.style.display = "none";
+    if (d.box && d.moved) {
+      const [ax, ay] = renderer.screenToWorld(Math.min(x, d.x), Math.min(y, d.y));
+      const [bx, by] = renderer.screenToWorld(Math.max(x, d.x), Math.max(y, d.y));
+      const sel = new Set(model.get("selected") || []);
+      for (let i = 0; i < ids.length; i++) {
+        const wx = data.xy[2 * i], wy = data.xy[2 * i + 1];
+        if (wx >= ax && wx <= bx && wy >= ay && wy <= by) sel.add(ids[i]);
+      }
+      model.set("selected", [...sel].sort((a, b) => a - b));
+      model.save_changes();
+      updateState();
+      return;
+    }
+    if (d.moved) return;
+    const i = pick(x, y);
+    if (ev.ctrlKey || ev.metaKey) {
+      if (i < 0) return;
+      const sel = new Set(model.get("selected") || []);
+      if (sel.has(ids[i])) sel.delete(ids[i]); else sel.add(ids[i]);
+      model.set("selected", [...sel].sort((a, b) => a - b));
+    } else {
+      model.set("clicked", i < 0 ? -1 : ids[i]);
+    }
+    model.save_changes();
+    updateState();
+  });
+  canvas.addEventListener("wheel", (ev) => {
+    ev.preventDefault();
+    const [x, y] = devicePos(ev);
+    const [wx, wy] = renderer.screenToWorld(x, y);
+    renderer.scale *= Math.exp(-ev.deltaY * 0.0015);
+    // Keep the world point under the cursor fixed while zooming.
+    const [nx, ny] = renderer.screenToWorld(x, y);
+    renderer.center = [renderer.center[0] + wx - nx, renderer.center[1] + wy - ny];
+    dirty = true;
+  }, { passive: false });
+  treeButton.addEventListener("click", () => {
+    model.set("tree_only", !model.get("tree_only"));
+    model.save_changes();
+  });
+  fitButton.addEventListener("click", () => { renderer.fit(data.xy); dirty = true; });
+  clearButton.addEventListener("click", () => {
+    model.set("selected", []);
+    model.save_changes();
+  });
+
+  const onData = (): void => loadData();
+  const onState = (): void => updateState();
+  const onLegend = (): void => updateLegend();
+  const onTree = (): void => updateTree();
+  const onInfo = (): void => updateInfo();
+  const onSize = (): void => { renderer.nodeSize = model.get("node_size"); dirty = true; };
+  const dataKeys = ["node_xy", "node_ids", "node_value", "node_flags", "parent", "edge_nodes", "edge_usage", "edge_in_tree"];
+  for (const k of dataKeys) model.on(`change:${k}`, onData);
+  model.on("change:selected", onState);
+  model.on("change:clicked", onState);
+  model.on("change:legend", onLegend);
+  model.on("change:value_range", onLegend);
+  model.on("change:summary", onLegend);
+  model.on("change:tree_only", onTree);
+  model.on("change:info", onInfo);
+  model.on("change:image_jpeg", onInfo);
+  model.on("change:warp_jpeg", onInfo);
+  model.on("change:node_size", onSize);
+  const observer = new ResizeObserver(() => resize());
+  observer.observe(main);
+
+  renderer.nodeSize = model.get("node_size") || 7;
+  updateLegend();
+  updateTree();
+  loadData();
+  updateInfo();
+  rafId = requestAnimationFrame(frame);
+
+  return () => {
+    cancelAnimationFrame(rafId);
+    observer.disconnect();
+    for (const k of dataKeys) model.off(`change:${k}`, onData);
+    model.off("change:selected", onState);
+    model.off("change:clicked", onState);
+    model.off("change:legend", onLegend);
+    model.off("change:value_range", onLegend);
+    model.off("change:summary", onLegend);
+    model.off("change:tree_only", onTree);
+    model.off("change:info", onInfo);
+    model.off("change:image_jpeg", onInfo);
+    model.off("change:warp_jpeg", onInfo);
+    model.off("change:node_size", onSize);
+    if (imageUrl) URL.revokeObjectURL(imageUrl);
+    if (warpUrl) URL.revokeObjectURL(warpUrl);
+  };
+}
+
+export default { render };

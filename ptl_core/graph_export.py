@@ -1,0 +1,475 @@
+"""The alignment graph as flat arrays for drawing: nodes, edges, registration paths and a cached layout.
+
+The registration step writes the graph as tables (``graph/edges.parquet``: ``image_id1``, ``image_id2``,
+``inliers``, ``score``, ``length``, ``in_tree``, ``h0..h8``; ``registration.parquet``: one row per image
+with ``registered``, ``reference``, ``hops``, ``component``). A viewer needs the same graph as index arrays,
+plus two things derived from it:
+
+- each image's *path to the reference* along the shortest-path tree, as a parent index per node, and
+- each edge's *path usage*: how many images' registration paths run through it (paper Fig. 1 draws edge width
+  proportional to it). A tree edge (parent, child) is used by every image in the child's subtree, so the usage
+  is the subtree size, computed in one pass from the deepest node up.
+
+The layout (a position per node) is slow enough to compute once: ``cached_layout`` stores it in
+``PROJECT/graph/layout.parquet`` (columns ``image_id``, ``x``, ``y``, ``graph_key``) and recomputes it only
+when the set of nodes or edges changes (``graph_key`` is a hash of both).
+
+Examples
+--------
+>>> graph = graph_from_tables(registration, edges)       # doctest: +SKIP
+>>> usage = graph.edge_usage                             # doctest: +SKIP
+>>> xy = ForceLayout(iterations=60).run(graph)           # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections import deque
+from dataclasses import dataclass, field
+
+import networkx as nx
+import numpy as np
+import pandas as pd
+from scipy.spatial import cKDTree
+
+from ptl_core.project import Project, as_project, atomic_write_parquet, read_parquet
+
+__all__ = [
+    "AlignmentGraph",
+    "ForceLayout",
+    "cached_layout",
+    "graph_from_tables",
+    "load_graph",
+    "path_to_root",
+    "subtree_sizes",
+    "tree_parents",
+]
+
+
+@dataclass
+class AlignmentGraph:
+    """The alignment graph in index form (node ``i`` is ``image_id[i]``; edges are undirected).
+
+    Attributes
+    ----------
+    image_id : (N,) int64
+    registered : (N,) bool
+    component : (N,) int64
+        Connected component over the verified edges, numbered by size (0 is the largest).
+    is_root : (N,) bool
+        The reference image of its component (at most one per component).
+    edge_src, edge_dst : (E,) int64
+        Node indices of each verified edge.
+    inliers : (E,) int64
+    in_tree : (E,) bool
+        Whether the edge is on the shortest-path tree the registration used.
+    parent : (N,) int64
+        The next node on each node's path to its reference; -1 at roots and at nodes with no path.
+    parent_edge : (N,) int64
+        Index of the edge to ``parent`` (-1 where ``parent`` is -1).
+    hops : (N,) int64
+        Edges on the path to the reference (0 at roots, -1 where there is no path).
+    edge_usage : (E,) int64
+        How many nodes' paths to their reference use each edge (0 for edges off the tree).
+    """
+
+    image_id: np.ndarray
+    registered: np.ndarray
+    component: np.ndarray
+    is_root: np.ndarray
+    edge_src: np.ndarray
+    edge_dst: np.ndarray
+    inliers: np.ndarray
+    in_tree: np.ndarray
+    parent: np.ndarray = field(init=False)
+    parent_edge: np.ndarray = field(init=False)
+    hops: np.ndarray = field(init=False)
+    edge_usage: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.parent, self.parent_edge, self.hops = tree_parents(
+            len(self.image_id), self.edge_src, self.edge_dst, self.in_tree, np.flatnonzero(self.is_root))
+        sizes = subtree_sizes(self.parent)
+        self.edge_usage = np.zeros(len(self.edge_src), dtype=np.int64)
+        has_parent = self.parent_edge >= 0
+        self.edge_usage[self.parent_edge[has_parent]] = sizes[has_parent]
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.image_id)
+
+    @property
+    def n_edges(self) -> int:
+        return len(self.edge_src)
+
+    def index_of(self, image_id: int) -> int:
+        """Node index of an image id (KeyError naming the id when it is not in the graph)."""
+        hits = np.flatnonzero(self.image_id == image_id)
+        if len(hits) == 0:
+            raise KeyError(f"image_id {image_id} is not in the alignment graph")
+        return int(hits[0])
+
+    def path(self, image_id: int) -> list[int]:
+        """Image ids from ``image_id`` to its reference (just ``[image_id]`` when it has no path)."""
+        return [int(self.image_id[i]) for i in path_to_root(self.parent, self.index_of(image_id))]
+
+    def path_edges(self, image_id: int) -> list[int]:
+        """Edge indices along ``path(image_id)``, in the same order."""
+        out = []
+        i = self.index_of(image_id)
+        while self.parent[i] >= 0:
+            out.append(int(self.parent_edge[i]))
+            i = self.parent[i]
+        return out
+
+    def key(self) -> str:
+        """A hash of the node ids and the edge list: the layout cache is valid while it is unchanged."""
+        h = hashlib.sha1()
+        h.update(np.ascontiguousarray(self.image_id, dtype=np.int64).tobytes())
+        lo = np.minimum(self.image_id[self.edge_src], self.image_id[self.edge_dst])
+        hi = np.maximum(self.image_id[self.edge_src], self.image_id[self.edge_dst])
+        order = np.lexsort((hi, lo))
+        h.update(np.ascontiguousarray(lo[order], dtype=np.int64).tobytes())
+        h.update(np.ascontiguousarray(hi[order], dtype=np.int64).tobytes())
+        return h.hexdigest()[:16]
+
+
+def tree_parents(n_nodes: int, edge_src: np.ndarray, edge_dst: np.ndarray, in_tree: np.ndarray,
+                 roots: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Orient the tree edges away from the roots: each node's parent, edge to the parent and hop count.
+
+    Breadth-first from every root over the edges marked ``in_tree``. Nodes not reached keep parent -1 and
+    hops -1. Should the tree edges contain a cycle (a malformed table), the first path found wins.
+
+    Returns
+    -------
+    parent, parent_edge, hops : (N,) int64
+    """
+    parent = np.full(n_nodes, -1, dtype=np.int64)
+    parent_edge = np.full(n_nodes, -1, dtype=np.int64)
+    hops = np.full(n_nodes, -1, dtype=np.int64)
+    adjacency: list[list[tuple[int, int]]] = [[] for _ in range(n_nodes)]
+    for e in np.flatnonzero(in_tree):
+        a, b = int(edge_src[e]), int(edge_dst[e])
+        adjacency[a].append((b, int(e)))
+        adjacency[b].append((a, int(e)))
+    queue: deque[int] = deque()
+    for r in roots:
+        hops[r] = 0
+        queue.append(int(r))
+    while queue:
+        a = queue.popleft()
+        for b, e in adjacency[a]:
+            if hops[b] < 0:
+                hops[b] = hops[a] + 1
+                parent[b] = a
+                parent_edge[b] = e
+                queue.append(b)
+    return parent, parent_edge, hops
+
+
+def subtree_sizes(parent: np.ndarray) -> np.ndarray:
+    """Number of nodes in each node's subtree (itself included), for a forest given by parent indices."""
+    n = len(parent)
+    depth = np.zeros(n, dtype=np.int64)
+    # Depth by pointer jumping is overkill here; one walk per node with memoised depths is linear.
+    known = parent < 0
+    for i in range(n):
+        if known[i]:
+            continue
+        chain = []
+        j = i
+        while not known[j]:
+            chain.append(j)
+            j = parent[j]
+        d = depth[j]
+        for k in reversed(chain):
+            d += 1
+            depth[k] = d
+            known[k] = True
+    sizes = np.ones(n, dtype=np.int64)
+    for i in np.argsort(-depth, kind="stable"):
+        if parent[i] >= 0:
+            sizes[parent[i]] += sizes[i]
+    return sizes
+
+
+def path_to_root(parent: np.ndarray, i: int) -> list[int]:
+    """Node indices from ``i`` up to its root (inclusive)."""
+    out = [int(i)]
+    while parent[out[-1]] >= 0:
+        out.append(int(parent[out[-1]]))
+        if len(out) > len(parent):
+            raise ValueError("parent array has a cycle")
+    return out
+
+
+def graph_from_tables(registration: pd.DataFrame, edges: pd.DataFrame) -> AlignmentGraph:
+    """Build the index form from ``registration.parquet`` and ``graph/edges.parquet`` tables.
+
+    Parameters
+    ----------
+    registration : DataFrame
+        One row per image: ``image_id`` and, when present, ``image``, ``registered``, ``reference``.
+        Roots are the rows whose ``image`` equals their ``reference``.
+    edges : DataFrame
+        ``image_id1``, ``image_id2``, ``inliers`` and, when present, ``in_tree``. Edges naming an image not in
+        ``registration`` are dropped (they cannot be drawn). Without ``in_tree`` the tree is recomputed as
+        the fewest-hops tree from the roots, ties broken by more inliers.
+    """
+    for col in ("image_id",):
+        if col not in registration.columns:
+            raise ValueError(f"registration table has no column {col!r}")
+    for col in ("image_id1", "image_id2", "inliers"):
+        if col not in edges.columns:
+            raise ValueError(f"edges table has no column {col!r}")
+    image_id = registration["image_id"].to_numpy(np.int64)
+    order = {int(v): i for i, v in enumerate(image_id)}
+    src = edges["image_id1"].map(order)
+    dst = edges["image_id2"].map(order)
+    keep = (src.notna() & dst.notna()).to_numpy()
+    src = src[keep].to_numpy(np.int64)
+    dst = dst[keep].to_numpy(np.int64)
+    inliers = edges["inliers"].to_numpy()[keep].astype(np.int64)
+    n = len(image_id)
+
+    if "registered" in registration.columns:
+        registered = registration["registered"].fillna(False).to_numpy(bool).copy()
+    else:
+        registered = np.zeros(n, dtype=bool)
+    if {"image", "reference"} <= set(registration.columns):
+        is_root = ((registration["image"].astype(str) == registration["reference"].astype(str))
+                   & registration["reference"].notna()).to_numpy(bool).copy()
+    else:
+        is_root = np.zeros(n, dtype=bool)
+
+    component = _components(n, src, dst)
+    if "in_tree" in edges.columns:
+        in_tree = edges["in_tree"].fillna(False).to_numpy(bool)[keep].copy()
+    else:
+        in_tree = _fewest_hops_tree(n, src, dst, inliers, np.flatnonzero(is_root))
+    if "registered" not in registration.columns:
+        registered = is_root.copy()
+        reach, _, _ = tree_parents(n, src, dst, in_tree, np.flatnonzero(is_root))
+        registered |= reach >= 0
+    return AlignmentGraph(image_id=image_id, registered=registered, component=component, is_root=is_root,
+                          edge_src=src, edge_dst=dst, inliers=inliers, in_tree=in_tree)
+
+
+def _components(n: int, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Connected components numbered by size, largest first; isolated nodes get their own numbers."""
+    g = nx.Graph()
+    g.add_nodes_from(range(n))
+    g.add_edges_from(zip(src.tolist(), dst.tolist(), strict=True))
+    comp = np.empty(n, dtype=np.int64)
+    parts = sorted(nx.connected_components(g), key=lambda c: (-len(c), min(c)))
+    for k, nodes in enumerate(parts):
+        comp[list(nodes)] = k
+    return comp
+
+
+def _fewest_hops_tree(n: int, src: np.ndarray, dst: np.ndarray, inliers: np.ndarray,
+                      roots: np.ndarray) -> np.ndarray:
+    """Fewest-hops tree from the roots over all edges; among equal hop counts prefer more inliers."""
+    adjacency: list[list[tuple[int, int]]] = [[] for _ in range(n)]
+    for e in np.argsort(-inliers, kind="stable"):  # strongest edges first, so BFS keeps them on ties
+        adjacency[src[e]].append((int(dst[e]), int(e)))
+        adjacency[dst[e]].append((int(src[e]), int(e)))
+    seen = np.zeros(n, dtype=bool)
+    in_tree = np.zeros(len(src), dtype=bool)
+    queue: deque[int] = deque(int(r) for r in roots)
+    seen[roots] = True
+    while queue:
+        a = queue.popleft()
+        for b, e in adjacency[a]:
+            if not seen[b]:
+                seen[b] = True
+                in_tree[e] = True
+                queue.append(b)
+    return in_tree
+
+
+def load_graph(project: Project | str | os.PathLike) -> AlignmentGraph:
+    """Read a project's alignment graph (``registration.parquet`` + ``graph/edges.parquet``).
+
+    Without ``graph/edges.parquet`` every image is drawn as an isolated node; without
+    ``registration.parquet`` the node list is ``graph/nodes.parquet`` (or the catalog).
+    """
+    proj = as_project(project)
+    edges_path = proj.graph_dir / "edges.parquet"
+    if proj.has("registration"):
+        nodes = proj.read("registration")
+    elif (proj.graph_dir / "nodes.parquet").exists():
+        nodes = read_parquet(proj.graph_dir / "nodes.parquet")
+    elif proj.has("catalog"):
+        nodes = proj.read("catalog")
+    else:
+        raise FileNotFoundError(f"{proj.root}: no registration.parquet, graph/nodes.parquet or "
+                                "catalog.parquet to draw a graph from (run `ptl register`)")
+    empty = np.zeros(0, np.int64)
+    edges = read_parquet(edges_path) if edges_path.exists() else pd.DataFrame(
+        {"image_id1": empty, "image_id2": empty, "inliers": empty})
+    return graph_from_tables(nodes, edges)
+
+
+# -- layout -------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ForceLayout:
+    """Force-directed layout (Fruchterman-Reingold) that scales to 10k nodes and 100k edges on a CPU.
+
+    Each component is laid out on its own and the components are packed side by side, largest first, with
+    nodes that have no edges at all in a grid below them. Repulsion acts only between nodes closer than
+    ``cutoff`` ideal edge lengths (found with a k-d tree), which keeps each iteration near linear; the start
+    is a radial layout of the shortest-path tree, so few iterations are needed.
+
+    Parameters
+    ----------
+    iterations : int
+        Force iterations per component.
+    cutoff : float
+        Repulsion range, in ideal edge lengths.
+    tree_only : bool
+        Attract along shortest-path-tree edges only (clearer trees); False uses every verified edge.
+    seed : int
+        Seed for the jitter that separates nodes starting at the same place.
+    """
+
+    iterations: int = 60
+    cutoff: float = 3.0
+    tree_only: bool = False
+    seed: int = 0
+
+    def run(self, graph: AlignmentGraph) -> np.ndarray:
+        """Positions, (N, 2) float64, roughly unit spacing between neighbours."""
+        rng = np.random.default_rng(self.seed)
+        n = graph.n_nodes
+        xy = np.zeros((n, 2))
+        use = graph.in_tree if self.tree_only else np.ones(graph.n_edges, dtype=bool)
+        degree = np.bincount(np.r_[graph.edge_src, graph.edge_dst], minlength=n)
+        isolated = degree == 0
+        boxes = []
+        for c in np.unique(graph.component[~isolated]):
+            nodes = np.flatnonzero((graph.component == c) & ~isolated)
+            local = {int(v): i for i, v in enumerate(nodes)}
+            emask = use & (graph.component[graph.edge_src] == c)
+            es = np.array([local[int(v)] for v in graph.edge_src[emask]], dtype=np.int64)
+            ed = np.array([local[int(v)] for v in graph.edge_dst[emask]], dtype=np.int64)
+            start = _radial_start(graph, nodes, rng)
+            boxes.append((nodes, self._relax(start, es, ed, rng)))
+        xy = _pack(boxes, xy)
+        if isolated.any():
+            iso = np.flatnonzero(isolated)
+            side = int(np.ceil(np.sqrt(len(iso))))
+            top = xy[~isolated, 1].max() + 3.0 if (~isolated).any() else 0.0
+            left = xy[~isolated, 0].min() if (~isolated).any() else 0.0
+            k = np.arange(len(iso))
+            xy[iso, 0] = left + (k % side) * 1.5
+            xy[iso, 1] = top + (k // side) * 1.5
+        return xy
+
+    def _relax(self, xy: np.ndarray, es: np.ndarray, ed: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        n = len(xy)
+        if n <= 1:
+            return np.zeros((n, 2))
+        xy = xy + rng.normal(scale=1e-3, size=xy.shape)
+        temperature = 0.1 * np.sqrt(n)
+        cool = temperature / (self.iterations + 1)
+        for _ in range(self.iterations):
+            disp = np.zeros_like(xy)
+            pairs = cKDTree(xy).query_pairs(self.cutoff, output_type="ndarray")
+            if len(pairs):
+                d = xy[pairs[:, 0]] - xy[pairs[:, 1]]
+                dist2 = np.maximum((d * d).sum(1), 1e-6)
+                f = d / dist2[:, None]  # FR repulsion k^2/d along the unit vector, k = 1
+                np.add.at(disp, pairs[:, 0], f)
+                np.add.at(disp, pairs[:, 1], -f)
+            if len(es):
+                d = xy[es] - xy[ed]
+                dist = np.sqrt(np.maximum((d * d).sum(1), 1e-12))
+                f = d * dist[:, None]  # FR attraction d^2/k along the unit vector
+                np.add.at(disp, es, -f)
+                np.add.at(disp, ed, f)
+            length = np.sqrt(np.maximum((disp * disp).sum(1), 1e-12))
+            xy += disp / length[:, None] * np.minimum(length, temperature)[:, None]
+            temperature -= cool
+        return xy - xy.mean(0)
+
+
+def _radial_start(graph: AlignmentGraph, nodes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Radial tree layout of one component: hop count as radius, angle shares proportional to subtree size."""
+    n = len(nodes)
+    local = {int(v): i for i, v in enumerate(nodes)}
+    parent = np.array([local.get(int(graph.parent[v]), -1) for v in nodes], dtype=np.int64)
+    root = np.flatnonzero(parent < 0)
+    if len(root) != 1:  # no tree through this component: a random disc
+        r = np.sqrt(rng.uniform(size=n)) * np.sqrt(n)
+        a = rng.uniform(0, 2 * np.pi, size=n)
+        return np.c_[r * np.cos(a), r * np.sin(a)]
+    sizes = subtree_sizes(parent)
+    children: list[list[int]] = [[] for _ in range(n)]
+    for i in np.flatnonzero(parent >= 0):
+        children[parent[i]].append(int(i))
+    lo = np.zeros(n)
+    hi = np.zeros(n)
+    depth = np.zeros(n)
+    hi[root[0]] = 2 * np.pi
+    queue = deque([int(root[0])])
+    while queue:
+        a = queue.popleft()
+        start = lo[a]
+        for b in children[a]:
+            share = (hi[a] - lo[a]) * sizes[b] / max(sizes[a] - 1, 1)
+            lo[b], hi[b] = start, start + share
+            start += share
+            depth[b] = depth[a] + 1
+            queue.append(b)
+    angle = (lo + hi) / 2
+    radius = depth * max(1.0, np.sqrt(n) / max(depth.max(), 1))
+    return np.c_[radius * np.cos(angle), radius * np.sin(angle)]
+
+
+def _pack(boxes: list[tuple[np.ndarray, np.ndarray]], xy: np.ndarray) -> np.ndarray:
+    """Place component layouts left to right on shelves, largest first, with a gap between them."""
+    if not boxes:
+        return xy
+    widths = [float(np.ptp(p[:, 0])) + 2.0 for _, p in boxes]
+    total = sum(w * (float(np.ptp(p[:, 1])) + 2.0) for w, (_, p) in zip(widths, boxes, strict=True))
+    shelf_width = max(max(widths), np.sqrt(total) * 1.5)
+    x = y = shelf_height = 0.0
+    for (nodes, p), w in zip(boxes, widths, strict=True):
+        h = float(np.ptp(p[:, 1])) + 2.0
+        if x > 0 and x + w > shelf_width:
+            x, y, shelf_height = 0.0, y + shelf_height, 0.0
+        xy[nodes] = p - p.min(0) + [x + 1.0, y + 1.0]
+        x += w
+        shelf_height = max(shelf_height, h)
+    return xy
+
+
+def cached_layout(project: Project | str | os.PathLike, graph: AlignmentGraph | None = None,
+                  layout: ForceLayout | None = None, recompute: bool = False) -> np.ndarray:
+    """The layout of the project's graph from ``graph/layout.parquet``, computed and written when stale.
+
+    Returns positions (N, 2) in the node order of ``graph``. The cache is keyed by ``AlignmentGraph.key()``
+    so adding images or edges triggers a new layout; the write is atomic.
+    """
+    proj = as_project(project)
+    graph = load_graph(proj) if graph is None else graph
+    path = proj.graph_dir / "layout.parquet"
+    key = graph.key()
+    if path.exists() and not recompute:
+        try:
+            cached = read_parquet(path)
+        except Exception:  # a corrupt cache is only a cache: recompute it
+            cached = None
+        if cached is not None and len(cached) == graph.n_nodes and (cached["graph_key"] == key).all():
+            cached = cached.set_index("image_id").reindex(graph.image_id)
+            if not cached[["x", "y"]].isna().any().any():
+                return cached[["x", "y"]].to_numpy(np.float64)
+    xy = (layout or ForceLayout()).run(graph)
+    atomic_write_parquet(pd.DataFrame({"image_id": graph.image_id, "x": xy[:, 0], "y": xy[:, 1],
+                                       "graph_key": key}), path)
+    return xy

@@ -1,0 +1,276 @@
+"""Graph export (node/edge arrays, path usage, layout cache) and the AlignmentGraphView's Python side."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pandas as pd
+import pytest
+from PIL import Image
+
+from ptl_core.graph_export import ForceLayout, cached_layout, graph_from_tables, load_graph, subtree_sizes
+from ptl_core.project import Project
+
+# A hand-made alignment graph. Reference 10; tree 10-11, 11-12, 11-13, 10-14; a verified non-tree edge
+# 12-13; image 15 matched nothing; 16-17 is a separate component without the reference.
+TREE = [(10, 11), (11, 12), (11, 13), (10, 14)]
+EDGES = TREE + [(12, 13), (16, 17)]
+
+
+def hand_made(in_tree: bool = True) -> tuple[pd.DataFrame, pd.DataFrame]:
+    ids = [10, 11, 12, 13, 14, 15, 16, 17]
+    reg = pd.DataFrame({
+        "image_id": ids,
+        "image": [f"img{i}.png" for i in ids],
+        "session": [0, 0, 1, 1, 2, 3, 4, 4],
+        "registered": [True, True, True, True, True, False, False, False],
+        "reference": ["img10.png"] * 5 + [None] * 3,
+    })
+    for k in range(9):
+        reg[f"h{k}"] = np.nan
+    edges = pd.DataFrame({
+        "image_id1": [a for a, _ in EDGES], "image_id2": [b for _, b in EDGES],
+        "inliers": [300, 120, 90, 200, 60, 40],
+    })
+    if in_tree:
+        edges["in_tree"] = [e in TREE for e in EDGES]
+    return reg, edges
+
+
+def test_path_usage_counts_on_hand_made_graph():
+    g = graph_from_tables(*hand_made())
+    usage = {(int(g.image_id[a]), int(g.image_id[b])): int(u)
+             for a, b, u in zip(g.edge_src, g.edge_dst, g.edge_usage, strict=True)}
+    # 10-11 carries the paths of 11, 12 and 13; leaves carry their own; off-tree edges carry nothing.
+    assert usage == {(10, 11): 3, (11, 12): 1, (11, 13): 1, (10, 14): 1, (12, 13): 0, (16, 17): 0}
+    assert g.path(12) == [12, 11, 10]
+    assert g.path(10) == [10]
+    assert g.path(15) == [15]
+    assert [int(g.inliers[e]) for e in g.path_edges(13)] == [90, 300]
+    assert dict(zip(g.image_id.tolist(), g.hops.tolist(), strict=True)) == {
+        10: 0, 11: 1, 12: 2, 13: 2, 14: 1, 15: -1, 16: -1, 17: -1}
+    assert g.is_root.tolist() == [True] + [False] * 7
+
+
+def test_arrays_and_components():
+    g = graph_from_tables(*hand_made())
+    assert g.n_nodes == 8 and g.n_edges == 6
+    assert g.edge_src.dtype == np.int64 and g.edge_usage.dtype == np.int64
+    comp = dict(zip(g.image_id.tolist(), g.component.tolist(), strict=True))
+    assert comp[10] == comp[11] == comp[14] == 0  # the largest component is number 0
+    assert comp[16] == comp[17] != comp[15] != 0
+    assert g.registered.sum() == 5
+    with pytest.raises(KeyError, match="image_id 99"):
+        g.index_of(99)
+
+
+def test_tree_recomputed_without_in_tree_column_prefers_strong_edges():
+    reg, edges = hand_made(in_tree=False)
+    g = graph_from_tables(reg, edges)
+    # 13 is two hops away either way (via 11 or via 12): the fewest-hops tree keeps 11-13 (90 inliers),
+    # and 12 via 11 (120); the weak 12-13 edge (60) stays off the tree.
+    assert g.path(13) == [13, 11, 10]
+    assert g.edge_usage[np.flatnonzero((g.image_id[g.edge_src] == 12) & (g.image_id[g.edge_dst] == 13))] == 0
+    assert int(g.in_tree.sum()) == 4
+
+
+def test_edges_naming_unknown_images_are_dropped():
+    reg, edges = hand_made()
+    edges = pd.concat([edges, pd.DataFrame({"image_id1": [10], "image_id2": [999], "inliers": [50],
+                                            "in_tree": [False]})])
+    assert graph_from_tables(reg, edges).n_edges == 6
+
+
+def test_subtree_sizes_of_a_chain_and_a_star():
+    assert subtree_sizes(np.array([-1, 0, 1, 2])).tolist() == [4, 3, 2, 1]
+    assert subtree_sizes(np.array([3, 3, 3, -1, -1])).tolist() == [1, 1, 1, 4, 1]
+
+
+def test_key_ignores_edge_order_and_direction():
+    reg, edges = hand_made()
+    flipped = edges.rename(columns={"image_id1": "image_id2", "image_id2": "image_id1"}).iloc[::-1]
+    assert graph_from_tables(reg, edges).key() == graph_from_tables(reg, flipped).key()
+    assert graph_from_tables(reg, edges).key() != graph_from_tables(reg, edges.iloc[:-1]).key()
+
+
+def _boxes_overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    return not (a[:, 0].max() < b[:, 0].min() or b[:, 0].max() < a[:, 0].min()
+                or a[:, 1].max() < b[:, 1].min() or b[:, 1].max() < a[:, 1].min())
+
+
+def test_force_layout_separates_components_and_spreads_nodes():
+    rng = np.random.default_rng(1)
+    # Two grid-like components of 100 and 30 nodes plus 5 isolated nodes.
+    ids, e1, e2 = [], [], []
+    for base, side in ((0, 10), (1000, 5)):
+        for r in range(side):
+            for c in range(side if base == 0 else 6):
+                i = base + r * 100 + c
+                ids.append(i)
+                if c > 0:
+                    e1.append(i - 1)
+                    e2.append(i)
+                if r > 0:
+                    e1.append(i - 100)
+                    e2.append(i)
+    ids += [5000, 5001, 5002, 5003, 5004]
+    reg = pd.DataFrame({"image_id": ids, "image": [str(i) for i in ids]})
+    reg["reference"] = "0"
+    edges = pd.DataFrame({"image_id1": e1, "image_id2": e2, "inliers": rng.integers(20, 400, len(e1))})
+    g = graph_from_tables(reg, edges)
+    xy = ForceLayout(iterations=40).run(g)
+    assert np.isfinite(xy).all()
+    big, small = xy[g.component == 0], xy[g.component == 1]
+    assert not _boxes_overlap(big, small)
+    iso = xy[np.isin(g.image_id, [5000, 5001, 5002, 5003, 5004])]
+    assert not _boxes_overlap(big, iso) and not _boxes_overlap(small, iso)
+    # Neighbours end up near unit distance, and no two nodes collapse onto one point.
+    d = np.linalg.norm(xy[g.edge_src] - xy[g.edge_dst], axis=1)
+    assert 0.3 < np.median(d) < 3.0
+    from scipy.spatial.distance import pdist
+
+    assert pdist(big).min() > 0.05
+
+
+def _make_project(tmp_path, images: dict[str, np.ndarray]) -> Project:
+    img_dir = tmp_path / "photos"
+    img_dir.mkdir()
+    for name, arr in images.items():
+        Image.fromarray(arr).save(img_dir / name)
+    return Project.create(tmp_path / "proj", img_dir)
+
+
+def test_layout_is_cached_and_recomputed_when_the_graph_changes(tmp_path):
+    proj = _make_project(tmp_path, {})
+    reg, edges = hand_made()
+    proj.write("registration", reg)
+    (proj.graph_dir).mkdir()
+    edges.to_parquet(proj.graph_dir / "edges.parquet")
+    xy = cached_layout(proj)
+    path = proj.graph_dir / "layout.parquet"
+    table = pd.read_parquet(path)
+    assert list(table.columns) == ["image_id", "x", "y", "graph_key"]
+    assert table["image_id"].tolist() == reg["image_id"].tolist()
+    stamp = path.stat().st_mtime_ns
+    again = cached_layout(proj, layout=ForceLayout(seed=5))  # a cache hit ignores new options
+    assert path.stat().st_mtime_ns == stamp
+    np.testing.assert_allclose(again, xy)
+    edges.iloc[:-1].to_parquet(proj.graph_dir / "edges.parquet")
+    cached_layout(proj)
+    assert pd.read_parquet(path)["graph_key"].iloc[0] != table["graph_key"].iloc[0]
+    path.write_bytes(b"not parquet")  # a corrupt cache is recomputed, not an error
+    assert np.isfinite(cached_layout(proj)).all()
+
+
+def test_load_graph_without_edges_draws_isolated_nodes(tmp_path):
+    proj = _make_project(tmp_path, {})
+    reg, _ = hand_made()
+    proj.write("registration", reg)
+    g = load_graph(proj)
+    assert g.n_nodes == 8 and g.n_edges == 0
+    with pytest.raises(FileNotFoundError, match="run `ptl register`"):
+        load_graph(Project.create(tmp_path / "empty", tmp_path / "photos"))
+
+
+# -- the widget's Python side ------------------------------------------------------------------------------
+
+
+def _textured(h: int, w: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    small = rng.integers(0, 255, size=(h // 8, w // 8, 3), dtype=np.uint8)
+    return np.asarray(Image.fromarray(small).resize((w, h), Image.Resampling.BILINEAR))
+
+
+@pytest.fixture
+def graph_project(tmp_path):
+    reg, edges = hand_made()
+    ref = _textured(96, 128, 0)
+    images = {name: ref for name in reg["image"]}
+    # img12 is the reference shifted left by 16 px, so H(img12 -> ref) is a +16 px translation.
+    shifted = np.zeros_like(ref)
+    shifted[:, :-16] = ref[:, 16:]
+    images["img12.png"] = shifted
+    proj = _make_project(tmp_path, images)
+    eye = np.eye(3).ravel()
+    for k in range(9):
+        reg.loc[reg["registered"], f"h{k}"] = eye[k]
+    h12 = np.array([[1, 0, 16], [0, 1, 0], [0, 0, 1.0]]).ravel()
+    for k in range(9):
+        reg.loc[reg["image_id"] == 12, f"h{k}"] = h12[k]
+    reg["width"], reg["height"] = 128, 96
+    proj.write("registration", reg)
+    proj.graph_dir.mkdir()
+    edges.to_parquet(proj.graph_dir / "edges.parquet")
+    return proj
+
+
+def test_widget_sends_binary_arrays(graph_project):
+    from ptl_widgets.graphview import NODE_REGISTERED, NODE_ROOT, AlignmentGraphView
+
+    view = AlignmentGraphView(graph_project, color_by="session")
+    ids = np.frombuffer(view.node_ids, np.float64)
+    assert ids.tolist() == [10, 11, 12, 13, 14, 15, 16, 17]
+    assert np.frombuffer(view.node_xy, np.float32).shape == (16,)
+    flags = np.frombuffer(view.node_flags, np.uint8)
+    assert flags[0] == NODE_REGISTERED | NODE_ROOT and flags[5] & NODE_REGISTERED == 0
+    assert np.frombuffer(view.edge_usage, np.float32).tolist() == [3, 1, 1, 1, 0, 0]
+    assert np.frombuffer(view.edge_nodes, np.uint32).reshape(-1, 2)[0].tolist() == [0, 1]
+    assert np.frombuffer(view.parent, np.int32).tolist() == [-1, 0, 1, 1, 0, -1, -1, -1]
+    assert np.frombuffer(view.node_value, np.float32).tolist() == [0, 0, 1, 1, 2, 3, 4, 4]
+    assert view.value_range == [0.0, 4.0]
+    assert "8 images, 5 registered, 3 components" in view.summary
+    with pytest.raises(ValueError, match="color_by='nope'"):
+        view.color_by = "nope"
+
+
+def test_click_reports_path_inliers_and_images(graph_project):
+    from ptl_widgets.graphview import AlignmentGraphView
+
+    view = AlignmentGraphView(graph_project)
+    view.clicked = 12
+    assert view.path == [12, 11, 10]
+    assert view.info["hops"] == 2 and view.info["path_inliers"] == [120, 300]
+    assert view.info["session"] == 1 and view.info["image"] == "img12.png"
+    thumb = np.asarray(Image.open(io.BytesIO(view.image_jpeg)))
+    assert thumb.shape == (96, 128, 3)
+    # The warped preview puts img12 back on the reference: where both overlap the blend equals the reference.
+    warped = np.asarray(Image.open(io.BytesIO(view.warp_jpeg))).astype(float)
+    ref = _textured(96, 128, 0).astype(float)
+    assert np.abs(warped[:, 20:-4] - ref[:, 20:-4]).mean() < 6  # JPEG noise only
+    assert np.abs(warped[:, :12] - ref[:, :12] * 0.5).mean() < 6  # outside the image: dimmed reference
+    view.clicked = 15  # unregistered: path is itself, no warp
+    assert view.path == [15] and view.info["hops"] is None and view.warp_jpeg == b""
+    view.clicked = -1
+    assert view.path == [] and view.info == {}
+
+
+def test_missing_photo_is_reported_not_raised(graph_project):
+    from ptl_widgets.graphview import AlignmentGraphView
+
+    (graph_project.images_dir / "img14.png").unlink()
+    view = AlignmentGraphView(graph_project)
+    view.clicked = 14
+    assert view.path == [14, 10]
+    assert "img14.png" in view.info["error"] and "not found" in view.info["error"]
+
+
+def test_selection_returns_rows(graph_project):
+    from ptl_widgets.graphview import AlignmentGraphView
+
+    view = AlignmentGraphView(graph_project)
+    view.selected = [13, 16]
+    sel = view.selection()
+    assert sel["image_id"].tolist() == [13, 16]
+    assert sel["registered"].tolist() == [True, False]
+
+
+def test_label_values_for_dates_and_categories():
+    from ptl_widgets.graphview import label_values
+
+    times = pd.Series(pd.to_datetime(["2024-01-01", "2024-01-11", None], utc=True))
+    v, legend, rng = label_values(times)
+    assert v[:2].tolist() == [0.0, 10.0] and np.isnan(v[2])
+    assert legend == ["2024-01-01", "2024-01-11"] and rng == [0.0, 10.0]
+    v, legend, rng = label_values(pd.Series(["b", "a", None]))
+    assert v[:2].tolist() == [1.0, 0.0] and np.isnan(v[2]) and legend == ["a", "b"]
