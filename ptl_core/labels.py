@@ -112,7 +112,7 @@ def calendar_labels(times: pd.Series, utc_offset_min: pd.Series) -> pd.DataFrame
     offset = pd.to_timedelta(pd.Series(utc_offset_min).fillna(0.0).to_numpy(), unit="min")
     local = pd.Series(utc.dt.tz_localize(None).to_numpy() + offset, index=times.index)
     tod = (local.dt.hour + local.dt.minute / 60 + local.dt.second / 3600 + local.dt.microsecond / 3.6e9)
-    doy = (local.dt.dayofyear - 1) + tod / 24.0
+    doy = (local.dt.day_of_year - 1) + tod / 24.0
     year_len = np.where(local.dt.is_leap_year, 366.0, 365.0)
     t_ns = utc.dt.tz_localize(None).to_numpy().astype("datetime64[ns]").astype(np.int64).astype(float)
     span = t_ns.max() - t_ns.min() if len(t_ns) else 0.0
@@ -204,6 +204,9 @@ class WeatherOptions:
         A meteostat ``Station`` to use directly (skips the station database look-up).
     probe_timeout : float
         Seconds to wait for the network probe.
+    hourly_endpoint : str, optional
+        meteostat's hourly URL template (``.../{year}/{station}.csv.gz``); a local path template serves
+        mirrored or test data offline.
     """
 
     weather_file: str | os.PathLike | None = None
@@ -211,40 +214,49 @@ class WeatherOptions:
     offline: bool = False
     station: object | None = None
     probe_timeout: float = 2.0
+    hourly_endpoint: str | None = None
     messages: list[str] = field(default_factory=list)
 
 
 def _fetch_meteostat(lat: float, lon: float, start: pd.Timestamp, end: pd.Timestamp, cache_dir: Path,
                      opts: WeatherOptions) -> tuple[pd.DataFrame | None, str]:
     import meteostat as ms
+    import meteostat.providers.meteostat.hourly as ms_hourly
 
     cache_dir.mkdir(parents=True, exist_ok=True)
     ms.config.cache_directory = str(cache_dir / "meteostat")
-    if opts.station is not None:
-        candidates = [opts.station]
-    else:
-        nearby = ms.stations.nearby(ms.Point(lat, lon), radius=100_000, limit=opts.stations)
-        candidates = [ms.Station(id=str(i), latitude=r["latitude"], longitude=r["longitude"],
-                                 elevation=r.get("elevation"), timezone=r.get("timezone"))
-                      for i, r in nearby.iterrows()] if nearby is not None else []
-    for st in candidates:
-        sid = str(getattr(st, "id", st))
-        cache = cache_dir / f"hourly_{sid}_{start:%Y%m%d}_{end:%Y%m%d}.parquet"
-        if cache.exists():
-            return pd.read_parquet(cache), f"meteostat:{sid}"
-        ts = ms.hourly(st, start.tz_convert(None).to_pydatetime(), end.tz_convert(None).to_pydatetime(),
-                       parameters=[ms.Parameter.CLDC])
-        df = ts.fetch()
-        if df is None or "cldc" not in df or df["cldc"].dropna().empty:
-            continue
-        if isinstance(df.index, pd.MultiIndex):
-            df = df.reset_index(level=[n for n in df.index.names if n != "time"], drop=True)
-        idx = pd.DatetimeIndex(df.index)
-        idx = idx.tz_localize("UTC") if idx.tz is None else idx.tz_convert("UTC")
-        out = pd.DataFrame({"cldc": df["cldc"].to_numpy(float)}, index=pd.DatetimeIndex(idx, name="time"))
-        atomic_write_parquet(out.reset_index(), cache)
-        return out, f"meteostat:{sid}"
-    return None, "none"
+    old_endpoint = ms_hourly.ENDPOINT
+    if opts.hourly_endpoint:
+        ms_hourly.ENDPOINT = opts.hourly_endpoint  # meteostat reads its setting at import; set it for this call
+    try:
+        if opts.station is not None:
+            candidates = [opts.station]
+        else:
+            nearby = ms.stations.nearby(ms.Point(lat, lon), radius=100_000, limit=opts.stations)
+            candidates = [ms.Station(id=str(i), latitude=r["latitude"], longitude=r["longitude"],
+                                     elevation=r.get("elevation"), timezone=r.get("timezone"),
+                                     country=r.get("country"))
+                          for i, r in nearby.iterrows()] if nearby is not None else []
+        for st in candidates:
+            sid = str(getattr(st, "id", st))
+            cache = cache_dir / f"hourly_{sid}_{start:%Y%m%d%H}_{end:%Y%m%d%H}.parquet"
+            if cache.exists():
+                return pd.read_parquet(cache).set_index("time"), f"meteostat:{sid}"
+            df = ms.hourly(st, start.tz_convert(None).to_pydatetime(), end.tz_convert(None).to_pydatetime(),
+                           parameters=[ms.Parameter.CLDC]).fetch()
+            if df is None or "cldc" not in df or df["cldc"].dropna().empty:
+                continue
+            if isinstance(df.index, pd.MultiIndex):
+                df = df.reset_index(level=[n for n in df.index.names if n != "time"], drop=True)
+            idx = pd.DatetimeIndex(df.index)
+            idx = idx.tz_localize("UTC") if idx.tz is None else idx.tz_convert("UTC")
+            out = pd.DataFrame({"cldc": df["cldc"].astype("float64").to_numpy()},
+                               index=pd.DatetimeIndex(idx, name="time"))
+            atomic_write_parquet(out.reset_index(), cache)
+            return out, f"meteostat:{sid}"
+        return None, "none"
+    finally:
+        ms_hourly.ENDPOINT = old_endpoint
 
 
 def cloud_cover(sessions: pd.DataFrame, cache_dir: str | os.PathLike, opts: WeatherOptions | None = None
