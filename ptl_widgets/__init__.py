@@ -1,0 +1,26 @@
+"""JupyterLab widgets of pocket-timelapse (anywidget; the JavaScript is built from js/ into static/).
+
+Widgets are imported on first use, so one widget's missing build never breaks another::
+
+    from ptl_widgets import SampleExplorer, LabelTool
+"""
+
+from __future__ import annotations
+
+import importlib
+
+# public name -> module that defines it
+_WIDGETS = {
+    "SampleExplorer": "ptl_widgets.explorer",
+    "LabelTool": "ptl_widgets.labeltool",
+    "GraphView": "ptl_widgets.graphview",
+    "TimeScrubber": "ptl_widgets.scrubber",
+}
+
+__all__ = list(_WIDGETS)
+
+
+def __getattr__(name: str):
+    if name in _WIDGETS:
+        return getattr(importlib.import_module(_WIDGETS[name]), name)
+    raise AttributeError(f"module 'ptl_widgets' has no attribute {name!r}")

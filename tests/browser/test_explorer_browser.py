@@ -1,0 +1,99 @@
+"""SampleExplorer in a real JupyterLab + Chromium: renders every point, brushing reaches Python exactly,
+Python's selection reaches the page, hovering loads a cached thumbnail, no console errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from harness import real_errors
+from sample_data import make_project
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+ROOT = ".ptl-explorer[data-rendered='1']"
+
+
+def panel_point(page, selector: str, x: float, y: float) -> tuple[float, float]:
+    """Page coordinates of data point (x, y) in the scatter panel matching ``selector``."""
+    panel = page.locator(selector).first
+    box = panel.bounding_box()
+    plot = json.loads(panel.get_attribute("data-plot"))
+    px = plot["x"] + (x - plot["x0"]) / (plot["x1"] - plot["x0"]) * plot["w"]
+    py = plot["y"] + plot["h"] - (y - plot["y0"]) / (plot["y1"] - plot["y0"]) * plot["h"]
+    return box["x"] + px, box["y"] + py
+
+
+def brush(page, selector: str, x0: float, y0: float, x1: float, y1: float, modifier: str | None = None) -> None:
+    ax, ay = panel_point(page, selector, x0, y0)
+    bx, by = panel_point(page, selector, x1, y1)
+    if modifier:
+        page.keyboard.down(modifier)
+    page.mouse.move(ax, ay)
+    page.mouse.down()
+    page.mouse.move((ax + bx) / 2, (ay + by) / 2, steps=3)
+    page.mouse.move(bx, by, steps=3)
+    page.mouse.up()
+    if modifier:
+        page.keyboard.up(modifier)
+
+
+def test_explorer_renders_brushes_and_syncs(lab, tmp_path):
+    project = make_project(tmp_path / "p", n=60)
+    _, labels = project.read("catalog"), project.read("labels")
+    nb = lab.open_notebook([
+        "from ptl_widgets import SampleExplorer",
+        f"ex = SampleExplorer({str(project.root)!r}, color_by='cloud_cover')\nex",
+    ])
+    nb.run_all()
+    page = nb.page
+    page.wait_for_selector(ROOT, timeout=60_000)
+    assert nb.cell_errors() == []
+    root = page.locator(ROOT)
+    assert root.get_attribute("data-n") == "60"
+    scatters = page.locator(".ptl-explorer .ptl-scatter")
+    assert scatters.count() == 3
+    for k in range(3):
+        assert scatters.nth(k).get_attribute("data-drawn") == "60"
+    hists = page.locator(".ptl-explorer .ptl-hist")
+    assert hists.count() >= 3
+    assert hists.first.get_attribute("data-drawn") == "60"
+
+    # brush day 45..185, hour 5.5..14.5 (grid values are multiples of 10 days and whole hours)
+    sel = ".ptl-scatter[data-x='day_of_year'][data-y='time_of_day']"
+    brush(page, sel, 45, 14.5, 185, 5.5)
+    expected = sorted(labels.query("45 <= day_of_year <= 185 and 5.5 <= time_of_day <= 14.5")["image_id"])
+    assert 0 < len(expected) < 60
+    got = nb.wait_for(f"len(ex.selected_ids) == {len(expected)} and ex.selected_ids.tolist()", timeout_s=20)
+    assert got == expected
+    assert nb.eval("sorted(ex.selected['image_id'].tolist())") == expected
+    assert root.get_attribute("data-selected") == str(len(expected))
+
+    # shift-brush adds a second box in the sun view
+    sel_sun = ".ptl-scatter[data-x='sun_azimuth'][data-y='sun_altitude']"
+    brush(page, sel_sun, 300, 70, 370, -70, modifier="Shift")
+    more = sorted(set(expected) | set(labels.query("sun_azimuth >= 300")["image_id"]))
+    got = nb.wait_for(f"len(ex.selected_ids) == {len(more)} and ex.selected_ids.tolist()", timeout_s=20)
+    assert got == more
+    page.wait_for_selector(f".ptl-explorer[data-selected='{len(more)}']", timeout=5000)
+    nb.screenshot("explorer_brushed", ".ptl-explorer")
+
+    # selection set from Python shows in the page
+    n_cloudy = int((labels["cloud_cover"] >= 50).sum())
+    nb.execute("ex.select('cloud_cover >= 50')")
+    page.wait_for_selector(f".ptl-explorer[data-selected='{n_cloudy}']", timeout=10_000)
+
+    # hovering a point shows its labels and its thumbnail, cached in PROJECT/thumbnails
+    nb.execute("ex.clear()")
+    page.wait_for_selector(".ptl-explorer[data-selected='0']", timeout=10_000)
+    row = labels.iloc[7]
+    hx, hy = panel_point(page, sel, row["day_of_year"], row["time_of_day"])
+    page.mouse.move(hx, hy)
+    page.wait_for_selector(".ptl-tooltip img[data-loaded='1']", timeout=20_000)
+    hovered = int(float(root.get_attribute("data-hover")))
+    hovered_row = labels.set_index("image_id").loc[hovered]
+    assert (hovered_row["day_of_year"], hovered_row["time_of_day"]) == (row["day_of_year"], row["time_of_day"])
+    assert (project.thumbnails_dir / "images_256" / f"{hovered}.jpg").exists()
+    assert "cloud_cover" in page.locator(".ptl-tooltip").inner_text()
+    nb.screenshot("explorer_hover", ".ptl-explorer")
+    assert real_errors(nb.console_errors) == []
