@@ -1,0 +1,321 @@
+"""The alignment graph (paper Sec. 4): images are nodes, verified homography pairs are edges.
+
+An edge joins two images whose two-view geometry is a homography (COLMAP's PLANAR, PANORAMIC or
+PLANAR_OR_PANORAMIC) and whose homography is plausible for a hand-held phone revisiting one spot: not
+near-singular, not orientation-flipping, not an extreme scale change (:func:`homography_is_plausible`).
+Its ``score`` is ``inliers / max inliers`` over all edges and its ``length`` is ``1 / score``, so shortest
+paths prefer few, strong links.
+
+The reference image is the node of maximum closeness centrality in the largest component (or a user's
+choice). Closeness needs one shortest-path search per candidate, so it runs on scipy.sparse.csgraph's C
+Dijkstra, not networkx's Python loops, and for components of more than ``exact_closeness_limit`` nodes only
+the primaries (evenly subsampled to ``max_reference_candidates``) are candidates: their closeness is exact
+(distances to every node of the component), the others are not considered. Every image is then registered
+along one shortest-path tree from the reference; its homography is the ordered product along its path.
+Images in other components are reported as unregistered with the size of their component.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import networkx as nx
+import numpy as np
+import pandas as pd
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+
+H_COLS = [f"h{k}" for k in range(9)]
+
+
+@dataclass
+class GraphOptions:
+    """Alignment-graph settings.
+
+    Parameters
+    ----------
+    min_inliers : int
+        Fewest verified inliers for an edge.
+    max_scale : float
+        Largest allowed change of linear scale between two images (area changes by its square).
+    reference : int or str, optional
+        Reference image (image_id or catalog ``image``); default: maximum closeness centrality.
+    exact_closeness_limit : int
+        Up to this many nodes in the component every node is a reference candidate.
+    max_reference_candidates : int
+        Above the limit, at most this many primaries (evenly spread) are candidates.
+    """
+
+    min_inliers: int = 15
+    max_scale: float = 4.0
+    reference: int | str | None = None
+    exact_closeness_limit: int = 2000
+    max_reference_candidates: int = 400
+
+
+@dataclass
+class AlignmentGraph:
+    """Nodes (one row per image) and accepted edges, with a sparse view for the graph algorithms.
+
+    ``edges`` has ``image_id1 < image_id2``, ``inliers``, ``score``, ``length`` and ``h0..h8``
+    (the homography from image_id1 to image_id2, OpenCV pixels). ``rejected`` lists the homography pairs
+    left out and why.
+    """
+
+    nodes: pd.DataFrame
+    edges: pd.DataFrame
+    rejected: pd.DataFrame = field(default_factory=pd.DataFrame)
+
+    def __post_init__(self) -> None:
+        self.node_ids = self.nodes["image_id"].to_numpy(np.int64)
+        self.index = pd.Index(self.node_ids)
+        n = len(self.node_ids)
+        i = self.index.get_indexer(self.edges["image_id1"].to_numpy(np.int64))
+        j = self.index.get_indexer(self.edges["image_id2"].to_numpy(np.int64))
+        w = self.edges["length"].to_numpy(np.float64)
+        self.matrix = coo_matrix((np.r_[w, w], (np.r_[i, j], np.r_[j, i])), shape=(n, n)).tocsr()
+        self.n_components, labels = connected_components(self.matrix, directed=False)
+        # relabel so component 0 is the largest
+        sizes = np.bincount(labels, minlength=self.n_components)
+        order = np.argsort(-sizes, kind="stable")
+        remap = np.empty_like(order)
+        remap[order] = np.arange(len(order))
+        self.component = remap[labels]
+        self.component_size = sizes[order][self.component]
+
+    def homography(self, a: int, b: int) -> np.ndarray:
+        """The edge's homography mapping image ``a``'s pixels to image ``b``'s."""
+        row = self._edge_row(a, b)
+        h = row[H_COLS].to_numpy(np.float64).reshape(3, 3)
+        if row["image_id1"] == a:
+            return h
+        h = np.linalg.inv(h)
+        return h / h[2, 2]
+
+    def _edge_row(self, a: int, b: int) -> pd.Series:
+        if not hasattr(self, "_edge_lookup"):
+            self._edge_lookup = {(int(x), int(y)): k for k, (x, y) in
+                                 enumerate(zip(self.edges["image_id1"], self.edges["image_id2"], strict=True))}
+        k = self._edge_lookup.get((min(a, b), max(a, b)))
+        if k is None:
+            raise KeyError(f"no edge between images {a} and {b}")
+        return self.edges.iloc[k]
+
+    def has_edge(self, a: int, b: int) -> bool:
+        try:
+            self._edge_row(a, b)
+            return True
+        except KeyError:
+            return False
+
+    def to_networkx(self) -> nx.Graph:
+        """The graph as networkx (nodes keyed by image_id; edges carry inliers, score, length, H)."""
+        g = nx.Graph()
+        g.add_nodes_from(self.node_ids.tolist())
+        hs = self.edges[H_COLS].to_numpy(np.float64).reshape(-1, 3, 3)
+        g.add_edges_from((int(a), int(b), {"inliers": int(n), "score": float(s), "length": float(ln), "H": h})
+                         for a, b, n, s, ln, h in zip(self.edges["image_id1"], self.edges["image_id2"],
+                                                      self.edges["inliers"], self.edges["score"],
+                                                      self.edges["length"], hs, strict=True))
+        return g
+
+
+def normalize_h(h: np.ndarray) -> np.ndarray:
+    """Scale a homography so that H[2, 2] == 1."""
+    h = np.asarray(h, dtype=np.float64)
+    return h / h[..., 2:3, 2:3]
+
+
+def homography_is_plausible(h: np.ndarray, width: float, height: float, max_scale: float = 4.0,
+                            ) -> tuple[bool, str]:
+    """Whether ``h`` (image pixels -> other image pixels) is a sane view-to-view homography.
+
+    Rejects non-finite matrices, image corners sent to or past infinity, mirrored or folded images
+    (orientation-flipping or non-convex corner quadrilaterals, which near-singular matrices give) and
+    area changes beyond ``max_scale**2``. Returns ``(ok, reason)``.
+    """
+    h = np.asarray(h, dtype=np.float64)
+    if h.shape != (3, 3) or not np.isfinite(h).all() or abs(h[2, 2]) < 1e-12:
+        return False, "not a finite homography"
+    h = h / h[2, 2]
+    w1, h1 = float(width) - 1.0, float(height) - 1.0
+    corners = np.array([[0, 0, 1], [w1, 0, 1], [w1, h1, 1], [0, h1, 1]], dtype=np.float64)
+    m = corners @ h.T
+    if (m[:, 2] <= 1e-8 * np.abs(m[:, :2]).max(initial=1.0)).any():
+        return False, "maps image corners to infinity (near-singular)"
+    q = m[:, :2] / m[:, 2:]
+    edges = np.roll(q, -1, axis=0) - q
+    cross = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1, axis=0)[:, 0]
+    if (cross <= 0).any():  # corners are clockwise on screen (y down): every turn must keep that sign
+        return False, "flips or folds the image (orientation change)"
+    area = 0.5 * abs(np.dot(q[:, 0], np.roll(q[:, 1], -1)) - np.dot(q[:, 1], np.roll(q[:, 0], -1)))
+    ratio = area / max(w1 * h1, 1e-9)
+    if not (1.0 / max_scale**2 <= ratio <= max_scale**2):
+        return False, f"extreme scale change (area x{ratio:.3g})"
+    return True, ""
+
+
+def build_graph(nodes: pd.DataFrame, pairs: pd.DataFrame, options: GraphOptions | None = None,
+                ) -> AlignmentGraph:
+    """Build the alignment graph from verified pairs.
+
+    Parameters
+    ----------
+    nodes : DataFrame
+        One row per image: ``image_id``, ``image``, ``session``, ``is_primary``, ``width``, ``height``.
+    pairs : DataFrame
+        From :func:`ptl_core.features.read_pair_geometries`: ``image_id1``, ``image_id2``, ``inliers``,
+        ``is_homography`` (optional, default True), ``h0..h8`` (image_id1 -> image_id2).
+    options : GraphOptions
+    """
+    options = options or GraphOptions()
+    nodes = nodes.reset_index(drop=True)
+    size = nodes.set_index("image_id")[["width", "height"]]
+    p = pairs.copy()
+    if "is_homography" not in p:
+        p["is_homography"] = True
+    p = p[p["image_id1"].isin(size.index) & p["image_id2"].isin(size.index)]
+    hom = p[p["is_homography"].astype(bool) & (p["inliers"] >= options.min_inliers)]
+    keep = np.zeros(len(hom), dtype=bool)
+    reasons = []
+    hs = hom[H_COLS].to_numpy(np.float64).reshape(-1, 3, 3)
+    w1 = size.loc[hom["image_id1"], "width"].to_numpy(float)
+    h1 = size.loc[hom["image_id1"], "height"].to_numpy(float)
+    w2 = size.loc[hom["image_id2"], "width"].to_numpy(float)
+    h2 = size.loc[hom["image_id2"], "height"].to_numpy(float)
+    for k in range(len(hom)):
+        ok, why = homography_is_plausible(hs[k], w1[k], h1[k], options.max_scale)
+        if ok:  # the inverse must be sane on the other image too (catches folds outside image 1)
+            try:
+                ok, why = homography_is_plausible(np.linalg.inv(hs[k]), w2[k], h2[k], options.max_scale)
+            except np.linalg.LinAlgError:
+                ok, why = False, "singular"
+        keep[k] = ok
+        reasons.append(why)
+    rejected = hom.loc[~keep, ["image_id1", "image_id2", "inliers"]].copy()
+    rejected["reason"] = [r for r, k in zip(reasons, keep, strict=True) if not k]
+    edges = hom.loc[keep, ["image_id1", "image_id2", "inliers", *H_COLS]].copy()
+    edges[H_COLS] = normalize_h(edges[H_COLS].to_numpy(np.float64).reshape(-1, 3, 3)).reshape(-1, 9)
+    max_inl = edges["inliers"].max() if len(edges) else 1
+    edges.insert(3, "score", edges["inliers"] / max_inl)
+    edges.insert(4, "length", 1.0 / edges["score"])
+    edges = edges.sort_values(["image_id1", "image_id2"]).reset_index(drop=True)
+    return AlignmentGraph(nodes=nodes, edges=edges, rejected=rejected.reset_index(drop=True))
+
+
+def closeness(graph: AlignmentGraph, candidates: np.ndarray) -> np.ndarray:
+    """Closeness centrality (within each candidate's component) of ``candidates`` (image_ids).
+
+    ``(n - 1) / sum of shortest-path lengths`` to the other ``n - 1`` nodes of the component, with
+    scipy.sparse.csgraph's Dijkstra (one run per candidate).
+    """
+    idx = graph.index.get_indexer(np.asarray(candidates, dtype=np.int64))
+    if len(idx) == 0:
+        return np.zeros(0)
+    dist = dijkstra(graph.matrix, directed=False, indices=idx)
+    finite = np.isfinite(dist)
+    total = np.where(finite, dist, 0.0).sum(axis=1)
+    n = finite.sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(total > 0, (n - 1) / total, 0.0)
+
+
+def choose_reference(graph: AlignmentGraph, options: GraphOptions | None = None) -> int:
+    """The reference image_id: the user's choice, else maximum closeness in the largest component."""
+    options = options or GraphOptions()
+    ref = options.reference
+    if ref is not None:
+        if isinstance(ref, str) and not ref.lstrip("-").isdigit():
+            hit = graph.nodes.loc[graph.nodes["image"] == ref, "image_id"]
+            if hit.empty:
+                raise ValueError(f"reference image {ref!r} is not in the catalog")
+            return int(hit.iloc[0])
+        if int(ref) not in graph.index:
+            raise ValueError(f"reference image_id {ref} is not in the catalog")
+        return int(ref)
+    in_main = graph.component == 0
+    cand = graph.node_ids[in_main]
+    if len(cand) > options.exact_closeness_limit:
+        prim = graph.nodes["is_primary"].to_numpy(bool)[in_main]
+        if prim.any():
+            cand = cand[prim]
+        if len(cand) > options.max_reference_candidates:
+            cand = cand[np.unique(np.linspace(0, len(cand) - 1, options.max_reference_candidates).astype(int))]
+    c = closeness(graph, cand)
+    return int(cand[int(np.argmax(c))])
+
+
+@dataclass
+class TreeResult:
+    """Homographies to the reference along the shortest-path tree, per node (aligned with graph.nodes)."""
+
+    reference: int
+    H: np.ndarray          # (N, 3, 3), NaN for unregistered
+    registered: np.ndarray  # bool
+    hops: np.ndarray        # int, -1 unregistered
+    parent: np.ndarray      # image_id of the tree parent, -1 for the reference / unregistered
+    distance: np.ndarray    # path length (sum of edge lengths), inf unregistered
+
+
+def shortest_path_tree(graph: AlignmentGraph, reference: int) -> TreeResult:
+    """Register every node of the reference's component along one shortest-path tree.
+
+    Each image's homography (its pixels -> reference pixels) is the ordered product of the edge homographies
+    along its path: ``H_i = H_parent @ H_(i -> parent)``.
+    """
+    r = int(graph.index.get_loc(reference))
+    dist, pred = dijkstra(graph.matrix, directed=False, indices=r, return_predecessors=True)
+    n = len(graph.node_ids)
+    h = np.full((n, 3, 3), np.nan)
+    hops = np.full(n, -1, dtype=np.int64)
+    parent = np.full(n, -1, dtype=np.int64)
+    h[r] = np.eye(3)
+    hops[r] = 0
+    for k in np.argsort(dist, kind="stable"):  # parents come before children
+        if k == r or not np.isfinite(dist[k]):
+            continue
+        p = pred[k]
+        child, par = int(graph.node_ids[k]), int(graph.node_ids[p])
+        h[k] = normalize_h(h[p] @ graph.homography(child, par))
+        hops[k] = hops[p] + 1
+        parent[k] = par
+    return TreeResult(reference=int(reference), H=h, registered=np.isfinite(dist), hops=hops, parent=parent,
+                      distance=dist)
+
+
+def tree_edge_mask(graph: AlignmentGraph, tree: TreeResult) -> np.ndarray:
+    """Boolean per row of ``graph.edges``: is the edge in the tree."""
+    child = graph.node_ids[tree.parent >= 0]
+    par = tree.parent[tree.parent >= 0]
+    tree_pairs = set(zip(np.minimum(child, par).tolist(), np.maximum(child, par).tolist(), strict=True))
+    return np.array([(int(a), int(b)) in tree_pairs for a, b in
+                     zip(graph.edges["image_id1"], graph.edges["image_id2"], strict=True)], dtype=bool)
+
+
+def centrality_primaries(graph: AlignmentGraph, session: pd.Series) -> dict[int, int]:
+    """Per session, the image of maximum closeness inside the session's own subgraph (for unlabelled data).
+
+    ``session`` maps image_id -> session. Returns ``{session: image_id}``.
+    """
+    out = {}
+    sess = session.reindex(graph.node_ids).to_numpy()
+    e1 = graph.index.get_indexer(graph.edges["image_id1"])
+    e2 = graph.index.get_indexer(graph.edges["image_id2"])
+    for s in pd.unique(sess):
+        members = np.flatnonzero(sess == s)
+        if len(members) == 1:
+            out[int(s)] = int(graph.node_ids[members[0]])
+            continue
+        inside = np.isin(e1, members) & np.isin(e2, members)
+        local = pd.Index(members)
+        w = graph.edges["length"].to_numpy(float)[inside]
+        a, b = local.get_indexer(e1[inside]), local.get_indexer(e2[inside])
+        m = coo_matrix((np.r_[w, w], (np.r_[a, b], np.r_[b, a])), shape=(len(members),) * 2).tocsr()
+        d = dijkstra(m, directed=False)
+        fin = np.isfinite(d)
+        total = np.where(fin, d, 0).sum(1)
+        reach = fin.sum(1)
+        # most reachable first, then closest
+        score = reach * 1e6 - np.where(total > 0, total / np.maximum(reach - 1, 1), 0)
+        out[int(s)] = int(graph.node_ids[members[int(np.argmax(score))]])
+    return out

@@ -1,0 +1,144 @@
+"""Which image pairs to match: the paper's session-aware selection, linear in the number of images.
+
+For a catalog with sessions (numbered in time order) and one primary image per session, the pairs are
+
+* every pair inside a session;
+* each primary with the primaries of the previous and next ``session_window`` sessions;
+* each secondary with every image of the previous and next ``secondary_window`` sessions;
+* ``global_primaries`` primaries spread uniformly over time, each with every primary (long-range links that
+  stop drift and join far-apart seasons).
+
+With a bounded number of images per session every rule adds O(1) pairs per image, so the total grows linearly
+(the paper's Sec. 4.1). ``exhaustive=True`` gives all N(N-1)/2 pairs for small sets. Windows count sessions
+that have images, not session numbers, so gaps in the numbering do not shrink them.
+
+Catalogs without session labels get them from time gaps (:func:`sessions_from_time_gaps`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+
+@dataclass
+class PairOptions:
+    """Pair-selection settings (counts are in sessions / images)."""
+
+    session_window: int = 20
+    secondary_window: int = 4
+    global_primaries: int = 25
+    exhaustive: bool = False
+
+
+def sessions_from_time_gaps(times: pd.Series, gap_s: float = 3600.0) -> np.ndarray:
+    """Session numbers (0-based, in time order) from capture times: a new session after a gap > ``gap_s``.
+
+    Gaps are total seconds between consecutive shots, so a gap across midnight or across days counts in full.
+    Returns an int64 array aligned with ``times``.
+    """
+    t = pd.to_datetime(times, utc=True)
+    order = np.argsort(t.to_numpy(), kind="stable")
+    ns = t.to_numpy()[order].astype("datetime64[ns]").astype(np.int64)
+    new = np.r_[True, np.diff(ns) > gap_s * 1e9]
+    sess_sorted = np.cumsum(new) - 1
+    out = np.empty(len(t), dtype=np.int64)
+    out[order] = sess_sorted
+    return out
+
+
+def _canonical(pairs: list[np.ndarray]) -> np.ndarray:
+    if not pairs:
+        return np.zeros((0, 2), dtype=np.int64)
+    p = np.concatenate([np.asarray(x, dtype=np.int64).reshape(-1, 2) for x in pairs])
+    p = p[p[:, 0] != p[:, 1]]
+    p = np.sort(p, axis=1)
+    return np.unique(p, axis=0)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.stack(np.meshgrid(a, b, indexing="ij"), axis=-1).reshape(-1, 2)
+
+
+def pairs_for_sessions(catalog: pd.DataFrame, session_window: int = 20, secondary_window: int = 4,
+                       global_primaries: int = 25, exhaustive: bool = False) -> np.ndarray:
+    """The session-aware pair list of a catalog (a pure function of its rows).
+
+    Parameters
+    ----------
+    catalog : DataFrame
+        Needs ``image_id``, ``session`` and ``is_primary`` (a session without a primary uses its first row).
+    session_window, secondary_window, global_primaries : int
+        See the module docstring.
+    exhaustive : bool
+        All pairs instead.
+
+    Returns
+    -------
+    ndarray of int64, shape (M, 2)
+        Unique ``image_id`` pairs with ``id1 < id2``, sorted.
+    """
+    ids = catalog["image_id"].to_numpy(np.int64)
+    if exhaustive:
+        i, j = np.triu_indices(len(ids), k=1)
+        return _canonical([np.stack([ids[i], ids[j]], axis=1)])
+    session = catalog["session"].to_numpy(np.int64)
+    primary = catalog["is_primary"].to_numpy(bool).copy()
+    sessions = np.unique(session)
+    members = [ids[session == s] for s in sessions]
+    prim_of = []
+    for r, s in enumerate(sessions):
+        p = ids[(session == s) & primary]
+        prim_of.append(p if len(p) else members[r][:1])
+    seconds = [np.setdiff1d(members[r], prim_of[r]) for r in range(len(sessions))]
+    out: list[np.ndarray] = []
+    n_s = len(sessions)
+    for r in range(n_s):
+        m = members[r]
+        if len(m) > 1:
+            i, j = np.triu_indices(len(m), k=1)
+            out.append(np.stack([m[i], m[j]], axis=1))
+        # forward windows only: each unordered pair is produced once and the backward one is symmetric
+        hi = min(n_s, r + session_window + 1)
+        if hi > r + 1:
+            out.append(_cross(prim_of[r], np.concatenate(prim_of[r + 1:hi])))
+        lo, hi = max(0, r - secondary_window), min(n_s, r + secondary_window + 1)
+        near = [members[q] for q in range(lo, hi) if q != r]
+        if len(seconds[r]) and near:
+            out.append(_cross(seconds[r], np.concatenate(near)))
+    all_prim = np.concatenate(prim_of) if prim_of else np.zeros(0, np.int64)
+    if global_primaries > 0 and len(all_prim) > 1:
+        k = min(global_primaries, len(all_prim))
+        pick = np.unique(np.round(np.linspace(0, len(all_prim) - 1, k)).astype(int))
+        out.append(_cross(all_prim[pick], all_prim))
+    return _canonical(out)
+
+
+def pairs_for_baseline(catalog: pd.DataFrame, strategy: str) -> np.ndarray:
+    """Extra pairs a baseline strategy needs beyond :func:`pairs_for_sessions`.
+
+    ``all-to-one`` needs every primary with the first session's primary. ``sequential`` links each primary
+    to the last session that registered, which the session window of :func:`pairs_for_sessions` already
+    covers (a run of more failed sessions than the window leaves the rest unregistered, as in the paper), so
+    it needs none. Secondaries go to their own primary, which the in-session pairs cover.
+    """
+    if strategy == "sequential":
+        return np.zeros((0, 2), dtype=np.int64)
+    if strategy != "all-to-one":
+        raise ValueError(f"unknown baseline strategy {strategy!r} (all-to-one or sequential)")
+    prim = primaries_by_session(catalog)
+    return _canonical([_cross(prim[:1], prim[1:])])
+
+
+def primaries_by_session(catalog: pd.DataFrame) -> np.ndarray:
+    """One primary image_id per session, in session order (a session without one uses its first row)."""
+    first = catalog.sort_values(["session", "is_primary"], ascending=[True, False], kind="stable")
+    return first.groupby("session", sort=True)["image_id"].first().to_numpy(np.int64)
+
+
+def pair_fraction(n_pairs: int, n_images: int) -> float:
+    """``n_pairs`` as a fraction of all N(N-1)/2 pairs."""
+    total = n_images * (n_images - 1) / 2
+    return float(n_pairs / total) if total else 0.0

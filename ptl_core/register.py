@@ -1,0 +1,369 @@
+"""Registration: every image of a project into the reference image's pixel frame.
+
+The pipeline, each step a small object with explicit options::
+
+    features  FeatureOptions  SIFT into PROJECT/colmap.db, only for images not in it yet   (features.py)
+    pairs     PairOptions     session-aware pair list, only pairs not tried yet             (pairs.py)
+    matching  MatchOptions    pycolmap imported-pairs matcher + two-view verification       (features.py)
+    graph     GraphOptions    homography edges, reference by closeness, shortest-path tree  (graph.py)
+    strategy  graph | all-to-one | sequential                                               (baselines.py)
+    refine    RefineOptions   joint sparse least squares over all edges' inliers            (refine.py)
+
+Writes ``registration.parquet`` (one row per catalog image: image_id, image, session, is_primary, registered,
+h0..h8 image pixels -> reference pixels in OpenCV convention, reference, hops, component, note) and
+``graph/`` (nodes.parquet, edges.parquet, rejected.parquet, summary.txt). Bad input never stops the run:
+missing files, undecodable images, images without features, duplicates, sessions that match nothing and
+separate graph components are named in the ``note`` column and the summary, and the rest is registered.
+A corrupt ``colmap.db`` is renamed aside (kept) and rebuilt.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ptl_core.baselines import STRATEGIES, register_all_to_one, register_sequential
+from ptl_core.features import (
+    FeatureOptions,
+    MatchOptions,
+    colmap_names,
+    extract_features,
+    keypoint_counts,
+    match_pairs,
+    read_inlier_points,
+    read_pair_geometries,
+    set_aside_corrupt_database,
+)
+from ptl_core.graph import (
+    H_COLS,
+    AlignmentGraph,
+    GraphOptions,
+    TreeResult,
+    build_graph,
+    centrality_primaries,
+    choose_reference,
+    shortest_path_tree,
+    tree_edge_mask,
+)
+from ptl_core.pairs import PairOptions, pair_fraction, pairs_for_baseline, pairs_for_sessions, sessions_from_time_gaps
+from ptl_core.project import Project, as_project, atomic_path, atomic_write_parquet, atomic_write_text
+from ptl_core.refine import RefineOptions, RefineReport, refine_homographies
+
+log = logging.getLogger(__name__)
+
+REQUIRED_COLUMNS = ("image_id", "image")
+
+
+@dataclass
+class RegistrationOptions:
+    """All registration settings; each step's own options object plus the strategy.
+
+    Parameters
+    ----------
+    strategy : str
+        ``graph`` (default), ``all-to-one`` or ``sequential``.
+    primary_by_centrality : bool
+        Choose each session's primary as its most central image (for unlabelled photo folders) instead of
+        the catalog's ``is_primary``.
+    session_gap_s : float
+        Time gap that starts a new session when the catalog has no ``session`` column.
+    min_keypoints : int
+        Images with fewer SIFT keypoints are reported as featureless and not matched.
+    out : path, optional
+        Where to write the table (default PROJECT/registration.parquet; ``.csv`` accepted).
+    """
+
+    features: FeatureOptions = field(default_factory=FeatureOptions)
+    matching: MatchOptions = field(default_factory=MatchOptions)
+    pairs: PairOptions = field(default_factory=PairOptions)
+    graph: GraphOptions = field(default_factory=GraphOptions)
+    refine: RefineOptions = field(default_factory=RefineOptions)
+    strategy: str = "graph"
+    primary_by_centrality: bool = False
+    session_gap_s: float = 3600.0
+    min_keypoints: int = 20
+    out: str | os.PathLike | None = None
+
+
+@dataclass
+class RegistrationResult:
+    """What :func:`register` computed and wrote."""
+
+    table: pd.DataFrame
+    graph: AlignmentGraph
+    tree: TreeResult
+    reference_image: str
+    refinement: RefineReport | None
+    timings: dict[str, float]
+    counts: dict[str, float]
+    problems: list[str]
+    out_path: Path
+
+    def summary(self) -> str:
+        """A short text summary: images and sessions registered, components, pairs, time per stage."""
+        t, c = self.table, self.counts
+        sess_all = t["session"].nunique()
+        sess_ok = t.loc[t["registered"], "session"].nunique()
+        lines = [
+            f"registered {int(t['registered'].sum())}/{len(t)} images and {sess_ok}/{sess_all} sessions "
+            f"to {self.reference_image} ({c['strategy']})",
+            f"graph: {len(self.graph.edges)} edges, {self.graph.n_components} components "
+            f"(largest {int(self.graph.component_size.max()) if len(t) else 0} images)",
+            f"pairs: {int(c['pairs_selected'])} selected ({c['pairs_fraction']:.2%} of all N(N-1)/2), "
+            f"{int(c['pairs_matched'])} matched now; features extracted now for {int(c['extracted'])} images",
+        ]
+        if self.refinement is not None and self.refinement.status == "ok":
+            r = self.refinement
+            lines.append(f"refinement: residual median {r.before_median:.3f} -> {r.after_median:.3f} px, "
+                         f"p95 {r.before_p95:.3f} -> {r.after_p95:.3f} px over {r.n_points} points on "
+                         f"{r.n_edges} edges ({len(r.dropped_edges)} edges dropped as inconsistent)")
+        lines.append("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in self.timings.items()))
+        lines += [f"problem: {p}" for p in self.problems]
+        return "\n".join(lines)
+
+
+def _prepare_catalog(catalog: pd.DataFrame, options: RegistrationOptions, problems: list[str]) -> pd.DataFrame:
+    missing = [c for c in REQUIRED_COLUMNS if c not in catalog]
+    if missing:
+        raise ValueError(f"catalog lacks the column(s) {', '.join(missing)}")
+    cat = catalog.copy()
+    if "session" not in cat:
+        if "time" not in cat:
+            raise ValueError("catalog has neither `session` nor `time`: cannot form sessions")
+        cat["session"] = sessions_from_time_gaps(cat["time"], options.session_gap_s)
+    if "is_primary" not in cat:
+        order = cat.sort_values(["session", "time"] if "time" in cat else ["session"], kind="stable")
+        cat["is_primary"] = False
+        cat.loc[order.groupby("session").head(1).index, "is_primary"] = True
+    for col in ("width", "height"):
+        if col not in cat:
+            raise ValueError(f"catalog lacks the column {col}")
+    cat = cat.sort_values(["session", "image_id"], kind="stable").reset_index(drop=True)
+    cat["session"] = cat["session"].astype("int64")
+    cat["is_primary"] = cat["is_primary"].astype(bool)
+    return cat
+
+
+def _duplicates(cat: pd.DataFrame) -> dict[int, int]:
+    """image_id -> image_id of the earlier identical image (same content hash, or the same file twice)."""
+    key = cat["sha1"].where(cat["sha1"].astype(str) != "", cat["image"]) if "sha1" in cat else cat["image"]
+    first = cat.groupby(key, sort=False)["image_id"].transform("first")
+    dup = cat["image_id"] != first
+    return dict(zip(cat.loc[dup, "image_id"].astype(int), first[dup].astype(int), strict=True))
+
+
+def register(project: Project | str | os.PathLike, options: RegistrationOptions | None = None,
+             catalog: pd.DataFrame | None = None) -> RegistrationResult:
+    """Register every image of ``project`` to one reference image.
+
+    Parameters
+    ----------
+    project : Project or path
+    options : RegistrationOptions
+    catalog : DataFrame, optional
+        Use this instead of ``catalog.parquet`` (e.g. a subset chosen by the caller).
+
+    Returns
+    -------
+    RegistrationResult
+    """
+    options = options or RegistrationOptions()
+    if options.strategy not in STRATEGIES:
+        raise ValueError(f"unknown strategy {options.strategy!r} (choose from {', '.join(STRATEGIES)})")
+    project = as_project(project)
+    problems: list[str] = []
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+    cat = _prepare_catalog(project.read("catalog") if catalog is None else catalog, options, problems)
+    notes = {int(i): "" for i in cat["image_id"]}
+
+    dups = _duplicates(cat)
+    by_id = cat.set_index("image_id")
+    for d, orig in dups.items():
+        notes[d] = f"duplicate of {by_id.loc[orig, 'image']}"
+        problems.append(f"{by_id.loc[d, 'image']}: duplicate of {by_id.loc[orig, 'image']} (given its homography)")
+    work = cat[~cat["image_id"].isin(list(dups))]
+
+    # 1. features
+    aside = set_aside_corrupt_database(project.colmap_db)
+    if aside is not None:
+        problems.append(f"{project.colmap_db.name} was corrupt: kept as {aside.name}, features re-extracted")
+    t = time.perf_counter()
+    ext = extract_features(project, work, options.features)
+    timings["extract"] = time.perf_counter() - t
+    for image_id, why in ext.skipped.items():
+        notes[image_id] = why
+        problems.append(why)
+    names = colmap_names(work)
+    n_kp = keypoint_counts(project.colmap_db) if project.colmap_db.exists() else {}
+    usable = []
+    for image_id in work["image_id"].astype(int):
+        if image_id in ext.skipped:
+            continue
+        k = n_kp.get(names[image_id], 0)
+        if k < options.min_keypoints:
+            why = f"{by_id.loc[image_id, 'image']}: only {k} SIFT features (too dark or blank?)"
+            notes[image_id] = why
+            problems.append(why)
+            continue
+        usable.append(image_id)
+    work_ok = work[work["image_id"].isin(usable)]
+    id_of_name = {names[i]: int(i) for i in work_ok["image_id"]}
+
+    # 2-3. pairs and matching
+    t = time.perf_counter()
+    matched = 0
+    selected_total = 0
+
+    def match(pairs: np.ndarray) -> None:
+        nonlocal matched
+        rep = match_pairs(project, [(names[a], names[b]) for a, b in pairs], options.matching)
+        matched += rep.matched
+
+    if options.primary_by_centrality and not options.pairs.exhaustive:
+        inside = pairs_for_sessions(work_ok, session_window=0, secondary_window=0, global_primaries=0)
+        match(inside)
+        g0 = build_graph(work_ok, read_pair_geometries(project.colmap_db, id_of_name), options.graph)
+        best = centrality_primaries(g0, work_ok.set_index("image_id")["session"])
+        chosen = set(best.values())
+        work_ok = work_ok.assign(is_primary=work_ok["image_id"].isin(chosen))
+        cat["is_primary"] = np.where(cat["image_id"].isin(work_ok["image_id"]), cat["image_id"].isin(chosen),
+                                     cat["is_primary"])
+    po = options.pairs
+    pairs = pairs_for_sessions(work_ok, po.session_window, po.secondary_window, po.global_primaries, po.exhaustive)
+    if options.strategy != "graph" and len(work_ok):
+        pairs = np.unique(np.concatenate([pairs, pairs_for_baseline(work_ok, options.strategy)]), axis=0)
+    selected_total = len(pairs)
+    match(pairs)
+    timings["match"] = time.perf_counter() - t
+    frac = pair_fraction(selected_total, len(work_ok))
+    log.info("pairs: %d selected (%.2f%% of all %d), %d matched now", selected_total, 100 * frac,
+             len(work_ok) * (len(work_ok) - 1) // 2, matched)
+
+    # 4-6. graph, reference, strategy
+    t = time.perf_counter()
+    geoms = read_pair_geometries(project.colmap_db, id_of_name) if id_of_name else _no_pairs()
+    graph = build_graph(cat, geoms, options.graph)
+    if options.strategy == "graph":
+        reference = choose_reference(graph, options.graph)
+        tree = shortest_path_tree(graph, reference)
+    elif options.strategy == "all-to-one":
+        tree = register_all_to_one(graph)
+    else:
+        tree = register_sequential(graph)
+    timings["graph"] = time.perf_counter() - t
+
+    # 7. refinement
+    refinement = None
+    t = time.perf_counter()
+    if options.refine.enabled and tree.registered.sum() > 1:
+        reg_ids = graph.node_ids[tree.registered]
+        reg_set = set(reg_ids.tolist())
+        e = graph.edges
+        use = e["image_id1"].isin(reg_set) & e["image_id2"].isin(reg_set)
+        pts = read_inlier_points(project.colmap_db, id_of_name,
+                                 zip(e.loc[use, "image_id1"].astype(int), e.loc[use, "image_id2"].astype(int),
+                                     strict=True), max_per_pair=options.refine.max_points_per_edge)
+        sizes = {int(i): (float(w), float(h)) for i, w, h in zip(cat["image_id"], cat["width"], cat["height"],
+                                                                  strict=True)}
+        start = {int(i): tree.H[graph.index.get_loc(i)] for i in reg_ids}
+        refined, refinement = refine_homographies(start, tree.reference, sizes, pts, options.refine)
+        for i, h in refined.items():
+            tree.H[graph.index.get_loc(i)] = h
+        if refinement.dropped_edges:
+            problems.append(f"refinement left out {len(refinement.dropped_edges)} inconsistent edges: " +
+                            ", ".join(f"{a}-{b}" for a, b in refinement.dropped_edges[:10]))
+    timings["solve"] = time.perf_counter() - t
+
+    # duplicates take their original's result
+    for d, orig in dups.items():
+        k, o = graph.index.get_loc(d), graph.index.get_loc(orig)
+        tree.H[k], tree.registered[k], tree.hops[k] = tree.H[o], tree.registered[o], tree.hops[o]
+
+    ref_image = str(by_id.loc[tree.reference, "image"])
+    table = _table(cat, graph, tree, ref_image, notes, problems)
+    out_path = Path(options.out) if options.out else project.path("registration")
+    _write_table(table, out_path)
+    _write_graph(project, graph, tree)
+    timings["total"] = time.perf_counter() - t_all
+    counts = {"strategy": options.strategy, "pairs_selected": selected_total, "pairs_matched": matched,
+              "pairs_fraction": frac, "extracted": len(ext.extracted), "images": len(cat)}
+    result = RegistrationResult(table=table, graph=graph, tree=tree, reference_image=ref_image,
+                                refinement=refinement, timings=timings, counts=counts, problems=problems,
+                                out_path=out_path)
+    atomic_write_text(project.graph_dir / "summary.txt", result.summary() + "\n")
+    return result
+
+
+def _no_pairs() -> pd.DataFrame:
+    return pd.DataFrame({"image_id1": pd.Series(dtype="int64"), "image_id2": pd.Series(dtype="int64"),
+                         "config": pd.Series(dtype=str), "inliers": pd.Series(dtype="int64"),
+                         "is_homography": pd.Series(dtype=bool), **{c: pd.Series(dtype=float) for c in H_COLS}})
+
+
+def _table(cat: pd.DataFrame, graph: AlignmentGraph, tree: TreeResult, ref_image: str, notes: dict[int, str],
+           problems: list[str]) -> pd.DataFrame:
+    k = graph.index.get_indexer(cat["image_id"])
+    h = tree.H[k].reshape(-1, 9)
+    registered = tree.registered[k]
+    ref_comp = graph.component[graph.index.get_loc(tree.reference)]
+    table = pd.DataFrame({
+        "image_id": cat["image_id"].astype("int64").to_numpy(),
+        "image": cat["image"].astype(str).to_numpy(),
+        "session": cat["session"].astype("int64").to_numpy(),
+        "is_primary": cat["is_primary"].astype(bool).to_numpy(),
+        "registered": registered.astype(bool),
+    })
+    for c in range(9):
+        table[f"h{c}"] = np.where(registered, h[:, c], np.nan)
+    table["reference"] = ref_image
+    table["hops"] = np.where(registered, tree.hops[k], -1).astype("int64")
+    table["component"] = graph.component[k].astype("int64")
+    table["note"] = [notes.get(int(i), "") for i in table["image_id"]]
+    sizes = graph.component_size[k]
+    for i in np.flatnonzero(~registered & (table["note"].to_numpy() == "")):
+        if graph.component[k[i]] != ref_comp:
+            table.loc[i, "note"] = (f"not connected to the reference (component {int(table.loc[i, 'component'])} "
+                                    f"of {int(sizes[i])} images)")
+        else:
+            table.loc[i, "note"] = "no link this strategy can use"
+    # one message per session that failed entirely
+    for s, g in table.groupby("session"):
+        if not g["registered"].any():
+            problems.append(f"session {s} ({len(g)} images, e.g. {g['image'].iloc[0]}): not registered: "
+                            f"{g['note'].iloc[0]}")
+    return table
+
+
+def _write_table(table: pd.DataFrame, path: Path) -> None:
+    if path.suffix.lower() == ".csv":
+        with atomic_path(path, suffix=".csv.tmp") as tmp:
+            table.to_csv(tmp, index=False)
+    else:
+        atomic_write_parquet(table, path)
+
+
+def _write_graph(project: Project, graph: AlignmentGraph, tree: TreeResult) -> None:
+    g = project.graph_dir
+    k = np.arange(len(graph.node_ids))
+    nodes = pd.DataFrame({
+        "image_id": graph.node_ids, "image": graph.nodes["image"].astype(str).to_numpy(),
+        "session": graph.nodes["session"].astype("int64").to_numpy(),
+        "is_primary": graph.nodes["is_primary"].astype(bool).to_numpy(),
+        "registered": tree.registered, "component": graph.component.astype("int64"),
+        "component_size": graph.component_size.astype("int64"), "hops": tree.hops[k],
+        "parent": tree.parent, "degree": np.diff(graph.matrix.indptr),
+        "is_reference": graph.node_ids == tree.reference,
+    })
+    edges = graph.edges.copy()
+    edges["in_tree"] = tree_edge_mask(graph, tree)
+    cols = ["image_id1", "image_id2", "inliers", "score", "length", "in_tree", *H_COLS]
+    atomic_write_parquet(nodes, g / "nodes.parquet")
+    atomic_write_parquet(edges[cols], g / "edges.parquet")
+    atomic_write_parquet(graph.rejected, g / "rejected.parquet")
