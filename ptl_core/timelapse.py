@@ -1,0 +1,418 @@
+"""The time-lapse: the panoramas in time order as a video or an animated image.
+
+Frames are placed either one per session (``spacing="session"``) or evenly in time (``spacing="even"``), and each
+frame is a Gaussian-weighted blend of the panoramas near it in time (the supplement's "linear interpolation with a
+Gaussian weight"). Blending happens in linear light and is weighted by each panorama's coverage, so a panorama
+that does not reach a corner does not darken it. The width ``smooth`` is either a number of sessions (a float:
+the Gaussian runs over the session index, so irregular capture dates still give even smoothing) or a duration
+(``"3D"``, ``pd.Timedelta``); ``0`` means no blending (the nearest panorama).
+
+Writers, chosen by the output suffix: ``.mp4`` (H.264, yuv420p) and ``.webm`` (VP9) stream through the ffmpeg
+binary shipped with ``imageio-ffmpeg`` (memory stays flat however long the video); ``.gif`` and ``.webp`` are
+written with Pillow, which keeps the (paletted) frames in memory, so keep those small. The output is written to a
+temporary file and renamed when complete.
+
+Only the panoramas inside the current Gaussian window are held in memory, already scaled to the output size.
+Selections use ``ptl_core.filters`` (``sample_table`` + ``select_sessions``): ``where`` is the same pandas
+expression the widgets produce; ``build_where`` turns the convenience options (sunny, cloud cover, sun altitude,
+time-of-day and day-of-year windows, tags) into such an expression.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+
+from .images import linear_to_srgb
+from .project import Project, ProjectError, as_project, atomic_path
+from .stitch import as_linear, panorama_table, read_panorama
+
+log = logging.getLogger(__name__)
+
+VIDEO_SUFFIXES = {".mp4": "libx264", ".webm": "libvpx-vp9"}
+IMAGE_SUFFIXES = {".gif", ".webp"}
+# Cloud cover (percent) at or below which a sample counts as sunny: 2 oktas, "few clouds" in METAR terms.
+SUNNY_CLOUD_COVER = 25.0
+
+
+class TimelapseError(ValueError):
+    """The time-lapse cannot be made (no panoramas selected, unknown format, ...); the message says why."""
+
+
+# ---------------------------------------------------------------------------------------------
+# selection
+
+def _window(column: str, lo: float, hi: float) -> str:
+    """``lo <= column <= hi``, wrapping around (e.g. 22h to 2h, or December to February) when lo > hi."""
+    if lo <= hi:
+        return f"({lo!r} <= {column} <= {hi!r})"
+    return f"({column} >= {lo!r} or {column} <= {hi!r})"
+
+
+def build_where(where: str | None = None, sunny: bool = False, max_cloud: float | None = None,
+                sun_altitude: tuple[float, float] | None = None, hours: tuple[float, float] | None = None,
+                days: tuple[float, float] | None = None, tags: Sequence[str] = (),
+                exclude_tags: Sequence[str] = ()) -> str | None:
+    """Combine a filter expression and the convenience options into one ``ptl_core.filters`` expression.
+
+    Parameters
+    ----------
+    where : str, optional
+        Any pandas expression over the sample table (``ptl_core.filters.sample_table``).
+    sunny : bool
+        Sun above the horizon and cloud cover at most ``SUNNY_CLOUD_COVER`` percent.
+    max_cloud : float, optional
+        Cloud cover below this (percent); unknown cloud cover does not pass.
+    sun_altitude : (min, max), optional
+        Degrees.
+    hours : (start, end), optional
+        Local time-of-day window in hours; wraps around midnight when start > end.
+    days : (start, end), optional
+        Local day-of-year window; wraps around New Year when start > end.
+    tags, exclude_tags : list of str
+        User tags that must be present / absent.
+
+    Returns
+    -------
+    str or None
+        The expression (None when nothing is asked).
+    """
+    from .filters import tag_column
+
+    parts = []
+    if where and where.strip():
+        parts.append(f"({where.strip()})")
+    if sunny:
+        parts.append(f"(sun_altitude > 0 and cloud_cover <= {SUNNY_CLOUD_COVER!r})")
+    if max_cloud is not None:
+        parts.append(f"(cloud_cover < {float(max_cloud)!r})")
+    if sun_altitude is not None:
+        parts.append(f"({float(sun_altitude[0])!r} <= sun_altitude <= {float(sun_altitude[1])!r})")
+    if hours is not None:
+        parts.append(_window("time_of_day", float(hours[0]), float(hours[1])))
+    if days is not None:
+        parts.append(_window("day_of_year", float(days[0]), float(days[1])))
+    parts += [tag_column(t) for t in tags]
+    parts += [f"not {tag_column(t)}" for t in exclude_tags]
+    return " and ".join(parts) if parts else None
+
+
+def select_panoramas(project: Project | str | os.PathLike, where: str | None = None) -> pd.DataFrame:
+    """The rows of ``panoramas.parquet`` (time order) of sessions with an image matching ``where``."""
+    project = as_project(project)
+    panos = panorama_table(project)
+    if where is None or not where.strip():
+        return panos
+    from .filters import sample_table, select_sessions
+
+    sessions = select_sessions(sample_table(project), where)
+    return panos[panos["session"].isin(sessions)].reset_index(drop=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# frame plan
+
+@dataclass(frozen=True)
+class FramePlan:
+    """Which panoramas make each output frame and with what weight.
+
+    ``times[k]`` is the frame's time (UTC); ``members[k]`` the indices (into the time-sorted panorama table) and
+    ``weights[k]`` their normalised Gaussian weights.
+    """
+
+    times: pd.DatetimeIndex
+    members: list[np.ndarray]
+    weights: list[np.ndarray]
+
+    def __len__(self) -> int:
+        return len(self.members)
+
+
+def gaussian_weights(u: np.ndarray, u_out: float, sigma: float, cutoff: float = 3.0,
+                     max_members: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Indices and normalised weights ``exp(-(u - u_out)^2 / (2 sigma^2))`` within ``cutoff`` sigmas.
+
+    With ``sigma == 0`` (or nothing inside the window) the single nearest sample gets weight 1. ``max_members``
+    keeps only the heaviest ones (memory bound for very dense captures).
+    """
+    u = np.asarray(u, dtype=np.float64)
+    nearest = int(np.argmin(np.abs(u - u_out)))
+    if sigma <= 0:
+        return np.array([nearest]), np.array([1.0])
+    idx = np.nonzero(np.abs(u - u_out) <= cutoff * sigma)[0]
+    if idx.size == 0:
+        return np.array([nearest]), np.array([1.0])
+    w = np.exp(-0.5 * ((u[idx] - u_out) / sigma) ** 2)
+    if max_members is not None and idx.size > max_members:
+        keep = np.sort(np.argsort(-w, kind="stable")[:max_members])
+        idx, w = idx[keep], w[keep]
+    return idx, w / w.sum()
+
+
+def plan_frames(times: Sequence, spacing: str = "session", n_frames: int | None = None,
+                smooth: float | str | pd.Timedelta = 0.0, max_members: int | None = 32) -> FramePlan:
+    """Place output frames and their Gaussian weights over panoramas at ``times`` (sorted ascending).
+
+    Parameters
+    ----------
+    times : sequence of timestamps
+        The panoramas' times, ascending.
+    spacing : {"session", "even"}
+        One frame per panorama, or ``n_frames`` frames evenly spaced from the first to the last time.
+    n_frames : int, optional
+        For ``"even"`` (default: as many as panoramas).
+    smooth : float, str or Timedelta
+        Gaussian width: sessions (float) or a duration.
+    """
+    t = pd.to_datetime(pd.Series(times), utc=True)
+    if t.empty:
+        raise TimelapseError("no panoramas to make frames from")
+    secs = (t - t.iloc[0]).dt.total_seconds().to_numpy()
+    if np.any(np.diff(secs) < 0):
+        raise TimelapseError("panorama times must be sorted")
+    index = np.arange(len(secs), dtype=np.float64)
+    if spacing == "session":
+        out_secs = secs
+    elif spacing == "even":
+        n = int(n_frames or len(secs))
+        if n < 1:
+            raise TimelapseError(f"need at least one frame, got n_frames={n}")
+        out_secs = np.linspace(secs[0], secs[-1], n) if n > 1 else secs[:1]
+    else:
+        raise TimelapseError(f"frame spacing must be 'session' or 'even', not {spacing!r}")
+    if isinstance(smooth, (int, float, np.floating)) and not isinstance(smooth, bool):
+        u, sigma = index, float(smooth)
+        # Map frame times onto the (fractional) session index so smoothing counts sessions, not days.
+        u_out = np.interp(out_secs, secs, index) if len(secs) > 1 else np.zeros(len(out_secs))
+        if spacing == "session":
+            u_out = index
+    else:
+        try:
+            sigma = pd.Timedelta(smooth).total_seconds()
+        except ValueError as exc:
+            raise TimelapseError(f"smoothing width {smooth!r} is neither a number of sessions nor a duration") from exc
+        u, u_out = secs, out_secs
+    if sigma < 0:
+        raise TimelapseError(f"smoothing width must be >= 0, got {smooth!r}")
+    members, weights = [], []
+    for uo in u_out:
+        i, w = gaussian_weights(u, float(uo), sigma, max_members=max_members)
+        members.append(i)
+        weights.append(w)
+    frame_times = pd.DatetimeIndex(t.iloc[0] + pd.to_timedelta(out_secs, unit="s"))
+    return FramePlan(frame_times, members, weights)
+
+
+# ---------------------------------------------------------------------------------------------
+# rendering
+
+@dataclass(frozen=True)
+class TimelapseOptions:
+    """What the time-lapse looks like.
+
+    Parameters
+    ----------
+    fps : float
+        Frames per second.
+    width : int, optional
+        Output width in pixels (height follows the canvas aspect); the canvas width by default. Videos get even
+        sizes (H.264/VP9 with 4:2:0 need them).
+    spacing, n_frames, smooth
+        See ``plan_frames``.
+    caption : str or None
+        ``strftime`` format of a date/time caption (e.g. ``"%Y-%m-%d %H:%M"``), or None for none.
+    local_time : bool
+        Caption in local time (the primary image's UTC offset) rather than UTC.
+    max_members : int
+        Most panoramas blended into one frame (bounds memory).
+    quality : int
+        Video quality 0..10 (imageio-ffmpeg scale), or GIF/WebP quality.
+    background : (r, g, b)
+        Colour (uint8) where no panorama covers the frame.
+    """
+
+    fps: float = 10.0
+    width: int | None = None
+    spacing: str = "session"
+    n_frames: int | None = None
+    smooth: float | str = 0.0
+    caption: str | None = None
+    local_time: bool = True
+    max_members: int = 32
+    quality: int = 8
+    background: tuple[int, int, int] = (0, 0, 0)
+
+
+def output_size(canvas_w: int, canvas_h: int, width: int | None, even: bool) -> tuple[int, int]:
+    """Frame size for the canvas aspect ratio at ``width``; rounded to even numbers when ``even``."""
+    w = int(width or canvas_w)
+    h = max(1, round(canvas_h * w / canvas_w))
+    if even:
+        w, h = max(2, w - w % 2), max(2, h - h % 2)
+    return w, h
+
+
+def draw_caption(frame: np.ndarray, text: str) -> np.ndarray:
+    """Draw ``text`` bottom-left in white with a dark outline (readable on any sky); modifies ``frame``."""
+    h, w = frame.shape[:2]
+    scale = max(0.4, h / 600.0)
+    thick = max(1, round(scale * 2))
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
+    org = (max(2, round(0.02 * w)), h - max(2, round(0.03 * h)) - base)
+    cv2.putText(frame, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
+    cv2.putText(frame, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), thick, cv2.LINE_AA)
+    return frame
+
+
+def caption_times(project: Project, panos: pd.DataFrame) -> pd.Series:
+    """Per panorama, the UTC offset in minutes of its primary image (0 where unknown)."""
+    offsets = pd.Series(0.0, index=panos.index)
+    if project.has("catalog"):
+        cat = project.read("catalog")
+        if "utc_offset" in cat.columns:
+            prim = cat[cat["is_primary"]] if "is_primary" in cat.columns else cat
+            by_session = prim.groupby("session")["utc_offset"].first()
+            offsets = panos["session"].map(by_session).astype(float).fillna(0.0)
+    return offsets
+
+
+def render_frames(project: Project | str | os.PathLike, panos: pd.DataFrame, plan: FramePlan,
+                  size: tuple[int, int], options: TimelapseOptions | None = None) -> Iterator[np.ndarray]:
+    """Yield uint8 RGB frames of ``size`` (width, height), streaming panoramas through a small cache."""
+    project = as_project(project)
+    options = options or TimelapseOptions()
+    offsets = caption_times(project, panos) if options.caption and options.local_time else None
+    cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    bg = np.asarray(options.background, np.float32) / 255.0
+    from .images import srgb_to_linear
+    bg_lin = srgb_to_linear(bg)
+    for k in range(len(plan)):
+        members, weights = plan.members[k], plan.weights[k]
+        for i in [i for i in cache if i not in set(members.tolist())]:
+            del cache[i]  # frames move forward in time: what left the window is not needed again
+        num = np.zeros((size[1], size[0], 3), np.float32)
+        den = np.zeros((size[1], size[0]), np.float32)
+        for i, w in zip(members.tolist(), weights.tolist(), strict=True):
+            if i not in cache:
+                rgb, alpha = read_panorama(project, panos.iloc[i])
+                rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+                alpha = cv2.resize(alpha, size, interpolation=cv2.INTER_AREA)
+                cache[i] = (as_linear(rgb), alpha.astype(np.float32) / 255.0)
+            lin, a = cache[i]
+            wa = np.float32(w) * a
+            num += lin * wa[..., None]
+            den += wa
+        cov = np.clip(den, 0, 1)[..., None]
+        colour = np.where(den[..., None] > 1e-6, num / np.maximum(den, 1e-6)[..., None], 0.0)
+        # Partially covered pixels fade to the background instead of showing interpolation fringes.
+        colour = colour * cov + bg_lin * (1 - cov)
+        frame = np.round(linear_to_srgb(colour) * 255).astype(np.uint8)
+        if options.caption:
+            t = plan.times[k]
+            if offsets is not None:
+                near = members[int(np.argmax(weights))]
+                t = t + pd.Timedelta(minutes=float(offsets.iloc[near]))
+                text = t.tz_localize(None).strftime(options.caption)
+            else:
+                text = t.strftime(options.caption)
+            frame = draw_caption(np.ascontiguousarray(frame), text)
+        yield frame
+
+
+# ---------------------------------------------------------------------------------------------
+# writers
+
+def write_video(frames: Iterator[np.ndarray], path: Path, size: tuple[int, int], fps: float, quality: int = 8,
+                total: int | None = None, progress: bool = True) -> int:
+    """Stream frames into an MP4 (H.264) or WebM (VP9) file with the ffmpeg of imageio-ffmpeg; returns the count."""
+    import imageio_ffmpeg
+    from tqdm.auto import tqdm
+
+    codec = VIDEO_SUFFIXES[path.suffix.lower()]
+    params = ["-movflags", "+faststart"] if codec == "libx264" else ["-row-mt", "1"]
+    writer = imageio_ffmpeg.write_frames(str(path), size, fps=fps, codec=codec, quality=quality,
+                                         pix_fmt_in="rgb24", pix_fmt_out="yuv420p", macro_block_size=1,
+                                         output_params=params, ffmpeg_log_level="error")
+    writer.send(None)  # start ffmpeg
+    n = 0
+    try:
+        for frame in tqdm(frames, total=total, desc="time-lapse", unit="frame", disable=not progress):
+            writer.send(np.ascontiguousarray(frame))
+            n += 1
+    finally:
+        writer.close()
+    return n
+
+
+def write_animation(frames: Iterator[np.ndarray], path: Path, fps: float, quality: int = 8,
+                    total: int | None = None, progress: bool = True) -> int:
+    """Write an animated GIF or WebP with Pillow (frames are held in memory); returns the count."""
+    from PIL import Image
+    from tqdm.auto import tqdm
+
+    ims = [Image.fromarray(f) for f in tqdm(frames, total=total, desc="time-lapse", unit="frame",
+                                            disable=not progress)]
+    if not ims:
+        raise TimelapseError("no frames to write")
+    duration = max(10, round(1000.0 / fps))  # ms; GIF has 10 ms resolution
+    fmt = "GIF" if path.suffix.lower() == ".gif" else "WEBP"
+    extra = {"optimize": False} if fmt == "GIF" else {"quality": int(np.clip(quality * 10, 1, 100)), "method": 4}
+    ims[0].save(path, format=fmt, save_all=True, append_images=ims[1:], duration=duration, loop=0, **extra)
+    return len(ims)
+
+
+@dataclass
+class TimelapseReport:
+    path: Path
+    frames: int
+    panoramas: int
+    size: tuple[int, int]
+    sessions: list[int]
+
+    def summary(self) -> str:
+        return (f"wrote {self.path}: {self.frames} frames at {self.size[0]}x{self.size[1]} from "
+                f"{self.panoramas} panorama(s)")
+
+
+def make_timelapse(project: Project | str | os.PathLike, out: str | os.PathLike,
+                   options: TimelapseOptions | None = None, where: str | None = None,
+                   progress: bool = True) -> TimelapseReport:
+    """Write the time-lapse of the panoramas selected by ``where`` to ``out`` (.mp4, .webm, .gif or .webp).
+
+    Raises
+    ------
+    TimelapseError
+        Unknown output format or nothing selected.
+    ProjectError
+        No panoramas yet, or a panorama file is missing.
+    """
+    project = as_project(project)
+    options = options or TimelapseOptions()
+    out = Path(out).expanduser()
+    suffix = out.suffix.lower()
+    if suffix not in VIDEO_SUFFIXES and suffix not in IMAGE_SUFFIXES:
+        raise TimelapseError(f"{out}: unknown time-lapse format {suffix or '(none)'}; use .mp4, .webm, .gif or .webp")
+    panos = select_panoramas(project, where)
+    if panos.empty:
+        raise TimelapseError("no panorama matches the selection" + (f" {where!r}" if where else ""))
+    missing = [f for f in panos["file"] if not (project.root / f).exists()]
+    if missing:
+        raise ProjectError(f"{project.root / missing[0]}: panorama file missing ({len(missing)} in all); "
+                           "run `ptl stitch` again")
+    plan = plan_frames(panos["time"], options.spacing, options.n_frames, options.smooth, options.max_members)
+    cw, ch = int(panos["width"].iloc[0]), int(panos["height"].iloc[0])
+    size = output_size(cw, ch, options.width, even=suffix in VIDEO_SUFFIXES)
+    frames = render_frames(project, panos, plan, size, options)
+    with atomic_path(out, suffix=suffix) as tmp:
+        if suffix in VIDEO_SUFFIXES:
+            n = write_video(frames, tmp, size, options.fps, options.quality, len(plan), progress)
+        else:
+            n = write_animation(frames, tmp, options.fps, options.quality, len(plan), progress)
+    return TimelapseReport(out, n, len(panos), size, [int(s) for s in panos["session"]])
