@@ -1,0 +1,403 @@
+// SplatScrubber: the time-splatting model rendered in the browser (ptl_widgets/scrubber.py).
+// Sliders set the moment (date, day of year, time of day -> sun angle through the scene's location, or the
+// sun directly) and the cloud cover; every change re-renders on the GPU from the exported Gaussians without
+// asking the kernel. Views: image, reflectance, shading, or all three side by side; relight takes the
+// reflectance from a second date. Where WebGL2 float rendering is missing, Python renders the frames.
+
+import type { RenderProps } from "@anywidget/types";
+import { typedFrom } from "./lib/graph_gl";
+import { SplatRenderer, type SplatSet } from "./lib/splat_render";
+import { sunPosition } from "./lib/splat_solar";
+
+interface SetSpec { count: number; texels: number; names: string[]; periodic: boolean[] }
+interface Spec {
+  out_size: [number, number]; // height, width
+  scale: number;
+  reflectance: SetSpec;
+  shading: SetSpec;
+  normalisation: Record<string, [number, boolean]>;
+  wb: { w1: number[][]; b1: number[]; w2: number[][]; b2: number[] };
+  exposure: number;
+}
+interface ScrubModel {
+  reflectance: DataView;
+  shading: DataView;
+  spec: Spec;
+  location: { lat: number; lon: number; utc_offset_min: number };
+  time_range: number[];
+  time_ms: number;
+  sun_mode: string;
+  sun_azimuth: number;
+  sun_altitude: number;
+  cloud_cover: number;
+  view: string;
+  relight: boolean;
+  relight_time_ms: number;
+  webgl: string;
+  frame_ms: number;
+  frames: number;
+  frame_jpeg: DataView;
+  nearest_jpeg: DataView;
+  nearest_info: Record<string, unknown>;
+  zoom: number;
+}
+
+const DAY = 86400000;
+const VIEWS: Record<string, number[]> = { image: [0], reflectance: [1], shading: [2], "side by side": [0, 1, 2] };
+
+const CSS = `
+.ptl-scrub { font: 12px/1.4 system-ui, sans-serif; }
+.ptl-scrub .row { display: flex; gap: 10px; align-items: center; flex-wrap: wrap; margin: 2px 0; }
+.ptl-scrub label { display: inline-flex; gap: 4px; align-items: center; }
+.ptl-scrub input[type=range] { width: 170px; }
+.ptl-scrub .out { font-variant-numeric: tabular-nums; min-width: 9ch; display: inline-block; }
+.ptl-scrub .views { display: flex; gap: 8px; align-items: flex-start; margin-top: 4px; }
+.ptl-scrub canvas, .ptl-scrub img.frame { image-rendering: pixelated; border: 1px solid #ccc; }
+.ptl-scrub figure { margin: 0; } .ptl-scrub figcaption { color: #555; }
+.ptl-scrub .near img { border: 1px solid #ccc; }
+`;
+
+function jpegUrl(view: DataView | null | undefined, old: string | null): string | null {
+  if (old) URL.revokeObjectURL(old);
+  if (!view || view.byteLength === 0) return null;
+  const bytes = new Uint8Array(view.buffer as ArrayBuffer, view.byteOffset, view.byteLength).slice();
+  return URL.createObjectURL(new Blob([bytes], { type: "image/jpeg" }));
+}
+
+/** Normalised label vector for `names` from raw values (degrees, percent, t). */
+export function labelVector(names: string[], raw: Record<string, number>, norm: Record<string, [number, boolean]>): number[] {
+  return names.map((n) => {
+    const [div, periodic] = norm[n] ?? [1, false];
+    const v = (raw[n] ?? 0) / div;
+    return periodic ? v - Math.floor(v) : v;
+  });
+}
+
+/** White balance L_wb(l_S): the model's 2-layer tanh MLP on (sin/linear, cos) label features, exp'd. */
+export function whiteBalance(spec: Spec, shade: number[]): [number, number, number] {
+  const per = spec.shading.periodic;
+  const feat = shade.map((x, i) => (per[i] ? Math.sin(2 * Math.PI * x) : x));
+  shade.forEach((x, i) => { if (per[i]) feat.push(Math.cos(2 * Math.PI * x)); });
+  const hidden = spec.wb.w1.map((row, j) => Math.tanh(row.reduce((s, w, i) => s + w * feat[i], spec.wb.b1[j])));
+  const out = spec.wb.w2.map((row, c) => Math.exp(row.reduce((s, w, j) => s + w * hidden[j], spec.wb.b2[c])));
+  return [out[0], out[1], out[2]];
+}
+
+function slider(label: string, min: number, max: number, step: number): { wrap: HTMLLabelElement; input: HTMLInputElement; out: HTMLSpanElement } {
+  const wrap = document.createElement("label");
+  const input = document.createElement("input");
+  input.type = "range";
+  input.min = String(min);
+  input.max = String(max);
+  input.step = String(step);
+  input.dataset.name = label;
+  const out = document.createElement("span");
+  out.className = "out";
+  wrap.append(document.createTextNode(label), input, out);
+  return { wrap, input, out };
+}
+
+function render({ model, el }: RenderProps<ScrubModel>): () => void {
+  el.classList.add("ptl-scrub");
+  const style = document.createElement("style");
+  style.textContent = CSS;
+  el.append(style);
+  const loc = () => model.get("location");
+  const offsetMs = () => (loc().utc_offset_min || 0) * 60000;
+  const range = () => model.get("time_range");
+  // Local calendar days since 1970 and local hours of a UTC instant, and back.
+  const localDay = (utc: number) => Math.floor((utc + offsetMs()) / DAY);
+  const localHours = (utc: number) => (((utc + offsetMs()) % DAY) + DAY) % DAY / 3600000;
+  const fromLocal = (day: number, hours: number) => day * DAY + hours * 3600000 - offsetMs();
+  const tOf = (utc: number) => {
+    const [t0, t1] = range();
+    return t1 > t0 ? (utc - t0) / (t1 - t0) : 0;
+  };
+
+  const rows = [0, 1, 2, 3].map(() => { const r = document.createElement("div"); r.className = "row"; return r; });
+  const date = slider("date", 0, 1, 1);
+  const doy = slider("day of year", 0, 365, 1);
+  const tod = slider("time of day", 0, 24, 0.05);
+  const az = slider("sun azimuth", 0, 360, 0.5);
+  const alt = slider("sun altitude", -20, 90, 0.5);
+  const cloud = slider("cloud cover", 0, 100, 1);
+  const relDate = slider("reflectance from", 0, 1, 1);
+  const direct = document.createElement("label");
+  const directBox = document.createElement("input");
+  directBox.type = "checkbox";
+  direct.append(directBox, document.createTextNode("set sun directly"));
+  const relight = document.createElement("label");
+  const relightBox = document.createElement("input");
+  relightBox.type = "checkbox";
+  relight.append(relightBox, document.createTextNode("relight"));
+  const viewSel = document.createElement("select");
+  for (const v of Object.keys(VIEWS)) viewSel.add(new Option(v, v));
+  const playDay = document.createElement("button");
+  playDay.textContent = "▶ day";
+  const playYear = document.createElement("button");
+  playYear.textContent = "▶ year";
+  rows[0].append(date.wrap, doy.wrap, tod.wrap, playDay, playYear);
+  rows[1].append(direct, az.wrap, alt.wrap, cloud.wrap);
+  rows[2].append(viewSel, relight, relDate.wrap);
+  const status = document.createElement("span");
+  rows[3].append(status);
+  el.append(...rows);
+  const views = document.createElement("div");
+  views.className = "views";
+  const recon = document.createElement("figure");
+  const canvas = document.createElement("canvas");
+  const fallbackImg = document.createElement("img");
+  fallbackImg.className = "frame";
+  fallbackImg.style.display = "none";
+  const reconCap = document.createElement("figcaption");
+  recon.append(canvas, fallbackImg, reconCap);
+  const near = document.createElement("figure");
+  near.className = "near";
+  const nearImg = document.createElement("img");
+  nearImg.alt = "nearest capture";
+  const nearCap = document.createElement("figcaption");
+  near.append(nearImg, nearCap);
+  views.append(recon, near);
+  el.append(views);
+
+  let renderer: SplatRenderer | null = null;
+  try {
+    renderer = new SplatRenderer(canvas);
+    model.set("webgl", renderer.precision);
+  } catch (err) {
+    model.set("webgl", `unavailable: ${err instanceof Error ? err.message : err}`);
+    canvas.style.display = "none";
+    fallbackImg.style.display = "";
+  }
+  model.save_changes();
+
+  const loadModel = (): void => {
+    if (!renderer) return;
+    const spec = model.get("spec");
+    const set = (bytes: DataView, s: SetSpec): SplatSet => ({
+      records: typedFrom(Float32Array, bytes), count: s.count, texels: s.texels, labels: s.names.length, periodic: s.periodic,
+    });
+    renderer.setSet(0, set(model.get("reflectance"), spec.reflectance));
+    renderer.setSet(1, set(model.get("shading"), spec.shading));
+    const [h, w] = spec.out_size;
+    renderer.setSize(w, h, spec.scale);
+    sizeCanvas();
+  };
+  const sizeCanvas = (): void => {
+    if (!renderer) return;
+    const n = (VIEWS[model.get("view")] ?? [0]).length;
+    const [h, w] = model.get("spec").out_size;
+    canvas.width = n * w;
+    canvas.height = h;
+    const zoom = model.get("zoom") || 1;
+    canvas.style.width = `${n * w * zoom}px`;
+    canvas.style.height = `${h * zoom}px`;
+  };
+
+  // -- the moment -> labels -------------------------------------------------------------------------
+  const sun = (): { azimuth: number; altitude: number } => {
+    if (model.get("sun_mode") === "direct") return { azimuth: model.get("sun_azimuth"), altitude: model.get("sun_altitude") };
+    const p = sunPosition(model.get("time_ms"), loc().lat, loc().lon);
+    return { azimuth: p.azimuth, altitude: p.altitude };
+  };
+  const labels = (): { refl: number[]; shade: number[] } => {
+    const spec = model.get("spec");
+    const s = sun();
+    const now = { t: tOf(model.get("time_ms")), sun_azimuth: s.azimuth, sun_altitude: s.altitude,
+      cloud_cover: model.get("cloud_cover"), day_of_year: localDayOfYear(model.get("time_ms")),
+      time_of_day: localHours(model.get("time_ms")) };
+    const reflTime = model.get("relight") ? model.get("relight_time_ms") : model.get("time_ms");
+    const reflRaw = { ...now, t: tOf(reflTime) };
+    return {
+      refl: labelVector(spec.reflectance.names, reflRaw, spec.normalisation),
+      shade: labelVector(spec.shading.names, now, spec.normalisation),
+    };
+  };
+  const localDayOfYear = (utc: number): number => {
+    const d = new Date(utc + offsetMs());
+    const jan1 = Date.UTC(d.getUTCFullYear(), 0, 1);
+    return (utc + offsetMs() - jan1) / DAY;
+  };
+
+  let dirty = true;
+  let rafId = 0;
+  let lastSave = 0;
+  let pendingSave = false;
+  const saveSoon = (): void => {
+    pendingSave = true;
+  };
+  const draw = (): number => {
+    if (!renderer) return 0;
+    const spec = model.get("spec");
+    const { refl, shade } = labels();
+    const t0 = performance.now();
+    renderer.render(refl, shade, whiteBalance(spec, shade).map((g) => g * spec.exposure) as [number, number, number],
+      VIEWS[model.get("view")] ?? [0]);
+    renderer.finish();
+    return performance.now() - t0;
+  };
+  const frame = (): void => {
+    rafId = requestAnimationFrame(frame);
+    tickPlay();
+    if (dirty && renderer) {
+      dirty = false;
+      const ms = draw();
+      model.set("frame_ms", ms);
+      model.set("frames", (model.get("frames") || 0) + 1);
+      canvas.dataset.frames = String(model.get("frames"));
+      reconCap.textContent = `reconstruction (${model.get("view")}), ${ms.toFixed(0)} ms/frame, WebGL ${renderer.precision}`;
+      pendingSave = true;
+    }
+    const now = performance.now();
+    // Saving throttled: scrubbing re-renders at frame rate, the kernel hears about it ~8 times a second.
+    if (pendingSave && now - lastSave > 120) {
+      pendingSave = false;
+      lastSave = now;
+      model.save_changes();
+    }
+  };
+
+  // -- play -----------------------------------------------------------------------------------------
+  let playing: "day" | "year" | null = null;
+  const tickPlay = (): void => {
+    if (!playing) return;
+    const t = model.get("time_ms");
+    if (playing === "day") {
+      const day = localDay(t);
+      const h = (localHours(t) + 0.25) % 24;
+      model.set("time_ms", fromLocal(day, h));
+    } else {
+      const [t0, t1] = range();
+      let next = t + 3 * DAY;
+      if (next > t1) next = t0 + (next - t1);
+      model.set("time_ms", next);
+    }
+  };
+  const setPlaying = (p: "day" | "year" | null): void => {
+    playing = playing === p ? null : p;
+    playDay.textContent = playing === "day" ? "❚❚ day" : "▶ day";
+    playYear.textContent = playing === "year" ? "❚❚ year" : "▶ year";
+  };
+  playDay.addEventListener("click", () => setPlaying("day"));
+  playYear.addEventListener("click", () => setPlaying("year"));
+
+  // -- controls <-> model ---------------------------------------------------------------------------
+  const syncControls = (): void => {
+    const [t0, t1] = range();
+    const t = model.get("time_ms");
+    date.input.min = String(localDay(t0));
+    date.input.max = String(Math.max(localDay(t1), localDay(t0) + 1));
+    relDate.input.min = date.input.min;
+    relDate.input.max = date.input.max;
+    date.input.value = String(localDay(t));
+    date.out.textContent = new Date(localDay(t) * DAY).toISOString().slice(0, 10);
+    doy.input.value = String(Math.floor(localDayOfYear(t)));
+    doy.out.textContent = String(Math.floor(localDayOfYear(t)));
+    tod.input.value = String(localHours(t));
+    const h = localHours(t);
+    tod.out.textContent = `${String(Math.floor(h)).padStart(2, "0")}:${String(Math.floor((h % 1) * 60)).padStart(2, "0")}`;
+    const directMode = model.get("sun_mode") === "direct";
+    directBox.checked = directMode;
+    const s = sun();
+    az.input.value = String(s.azimuth);
+    alt.input.value = String(s.altitude);
+    az.out.textContent = `${s.azimuth.toFixed(1)}°`;
+    alt.out.textContent = `${s.altitude.toFixed(1)}°`;
+    az.input.disabled = alt.input.disabled = !directMode;
+    cloud.input.value = String(model.get("cloud_cover"));
+    cloud.out.textContent = `${model.get("cloud_cover").toFixed(0)}%`;
+    viewSel.value = model.get("view");
+    relightBox.checked = model.get("relight");
+    relDate.input.disabled = !model.get("relight");
+    relDate.input.value = String(localDay(model.get("relight_time_ms")));
+    relDate.out.textContent = new Date(localDay(model.get("relight_time_ms")) * DAY).toISOString().slice(0, 10);
+    status.textContent = `t = ${tOf(t).toFixed(3)}  (${model.get("webgl") || "?"})`;
+    if (!directMode && (Math.abs(model.get("sun_azimuth") - s.azimuth) > 1e-6 || Math.abs(model.get("sun_altitude") - s.altitude) > 1e-6)) {
+      // Python sees the sun the shader used.
+      model.set("sun_azimuth", s.azimuth);
+      model.set("sun_altitude", s.altitude);
+      saveSoon();
+    }
+  };
+  const onInput = (f: () => void) => () => { f(); saveSoon(); };
+  date.input.addEventListener("input", onInput(() => model.set("time_ms", fromLocal(Number(date.input.value), localHours(model.get("time_ms"))))));
+  doy.input.addEventListener("input", onInput(() => {
+    const t = model.get("time_ms");
+    const year = new Date(t + offsetMs()).getUTCFullYear();
+    const day = Math.floor(Date.UTC(year, 0, 1) / DAY) + Number(doy.input.value);
+    model.set("time_ms", fromLocal(day, localHours(t)));
+  }));
+  tod.input.addEventListener("input", onInput(() => model.set("time_ms", fromLocal(localDay(model.get("time_ms")), Number(tod.input.value)))));
+  az.input.addEventListener("input", onInput(() => model.set("sun_azimuth", Number(az.input.value))));
+  alt.input.addEventListener("input", onInput(() => model.set("sun_altitude", Number(alt.input.value))));
+  cloud.input.addEventListener("input", onInput(() => model.set("cloud_cover", Number(cloud.input.value))));
+  directBox.addEventListener("change", onInput(() => model.set("sun_mode", directBox.checked ? "direct" : "time")));
+  relightBox.addEventListener("change", onInput(() => model.set("relight", relightBox.checked)));
+  relDate.input.addEventListener("input", onInput(() => model.set("relight_time_ms", fromLocal(Number(relDate.input.value), 12))));
+  viewSel.addEventListener("change", onInput(() => model.set("view", viewSel.value)));
+
+  const onState = (): void => { syncControls(); dirty = true; };
+  const onView = (): void => { sizeCanvas(); onState(); };
+  const onModel = (): void => { loadModel(); onState(); };
+  let frameUrl: string | null = null;
+  let nearUrl: string | null = null;
+  const onFrame = (): void => {
+    frameUrl = jpegUrl(model.get("frame_jpeg"), frameUrl);
+    if (frameUrl) {
+      fallbackImg.src = frameUrl;
+      reconCap.textContent = `reconstruction (${model.get("view")}), rendered in Python (${model.get("webgl")})`;
+    }
+  };
+  const onNearest = (): void => {
+    nearUrl = jpegUrl(model.get("nearest_jpeg"), nearUrl);
+    nearImg.style.display = nearUrl ? "" : "none";
+    if (nearUrl) nearImg.src = nearUrl;
+    const info = model.get("nearest_info") || {};
+    nearCap.textContent = info.caption ? String(info.caption) : "";
+  };
+  const stateKeys = ["time_ms", "sun_mode", "sun_azimuth", "sun_altitude", "cloud_cover", "relight", "relight_time_ms", "time_range", "location"];
+  for (const k of stateKeys) model.on(`change:${k}`, onState);
+  model.on("change:view", onView);
+  model.on("change:zoom", onView);
+  for (const k of ["reflectance", "shading", "spec"]) model.on(`change:${k}`, onModel);
+  model.on("change:frame_jpeg", onFrame);
+  model.on("change:nearest_jpeg", onNearest);
+  model.on("change:nearest_info", onNearest);
+
+  // Hooks for tests and benchmarks: read pixels, render n frames across a day and time them.
+  (canvas as unknown as Record<string, unknown>).ptlScrubber = {
+    renderer,
+    readPixels: () => (renderer ? Array.from(renderer.readPixels()) : []),
+    bench: (n: number): number[] => {
+      const times: number[] = [];
+      const t = model.get("time_ms");
+      for (let i = 0; i < n; i++) {
+        model.set("time_ms", fromLocal(localDay(t), 6 + (12 * i) / Math.max(1, n - 1)));
+        times.push(draw());
+      }
+      model.set("time_ms", t);
+      dirty = true;
+      return times;
+    },
+  };
+
+  loadModel();
+  syncControls();
+  onFrame();
+  onNearest();
+  rafId = requestAnimationFrame(frame);
+  return () => {
+    cancelAnimationFrame(rafId);
+    for (const k of stateKeys) model.off(`change:${k}`, onState);
+    model.off("change:view", onView);
+    model.off("change:zoom", onView);
+    for (const k of ["reflectance", "shading", "spec"]) model.off(`change:${k}`, onModel);
+    model.off("change:frame_jpeg", onFrame);
+    model.off("change:nearest_jpeg", onNearest);
+    model.off("change:nearest_info", onNearest);
+    if (frameUrl) URL.revokeObjectURL(frameUrl);
+    if (nearUrl) URL.revokeObjectURL(nearUrl);
+  };
+}
+
+export default { render };

@@ -1,0 +1,331 @@
+"""SplatScrubber: scrub a time-splatting model through dates, times of day, sun angles and cloud cover.
+
+The model (``ptl_core.splat.model.SplatModel``) goes to the browser once, as two binary buffers of per-Gaussian
+records (``pack_gaussians``); the browser renders it with WebGL2 (``js/lib/splat_render.ts``), evaluating the
+label weights in the shader, so moving a slider never waits for the kernel. Sliders: date, day of year and
+time of day (the sun angle follows from the scene's location, by NOAA's formula in the browser and pvlib
+here: they agree to about 0.02 degrees), or the sun's azimuth/altitude directly, and cloud cover. Views: image,
+reflectance, shading, or all three side by side; *relight* takes the reflectance from a second date. Play
+buttons sweep a day or the project's time range. Where WebGL2 float rendering is unavailable the browser
+says so (``webgl``) and this side renders JPEG frames with the model's own torch renderer.
+
+Next to the reconstruction is the nearest real capture (the session whose labels are closest to the
+current ones, by the model's normalised label distance), so the user can tell data from what is filled in.
+
+Record layout of one Gaussian (float32, padded to whole RGBA texels)::
+
+    mean_x, mean_y, conic_a, conic_b | conic_c, half_width, amp_0, amp_1 | amp_2, 0, 0, 0 |
+    label_mean[k], precision upper triangle row by row [k(k+1)/2], shift row x [k], shift row y [k], pad
+
+``conic`` is the inverse image covariance and ``half_width`` the 3-sigma radius, both in canvas pixels (as
+``ptl_core.splat.raster.conic_from_scales`` gives them); the precision is ``(L D L^T)^-1`` of the label
+covariance and the shift the moving-mean matrix ``B`` (zero without ``moving_mean``).
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+from functools import lru_cache
+
+import anywidget
+import numpy as np
+import pandas as pd
+import traitlets as t
+
+from ptl_core.project import Project, as_project
+from ptl_widgets.graphview import static_esm
+
+log = logging.getLogger(__name__)
+
+VIEWS = ("side by side", "image", "reflectance", "shading")
+
+
+def pack_gaussians(gset) -> tuple[np.ndarray, int]:
+    """Per-Gaussian float32 records of a ``GaussianSet`` for the WebGL renderer; returns (records, texels).
+
+    ``records`` has shape (N, texels * 4); see the module docstring for the layout.
+    """
+    import torch
+
+    from ptl_core.splat.model import ldl_matrices
+    from ptl_core.splat.raster import conic_from_scales
+
+    with torch.no_grad():
+        n, k = gset.count, gset.spec.dim
+        conic, half = conic_from_scales(gset.scales(), gset.angles)
+        amps = torch.zeros(n, 3)
+        amps[:, : gset.channels] = gset.amps[:, :3]
+        _, prec = ldl_matrices(gset.label_lower_used(), gset.label_diag())
+        rows, cols = np.triu_indices(k)
+        upper = prec[:, rows, cols]
+        shift = gset.shift if gset.options.moving_mean else torch.zeros(n, 2, k)
+        head = torch.cat([gset.means, conic[:, :2], conic[:, 2:], half[:, None], amps, torch.zeros(n, 3)], dim=1)
+        tail = torch.cat([gset.label_mean, upper, shift[:, 0, :], shift[:, 1, :]], dim=1)
+        texels = 3 + -(-tail.shape[1] // 4)
+        out = np.zeros((n, texels * 4), np.float32)
+        out[:, :12] = head.numpy()
+        out[:, 12:12 + tail.shape[1]] = tail.numpy()
+    return out, texels
+
+
+def model_spec(model, long_side: int | None) -> dict:
+    """JSON part of the export: sizes, label names, normalisation, white-balance weights, exposure."""
+    import torch
+
+    from ptl_core.splat.data import LABEL_NORMALISATION
+
+    h, w, scale = model.output_size(long_side)
+    with torch.no_grad():
+        exposure = float(model.exposure(None))
+        wb = {"w1": model.wb_hidden.weight.tolist(), "b1": model.wb_hidden.bias.tolist(),
+              "w2": model.wb_out.weight.tolist(), "b2": model.wb_out.bias.tolist()}
+
+    def set_spec(gset):
+        return {"count": gset.count, "names": list(gset.spec.names), "periodic": list(gset.spec.periodic)}
+
+    return {"out_size": [h, w], "scale": float(scale), "canvas_size": list(model.canvas_size),
+            "reflectance": set_spec(model.reflectance), "shading": set_spec(model.shading),
+            "normalisation": {k: [float(d), bool(p)] for k, (d, p) in LABEL_NORMALISATION.items()},
+            "wb": wb, "exposure": exposure}
+
+
+def sun_at(time_utc, lat: float, lon: float) -> tuple[float, float]:
+    """(azimuth, apparent altitude) in degrees at a UTC time, by pvlib (as ``ptl labels`` computes them)."""
+    from ptl_core.labels import sun_position
+
+    sp = sun_position(pd.DatetimeIndex([pd.Timestamp(time_utc)]), np.array([lat]), np.array([lon]))
+    return float(sp["sun_azimuth"].iloc[0]), float(sp["sun_altitude"].iloc[0])
+
+
+def load_project_model(project: Project):
+    """The trained model of a project folder (``ptl splat train`` output)."""
+    try:
+        from ptl_core.splat import export as splat_export
+    except ImportError as exc:
+        raise FileNotFoundError(f"{project.root}: no model loader (ptl_core.splat.export) in this build") from exc
+    return splat_export.load_model(project)
+
+
+class SplatScrubber(anywidget.AnyWidget):
+    """Scrub a time-splatting model in the browser.
+
+    Parameters
+    ----------
+    project : str, Path, Project or SplatModel
+        A project folder (its trained model is loaded; its catalog, labels and panoramas give the time range,
+        location and nearest captures) or a model object.
+    long_side : int, optional
+        Longer side of the rendered view in pixels (default 512; None renders at canvas size).
+    lat, lon, utc_offset_min : float, optional
+        The scene's location and UTC offset, where the project does not give them.
+    time_range : (Timestamp, Timestamp), optional
+        The capture-time span that ``t`` in [0, 1] covers, where the project does not give it.
+    """
+
+    _esm = static_esm("scrubber")
+
+    reflectance = t.Bytes(b"").tag(sync=True)
+    shading = t.Bytes(b"").tag(sync=True)
+    spec = t.Dict().tag(sync=True)
+    location = t.Dict().tag(sync=True)
+    time_range = t.List(t.Float(), default_value=[0.0, 1.0]).tag(sync=True)  # UTC ms
+
+    time_ms = t.Float(0.0).tag(sync=True)  # the moment shown, UTC ms since 1970
+    sun_mode = t.Unicode("time").tag(sync=True)  # "time": sun from time + location; "direct": the two below
+    sun_azimuth = t.Float(180.0).tag(sync=True)
+    sun_altitude = t.Float(30.0).tag(sync=True)
+    cloud_cover = t.Float(0.0).tag(sync=True)
+    view = t.Enum(VIEWS, default_value="side by side").tag(sync=True)
+    relight = t.Bool(False).tag(sync=True)
+    relight_time_ms = t.Float(0.0).tag(sync=True)
+    zoom = t.Float(1.0).tag(sync=True)
+
+    webgl = t.Unicode("").tag(sync=True)  # set by the browser: "float32", "float16" or "unavailable: ..."
+    frame_ms = t.Float(0.0).tag(sync=True)
+    frames = t.Int(0).tag(sync=True)
+    frame_jpeg = t.Bytes(b"").tag(sync=True)  # Python-rendered frame where WebGL is unavailable
+    nearest_jpeg = t.Bytes(b"").tag(sync=True)
+    nearest_info = t.Dict().tag(sync=True)
+
+    def __init__(self, project, long_side: int | None = 512, lat: float | None = None,
+                 lon: float | None = None, utc_offset_min: float | None = None,
+                 time_range: tuple | None = None, **kwargs):
+        super().__init__(**kwargs)
+        from ptl_core.splat.model import SplatModel
+
+        if isinstance(project, SplatModel):
+            self.project, self.model = None, project
+        else:
+            self.project = as_project(project)
+            self.model = load_project_model(self.project)
+        self.model.eval()
+        self.long_side = long_side
+        self._samples = self._sample_labels()
+        lat, lon, offset, t0, t1 = self._scene(lat, lon, utc_offset_min, time_range)
+        refl, refl_texels = pack_gaussians(self.model.reflectance)
+        shade, shade_texels = pack_gaussians(self.model.shading)
+        spec = model_spec(self.model, long_side)
+        spec["reflectance"]["texels"] = refl_texels
+        spec["shading"]["texels"] = shade_texels
+        with self.hold_sync():
+            self.reflectance = refl.tobytes()
+            self.shading = shade.tobytes()
+            self.spec = spec
+            self.location = {"lat": lat, "lon": lon, "utc_offset_min": offset}
+            self.time_range = [t0, t1]
+            # Start at local noon of the middle of the time range.
+            mid = pd.Timestamp((t0 + t1) / 2, unit="ms", tz="UTC") + pd.Timedelta(minutes=offset)
+            noon = mid.normalize() + pd.Timedelta(hours=12) - pd.Timedelta(minutes=offset)
+            self.time_ms = noon.value / 1e6
+            self.relight_time_ms = self.time_ms
+        self._update_nearest()
+
+    # -- scene -------------------------------------------------------------------------------------------
+    def _scene(self, lat, lon, offset, time_range):
+        cat = self.project.read("catalog") if self.project is not None and self.project.has("catalog") else None
+        labels = self._samples
+        if lat is None or lon is None:
+            src = labels if labels is not None and "lat" in labels else cat
+            if src is not None and "lat" in src and src["lat"].notna().any():
+                lat, lon = float(src["lat"].median()), float(src["lon"].median())
+            else:
+                raise ValueError("SplatScrubber: the scene's location is unknown (no GPS in the project); "
+                                 "pass lat= and lon=")
+        if offset is None:
+            offset = float(cat["utc_offset"].median()) if cat is not None and cat["utc_offset"].notna().any() else 0.0
+        if time_range is None:
+            if cat is None:
+                raise ValueError("SplatScrubber: the time range t in [0, 1] covers is unknown for a model "
+                                 "object; pass time_range=(start, end)")
+            times = pd.to_datetime(cat["time"], utc=True)
+            time_range = (times.min(), times.max())
+        t0, t1 = (pd.Timestamp(x).tz_localize("UTC") if pd.Timestamp(x).tzinfo is None else pd.Timestamp(x)
+                  for x in time_range)
+        return float(lat), float(lon), float(offset), t0.value / 1e6, t1.value / 1e6
+
+    def _sample_labels(self) -> pd.DataFrame | None:
+        """One label row per session (what the model was trained on), for the nearest capture."""
+        if self.project is None or not self.project.has("labels"):
+            return None
+        from ptl_core.splat.data import session_labels
+
+        labels = self.project.read("labels")
+        return session_labels(labels)
+
+    # -- labels -------------------------------------------------------------------------------------------
+    def raw_labels(self, time_ms: float | None = None) -> dict:
+        """The raw label values of the current moment (sun by pvlib in ``time`` mode)."""
+        time_ms = self.time_ms if time_ms is None else time_ms
+        t0, t1 = self.time_range
+        when = pd.Timestamp(time_ms, unit="ms", tz="UTC")
+        if self.sun_mode == "direct":
+            az, alt = self.sun_azimuth, self.sun_altitude
+        else:
+            az, alt = sun_at(when, self.location["lat"], self.location["lon"])
+        local = when + pd.Timedelta(minutes=self.location["utc_offset_min"])
+        hours = local.hour + local.minute / 60 + local.second / 3600
+        return {"t": (time_ms - t0) / (t1 - t0) if t1 > t0 else 0.0, "sun_azimuth": az, "sun_altitude": alt,
+                "cloud_cover": self.cloud_cover, "time_of_day": hours,
+                "day_of_year": local.day_of_year - 1 + hours / 24}
+
+    def label_vectors(self) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised (reflectance, shading) label vectors of the current state, as the model takes them."""
+        from ptl_core.splat.data import normalise_labels
+
+        now = self.raw_labels()
+        refl = self.raw_labels(self.relight_time_ms) if self.relight else now
+        refl = {**now, "t": refl["t"]}
+        return (normalise_labels(refl, self.model.reflectance.spec.names)[0],
+                normalise_labels(now, self.model.shading.spec.names)[0])
+
+    def render(self) -> dict[str, np.ndarray]:
+        """The current state rendered by the model's torch renderer: ``image``, ``reflectance``, ``shading``
+        as (H, W, 3) linear float32 (shading repeated over 3 channels)."""
+        import torch
+
+        lr, ls = self.label_vectors()
+        with torch.no_grad():
+            out = self.model.render(lr, ls, long_side=self.long_side)
+        return {k: np.repeat(v.permute(1, 2, 0).numpy(), 3 // v.shape[0], axis=2) for k, v in out.items()}
+
+    def render_srgb(self) -> np.ndarray:
+        """What the browser shows for ``view``: uint8 sRGB, views side by side."""
+        from ptl_core.images import linear_to_srgb
+
+        out = self.render()
+        names = ["image", "reflectance", "shading"] if self.view == "side by side" else [self.view]
+        return np.concatenate([np.round(linear_to_srgb(out[n]) * 255).astype(np.uint8) for n in names], axis=1)
+
+    # -- Python frames where WebGL is missing; nearest capture -------------------------------------------
+    @t.observe("time_ms", "sun_mode", "sun_azimuth", "sun_altitude", "cloud_cover", "view", "relight",
+               "relight_time_ms", "webgl")
+    def _on_state(self, change) -> None:
+        if self.webgl.startswith("unavailable"):
+            self.frame_jpeg = _jpeg(self.render_srgb())
+        if change["name"] in ("time_ms", "cloud_cover", "sun_azimuth", "sun_altitude", "sun_mode"):
+            self._update_nearest()
+
+    def nearest_session(self) -> pd.Series | None:
+        """The session whose labels are closest to the current ones (normalised shading-label distance)."""
+        if self._samples is None or self._samples.empty:
+            return None
+        from ptl_core.splat.data import LABEL_NORMALISATION, normalise_labels
+
+        names = [n for n in self.model.shading.spec.names if n in self._samples]
+        samples = self._samples.dropna(subset=names)
+        if samples.empty:
+            return None
+        now = normalise_labels(self.raw_labels(), names)[0]
+        them = normalise_labels(samples, names)
+        d = them - now
+        periodic = np.array([LABEL_NORMALISATION[n][1] for n in names])
+        d[:, periodic] -= np.round(d[:, periodic])
+        return samples.iloc[int(np.argmin((d * d).sum(1)))]
+
+    def _update_nearest(self) -> None:
+        row = self.nearest_session()
+        if row is None:
+            self.nearest_info = {"caption": "no captures to compare with (model object without a project)"}
+            return
+        session = int(row["session"])
+        try:
+            jpeg = _session_jpeg(str(self.project.root), session, self.long_side or 512)
+        except Exception as exc:  # a missing panorama is reported, not raised
+            log.warning("SplatScrubber: %s", exc)
+            jpeg, caption = b"", f"nearest capture: session {session} ({exc})"
+        else:
+            caption = (f"nearest capture: session {session}, sun {row.get('sun_azimuth', np.nan):.0f}° / "
+                       f"{row.get('sun_altitude', np.nan):.0f}°, cloud {row.get('cloud_cover', np.nan):.0f}%")
+        with self.hold_sync():
+            self.nearest_jpeg = jpeg
+            self.nearest_info = {"session": session, "caption": caption}
+
+
+def _jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+@lru_cache(maxsize=64)
+def _session_jpeg(root: str, session: int, long_side: int) -> bytes:
+    """The session's panorama (on the model's canvas), or its primary photo before stitching."""
+    from ptl_core.images import read_image
+
+    proj = Project(root)
+    if proj.has("panoramas"):
+        pano = proj.read("panoramas")
+        hit = pano[pano["session"] == session]
+        if len(hit):
+            return _jpeg(read_image(proj.root / str(hit["file"].iloc[0]), max_size=long_side))
+    cat = proj.read("catalog")
+    rows = cat[cat["session"] == session].sort_values("is_primary", ascending=False)
+    if rows.empty:
+        raise FileNotFoundError(f"{proj.root}: session {session} has no images in the catalog")
+    return _jpeg(read_image(proj.image_path(str(rows["image"].iloc[0])), max_size=long_side))
+
+
+__all__ = ["SplatScrubber", "model_spec", "pack_gaussians", "sun_at"]
