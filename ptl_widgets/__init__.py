@@ -13,8 +13,8 @@ import importlib
 _WIDGETS = {
     "SampleExplorer": "ptl_widgets.explorer",
     "LabelTool": "ptl_widgets.labeltool",
-    "GraphView": "ptl_widgets.graphview",
-    "TimeScrubber": "ptl_widgets.scrubber",
+    "AlignmentGraphView": "ptl_widgets.graphview",
+    "SplatScrubber": "ptl_widgets.scrubber",
 }
 
 __all__ = list(_WIDGETS)

@@ -19,7 +19,15 @@ import shutil
 from pathlib import Path
 
 import pytest
-from harness import CHROMIUM, CHROMIUM_ARGS, LabSession, require_browser_stack, start_lab, stop_lab
+from harness import (
+    CHROMIUM,
+    CHROMIUM_ARGS,
+    LabSession,
+    real_errors,  # noqa: F401  (kept importable from conftest for older tests)
+    require_browser_stack,
+    start_lab,
+    stop_lab,
+)
 
 
 @pytest.fixture(scope="session")

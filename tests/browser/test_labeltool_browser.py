@@ -1,0 +1,107 @@
+"""LabelTool in a real JupyterLab + Chromium: thumbnails load, clicks and keys select and tag, every change is
+on disk at once, undo works, a second tool on the same project follows, the explorer's selection filters."""
+
+from __future__ import annotations
+
+import pytest
+from harness import real_errors
+from sample_data import make_project
+
+from ptl_core.user_labels import read_user_labels
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+ROOT = ".ptl-labeltool[data-rendered='1']"
+
+
+def on_disk(project) -> dict[int, tuple[str, str]]:
+    t = read_user_labels(project)
+    return {int(r.image_id): (r.tags, r.note) for r in t.itertuples()}
+
+
+def wait_disk(page, project, check, timeout_ms: int = 15_000):
+    """Poll the label file (read by this process, not the kernel) until ``check(labels)`` holds."""
+    waited = 0
+    while True:
+        labels = on_disk(project)
+        if check(labels):
+            return labels
+        if waited > timeout_ms:
+            raise AssertionError(f"user_labels.parquet never reached the expected state: {labels}")
+        page.wait_for_timeout(100)
+        waited += 100
+
+
+def test_labeltool_tags_notes_undo_and_links(lab, tmp_path):
+    project = make_project(tmp_path / "p", n=24)
+    ids = project.read("catalog").sort_values(["time", "image_id"])["image_id"].tolist()
+    nb = lab.open_notebook([
+        "from ptl_widgets import LabelTool, SampleExplorer",
+        f"root = {str(project.root)!r}\ntool = LabelTool(root, page_size=12)\ntool",
+        "tool2 = LabelTool(root, group='session')\ntool2",
+    ])
+    nb.run_all()
+    page = nb.page
+    page.wait_for_selector(ROOT, timeout=60_000)
+    assert nb.cell_errors() == []
+    first = page.locator(".ptl-labeltool").nth(0)
+    second = page.locator(".ptl-labeltool").nth(1)
+    assert first.get_attribute("data-tiles") == "12" and first.get_attribute("data-total") == "24"
+    assert second.get_attribute("data-total") == "6"  # 24 images, 4 per session
+    page.wait_for_function(
+        "() => document.querySelectorAll('.ptl-labeltool')[0].querySelectorAll('img[data-loaded]').length == 12",
+        timeout=30_000)
+
+    # click, shift-click: three tiles; the kernel sees exactly them
+    tiles = first.locator(".ptl-tile")
+    tiles.nth(0).click()
+    tiles.nth(2).click(modifiers=["Shift"])
+    assert nb.wait_for("len(tool.selected_ids) == 3 and tool.selected_ids.tolist()") == ids[:3]
+
+    # type a tag and click "add tag": on disk at once
+    first.locator(".ptl-tag-input").fill("Snow")
+    first.locator(".ptl-add").click()
+    wait_disk(page, project, lambda d: sorted(d) == ids[:3] and all(v[0] == "snow" for v in d.values()))
+    page.wait_for_selector(".ptl-labeltool >> .ptl-tile.ptl-selected >> text=snow", timeout=10_000)
+
+    # keyboard: right arrow moves to the 4th tile and selects it, "1" toggles quick tag 1 (snow) on it
+    first.locator(".ptl-tiles").press("ArrowRight")
+    assert nb.wait_for("len(tool.selected_ids) == 1 and tool.selected_ids.tolist()") == [ids[3]]
+    first.locator(".ptl-tiles").press("1")
+    wait_disk(page, project, lambda d: sorted(d) == ids[:4])
+
+    # a note, then undo it with ctrl+z
+    first.locator(".ptl-note").fill("foggy morning")
+    first.locator(".ptl-save-note").click()
+    wait_disk(page, project, lambda d: d.get(ids[3]) == ("snow", "foggy morning"))
+    first.locator(".ptl-tiles").press("Control+z")
+    wait_disk(page, project, lambda d: d.get(ids[3]) == ("snow", ""))
+
+    # the second tool (sessions) follows: all 4 images of session 0 are tagged, none of session 1
+    assert nb.eval("tool2.tags['vocab']") == ["snow"]
+    chip = second.locator(".ptl-tile[data-key='s0'] .ptl-tag")
+    chip.wait_for(timeout=10_000)
+    assert chip.inner_text() == "snow"
+    assert second.locator(".ptl-tile[data-key='s1'] .ptl-tag").count() == 0
+
+    # tagging a whole session from the second tool tags its four images
+    second.locator(".ptl-tile[data-key='s1']").click()
+    second.locator(".ptl-tag-input").fill("night")
+    second.locator(".ptl-tag-input").press("Enter")
+    wait_disk(page, project, lambda d: all("night" in d.get(i, ("", ""))[0] for i in ids[4:8]))
+
+    # Python sets the grid selection; the explorer's selection filters the grid
+    nb.execute(f"tool.selected_ids = {ids[5:9]}")
+    page.wait_for_selector(".ptl-labeltool[data-selected='4']", timeout=10_000)
+    nb.execute(f"ex = SampleExplorer(root)\ntool.link(ex)\nex.select({ids[10:15]})")
+    page.wait_for_selector(".ptl-labeltool[data-total='5']", timeout=10_000)
+    nb.execute("ex.clear()")
+    page.wait_for_selector(".ptl-labeltool[data-total='24']", timeout=10_000)
+
+    # filtering by tag in the page
+    first.locator(".ptl-tag-filter").select_option("night")
+    page.wait_for_selector(".ptl-labeltool[data-total='4']", timeout=10_000)
+    first.locator(".ptl-tag-filter").select_option("")
+    nb.screenshot("labeltool", ".ptl-labeltool >> nth=0")
+    nb.screenshot("labeltool_sessions", ".ptl-labeltool >> nth=1")
+    assert real_errors(nb.console_errors) == []
