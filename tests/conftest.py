@@ -15,7 +15,8 @@ SHARED_DATA = Path(os.environ.get("PTL_SHARED_DATA", REPO.parent / "shared" / "d
 def shared_data() -> Path:
     """The real photos beside the checkout; skips (with the reason) where they are absent."""
     if not (SHARED_DATA / "README.md").exists():
-        pytest.skip(f"real photo sets not found at {SHARED_DATA} (set PTL_SHARED_DATA or check out shared/ beside the repo)")
+        pytest.skip(f"real photo sets not found at {SHARED_DATA} "
+                    "(set PTL_SHARED_DATA or check out shared/ beside the repo)")
     return SHARED_DATA
 
 
