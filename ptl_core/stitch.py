@@ -327,6 +327,20 @@ def radial_alpha(height: int, width: int, centre: tuple[float, float] | None = N
     return np.maximum(a, np.float32(floor)).astype(np.float32)
 
 
+def border_feather(height: int, width: int, fraction: float) -> np.ndarray:
+    """Weight rising linearly from 0 at the image border to 1 at ``fraction`` of the shorter side inside.
+
+    Multiplied into the radial alpha it removes the small step a radial weight leaves where an image edge
+    crosses the middle of another image; ``fraction = 0`` gives all ones.
+    """
+    if fraction <= 0:
+        return np.ones((height, width), np.float32)
+    ramp = max(1.0, fraction * min(width, height))
+    x = np.minimum(np.arange(width) + 0.5, width - np.arange(width) - 0.5) / ramp
+    y = np.minimum(np.arange(height) + 0.5, height - np.arange(height) - 0.5) / ramp
+    return np.minimum(np.clip(y, 0, 1)[:, None], np.clip(x, 0, 1)[None, :]).astype(np.float32)
+
+
 def estimate_gains(image: np.ndarray, image_alpha: np.ndarray, canvas_premult: np.ndarray,
                    canvas_alpha: np.ndarray, min_alpha: float = 1e-3, dark: float = 0.005,
                    saturated: float = 0.98, min_pixels: int = 64, limits: tuple[float, float] = (0.125, 8.0),
@@ -382,6 +396,9 @@ class BlendOptions:
         Estimate a per-channel exposure/white-balance gain for every image after the first.
     gain_stride : int
         Pixel stride for gain estimation (speed; 2 uses a quarter of the overlap).
+    border_feather : float
+        Fade each weight to zero over this fraction of the image's shorter side at its border (no seams where an
+        image edge crosses another image; 0 turns it off).
     primary_over : bool
         Splat the primary once more with the over operator so the panorama's centre is the clean primary.
     primary_power, primary_inner : float
@@ -391,6 +408,7 @@ class BlendOptions:
     alpha_power: float = 1.0
     gains: bool = True
     gain_stride: int = 2
+    border_feather: float = 0.08
     primary_over: bool = True
     primary_power: float = 3.0
     primary_inner: float = 0.2
@@ -500,6 +518,8 @@ def stitch_session(images: Sequence[np.ndarray], homographies: Sequence[np.ndarr
             skipped[i] = f"{names[i]}: falls entirely outside the canvas"
             continue
         a = radial_alpha(h, w, centres[i], power=blend.alpha_power)
+        if blend.border_feather > 0:
+            a = np.maximum(a * border_feather(h, w, blend.border_feather), np.float32(1e-3))
         rgba = _warp(np.dstack([img * a[..., None], a]), H, roi)
         ones = _warp(np.ones((h, w), np.float32), H, roi)
         pa = rgba[..., 3]
