@@ -46,8 +46,9 @@ const CSS = `
 .ptl-graph .key span { display: inline-block; width: 10px; height: 10px; border-radius: 50%; vertical-align: middle; }
 `;
 
+/** A blob URL for JPEG bytes; the previous one is revoked later, once any <img> still using it has loaded. */
 function jpegUrl(view: DataView | null | undefined, old: string | null): string | null {
-  if (old) URL.revokeObjectURL(old);
+  if (old) setTimeout(() => URL.revokeObjectURL(old), 30000);
   if (!view || view.byteLength === 0) return null;
   const bytes = new Uint8Array(view.buffer as ArrayBuffer, view.byteOffset, view.byteLength).slice();
   return URL.createObjectURL(new Blob([bytes], { type: "image/jpeg" }));
@@ -207,6 +208,18 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
 
   let imageUrl: string | null = null;
   let warpUrl: string | null = null;
+  const onImages = (): void => {
+    imageUrl = jpegUrl(model.get("image_jpeg"), imageUrl);
+    warpUrl = jpegUrl(model.get("warp_jpeg"), warpUrl);
+    scheduleInfo();
+  };
+  // info, image and warp arrive as three changes of one message: rebuild the panel once.
+  let infoQueued = false;
+  const scheduleInfo = (): void => {
+    if (infoQueued) return;
+    infoQueued = true;
+    queueMicrotask(() => { infoQueued = false; updateInfo(); });
+  };
   const updateInfo = (): void => {
     const info = model.get("info") || {};
     side.innerHTML = "";
@@ -228,7 +241,6 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
       tr.insertCell().textContent = v === null || v === undefined ? "-" : String(v);
     }
     side.append(title, table);
-    imageUrl = jpegUrl(model.get("image_jpeg"), imageUrl);
     if (imageUrl) {
       const img = document.createElement("img");
       img.src = imageUrl;
@@ -245,7 +257,6 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
       list.textContent = path.map((id, k) => (k < inl.length ? `${id} -(${inl[k]})-> ` : `${id}`)).join("");
       side.append(p, list);
     }
-    warpUrl = jpegUrl(model.get("warp_jpeg"), warpUrl);
     if (warpUrl) {
       const cap = document.createElement("div");
       cap.innerHTML = "<b>warped onto the reference</b> (50% blend)";
@@ -359,7 +370,7 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
   const onState = (): void => updateState();
   const onLegend = (): void => updateLegend();
   const onTree = (): void => updateTree();
-  const onInfo = (): void => updateInfo();
+  const onInfo = (): void => scheduleInfo();
   const onSize = (): void => { renderer.nodeSize = model.get("node_size"); dirty = true; };
   const dataKeys = ["node_xy", "node_ids", "node_value", "node_flags", "parent", "edge_nodes", "edge_usage", "edge_in_tree"];
   for (const k of dataKeys) model.on(`change:${k}`, onData);
@@ -370,8 +381,8 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
   model.on("change:summary", onLegend);
   model.on("change:tree_only", onTree);
   model.on("change:info", onInfo);
-  model.on("change:image_jpeg", onInfo);
-  model.on("change:warp_jpeg", onInfo);
+  model.on("change:image_jpeg", onImages);
+  model.on("change:warp_jpeg", onImages);
   model.on("change:node_size", onSize);
   const observer = new ResizeObserver(() => resize());
   observer.observe(main);
@@ -380,7 +391,7 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
   updateLegend();
   updateTree();
   loadData();
-  updateInfo();
+  onImages();
   rafId = requestAnimationFrame(frame);
 
   return () => {
@@ -394,8 +405,8 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
     model.off("change:summary", onLegend);
     model.off("change:tree_only", onTree);
     model.off("change:info", onInfo);
-    model.off("change:image_jpeg", onInfo);
-    model.off("change:warp_jpeg", onInfo);
+    model.off("change:image_jpeg", onImages);
+    model.off("change:warp_jpeg", onImages);
     model.off("change:node_size", onSize);
     if (imageUrl) URL.revokeObjectURL(imageUrl);
     if (warpUrl) URL.revokeObjectURL(warpUrl);

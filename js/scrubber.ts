@@ -57,8 +57,9 @@ const CSS = `
 .ptl-scrub .near img { border: 1px solid #ccc; }
 `;
 
+/** A blob URL for JPEG bytes; the previous one is revoked later, once any <img> still using it has loaded. */
 function jpegUrl(view: DataView | null | undefined, old: string | null): string | null {
-  if (old) URL.revokeObjectURL(old);
+  if (old) setTimeout(() => URL.revokeObjectURL(old), 30000);
   if (!view || view.byteLength === 0) return null;
   const bytes = new Uint8Array(view.buffer as ArrayBuffer, view.byteOffset, view.byteLength).slice();
   return URL.createObjectURL(new Blob([bytes], { type: "image/jpeg" }));

@@ -184,6 +184,11 @@ def _textured(h: int, w: int, seed: int) -> np.ndarray:
 
 @pytest.fixture
 def graph_project(tmp_path):
+    return make_graph_project(tmp_path)
+
+
+def make_graph_project(tmp_path) -> Project:
+    """The hand-made graph as a project with photos; img12 is the reference shifted by 16 px."""
     reg, edges = hand_made()
     ref = _textured(96, 128, 0)
     images = {name: ref for name in reg["image"]}

@@ -168,7 +168,7 @@ export class GraphRenderer {
     // Width proportional to path usage (paper Fig. 1), at least 1 px so leaf edges stay visible.
     const treeW = (e: number): number => 1 + 11 * (d.usage[e] / maxUsage);
     this.treeEdges = this.replaceEdges(this.treeEdges, d, tree, treeW);
-    this.otherEdges = this.replaceEdges(this.otherEdges, d, other, () => 0.8);
+    this.otherEdges = this.replaceEdges(this.otherEdges, d, other, () => 1.5);
   }
 
   /** Highlighted path as a list of node indices (consecutive pairs are drawn as edges). */
@@ -259,7 +259,7 @@ export class GraphRenderer {
       gl.bindVertexArray(set.vao);
       gl.drawArraysInstanced(gl.TRIANGLES, 0, 6, set.count);
     };
-    if (!this.treeOnly) drawEdges(this.otherEdges, [0.55, 0.55, 0.6, 0.35]);
+    if (!this.treeOnly) drawEdges(this.otherEdges, [0.45, 0.45, 0.5, 0.55]);
     drawEdges(this.treeEdges, [0.2, 0.33, 0.55, 0.8]);
     drawEdges(this.pathEdges, [1.0, 0.35, 0.05, 1.0]);
     common(this.nodeProg);
