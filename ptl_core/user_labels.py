@@ -140,11 +140,28 @@ def locked(project: Project | str | os.PathLike) -> Iterator[None]:
 
 @dataclass(frozen=True)
 class LabelEdit:
-    """What one change did: the rows of the touched images before it (for undo) and the new table."""
+    """What one change did, enough to undo it: the images, the tags added and removed, the note set, the
+    rows of those images before the change, and the whole table after it."""
 
     image_ids: np.ndarray
+    add: frozenset[str]
+    remove: frozenset[str]
+    note: str | None
     before: pd.DataFrame
     table: pd.DataFrame
+
+
+def _apply(table: pd.DataFrame, changes: dict[int, tuple[set[str], str]], stamp: pd.Timestamp) -> pd.DataFrame:
+    """``table`` with the rows of ``changes`` (image_id -> (tags, note)) replaced."""
+    rows = [{"image_id": i, "tags": format_tags(t), "note": n, "updated": stamp} for i, (t, n) in changes.items()]
+    if not rows:
+        return table
+    changed = pd.DataFrame(rows)
+    return pd.concat([table[~table["image_id"].isin(changed["image_id"])], changed], ignore_index=True)
+
+
+def _current(table: pd.DataFrame) -> dict[int, tuple[set[str], str]]:
+    return {int(r.image_id): (set(parse_tags(r.tags)), str(r.note)) for r in table.itertuples()}
 
 
 def edit_user_labels(project: Project | str | os.PathLike, image_ids: Iterable[int],
@@ -166,48 +183,52 @@ def edit_user_labels(project: Project | str | os.PathLike, image_ids: Iterable[i
     Returns
     -------
     LabelEdit
-        ``before`` holds the previous rows of those images, to give to ``restore_user_labels`` for undo.
+        Give it to ``undo_user_labels`` to take the change back.
     """
     project = as_project(project)
     ids = np.unique(np.asarray(list(image_ids), dtype=np.int64))
-    add_set = {normalise_tag(t) for t in add}
-    remove_set = {normalise_tag(t) for t in remove} - add_set
+    add_set = frozenset(normalise_tag(t) for t in add)
+    remove_set = frozenset(normalise_tag(t) for t in remove) - add_set
     stamp = pd.Timestamp.now(tz="UTC") if now is None else pd.Timestamp(now).tz_convert("UTC")
     with locked(project):
         table = read_user_labels(project)  # raises (and writes nothing) if the file is damaged
         before = table[table["image_id"].isin(ids)].copy()
-        current = table.set_index("image_id")
-        rows = []
-        for image_id in ids:
-            if image_id in current.index:
-                tags, old_note = set(parse_tags(current.at[image_id, "tags"])), current.at[image_id, "note"]
-            else:
-                tags, old_note = set(), ""
+        current = _current(before)
+        changes = {}
+        for image_id in ids.tolist():
+            tags, old_note = current.get(image_id, (set(), ""))
             new_tags = (tags | add_set) - remove_set
             new_note = old_note if note is None else str(note)
             if new_tags != tags or new_note != old_note:
-                rows.append({"image_id": image_id, "tags": format_tags(new_tags), "note": new_note,
-                             "updated": stamp})
-        if rows:
-            changed = pd.DataFrame(rows)
-            table = pd.concat([table[~table["image_id"].isin(changed["image_id"])], changed], ignore_index=True)
-            write_user_labels(project, table)
+                changes[image_id] = (new_tags, new_note)
+        if changes:
+            write_user_labels(project, _apply(table, changes, stamp))
             table = read_user_labels(project)
-    return LabelEdit(ids, before, table)
+    return LabelEdit(ids, add_set, remove_set, note, before, table)
 
 
-def restore_user_labels(project: Project | str | os.PathLike, image_ids: Iterable[int],
-                        rows: pd.DataFrame) -> pd.DataFrame:
-    """Put back ``rows`` (an earlier ``LabelEdit.before``) for ``image_ids``; ids absent from rows are cleared.
+def undo_user_labels(project: Project | str | os.PathLike, edit: LabelEdit,
+                     now: pd.Timestamp | None = None) -> pd.DataFrame:
+    """Take back ``edit`` without touching what others changed since.
 
+    Tags the edit added are removed again only from images that lacked them before; tags it removed come
+    back only where they were; a note it set is put back to the old one unless someone changed it since.
     Returns the new table.
     """
     project = as_project(project)
-    ids = np.asarray(list(image_ids), dtype=np.int64)
+    stamp = pd.Timestamp.now(tz="UTC") if now is None else pd.Timestamp(now).tz_convert("UTC")
+    old = _current(edit.before)
     with locked(project):
         table = read_user_labels(project)
-        kept = table[~table["image_id"].isin(ids)]
-        back = validate_user_labels(rows, "rows to restore") if len(rows) else empty_user_labels()
-        table = pd.concat([kept, back[back["image_id"].isin(ids)]], ignore_index=True)
-        write_user_labels(project, table)
+        current = _current(table[table["image_id"].isin(edit.image_ids)])
+        changes = {}
+        for image_id in edit.image_ids.tolist():
+            old_tags, old_note = old.get(image_id, (set(), ""))
+            tags, cur_note = current.get(image_id, (set(), ""))
+            new_tags = (tags - (edit.add - old_tags)) | (edit.remove & old_tags)
+            new_note = old_note if edit.note is not None and cur_note == edit.note else cur_note
+            if new_tags != tags or new_note != cur_note:
+                changes[image_id] = (new_tags, new_note)
+        if changes:
+            write_user_labels(project, _apply(table, changes, stamp))
         return read_user_labels(project)

@@ -85,8 +85,8 @@ def pack_column(values: pd.Series) -> dict | None:
     if isinstance(s.dtype, pd.CategoricalDtype) or pd.api.types.is_string_dtype(s.dtype) or s.dtype == object:
         if s.map(lambda v: isinstance(v, (list, tuple, dict, np.ndarray))).any():
             return None
-        cat = pd.Categorical(s.where(s.notna(), None).astype("object").map(
-            lambda v: None if v is None else str(v)))
+        missing = s.isna().to_numpy()
+        cat = pd.Categorical([None if m else str(v) for v, m in zip(s, missing, strict=True)])
         return {"kind": "cat", "codes": memoryview(cat.codes.astype("<i4").tobytes()),
                 "categories": [str(c) for c in cat.categories]}
     return None

@@ -6,9 +6,9 @@ explorer's selection, by tag and by date. Click, shift-click (range), ctrl-click
 
 Every change goes straight to ``PROJECT/user_labels.parquet`` through ``ptl_core.user_labels`` (atomic,
 locked read-modify-write), so a kernel crash or a closed tab loses nothing and reopening restores all.
-Every LabelTool open on the same project in this kernel is refreshed after each change; undo puts back the
-rows an edit replaced. The tags become ``tag_<name>`` columns of ``ptl_core.filters.sample_table``, i.e. the
-same ``--where`` expressions as ``ptl timelapse``.
+Every LabelTool open on the same project in this kernel is refreshed after each change; undo takes back the
+tags and note an edit changed, leaving later changes by others alone. The tags become ``tag_<name>`` columns
+of ``ptl_core.filters.sample_table``, i.e. the same ``--where`` expressions as ``ptl timelapse``.
 
 Examples
 --------
@@ -34,9 +34,10 @@ from ptl_core.user_labels import (
     LabelEdit,
     UserLabelsError,
     edit_user_labels,
+    normalise_tag,
     parse_tags,
     read_user_labels,
-    restore_user_labels,
+    undo_user_labels,
 )
 
 from ._util import IdArray, SampleSource, ThumbnailServer, as_id_array, esm_file, id_serializers, load_samples
@@ -169,7 +170,7 @@ class LabelTool(anywidget.AnyWidget):
             return False
         edit = self._undo.pop()
         try:
-            restore_user_labels(self.project, edit.image_ids, edit.before)
+            undo_user_labels(self.project, edit)
         except (UserLabelsError, ProjectError, OSError) as exc:
             self._undo.append(edit)
             self._fail(exc)
@@ -201,8 +202,8 @@ class LabelTool(anywidget.AnyWidget):
             return
         self._undo.append(edit)
         self.undo_depth = len(self._undo)
-        what = ", ".join([*(f"+{t}" for t in add), *(f"-{t}" for t in remove)] + (["note"] if note is not None
-                                                                                    else []))
+        changes = [*(f"+{normalise_tag(t)}" for t in add), *(f"-{normalise_tag(t)}" for t in remove)]
+        what = ", ".join(changes + (["note"] if note is not None else []))
         self.status = f"saved {what} on {ids.size} image(s)"
         self._broadcast()
 

@@ -21,7 +21,7 @@ from ptl_core.user_labels import (  # noqa: E402
     normalise_tag,
     parse_tags,
     read_user_labels,
-    restore_user_labels,
+    undo_user_labels,
     write_user_labels,
 )
 
@@ -64,14 +64,23 @@ def test_edit_saves_at_once_and_reloads(project):
     assert 1001 not in read_user_labels(project)["image_id"].tolist()
 
 
-def test_undo_restores_previous_rows(project):
+def test_undo_takes_back_one_change_only(project):
     edit_user_labels(project, [1001], add=["snow"], note="first")
-    edit = edit_user_labels(project, [1001, 1005], add=["night"], note="second")
+    edit = edit_user_labels(project, [1001, 1005], add=["night"], remove=["snow"], note="second")
     assert edit.before["image_id"].tolist() == [1001]
-    restore_user_labels(project, edit.image_ids, edit.before)
+    # someone else changes 1005 after the edit: undo must keep their work
+    edit_user_labels(project, [1005], add=["fog"], note="theirs")
+    undo_user_labels(project, edit)
     table = read_user_labels(project).set_index("image_id")
     assert table.loc[1001, "tags"] == "snow" and table.loc[1001, "note"] == "first"
-    assert 1005 not in table.index
+    assert table.loc[1005, "tags"] == "fog" and table.loc[1005, "note"] == "theirs"
+
+
+def test_undo_keeps_tags_that_were_already_there(project):
+    edit_user_labels(project, [1001], add=["snow"])
+    edit = edit_user_labels(project, [1001, 1002], add=["snow"])
+    undo_user_labels(project, edit)
+    assert read_user_labels(project).set_index("image_id")["tags"].to_dict() == {1001: "snow"}
 
 
 def test_labels_flow_into_filters(project):
