@@ -347,3 +347,16 @@ def test_cli_stitch(tmp_path, capsys):
     df = pd.read_parquet(sp.project.path("panoramas"))
     assert df["file"].iloc[0].endswith(".png")
     assert main(["stitch", str(tmp_path / "nowhere")]) == 1
+
+
+def test_downscaled_inputs_stay_aligned(tmp_path):
+    # photos read at half size: the homographies are rescaled (pixel-centre convention) and still land right
+    sp = make_project(tmp_path, n_sessions=1, per_session=3)
+    report = st.Stitcher(output=st.OutputOptions(format="png"), max_image_size=80).run(sp.project, progress=False)
+    row = st.panorama_table(sp.project).iloc[0]
+    p, frac = _psnr_vs_truth(sp, row, report.canvas)
+    assert frac > 0.3 and p > 27.0, p  # half-resolution detail only, but no misalignment
+    c = report.canvas
+    off_by_two = st.Canvas(c.width, c.height, translate(2, 0) @ c.H_ref)  # what a 2-pixel error would score
+    p_bad, _ = _psnr_vs_truth(sp, row, off_by_two)
+    assert p > p_bad + 3
