@@ -11,4 +11,4 @@ if ! python3 -c "import ptl_core, ptl_widgets, torch, pycolmap" 2>/dev/null || [
   npm run build
   python3 -m pip install -q -e ".[test]"
 fi
-exec ptl run --demo demo "$@"
+exec ptl run --demo demo --lab "$@"

@@ -33,6 +33,9 @@ import pandas as pd
 
 PROJECT_VERSION = 1
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
 # Table name -> file name inside the project folder.
 TABLES = {
     "catalog": "catalog.parquet",
@@ -61,6 +64,8 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
     tmp = Path(tmp)
     try:
         yield tmp
+        if tmp.exists():  # mkstemp makes 0600 files; give the result the usual permissions
+            os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
