@@ -180,3 +180,20 @@ def test_cli_timelapse(stitched, tmp_path, capsys):
     assert "3 frames" in capsys.readouterr().out
     with Image.open(out) as im:
         assert im.n_frames == 3
+
+
+def test_full_disk_while_writing_leaves_nothing_behind(stitched, tmp_path, monkeypatch):
+    import errno
+
+    real = tl.write_video
+
+    def failing(frames, path, *a, **kw):
+        real(iter([next(frames)]), path, *a, **kw)  # a valid but partial video, then the disk fills up
+        assert path.exists() and path.stat().st_size > 0
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(tl, "write_video", failing)
+    out = tmp_path / "full.mp4"
+    with pytest.raises(OSError, match="No space left"):
+        tl.make_timelapse(stitched.project, out, progress=False)
+    assert list(tmp_path.iterdir()) == []  # neither the target nor the temporary file
