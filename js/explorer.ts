@@ -487,9 +487,10 @@ function render({ model, el }: RenderProps<ExplorerModel>) {
     select: (hit, how) => {
       st.mask = combine(st.mask, hit, how);
       st.applySelection();
-      drawAll();
+      // tell the kernel first, then redraw: the message need not wait for the drawing
       model.set("selected_ids", encodeIds(st.selectedIds()));
       model.save_changes();
+      drawAll();
     },
     hover: (i, cx, cy) => {
       if (i === hovered) {

@@ -83,12 +83,12 @@ def pack_column(values: pd.Series) -> dict | None:
         return {"kind": "num", "dtype": "float64" if wide else "float32",
                 "data": memoryview(arr.astype(dtype).tobytes())}
     if isinstance(s.dtype, pd.CategoricalDtype) or pd.api.types.is_string_dtype(s.dtype) or s.dtype == object:
-        if s.map(lambda v: isinstance(v, (list, tuple, dict, np.ndarray))).any():
+        try:  # vectorised; lists, dicts and arrays are unhashable and end up here
+            codes, uniques = pd.factorize(s, sort=True, use_na_sentinel=True)
+        except TypeError:
             return None
-        missing = s.isna().to_numpy()
-        cat = pd.Categorical([None if m else str(v) for v, m in zip(s, missing, strict=True)])
-        return {"kind": "cat", "codes": memoryview(cat.codes.astype("<i4").tobytes()),
-                "categories": [str(c) for c in cat.categories]}
+        return {"kind": "cat", "codes": memoryview(np.asarray(codes, "<i4").tobytes()),
+                "categories": [str(c) for c in uniques]}
     return None
 
 

@@ -301,6 +301,7 @@ class LabSession:
             except OSError:
                 pass
             p.page.close()
+        self.pages.clear()
 
 
 def real_errors(messages: list[str]) -> list[str]:
