@@ -33,6 +33,8 @@ MAKE, MODEL = "PocketTimeLapse", "Synthetic Phone 1"
 # exposure of a typical sunny scene; gain (and so noise) grows above it
 BASE_EXPOSURE = 0.6
 MAX_EXPOSURE = 8.0
+# 8-bit sRGB of linear values on a 16-bit grid: the encoder's table (far faster than the formula per pixel)
+_SRGB_LUT = np.round(linear_to_srgb(np.linspace(0.0, 1.0, 65536, dtype=np.float32)) * 255.0).astype(np.uint8)
 
 
 def intrinsics(width: int, height: int, focal_35mm: float) -> np.ndarray:
@@ -180,7 +182,8 @@ def develop(linear_view: np.ndarray, exposure: float, wb: np.ndarray, vignette: 
         # shot noise grows with the signal, read noise is flat; both are amplified by the gain
         var = gain * noise * (4e-4 * np.clip(sensor, 0, 1) + 3e-7)
         sensor = sensor + rng.standard_normal(sensor.shape, dtype=np.float32) * np.sqrt(var).astype(np.float32)
-    return np.round(linear_to_srgb(sensor) * 255.0).astype(np.uint8)
+    index = np.clip(sensor * np.float32(65535.0) + np.float32(0.5), 0, 65535).astype(np.uint16)
+    return _SRGB_LUT[index]
 
 
 def undo_camera(rgb: np.ndarray, exposure: float, wb: np.ndarray, vignette: np.ndarray | None = None

@@ -39,6 +39,9 @@ from .schedule import period
 GROUND_SLOPE = 1.0
 NIGHT_FLOOR = 0.0015
 CONSTRUCTION_FLOORS = 8
+CLOUD_SCALE = 4
+# longest cast shadow, in canvas pixels at 480 rows (longer ones, of a sun near the horizon, are cut)
+SHADOW_REACH = 300
 
 
 def smoothstep(e0: float, e1: float, x):
@@ -325,9 +328,21 @@ class Scene:
         self.relief0 = np.maximum(relief, tree_relief)
         self.sky0 = (sky * (1 - tree_alpha)).astype(np.float32)
         self.ground = (ground * (1 - tree_alpha)).astype(np.float32)
-        self.clouds = _fbm(H, W, rng, 260 * s)
-        self.clouds2 = _fbm(H, W, rng, 120 * s)
+        # clouds are smooth: kept at a quarter of the resolution and drifted there
+        self.clouds = _fbm(H // CLOUD_SCALE + 2, W // CLOUD_SCALE + 2, rng, 260 * s / CLOUD_SCALE)
+        self.clouds2 = _fbm(H // CLOUD_SCALE + 2, W // CLOUD_SCALE + 2, rng, 120 * s / CLOUD_SCALE)
+        grad = self.sky_gradient[self.sky_rows][..., None]
+        self.sky_blue = (np.array([0.10, 0.22, 0.62], np.float32) * (1 - grad)
+                         + np.array([0.42, 0.52, 0.68], np.float32) * grad).astype(np.float32)
+        self.sky_blue = np.broadcast_to(self.sky_blue, (self.sky_blue.shape[0], W, 3)).copy()
         self.max_relief = float(self.relief0.max())
+        rows_r = np.flatnonzero((self.relief0 > 0).any(axis=1))
+        top = int(rows_r.min()) if rows_r.size else y_ground
+        if cfg.construction:
+            top = min(top, max(0, self.site.y0))
+        self.facade_rows = slice(max(0, top - 1), min(H, y_ground + int(0.06 * ref_h) + 1))
+        rows_l = np.flatnonzero((self.lamp_field > 0).any(axis=1))
+        self.lamp_rows = slice(int(rows_l.min()), int(rows_l.max()) + 1) if rows_l.size else slice(0, 0)
         self.site_visible = False
         if cfg.construction:
             self._site_layers(rng, brick, s)
@@ -499,19 +514,19 @@ class Scene:
         # the sky: blue with clouds drifting with the wind
         sr = self.sky_rows
         hours = (time - pd.Timestamp("2000-01-01", tz="UTC")).total_seconds() / 3600.0
-        shift = int(hours * 40 * self.scale) % W
-        cols = np.mod(np.arange(W) - shift, W)
-        cols2 = np.mod(np.arange(W) - 2 * shift, W)
-        u = 0.7 * self.clouds[sr][:, cols] + 0.3 * self.clouds2[sr][:, cols2]
-        lo = np.float32(1.0 - c)
-        t = np.clip((u - lo) / np.float32(0.15), 0, 1)
-        cloudy = (t * t * (3 - 2 * t))[..., None]
-        grad = self.sky_gradient[sr][..., None]
-        blue = (np.array([0.10, 0.22, 0.62], np.float32) * (1 - grad)
-                + np.array([0.42, 0.52, 0.68], np.float32) * grad)
-        grey = np.array([0.62, 0.63, 0.66], np.float32) * np.float32(1.0 - 0.35 * c)
-        sky_refl = blue * (1 - cloudy) + grey * cloudy
-        np.copyto(refl[sr], sky_refl, where=(sky[sr] > 0.5)[..., None])
+        wq = self.clouds.shape[1]
+        shift = int(hours * 40 * self.scale / CLOUD_SCALE) % wq
+        u = 0.7 * np.roll(self.clouds, shift, axis=1) + 0.3 * np.roll(self.clouds2, (2 * shift) % wq, axis=1)
+        t = np.clip((u - np.float32(1.0 - c)) / np.float32(0.15), 0, 1)
+        cloudy_q = t * t * (3 - 2 * t)
+        n_rows = sr.stop - sr.start
+        if n_rows > 0:
+            cloudy = cv2.resize(cloudy_q, (cloudy_q.shape[1] * CLOUD_SCALE, cloudy_q.shape[0] * CLOUD_SCALE),
+                                interpolation=cv2.INTER_LINEAR)[sr, :W, None]
+            grey = np.array([0.62, 0.63, 0.66], np.float32) * np.float32(1.0 - 0.35 * c)
+            sky_refl = (grey - self.sky_blue) * cloudy
+            sky_refl += self.sky_blue
+            np.copyto(refl[sr], sky_refl, where=(sky[sr] > 0.5)[..., None])
         return {"reflectance": refl, "relief": relief, "sky": sky, "ground": self.ground,
                 "snow": np.float32(snow), "floors": floors if self.site_visible else 0}
 
@@ -530,34 +545,44 @@ class Scene:
         sun = 2.2 * (1 - 0.85 * c) * float(smoothstep(-1.0, 6.0, alt))
         ambient = (0.32 + 0.25 * c) * float(smoothstep(-7.0, 12.0, alt)) * (1 - 0.3 * c)
 
-        nx, ny, nz = self._normals(relief, surfaces.get("floors", 0))
-        lam_f = nx * L[0]
-        lam_f += ny * L[1]
-        lam_f += nz * L[2]
-        np.maximum(lam_f, 0, out=lam_f)
-        lam_g = max(0.0, math.sin(a))
-
-        shadow_f = np.zeros_like(relief)
-        shadow_g = np.zeros_like(relief)
-        if sun > 1e-4:
-            soft = (0.8 + 9.0 * c) * s
-            if L[2] > 0 and math.hypot(L[0], L[1]) > 1e-3:
-                hyp = math.hypot(L[0], L[1])
-                shadow_f = _cast_shadow(relief, (L[0] / hyp, L[1] / hyp), L[2] / hyp, soft, self.max_relief)
-            if a > 0:
-                shadow_g = _cast_shadow(relief, (math.sin(d), -math.cos(d)), math.tan(a) * GROUND_SLOPE, soft,
-                                        self.max_relief)
-        facade = 1 - ground
-        direct = (ground * lam_g) * (1 - shadow_g)
-        direct += facade * lam_f * (1 - shadow_f)
-        shade = direct * sun
-        shade += ambient * 0.8 + (ambient * 0.2) * ground + NIGHT_FLOOR
+        # ambient everywhere; direct sun only where it can land: facade rows and ground rows
+        shade = np.empty(relief.shape, np.float32)
+        np.multiply(ground, np.float32(ambient * 0.2), out=shade)
+        shade += np.float32(ambient * 0.8 + NIGHT_FLOOR)
+        H = relief.shape[0]
+        reach = int(SHADOW_REACH * s)
+        soft = (0.8 + 9.0 * c) * s
+        if sun > 1e-4 and L[2] > 0:
+            fr = self.facade_rows
+            nx, ny, nz = self._normals(relief, surfaces.get("floors", 0))
+            lam_f = nx[fr] * np.float32(L[0])
+            lam_f += ny[fr] * np.float32(L[1])
+            lam_f += nz[fr] * np.float32(L[2])
+            np.maximum(lam_f, 0, out=lam_f)
+            hyp = math.hypot(L[0], L[1])
+            if hyp > 1e-3:
+                lam_f *= 1 - _cast_shadow(relief[fr], (L[0] / hyp, L[1] / hyp), L[2] / hyp, soft,
+                                          self.max_relief, reach)
+            lam_f *= 1 - ground[fr]
+            shade[fr] += np.float32(sun) * lam_f
+        if sun > 1e-4 and a > 0:
+            y0 = self.y_ground
+            top = max(0, y0 - reach)
+            band = slice(top, min(H, y0 + reach))
+            lit = 1 - _cast_shadow(relief[band], (math.sin(d), -math.cos(d)), math.tan(a) * GROUND_SLOPE, soft,
+                                   self.max_relief, reach)
+            gr = slice(y0, H)
+            direct_g = ground[gr] * np.float32(sun * math.sin(a))
+            direct_g[: band.stop - y0] *= lit[y0 - top:]
+            shade[gr] += direct_g
         on = self.lights_on(alt)
         if on > 0:
-            shade += on * self.lamp_field
+            lr = self.lamp_rows
+            shade[lr] += np.float32(on) * self.lamp_field[lr]
         sky_lum = NIGHT_FLOOR + 1.3 * float(smoothstep(-10.0, 10.0, alt)) * (1 - 0.3 * c)
-        np.copyto(shade, np.float32(sky_lum), where=sky > 0.5)
-        return shade.astype(np.float32, copy=False)[..., None]
+        sr = self.sky_rows
+        np.copyto(shade[sr], np.float32(sky_lum), where=sky[sr] > 0.5)
+        return shade[..., None]
 
     def _normals(self, relief: np.ndarray, floors: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Unit normals (x, y, z towards the camera) of the height field; cached per construction stage."""
@@ -605,22 +630,23 @@ def _cloud_fraction(cloud_cover: float) -> float:
 
 
 def _cast_shadow(relief: np.ndarray, direction: tuple[float, float], slope: float, softness: float,
-                 max_relief: float) -> np.ndarray:
+                 max_relief: float, max_reach: float) -> np.ndarray:
     """Soft shadow mask (1 = shadow) of a height field lit from ``direction`` (image plane) at ``slope``.
 
     A pixel is shadowed where, marching from it towards the light, the height field rises above the ray
     ``h(p) + t * slope``. Marched at half resolution (shadows are smooth at that scale) on fixed steps up to
-    where the ray clears ``max_relief``, then blurred by ``softness`` pixels and brought back to full size.
+    where the ray clears ``max_relief`` (at most ``max_reach`` pixels), then blurred by ``softness`` pixels
+    and brought back to full size.
     """
     H, W = relief.shape
     small = cv2.resize(relief, (W // 2 + 1, H // 2 + 1), interpolation=cv2.INTER_AREA)
     rel = small / 2.0  # heights in half-resolution pixels
     h, w = rel.shape
     top = max_relief / 2.0
-    reach = min(top / max(slope, 1e-3), 0.75 * max(h, w))
+    reach = min(top / max(slope, 1e-3), max_reach / 2.0)
     occ = np.zeros(rel.shape, dtype=bool)
     if reach >= 1:
-        ts = np.unique(np.round(np.geomspace(1.0, reach, int(min(64, max(8, reach)))) * 4) / 4)
+        ts = np.unique(np.round(np.geomspace(1.0, reach, int(min(40, max(8, reach)))) * 4) / 4)
         pad = int(math.ceil(reach)) + 2
         padded = np.pad(rel, pad, mode="constant", constant_values=0.0)
         best = np.full_like(rel, -np.inf)
