@@ -102,6 +102,15 @@ def test_labeltool_tags_notes_undo_and_links(lab, tmp_path):
     first.locator(".ptl-tag-filter").select_option("night")
     page.wait_for_selector(".ptl-labeltool[data-total='4']", timeout=10_000)
     first.locator(".ptl-tag-filter").select_option("")
+    page.wait_for_selector(".ptl-labeltool[data-total='24']", timeout=10_000)
+
+    # filtering by date (local calendar date of each image)
+    dates = nb.eval("tool._table['date'].tolist()")
+    lo, hi = sorted(dates)[5], sorted(dates)[15]
+    first.locator(".ptl-date-from").fill(lo)
+    first.locator(".ptl-date-to").fill(hi)
+    n_in = sum(lo <= d <= hi for d in dates)
+    page.wait_for_selector(f".ptl-labeltool[data-total='{n_in}']", timeout=10_000)
     nb.screenshot("labeltool", ".ptl-labeltool >> nth=0")
     nb.screenshot("labeltool_sessions", ".ptl-labeltool >> nth=1")
     assert real_errors(nb.console_errors) == []
