@@ -27,7 +27,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import tempfile
@@ -322,21 +321,37 @@ def speed(workdir: Path, n_sessions: int = 3, per_session: int = 5, size=(1024, 
 # ------------------------------------------------------------------------------------------------
 # memory (child processes)
 
+def _vm(key: str) -> float:
+    """A /proc/self/status field in MiB (VmHWM: peak RSS of this process image; ru_maxrss would include the
+    parent's peak, which Linux carries across fork + exec)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return float(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _reset_peak() -> None:
+    Path("/proc/self/clear_refs").write_text("5")  # Linux: reset VmHWM to the current RSS
+
+
 def memory_child(root: Path) -> None:
-    """Stitch and make a time-lapse of an existing project; print peak RSS (MiB)."""
+    """Stitch and make a time-lapse of an existing project; print peak RSS (MiB) of each step."""
     from ptl_core.timelapse import TimelapseOptions, make_timelapse
 
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    after_imports = _vm("VmRSS")
+    _reset_peak()
     t = time.perf_counter()
     report = st.stitch_project(root / "project", progress=False)
     t_stitch = time.perf_counter() - t
-    after_stitch = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak_stitch = _vm("VmHWM")
+    _reset_peak()
     t = time.perf_counter()
     make_timelapse(root / "project", root / "lapse.mp4", TimelapseOptions(smooth=2.0), progress=False)
     t_lapse = time.perf_counter() - t
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(json.dumps({"sessions": len(report.stitched), "rss_after_imports_mib": base,
-                      "peak_rss_stitch_mib": after_stitch, "peak_rss_total_mib": peak,
+    peak_lapse = _vm("VmHWM")
+    print(json.dumps({"sessions": len(report.stitched), "rss_after_imports_mib": after_imports,
+                      "peak_rss_stitch_mib": peak_stitch, "peak_rss_timelapse_mib": peak_lapse,
+                      "peak_rss_total_mib": max(peak_stitch, peak_lapse),
                       "stitch_seconds": t_stitch, "timelapse_seconds": t_lapse}))
 
 
@@ -391,9 +406,9 @@ def main(argv=None) -> int:
             result["memory"] = memory(tmp)
             for n in ("100", "400"):
                 m = result["memory"][n]
-                print(f"memory {n} sessions: peak RSS {m['peak_rss_total_mib']:.0f} MiB "
-                      f"(after imports {m['rss_after_imports_mib']:.0f}), stitch {m['stitch_seconds']:.1f} s, "
-                      f"time-lapse {m['timelapse_seconds']:.1f} s")
+                print(f"memory {n} sessions: peak RSS stitch {m['peak_rss_stitch_mib']:.0f} MiB, time-lapse "
+                      f"{m['peak_rss_timelapse_mib']:.0f} MiB (after imports {m['rss_after_imports_mib']:.0f}); "
+                      f"stitch {m['stitch_seconds']:.1f} s, time-lapse {m['timelapse_seconds']:.1f} s")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(result, indent=2, default=float) + "\n")
     print(f"wrote {RESULTS}")

@@ -35,6 +35,7 @@ whose files exist is skipped: re-running is cheap and adding sessions stitches o
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
@@ -395,7 +396,7 @@ class BlendOptions:
     gains : bool
         Estimate a per-channel exposure/white-balance gain for every image after the first.
     gain_stride : int
-        Pixel stride for gain estimation (speed; 2 uses a quarter of the overlap).
+        Pixel stride for gain estimation (speed; 3 uses every ninth pixel of the overlap, plenty for 3 numbers).
     border_feather : float
         Fade each weight to zero over this fraction of the image's shorter side at its border (no seams where an
         image edge crosses another image; 0 turns it off).
@@ -407,7 +408,7 @@ class BlendOptions:
 
     alpha_power: float = 1.0
     gains: bool = True
-    gain_stride: int = 2
+    gain_stride: int = 3
     border_feather: float = 0.08
     primary_over: bool = True
     primary_power: float = 3.0
@@ -426,7 +427,7 @@ class Panorama:
     skipped: dict[int, str]
 
     def to_srgb8(self) -> np.ndarray:
-        return np.round(linear_to_srgb(self.color) * 255.0).astype(np.uint8)
+        return linear_to_srgb8(self.color)
 
     def alpha8(self) -> np.ndarray:
         return np.round(np.clip(self.coverage, 0, 1) * 255.0).astype(np.uint8)
@@ -450,6 +451,30 @@ def _warp(src: np.ndarray, H: np.ndarray, roi: tuple[int, int, int, int]) -> np.
                                borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
+@functools.lru_cache(maxsize=16)
+def _cached_alpha(h: int, w: int, centre, power: float, inner: float, floor: float, feather: float) -> np.ndarray:
+    """The blending weight of a ``w`` x ``h`` image (cached: a session's photos usually share one size)."""
+    a = radial_alpha(h, w, centre, power=power, inner=inner, floor=floor)
+    if feather > 0:
+        a = np.maximum(a * border_feather(h, w, feather), np.float32(floor))
+    a.setflags(write=False)
+    return a
+
+
+def _warp_colour(img: np.ndarray, H: np.ndarray, roi: tuple[int, int, int, int]) -> np.ndarray:
+    """Warp an image's colour into ``roi`` as float32 linear light (replicated borders).
+
+    8-bit sRGB input is resampled in 8 bits (OpenCV's fast path, 4x less memory traffic than float) and
+    linearised after; at the near-unit scales of a session the difference is below one 8-bit level.
+    """
+    x0, y0, x1, y1 = roi
+    T = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]])
+    src = img if img.dtype == np.uint8 else np.asarray(img, dtype=np.float32)
+    out = cv2.warpPerspective(src, T @ H, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_REPLICATE)
+    return as_linear(out) if out.dtype == np.uint8 else out
+
+
 def as_linear(image: np.ndarray) -> np.ndarray:
     """uint8 sRGB -> float32 linear; float input is taken as linear already."""
     if image.dtype == np.uint8:
@@ -458,6 +483,16 @@ def as_linear(image: np.ndarray) -> np.ndarray:
 
 
 _SRGB_LUT = srgb_to_linear(np.arange(256, dtype=np.float32) / 255.0)
+# Linear -> 8-bit sRGB through a 16-bit table: exact to the 8-bit level (the curve's steepest step near black is
+# 12.92 / 65535 * 255 = 0.05 levels) and several times faster than evaluating the power per pixel.
+_LINEAR_TO_SRGB8 = np.round(linear_to_srgb(np.arange(65536, dtype=np.float32) / 65535.0) * 255.0).astype(np.uint8)
+
+
+def linear_to_srgb8(x: np.ndarray) -> np.ndarray:
+    """float linear light (clipped to [0, 1]) -> uint8 sRGB."""
+    idx = np.clip(x, 0.0, 1.0) * np.float32(65535.0)
+    idx += np.float32(0.5)
+    return _LINEAR_TO_SRGB8[idx.astype(np.uint16)]
 
 
 def stitch_session(images: Sequence[np.ndarray], homographies: Sequence[np.ndarray], canvas: Canvas,
@@ -504,9 +539,9 @@ def stitch_session(images: Sequence[np.ndarray], homographies: Sequence[np.ndarr
     gains = np.full((n, 3), np.nan, np.float32)
     used: list[int] = []
     skipped: dict[int, str] = {}
-    placed: dict[int, tuple] = {}
+    primary_warp = None
     for i in range(n):
-        img = as_linear(images[i])
+        img = images[i]
         h, w = img.shape[:2]
         try:
             H = check_homography(homographies[i], w, h, names[i], max_scale=max_scale)
@@ -517,37 +552,38 @@ def stitch_session(images: Sequence[np.ndarray], homographies: Sequence[np.ndarr
         if roi is None:
             skipped[i] = f"{names[i]}: falls entirely outside the canvas"
             continue
-        a = radial_alpha(h, w, centres[i], power=blend.alpha_power)
-        if blend.border_feather > 0:
-            a = np.maximum(a * border_feather(h, w, blend.border_feather), np.float32(1e-3))
-        rgba = _warp(np.dstack([img * a[..., None], a]), H, roi)
-        ones = _warp(np.ones((h, w), np.float32), H, roi)
-        pa = rgba[..., 3]
+        centre = None if centres[i] is None else (float(centres[i][0]), float(centres[i][1]))
+        a = _cached_alpha(h, w, centre, blend.alpha_power, 0.0, 1e-3, blend.border_feather)
+        # Colour and weight are warped separately, the colour with replicated borders, so premultiplying after
+        # the warp is exact up to the image edge (no dark fringe from interpolating against the border).
+        colour = _warp_colour(img, H, roi)
+        pa = _warp(a, H, roi)
         x0, y0, x1, y1 = roi
         c_acc, c_a = acc[y0:y1, x0:x1], acc_a[y0:y1, x0:x1]
         g = np.ones(3, np.float32)
         if blend.gains and used:
-            colour = rgba[..., :3] / np.maximum(pa, 1e-12)[..., None]
             g = estimate_gains(colour, pa, c_acc, c_a, stride=blend.gain_stride)
-        c_acc += rgba[..., :3] * g
+        if i == primary and blend.primary_over:
+            primary_warp = (colour.copy() if g.tolist() == [1.0, 1.0, 1.0] else colour * g, H, roi, centre, w, h)
+        colour *= pa[..., None]
+        colour *= g
+        c_acc += colour
         c_a += pa
-        np.maximum(cover[y0:y1, x0:x1], ones, out=cover[y0:y1, x0:x1])
+        np.maximum(cover[y0:y1, x0:x1], (pa > 0).astype(np.float32), out=cover[y0:y1, x0:x1])
         gains[i] = g
         used.append(i)
-        placed[i] = (img, H, roi)
     if not used:
         raise StitchError("no image could be placed on the canvas: " + "; ".join(skipped.values()))
     color = np.zeros_like(acc)
     np.divide(acc, acc_a[..., None], out=color, where=acc_a[..., None] > 1e-8)
-    if blend.primary_over and primary in placed:
-        img, H, roi = placed[primary]
-        h, w = img.shape[:2]
-        a = radial_alpha(h, w, centres[primary], power=blend.primary_power, inner=blend.primary_inner, floor=0.0)
-        rgba = _warp(np.dstack([img * gains[primary] * a[..., None], a]), H, roi)
+    if primary_warp is not None:
+        colour, H, roi, centre, w, h = primary_warp
+        a = _warp(_cached_alpha(h, w, centre, blend.primary_power, blend.primary_inner, 0.0, 0.0), H, roi)
         x0, y0, x1, y1 = roi
         sub = color[y0:y1, x0:x1]
-        sub *= (1.0 - rgba[..., 3:4])
-        sub += rgba[..., :3]
+        sub *= (1.0 - a)[..., None]  # the over operator: primary * a + blend * (1 - a)
+        colour *= a[..., None]
+        sub += colour
     color *= (cover > 0)[..., None]
     return Panorama(color, cover, acc_a, gains, used, skipped)
 

@@ -30,9 +30,8 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from .images import linear_to_srgb
 from .project import Project, ProjectError, as_project, atomic_path
-from .stitch import as_linear, panorama_table, read_panorama
+from .stitch import as_linear, linear_to_srgb8, panorama_table, read_panorama
 
 log = logging.getLogger(__name__)
 
@@ -313,7 +312,7 @@ def render_frames(project: Project | str | os.PathLike, panos: pd.DataFrame, pla
         colour = np.where(den[..., None] > 1e-6, num / np.maximum(den, 1e-6)[..., None], 0.0)
         # Partially covered pixels fade to the background instead of showing interpolation fringes.
         colour = colour * cov + bg_lin * (1 - cov)
-        frame = np.round(linear_to_srgb(colour) * 255).astype(np.uint8)
+        frame = linear_to_srgb8(colour)
         if options.caption:
             t = plan.times[k]
             if offsets is not None:
