@@ -1,0 +1,173 @@
+"""Time-splatting benchmark: held-out quality vs baselines, intrinsic images vs Weiss, covariance and
+moving-mean ablations, and speed on this machine. Prints and writes benchmarks/results/splat.json.
+
+    PYTHONPATH=. python3 benchmarks/splat.py [--quick] [--parts speed,demo,mini,ablation]
+
+Scenes: ``ptl_core.splat.data.moving_shadow_scene`` (a block casting a sun-dependent shadow over textured
+ground, an object appearing half-way; exact reflectance and shading). "demo": 24 captures at 64x48;
+"mini": a 70-capture mini time-lapse at 128x96 with 7 held-out sessions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ptl_core.splat import train
+from ptl_core.splat.data import moving_shadow_scene
+from ptl_core.splat.evaluate import heldout_scores, intrinsic_scores
+from ptl_core.splat.model import GaussianOptions, GaussianSet, LabelSpec
+
+RESULTS = Path(__file__).resolve().parent / "results" / "splat.json"
+
+
+def _scene_split(n, h, w, held, seed):
+    data, _, truth = moving_shadow_scene(n_images=n, height=h, width=w, seed=seed)
+    tr, te = data.split(held)
+    keep = np.nonzero(~np.isin(data.sessions, held))[0]
+    return tr, te, {k: v[keep] for k, v in truth.items()}
+
+
+def quality(name, n, h, w, held, options, seed=0, lpips=True, ablations=()):
+    tr, te, truth = _scene_split(n, h, w, held, seed)
+    out = {"images": n, "size": [w, h], "heldout_sessions": held, "runs": {}}
+    variants = [("full_covariance", {})] + list(ablations)
+    for label, change in variants:
+        opts = train.TrainOptions(**{**asdict(options), **change})
+        t0 = time.perf_counter()
+        model = train.fit(tr, opts)
+        fit_s = time.perf_counter() - t0
+        scores = heldout_scores(model, tr, te, with_lpips=lpips and label == "full_covariance")
+        run = {"options_changed": change, "fit_seconds": round(fit_s, 1),
+               "steps_per_second": model.report.steps_per_second,
+               "gaussians": model.reflectance.count + model.shading.count, "heldout": scores}
+        if label == "full_covariance":
+            run["intrinsic"] = intrinsic_scores(model, tr, truth)
+        out["runs"][label] = run
+        s = scores
+        print(f"[{name}] {label:16s} fit {fit_s:6.1f}s  splat PSNR {s['splat']['psnr']:.2f} SSIM "
+              f"{s['splat']['ssim']:.3f} | nearest-t {s['nearest_time']['psnr']:.2f} | low-pass "
+              f"{s['lowpass_time']['psnr']:.2f} (w={s['lowpass_width']}) | nearest-labels "
+              f"{s['nearest_labels']['psnr']:.2f}", flush=True)
+        if "intrinsic" in run:
+            i = run["intrinsic"]
+            print(f"[{name}] intrinsic SI-MSE refl/shad/refl-in-shadow: splat {i['splat']['si_mse_refl']:.5f} "
+                  f"{i['splat']['si_mse_shad']:.5f} {i['splat']['si_mse_refl_shadow']:.5f} | Weiss "
+                  f"{i['weiss']['si_mse_refl']:.5f} {i['weiss']['si_mse_shad']:.5f} "
+                  f"{i['weiss']['si_mse_refl_shadow']:.5f}", flush=True)
+            if lpips:
+                print(f"[{name}] LPIPS " + " ".join(f"{k} {v['lpips']:.3f}" for k, v in scores.items()
+                                                    if isinstance(v, dict) and "lpips" in v), flush=True)
+    return out
+
+
+def _speed_model(n, h0, w0, seed=0):
+    """A trained-looking random model: n Gaussians over a canvas, sizes like a 20k-Gaussian fit."""
+    g = torch.Generator().manual_seed(seed)
+    spec = LabelSpec(("t",), (False,))
+    gs = GaussianSet(n, 3, spec, GaussianOptions(max_scale=40.0))
+    with torch.no_grad():
+        gs.means.copy_(torch.rand(n, 2, generator=g) * torch.tensor([w0, h0]))
+        sigma = 0.7 / np.sqrt(n / (h0 * w0))
+        gs.log_scales.copy_(np.log(sigma) + 0.3 * torch.randn(n, 2, generator=g))
+        gs.angles.copy_(torch.rand(n, generator=g) * 3)
+        gs.amps.copy_(torch.rand(n, 3, generator=g) * 0.1)
+        gs.label_log_d.fill_(np.log(100.0))  # every Gaussian active: the worst case
+    return gs
+
+
+def _time_steps(gs, h, w, method, steps):
+    opt = torch.optim.Adam(gs.parameters(), lr=1e-3)
+    target = torch.rand(3, h, w)
+    lab = torch.tensor([0.5])
+    times = []
+    for _ in range(steps + 1):
+        t0 = time.perf_counter()
+        img = gs.render(lab, h, w, 1.0, method=method)
+        loss = (img - target).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times[1:]))
+
+
+def speed(quick=False):
+    torch.set_num_threads(2)
+    h, w = 192, 256
+    out = {"threads": torch.get_num_threads(), "size": [w, h]}
+    n = 20000
+    gs = _speed_model(n, h, w)
+    for method in ("windows", "tiles"):
+        sec = _time_steps(gs, h, w, method, 3 if quick else 8)
+        out[f"{method}_step_seconds"] = sec
+        out[f"{method}_steps_per_second"] = 1 / sec
+        print(f"[speed] {method}: {1 / sec:.2f} steps/s ({sec * 1000:.0f} ms/step) at {w}x{h}, {n} Gaussians",
+              flush=True)
+    # Dense cost is exactly linear in the count: measure 1000 Gaussians, scale to 20000.
+    n_dense = 1000
+    dense = _speed_model(n_dense, h, w)
+    sec = _time_steps(dense, h, w, "dense", 1 if quick else 2)
+    out["dense_measured"] = {"gaussians": n_dense, "step_seconds": sec}
+    out["dense_step_seconds_20k_extrapolated"] = sec * n / n_dense
+    out["speedup_windows_vs_dense"] = out["dense_step_seconds_20k_extrapolated"] / out["windows_step_seconds"]
+    print(f"[speed] dense: {sec:.2f} s/step for {n_dense} Gaussians -> {sec * n / n_dense:.0f} s/step for {n} "
+          f"(linear); windows is {out['speedup_windows_vs_dense']:.0f}x faster", flush=True)
+    # Render at 512x384 (forward only, no grad).
+    big = _speed_model(n, h, w)
+    lab = torch.tensor([0.5])
+    with torch.no_grad():
+        times = []
+        for _ in range(4):
+            t0 = time.perf_counter()
+            big.render(lab, 384, 512, 2.0)
+            times.append(time.perf_counter() - t0)
+    out["render_512x384_seconds"] = float(np.median(times[1:]))
+    print(f"[speed] render 512x384: {out['render_512x384_seconds'] * 1000:.0f} ms/frame", flush=True)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="fewer iterations (smoke run)")
+    ap.add_argument("--parts", default="speed,demo,mini")
+    args = ap.parse_args()
+    parts = args.parts.split(",")
+    torch.set_num_threads(2)
+    result = {"machine": {"cpu_threads": torch.get_num_threads(), "torch": torch.__version__,
+                          "python": platform.python_version()}, "quick": args.quick}
+    if RESULTS.exists():  # keep parts measured by an earlier run that this run does not redo
+        try:
+            previous = json.loads(RESULTS.read_text())
+            result.update({k: v for k, v in previous.items() if k not in parts and k not in result})
+        except json.JSONDecodeError:
+            pass
+    iters = 300 if args.quick else 1500
+    ablations = [("diagonal_covariance", {"full_covariance": False}),
+                 ("moving_mean", {"moving_mean": True})]
+    if "speed" in parts:
+        result["speed"] = speed(args.quick)
+    if "demo" in parts:
+        result["demo"] = quality("demo", 24, 48, 64, [5, 12, 19],
+                                 train.TrainOptions(gaussians=2000, iterations=iters, long_side=64,
+                                                    densify_every=150, checkpoint_every=0),
+                                 ablations=ablations)
+    if "mini" in parts:
+        result["mini"] = quality("mini", 70, 96, 128, [3, 17, 29, 42, 51, 60, 66],
+                                 train.TrainOptions(gaussians=6000, iterations=iters * 2, long_side=128,
+                                                    densify_every=250, checkpoint_every=0),
+                                 seed=1, ablations=ablations)
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()

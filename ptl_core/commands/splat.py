@@ -1,0 +1,230 @@
+"""Time splatting: fit reflectance x shading Gaussians to the stitched panoramas, then render, relight,
+sweep and export for the browser.
+
+  ptl splat train PROJECT_DIR [--size 256 --gaussians 20000 --iterations 3000 --device cpu --holdout 3,17,42]
+  ptl splat render PROJECT_DIR --like SESSION --out FILE.png [--part image|reflectance|shading]
+  ptl splat relight PROJECT_DIR --reflectance-like S1 --shading-like S2 --out FILE.png
+  ptl splat sweep PROJECT_DIR (--day YYYY-MM-DD | --year YYYY --hour H) --out FILE.mp4
+  ptl splat export PROJECT_DIR [--out DIR]
+
+Files in PROJECT/splat/: checkpoint.pt while training (a killed run resumes from it), model.pt,
+report.json (training report, held-out sessions and their scores), export/ (splat.json + splat.bin).
+Held-out sessions are never shown to training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import logging
+import os
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+log = logging.getLogger(__name__)
+
+
+def _sessions(text: str) -> list[int]:
+    try:
+        return [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--holdout wants session numbers like 3,17,42, not {text!r}") from None
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="splat_command", metavar="ACTION", required=True)
+    t = sub.add_parser("train", help="fit a model to the project's panoramas")
+    t.add_argument("project", type=Path, metavar="PROJECT_DIR")
+    t.add_argument("--size", type=int, default=256, help="training resolution, longer side in px (256)")
+    t.add_argument("--gaussians", type=int, default=20000, help="initial Gaussians, both sets together (20000)")
+    t.add_argument("--iterations", type=int, default=3000, help="training steps (3000)")
+    t.add_argument("--device", default="cpu", help="cpu or cuda (cpu)")
+    t.add_argument("--holdout", type=_sessions, default=[], help="sessions never shown to training, e.g. 3,17,42")
+    t.add_argument("--diagonal", action="store_true", help="diagonal label covariance (the paper's code)")
+    t.add_argument("--moving-mean", action="store_true", help="image-space means shift with the labels")
+    t.add_argument("--lr-scale", type=float, default=1.0, help="multiply every learning rate (1.0)")
+    t.add_argument("--restart", action="store_true", help="ignore an existing checkpoint and start over")
+    t.add_argument("--seed", type=int, default=0)
+
+    r = sub.add_parser("render", help="render the canvas at one session's labels (mean exposure)")
+    r.add_argument("project", type=Path, metavar="PROJECT_DIR")
+    r.add_argument("--like", type=int, required=True, metavar="SESSION", help="use this session's labels")
+    r.add_argument("--out", type=Path, required=True, metavar="FILE.png")
+    r.add_argument("--part", choices=("image", "reflectance", "shading"), default="image")
+    r.add_argument("--size", type=int, default=None, help="longer side in px (the canvas size)")
+
+    rl = sub.add_parser("relight", help="reflectance of one session x shading of another")
+    rl.add_argument("project", type=Path, metavar="PROJECT_DIR")
+    rl.add_argument("--reflectance-like", type=int, required=True, metavar="SESSION")
+    rl.add_argument("--shading-like", type=int, required=True, metavar="SESSION")
+    rl.add_argument("--out", type=Path, required=True, metavar="FILE.png")
+    rl.add_argument("--size", type=int, default=None)
+
+    sw = sub.add_parser("sweep", help="a day sunrise-to-sunset or a year at a fixed hour, as video")
+    sw.add_argument("project", type=Path, metavar="PROJECT_DIR")
+    group = sw.add_mutually_exclusive_group(required=True)
+    group.add_argument("--day", help="local date YYYY-MM-DD")
+    group.add_argument("--year", type=int, help="year, with --hour")
+    sw.add_argument("--hour", type=float, default=12.0, help="local hour for --year (12)")
+    sw.add_argument("--cloud", type=float, default=0.0, help="cloud cover percent (0)")
+    sw.add_argument("--frames", type=int, default=48)
+    sw.add_argument("--out", type=Path, required=True, metavar="FILE.mp4|gif")
+    sw.add_argument("--size", type=int, default=None)
+
+    e = sub.add_parser("export", help="write the browser export (splat.json + splat.bin)")
+    e.add_argument("project", type=Path, metavar="PROJECT_DIR")
+    e.add_argument("--out", type=Path, default=None, help="folder (PROJECT/splat/export)")
+
+
+def project_id(project) -> str:
+    """A stable id of a project folder: its image folder and creation time."""
+    meta = project.meta()
+    return hashlib.sha1(f"{meta['images_dir']}|{meta.get('created', '')}".encode()).hexdigest()[:16]
+
+
+def _model(project):
+    from ptl_core.splat.model import load_model
+
+    return load_model(project.splat_dir / "model.pt", project_id=project_id(project))
+
+
+def _session_row(project, session: int) -> pd.DataFrame:
+    from ptl_core.splat.data import session_labels
+
+    labels = session_labels(project.read("labels"))
+    row = labels[labels["session"] == session]
+    if row.empty:
+        raise ValueError(f"{project.path('labels')}: no session {session} "
+                         f"(sessions {int(labels['session'].min())}..{int(labels['session'].max())})")
+    return row
+
+
+def _normalised(model, row: pd.DataFrame, which: str) -> np.ndarray:
+    from ptl_core.splat.data import normalise_labels
+
+    spec = model.reflectance.spec if which == "reflectance" else model.shading.spec
+    vals = normalise_labels(row, spec.names)[0]
+    if not np.isfinite(vals).all():
+        bad = [n for n, v in zip(spec.names, vals, strict=True) if not np.isfinite(v)]
+        raise ValueError(f"session {int(row['session'].iloc[0])}: labels {bad} are missing")
+    return vals
+
+
+def _write_png(path: Path, linear: np.ndarray) -> None:
+    import cv2
+
+    from ptl_core.images import linear_to_srgb
+    from ptl_core.project import atomic_write_with
+
+    srgb = (linear_to_srgb(linear) * 255 + 0.5).astype(np.uint8)
+    if srgb.ndim == 3 and srgb.shape[2] == 3:
+        srgb = srgb[..., ::-1]
+    elif srgb.ndim == 3:
+        srgb = srgb[..., 0]
+
+    def writer(tmp: Path) -> None:
+        if not cv2.imwrite(str(tmp), srgb):
+            raise OSError(f"{path}: cannot write PNG")
+
+    atomic_write_with(path, writer, suffix=".png")
+
+
+def _train(args) -> int:
+    from ptl_core.project import Project, atomic_write_json
+    from ptl_core.splat import data as sdata
+    from ptl_core.splat import evaluate, export, train
+    from ptl_core.splat.model import save_model
+
+    project = Project(args.project)
+    pid = project_id(project)
+    full = sdata.load_project(project, long_side=args.size)
+    for note in full.skipped:
+        print(f"skipped: {note}")
+    tr, held = full.split(args.holdout) if args.holdout else (full, None)
+    options = train.TrainOptions(gaussians=args.gaussians, iterations=args.iterations, long_side=args.size,
+                                 device=args.device, seed=args.seed, full_covariance=not args.diagonal,
+                                 moving_mean=args.moving_mean, lr_scale=args.lr_scale)
+    train.resolve_device(options.device)  # fail before any work
+    ckpt = project.splat_dir / "checkpoint.pt"
+    if args.restart and ckpt.exists():
+        ckpt.unlink()
+    model = train.fit(tr, options, checkpoint=ckpt, progress=True, project_id=pid)
+    model_path = project.splat_dir / "model.pt"
+    if model_path.exists():  # keep the previous model rather than overwrite it silently
+        os.replace(model_path, project.splat_dir / "model.prev.pt")
+    save_model(model, model_path, project_id=pid)
+    export.write_export(model, project.splat_dir / "export", tr)
+    report = {"train": asdict(model.report), "options": asdict(options), "holdout": list(args.holdout),
+              "training_sessions": tr.sessions.tolist()}
+    if held is not None and len(held):
+        report["heldout_scores"] = evaluate.heldout_scores(model.cpu(), tr, held)
+    atomic_write_json(project.splat_dir / "report.json", report)
+    if ckpt.exists():
+        ckpt.unlink()  # finished: the next train starts fresh (the model is saved)
+    r = model.report
+    print(f"trained {r.steps} steps in {r.seconds:.0f} s ({r.steps_per_second:.2f} steps/s), "
+          f"{r.n_reflectance} reflectance + {r.n_shading} shading Gaussians, final loss {r.final_loss:.4f}"
+          + (f" (resumed at step {r.resumed_from})" if r.resumed_from else ""))
+    if "heldout_scores" in report:
+        s = report["heldout_scores"]
+        for name in evaluate.METHODS:
+            if name in s:
+                print(f"held-out {name:15s} PSNR {s[name]['psnr']:.2f} dB  SSIM {s[name]['ssim']:.3f}")
+    print(f"wrote {model_path}, {project.splat_dir / 'export'}, {project.splat_dir / 'report.json'}")
+    return 0
+
+
+def run(args) -> int:
+    from ptl_core.project import Project
+
+    if args.splat_command == "train":
+        return _train(args)
+    project = Project(args.project)
+    if args.splat_command == "export":
+        from ptl_core.splat import export
+
+        model = _model(project)
+        out = export.write_export(model, args.out or project.splat_dir / "export")
+        print(f"wrote {out} and {out.with_name('splat.bin')}")
+        return 0
+    import torch
+
+    model = _model(project)
+    if args.splat_command == "render":
+        row = _session_row(project, args.like)
+        with torch.no_grad():
+            out = model.render(_normalised(model, row, "reflectance"), _normalised(model, row, "shading"),
+                               long_side=args.size)
+        _write_png(args.out, out[args.part].permute(1, 2, 0).numpy())
+        print(f"wrote {args.out} ({args.part} like session {args.like})")
+        return 0
+    if args.splat_command == "relight":
+        from ptl_core.splat.relight import relight
+
+        img = relight(model, _normalised(model, _session_row(project, args.reflectance_like), "reflectance"),
+                      _normalised(model, _session_row(project, args.shading_like), "shading"), args.size)
+        _write_png(args.out, img)
+        print(f"wrote {args.out}")
+        return 0
+    if args.splat_command == "sweep":
+        from ptl_core.splat import relight as rl
+
+        cat = project.read("catalog")
+        labels = project.read("labels")
+        lat, lon = float(labels["lat"].median()), float(labels["lon"].median())
+        if not np.isfinite([lat, lon]).all():
+            raise ValueError(f"{project.path('labels')}: no position (no GPS); a sun sweep needs lat/lon")
+        t_range = (cat["time"].min(), cat["time"].max())
+        offset = float(cat["utc_offset"].median()) if cat["utc_offset"].notna().any() else 0.0
+        if args.day:
+            raw = rl.day_labels(args.day, lat, lon, t_range, offset, args.cloud, args.frames)
+        else:
+            raw = rl.year_labels(args.year, args.hour, lat, lon, t_range, offset, args.cloud, args.frames)
+        frames = rl.render_sweep(model, raw, args.size)
+        rl.write_video(frames, args.out)
+        print(f"wrote {args.out} ({len(frames)} frames)")
+        return 0
+    raise ValueError(f"unknown splat action {args.splat_command}")

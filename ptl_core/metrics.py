@@ -1,0 +1,95 @@
+"""Image-quality metrics with coverage masks: PSNR, SSIM, LPIPS and scale-invariant MSE.
+
+Images are float arrays in [0, 1] (sRGB-encoded for PSNR/SSIM/LPIPS, as the literature reports them), shaped
+(H, W, 3) or (H, W); masks are (H, W) bool and restrict every score to covered pixels. ``ssim_map`` is also the
+differentiable training loss term (torch, (C, H, W) tensors).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+
+def _as_hwc(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    return x[..., None] if x.ndim == 2 else x
+
+
+def psnr(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None, peak: float = 1.0) -> float:
+    """Peak signal-to-noise ratio in dB over the masked pixels."""
+    p, t = _as_hwc(pred), _as_hwc(truth)
+    err = (p - t) ** 2
+    mse = float(err[mask].mean()) if mask is not None else float(err.mean())
+    return float(10 * np.log10(peak ** 2 / max(mse, 1e-12)))
+
+
+@functools.lru_cache(maxsize=8)
+def _gauss_window(size: int, sigma: float, device: str, dtype: torch.dtype) -> torch.Tensor:
+    x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
+    g = torch.exp(-0.5 * (x / sigma) ** 2)
+    g = g / g.sum()
+    return (g[:, None] * g[None, :])[None, None]
+
+
+def ssim_map(x: torch.Tensor, y: torch.Tensor, window: int = 11, sigma: float = 1.5) -> torch.Tensor:
+    """Per-pixel SSIM of (C, H, W) tensors (Wang et al. 2004 constants, data range 1), averaged over C."""
+    c = x.shape[0]
+    w = _gauss_window(window, sigma, str(x.device), x.dtype).expand(c, 1, window, window)
+    pad = window // 2
+
+    def blur(z):
+        return F.conv2d(F.pad(z[None], (pad, pad, pad, pad), mode="reflect"), w, groups=c)[0]
+
+    mx, my = blur(x), blur(y)
+    sxx, syy, sxy = blur(x * x) - mx * mx, blur(y * y) - my * my, blur(x * y) - mx * my
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
+    return s.mean(0)
+
+
+def ssim(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Mean SSIM over the masked pixels (Gaussian 11x11 window, sigma 1.5)."""
+    p = torch.from_numpy(_as_hwc(pred)).permute(2, 0, 1)
+    t = torch.from_numpy(_as_hwc(truth)).permute(2, 0, 1)
+    m = ssim_map(p, t).numpy()
+    return float(m[mask].mean() if mask is not None else m.mean())
+
+
+class LpipsUnavailable(RuntimeError):
+    """LPIPS needs ``stlpips-pytorch`` (ships its weights) and torchvision."""
+
+
+@functools.lru_cache(maxsize=1)
+def _lpips_net():
+    try:
+        import stlpips
+    except ImportError as exc:
+        raise LpipsUnavailable("LPIPS needs `pip install stlpips-pytorch torchvision` and "
+                               f"`pip install --no-deps torchsummary` ({exc})") from exc
+    net = stlpips.LPIPS(net="alex", variant="shift_tolerant", verbose=False)
+    return net.eval()
+
+
+def lpips(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Shift-tolerant LPIPS (AlexNet) distance; uncovered pixels are set equal in both images first."""
+    p, t = _as_hwc(pred).copy(), _as_hwc(truth).copy()
+    if mask is not None:
+        p[~mask] = t[~mask]
+    with torch.no_grad():
+        tp = torch.from_numpy(p).permute(2, 0, 1)[None].float() * 2 - 1
+        tt = torch.from_numpy(t).permute(2, 0, 1)[None].float() * 2 - 1
+        return float(_lpips_net()(tp, tt).mean())
+
+
+def scale_invariant_mse(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """MSE after the best single scale ``a`` for ``a * pred`` (intrinsic images are known up to scale)."""
+    p, t = _as_hwc(pred), _as_hwc(truth)
+    if mask is not None:
+        p, t = p[mask], t[mask]
+    denom = float((p * p).sum())
+    a = float((p * t).sum()) / denom if denom > 0 else 0.0
+    return float(((a * p - t) ** 2).mean())

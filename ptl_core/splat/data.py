@@ -1,0 +1,318 @@
+"""Training sets for time splatting: panoramas + alpha masks + label vectors.
+
+A ``TrainingSet`` holds images in linear light on one canvas (all the same size), their coverage masks
+(uncovered pixels are never fitted) and two normalised label vectors per image:
+
+================  ============================================  =========================
+label             normalised as                                  used by
+================  ============================================  =========================
+``t``             as in labels.parquet (0..1 over the project)  reflectance and shading
+``sun_azimuth``   degrees / 360, periodic (period 1)             shading
+``sun_altitude``  degrees / 90                                   shading
+``cloud_cover``   percent / 100                                  shading
+================  ============================================  =========================
+
+Sources: ``load_project`` (``panoramas.parquet`` + ``panoramas/`` + ``labels.parquet`` of a project, one
+sample per stitched session) and ``moving_shadow_scene`` (a small synthetic scene with exact reflectance and
+shading, for tests and benchmarks).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import pandas as pd
+
+from ptl_core.images import ImageReadError, read_image, srgb_to_linear
+from ptl_core.project import Project, ProjectError, as_project
+from ptl_core.splat.model import LabelSpec
+
+log = logging.getLogger(__name__)
+
+# label -> (divisor, periodic)
+LABEL_NORMALISATION = {
+    "t": (1.0, False),
+    "sun_azimuth": (360.0, True),
+    "sun_altitude": (90.0, False),
+    "cloud_cover": (100.0, False),
+    "day_of_year": (366.0, True),
+    "time_of_day": (24.0, True),
+}
+REFLECTANCE_LABELS = ("t",)
+SHADING_LABELS = ("t", "sun_azimuth", "sun_altitude", "cloud_cover")
+
+
+class SplatDataError(ValueError):
+    """The inputs cannot make a training set (too few images, labels missing, NaNs)."""
+
+
+def label_spec(names: Sequence[str]) -> LabelSpec:
+    """The ``LabelSpec`` of a list of label names."""
+    unknown = [n for n in names if n not in LABEL_NORMALISATION]
+    if unknown:
+        raise SplatDataError(f"unknown label(s) {unknown}; known: {sorted(LABEL_NORMALISATION)}")
+    return LabelSpec(tuple(names), tuple(LABEL_NORMALISATION[n][1] for n in names))
+
+
+def normalise_labels(raw: pd.DataFrame | dict, names: Sequence[str]) -> np.ndarray:
+    """Raw label columns (degrees, percent, ...) to the model's normalised vectors, (M, k) float32."""
+    if isinstance(raw, dict):
+        raw = pd.DataFrame([raw])
+    missing = [n for n in names if n not in raw]
+    if missing:
+        raise SplatDataError(f"labels missing: {missing}")
+    cols = []
+    for n in names:
+        div, periodic = LABEL_NORMALISATION[n]
+        v = raw[n].to_numpy(dtype=np.float64) / div
+        cols.append(np.mod(v, 1.0) if periodic else v)
+    return np.stack(cols, axis=1).astype(np.float32)
+
+
+@dataclass
+class TrainingSet:
+    """Images on one canvas with masks and labels. See the module docstring."""
+
+    images: np.ndarray  # (M, H, W, 3) float32 linear
+    masks: np.ndarray  # (M, H, W) bool, True where the canvas is covered
+    labels: pd.DataFrame  # one row per image: session + raw label columns
+    reflectance_names: tuple[str, ...] = REFLECTANCE_LABELS
+    shading_names: tuple[str, ...] = SHADING_LABELS
+    canvas_size: tuple[int, int] | None = None  # (H0, W0) the model's coordinate frame; images' size if None
+    skipped: list[str] = field(default_factory=list)
+
+    def __post_init__(self):
+        if self.canvas_size is None:
+            self.canvas_size = tuple(self.images.shape[1:3])
+
+    def __len__(self) -> int:
+        return self.images.shape[0]
+
+    @property
+    def sessions(self) -> np.ndarray:
+        return self.labels["session"].to_numpy(dtype=np.int64)
+
+    @property
+    def reflectance_labels(self) -> np.ndarray:
+        return normalise_labels(self.labels, self.reflectance_names)
+
+    @property
+    def shading_labels(self) -> np.ndarray:
+        return normalise_labels(self.labels, self.shading_names)
+
+    def subset(self, index: np.ndarray) -> TrainingSet:
+        index = np.asarray(index)
+        return TrainingSet(self.images[index], self.masks[index], self.labels.iloc[index].reset_index(drop=True),
+                           self.reflectance_names, self.shading_names, self.canvas_size, list(self.skipped))
+
+    def split(self, holdout: Sequence[int]) -> tuple[TrainingSet, TrainingSet]:
+        """(training, held-out) by session number; unknown sessions are an error naming them."""
+        holdout = [int(s) for s in holdout]
+        unknown = sorted(set(holdout) - set(self.sessions.tolist()))
+        if unknown:
+            raise SplatDataError(f"--holdout sessions {unknown} are not in the training set "
+                                 f"(sessions present: {self.sessions.min()}..{self.sessions.max()})")
+        held = np.isin(self.sessions, holdout)
+        return self.subset(np.nonzero(~held)[0]), self.subset(np.nonzero(held)[0])
+
+
+def _check_labels(labels: pd.DataFrame, shading_names: Sequence[str], source: str) -> tuple[pd.DataFrame, tuple]:
+    """Drop label dims that are missing everywhere, fill partial gaps with the median; say what happened."""
+    labels = labels.copy()
+    names, notes = [], []
+    if "t" not in labels or labels["t"].isna().all():
+        raise SplatDataError(f"{source}: capture time 't' missing; run `ptl labels` first")
+    if labels["t"].isna().any():
+        raise SplatDataError(f"{source}: 't' is NaN for sessions {labels.loc[labels['t'].isna(), 'session'].tolist()}")
+    for n in shading_names:
+        if n not in labels or labels[n].isna().all():
+            why = "no GPS" if n.startswith("sun_") else "no weather" if n == "cloud_cover" else "missing"
+            notes.append(f"{source}: label {n} unavailable ({why}); shading is conditioned without it")
+            continue
+        bad = labels[n].isna()
+        if bad.any():
+            fill = float(labels[n].median())
+            notes.append(f"{source}: label {n} is NaN for sessions {labels.loc[bad, 'session'].tolist()}; "
+                         f"using the median {fill:.3g}")
+            labels.loc[bad, n] = fill
+        names.append(n)
+    for note in notes:
+        log.warning(note)
+    return labels, tuple(names), notes
+
+
+def session_labels(labels: pd.DataFrame) -> pd.DataFrame:
+    """One label row per session: medians, circular mean for the azimuth."""
+    rows = []
+    for session, g in labels.groupby("session", sort=True):
+        row = {"session": int(session)}
+        for col in ("t", "sun_altitude", "cloud_cover", "day_of_year", "time_of_day"):
+            if col in g:
+                row[col] = float(g[col].median()) if g[col].notna().any() else np.nan
+        if "sun_azimuth" in g:
+            az = np.deg2rad(g["sun_azimuth"].dropna().to_numpy())
+            row["sun_azimuth"] = (float(np.rad2deg(np.arctan2(np.sin(az).mean(), np.cos(az).mean()))) % 360.0
+                                  if az.size else np.nan)
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def resize_to(image: np.ndarray, long_side: int | None, interpolation=cv2.INTER_AREA) -> np.ndarray:
+    if long_side is None or max(image.shape[:2]) == long_side:
+        return image
+    h, w = image.shape[:2]
+    s = long_side / max(h, w)
+    return cv2.resize(image, (max(1, round(w * s)), max(1, round(h * s))), interpolation=interpolation)
+
+
+def load_project(project: Project | str, long_side: int | None = 256, min_images: int = 3) -> TrainingSet:
+    """The training set of a project: every stitched session's panorama, its alpha mask and labels.
+
+    Unreadable panoramas are skipped with a message naming the file (see ``TrainingSet.skipped``).
+    """
+    project = as_project(project)
+    pano = project.read("panoramas")
+    if not project.has("labels"):
+        raise ProjectError(f"{project.path('labels')}: table not found; run `ptl labels` first")
+    labels = session_labels(project.read("labels"))
+    images, masks, rows, skipped = [], [], [], []
+    canvas = None
+    for rec in pano.sort_values("session").itertuples(index=False):
+        path = project.root / rec.file
+        lab = labels[labels["session"] == rec.session]
+        if lab.empty:
+            skipped.append(f"{path}: session {rec.session} has no labels; skipped")
+            continue
+        try:
+            rgb = read_image(path)
+            alpha_path = project.root / rec.alpha_file if isinstance(rec.alpha_file, str) and rec.alpha_file else None
+            alpha = (read_image(alpha_path)[..., 0] > 127) if alpha_path is not None else np.ones(rgb.shape[:2], bool)
+        except ImageReadError as exc:
+            skipped.append(f"{exc}; skipped")
+            continue
+        if canvas is None:
+            canvas = rgb.shape[:2]
+        if rgb.shape[:2] != canvas or alpha.shape != canvas:
+            skipped.append(f"{path}: size {rgb.shape[1]}x{rgb.shape[0]} differs from the canvas "
+                           f"{canvas[1]}x{canvas[0]}; skipped")
+            continue
+        img = srgb_to_linear(resize_to(rgb, long_side).astype(np.float32) / 255.0)
+        m = resize_to(alpha.astype(np.uint8) * 255, long_side, cv2.INTER_NEAREST) > 127
+        images.append(img)
+        masks.append(m)
+        rows.append(lab.iloc[0])
+    for s in skipped:
+        log.warning(s)
+    if len(images) < min_images:
+        raise SplatDataError(f"{project.path('panoramas')}: {len(images)} usable panoramas; time splatting "
+                             f"needs at least {min_images}" + (f" ({len(skipped)} skipped)" if skipped else ""))
+    table = pd.DataFrame(rows).reset_index(drop=True)
+    table, shading_names, notes = _check_labels(table, SHADING_LABELS, str(project.path("labels")))
+    data = TrainingSet(np.stack(images), np.stack(masks), table, REFLECTANCE_LABELS, shading_names,
+                       canvas_size=canvas, skipped=skipped + notes)
+    if not np.isfinite(data.images).all():
+        raise SplatDataError(f"{project.path('panoramas')}: NaN or infinite pixel values")
+    return data
+
+
+# -- a small synthetic scene with exact intrinsic images ---------------------------------------------------------
+
+@dataclass
+class ShadowScene:
+    """A flat textured ground with a block and a pole casting sun-dependent shadows; one object appears at
+    t = 0.5 (a reflectance change). ``render`` gives the exact image, reflectance and shading."""
+
+    height: int = 48
+    width: int = 64
+    seed: int = 0
+
+    def __post_init__(self):
+        rng = np.random.default_rng(self.seed)
+        h, w = self.height, self.width
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        base = np.zeros((h, w, 3), np.float32)
+        for _ in range(6):  # smooth colour blobs
+            cx, cy, s = rng.uniform(0, w), rng.uniform(0, h), rng.uniform(0.15, 0.35) * w
+            base += rng.uniform(0.05, 0.25, 3) * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * s * s))[..., None]
+        stripes = 0.08 * (np.sin(xx / w * 2 * np.pi * 3 + yy / h * 2) > 0)
+        self.reflectance_before = np.clip(0.25 + base + stripes[..., None], 0.05, 0.95).astype(np.float32)
+        after = self.reflectance_before.copy()
+        box = (xx > 0.65 * w) & (xx < 0.85 * w) & (yy > 0.15 * h) & (yy < 0.35 * h)
+        after[box] = (0.8, 0.2, 0.15)
+        self.reflectance_after = after
+        self.block = (0.3 * w, 0.45 * w, 0.45 * h, 0.6 * h)  # x0, x1, y0, y1; height in px:
+        self.block_height = 0.12 * w
+        self._xx, self._yy = xx, yy
+
+    def shadow(self, sun_azimuth: float, sun_altitude: float) -> np.ndarray:
+        """1 inside the block's cast shadow (and the block's own footprint), else 0."""
+        alt = np.deg2rad(max(sun_altitude, 3.0))
+        az = np.deg2rad(sun_azimuth)
+        length = self.block_height / np.tan(alt)
+        # Shadow points away from the sun; image x = east, image y = south.
+        vx, vy = -np.sin(az) * length, np.cos(az) * length
+        x0, x1, y0, y1 = self.block
+        out = np.zeros((self.height, self.width), np.float32)
+        for s in np.linspace(0.0, 1.0, 24):
+            out = np.maximum(out, ((self._xx - s * vx >= x0) & (self._xx - s * vx <= x1)
+                                   & (self._yy - s * vy >= y0) & (self._yy - s * vy <= y1)).astype(np.float32))
+        return cv2.GaussianBlur(out, (0, 0), 0.7)
+
+    def render(self, t: float, sun_azimuth: float, sun_altitude: float, cloud_cover: float):
+        """(image, reflectance, shading) in linear light; shading is one channel (H, W)."""
+        refl = self.reflectance_after if t >= 0.5 else self.reflectance_before
+        direct = np.clip(np.sin(np.deg2rad(max(sun_altitude, 0.0))), 0, 1) * (1.0 - cloud_cover / 100.0)
+        shading = 0.35 + 0.9 * direct * (1.0 - self.shadow(sun_azimuth, sun_altitude))
+        return refl * shading[..., None], refl, shading.astype(np.float32)
+
+
+def random_labels(n: int, seed: int = 0) -> pd.DataFrame:
+    """``n`` capture moments over a year: daytime, the sun's path of a mid-latitude site, random clouds."""
+    rng = np.random.default_rng(seed)
+    t = np.sort(rng.uniform(0, 1, n))
+    hour = rng.uniform(8.0, 17.0, n)
+    season = np.cos(2 * np.pi * (t - 0.47))  # 1 at midsummer
+    noon_alt = 42 + 23 * season
+    alt = np.maximum(4.0, noon_alt * np.sin(np.pi * (hour - 5.5 + 1.5 * season) / (13 + 3 * season)))
+    az = 180.0 + (hour - 12.5) * (15.0 + 2.0 * season)
+    cloud = 100 * rng.beta(0.6, 1.2, n)
+    return pd.DataFrame({"session": np.arange(n), "t": t, "sun_azimuth": az % 360, "sun_altitude": alt,
+                         "cloud_cover": cloud, "time_of_day": hour})
+
+
+def moving_shadow_scene(n_images: int = 24, height: int = 48, width: int = 64, seed: int = 0,
+                        noise: float = 0.01, exposure_ev: float = 0.15, coverage: float = 0.85
+                        ) -> tuple[TrainingSet, ShadowScene, dict]:
+    """Captures of ``ShadowScene`` with exposure jitter, noise and partial coverage (hand-held framing).
+
+    Returns the training set, the scene (for exact truth at any labels) and the per-image truth
+    (``reflectance`` (M,H,W,3), ``shading`` (M,H,W), ``shadow`` (M,H,W) bool, ``exposure`` (M,)).
+    """
+    rng = np.random.default_rng(seed + 1)
+    scene = ShadowScene(height, width, seed)
+    labels = random_labels(n_images, seed)
+    imgs, masks, refl, shad, shadow, expo = [], [], [], [], [], []
+    for row in labels.itertuples(index=False):
+        img, r, s = scene.render(row.t, row.sun_azimuth, row.sun_altitude, row.cloud_cover)
+        e = 2.0 ** rng.uniform(-exposure_ev, exposure_ev)
+        imgs.append(np.clip(img * e + rng.normal(0, noise, img.shape), 0, None).astype(np.float32))
+        m = np.ones((height, width), bool)
+        # Each capture misses a random border strip, as hand-held framing does.
+        cut = int((1 - coverage) * width * rng.uniform(0.5, 1.0))
+        if rng.uniform() < 0.5:
+            m[:, :cut] = False
+        else:
+            m[:, width - cut:] = False
+        imgs[-1][~m] = 0.0  # a panorama holds nothing where the capture did not reach
+        masks.append(m)
+        refl.append(r)
+        shad.append(s)
+        shadow.append(scene.shadow(row.sun_azimuth, row.sun_altitude) > 0.5)
+        expo.append(e)
+    truth = {"reflectance": np.stack(refl), "shading": np.stack(shad), "shadow": np.stack(shadow),
+             "exposure": np.array(expo)}
+    return TrainingSet(np.stack(imgs), np.stack(masks), labels), scene, truth

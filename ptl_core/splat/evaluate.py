@@ -1,0 +1,97 @@
+"""Scoring a fitted model on held-out sessions and its intrinsic images, side by side with the baselines.
+
+Held-out reconstruction: each held-out session is rendered at its labels with the mean exposure, and every
+baseline predicts it from the training images only; scores are on covered pixels, sRGB-encoded.
+Intrinsic images: scale-invariant MSE of reflectance and of shading against known truth (synthetic scenes),
+everywhere and inside cast shadows, next to Weiss (2001) computed on the same training images.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ptl_core import metrics
+from ptl_core.images import linear_to_srgb
+from ptl_core.splat import baselines
+from ptl_core.splat.data import TrainingSet
+from ptl_core.splat.model import SplatModel
+
+METHODS = ("splat", "nearest_time", "lowpass_time", "nearest_labels")
+
+
+def render_like(model: SplatModel, data: TrainingSet, index: int, long_side: int | None = None) -> dict:
+    """Render the model at the labels of ``data``'s image ``index`` (mean exposure); numpy (H, W, C) arrays."""
+    if long_side is None:
+        long_side = max(data.images.shape[1:3])
+    with torch.no_grad():
+        out = model.render(data.reflectance_labels[index], data.shading_labels[index], long_side=long_side)
+    return {k: v.permute(1, 2, 0).cpu().numpy() for k, v in out.items()}
+
+
+def heldout_predictions(model: SplatModel | None, train: TrainingSet, held: TrainingSet,
+                        lowpass_width: float) -> dict[str, list[np.ndarray]]:
+    """Linear-light predictions of every held-out image by each method."""
+    preds = {m: [] for m in METHODS}
+    for i in range(len(held)):
+        t = float(held.reflectance_labels[i, 0])
+        if model is not None:
+            preds["splat"].append(render_like(model, held, i)["image"])
+        preds["nearest_time"].append(baselines.nearest_in_time(train, t))
+        preds["lowpass_time"].append(baselines.temporal_lowpass(train, t, lowpass_width))
+        preds["nearest_labels"].append(baselines.nearest_in_labels(train, held.shading_labels[i]))
+    return {k: v for k, v in preds.items() if v}
+
+
+def heldout_scores(model: SplatModel | None, train: TrainingSet, held: TrainingSet, with_lpips: bool = False,
+                   lowpass_width: float | None = None) -> dict:
+    """Mean PSNR / SSIM (/ LPIPS) over the held-out images for each method, plus the tuned low-pass width."""
+    if lowpass_width is None:
+        lowpass_width, _ = baselines.tune_lowpass_width(train)
+    preds = heldout_predictions(model, train, held, lowpass_width)
+    out = {"lowpass_width": lowpass_width, "n_heldout": len(held)}
+    for name, images in preds.items():
+        scores = {"psnr": [], "ssim": []}
+        if with_lpips:
+            scores["lpips"] = []
+        for i, pred in enumerate(images):
+            p = linear_to_srgb(np.clip(pred, 0, 1))
+            t = linear_to_srgb(np.clip(held.images[i], 0, 1))
+            m = held.masks[i]
+            scores["psnr"].append(metrics.psnr(p, t, m))
+            scores["ssim"].append(metrics.ssim(p, t, m))
+            if with_lpips:
+                scores["lpips"].append(metrics.lpips(p, t, m))
+        out[name] = {k: float(np.mean(v)) for k, v in scores.items()}
+    return out
+
+
+def intrinsic_scores(model: SplatModel, train: TrainingSet, truth: dict) -> dict:
+    """SI-MSE of reflectance and shading vs truth for the model and for Weiss, on the training images.
+
+    ``truth`` holds ``reflectance`` (M, H, W, 3), ``shading`` (M, H, W) and ``shadow`` (M, H, W) bool for
+    the images of ``train`` in order. Shading is compared per image; reflectance per image for the model
+    (it may change over time) and the single Weiss reflectance against each image's truth.
+    """
+    w_refl, w_shad = baselines.weiss_intrinsic(train.images, train.masks)
+    rows = {"splat": {"refl": [], "shad": [], "refl_shadow": []},
+            "weiss": {"refl": [], "shad": [], "refl_shadow": []}}
+    for i in range(len(train)):
+        out = render_like(model, train, i)
+        m = train.masks[i]
+        sh = truth["shadow"][i] & m
+        for name, refl, shad in (("splat", out["reflectance"], out["shading"][..., 0]),
+                                 ("weiss", w_refl, w_shad[i])):
+            rows[name]["refl"].append(metrics.scale_invariant_mse(refl, truth["reflectance"][i], m))
+            rows[name]["shad"].append(metrics.scale_invariant_mse(shad, truth["shading"][i], m))
+            if sh.sum() >= 4:
+                # Reflectance error where a shadow falls, at the scale fitted over the whole image.
+                rows[name]["refl_shadow"].append(_shadow_error(refl, truth["reflectance"][i], m, sh))
+    return {name: {f"si_mse_{k}": float(np.mean(v)) if v else float("nan") for k, v in r.items()}
+            for name, r in rows.items()}
+
+
+def _shadow_error(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, shadow: np.ndarray) -> float:
+    p, t = pred[mask].astype(np.float64), truth[mask].astype(np.float64)
+    a = float((p * t).sum() / max((p * p).sum(), 1e-12))
+    return float(((a * pred[shadow] - truth[shadow]) ** 2).mean())

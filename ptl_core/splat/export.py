@@ -1,0 +1,204 @@
+"""Browser export of a splat model: compact binary arrays + one small JSON, renderable in WebGL.
+
+Files (``write_export(model, folder)``)::
+
+    folder/splat.json    metadata, label ranges, white-balance network, exposure, array directory
+    folder/splat.bin     every array back to back, little-endian, C order, each starting at a multiple of 8
+
+``splat.json`` keys:
+
+``format`` ``"ptl-splat-export"``, ``version`` 1.
+``canvas`` ``{"width": W0, "height": H0}``: the model's pixel frame (OpenCV: pixel centres at integers).
+``labels`` ``{"reflectance": {...}, "shading": {...}}``, each ``{"names": [...], "periodic": [...],
+    "divisor": [...], "min": [...], "max": [...]}``: a raw label value ``v`` (degrees, percent, ``t``)
+    becomes ``v / divisor`` (then ``mod 1`` when periodic); ``min``/``max`` are the raw training ranges,
+    for the scrubber's sliders.
+``sets`` ``{"reflectance": SET, "shading": SET}``; ``SET = {"count": N, "channels": C, "label_dim": k,
+    "moving_mean": bool, "arrays": {name: {"offset": bytes, "dtype": "float32"|"float16", "shape": [...]}}}``.
+``white_balance`` ``{"w1": (H, F), "b1": (H,), "w2": (3, H), "b2": (3,)}`` as nested lists.
+``exposure`` the scalar L_exp of the mean embedding. ``shading_log_clamp`` ``[-8, 4]``. ``cutoff_q`` 9.
+
+Arrays of each set (N Gaussians, k label dims), in this order in ``splat.bin``:
+
+=================  ==========  ========  ========================================================
+name               shape       dtype     meaning
+=================  ==========  ========  ========================================================
+``mean``           (N, 2)      float32   image-space mean (x, y), canvas pixels
+``conic``          (N, 3)      float32   (a, b, c) of Sigma_img^-1 = [[a, b], [b, c]], canvas px^-2
+``radius``         (N,)        float32   3-sigma box half-width, canvas px (sprite size)
+``amp``            (N, C)      float16   amplitude: RGB (reflectance) or log-shading (shading)
+``label_mean``     (N, k)      float32   mu in normalised label units
+``label_prec``     (N, k(k+1)/2) float32  Sigma_t^-1 packed upper triangle, row by row:
+                                         (0,0), (0,1), ..., (0,k-1), (1,1), ..., (k-1,k-1)
+``shift``          (N, 2, k)   float16   only when ``moving_mean``: mean(l) = mean + shift @ dl
+=================  ==========  ========  ========================================================
+
+How a label vector ``l`` (normalised) conditions Gaussian ``i``::
+
+    dl_j = l_j - label_mean_ij;  if periodic_j: dl_j -= round(dl_j)         (wrapped difference)
+    w_i  = exp(-0.5 * dl^T P_i dl)                                         (P_i from label_prec)
+    m_i  = mean_i + shift_i @ dl                                           (moving_mean only)
+
+Image at output scale ``s`` (output px per canvas px, pixel ``p`` in output pixels)::
+
+    x    = (p + 0.5) / s - 0.5                                             (canvas coordinates)
+    d    = x - m_i;  q = a d_x^2 + 2 b d_x d_y + c d_y^2;  g_i = exp(-0.5 q) if q <= 9 else 0
+    R(p) = sum_i amp_i w_i g_i                                             (reflectance set, RGB)
+    S(p) = exp(clamp(sum_j amp_j w_j g_j, -8, 4))                           (shading set)
+    wb   = exp(w2 @ tanh(w1 @ f + b1) + b2),  f = [l_S (sin(2 pi l) on periodic dims), cos(2 pi l) of the
+           periodic dims in order]                                         (shading labels)
+    I(p) = R(p) * S(p) * wb * exposure                                     (linear light; sRGB-encode to show)
+
+Evaluating ``q`` in canvas coordinates equals the model's output-pixel evaluation exactly (the affine map
+cancels), so a shader may draw each Gaussian as a sprite of half-size ``radius * s`` output pixels.
+``render_export`` is the reference implementation of these formulas (numpy for labels, PyTorch splats).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ptl_core.project import atomic_write_bytes, atomic_write_json
+from ptl_core.splat.data import LABEL_NORMALISATION, TrainingSet
+from ptl_core.splat.model import SplatModel, ldl_matrices
+from ptl_core.splat.raster import conic_from_scales, rasterize_windows
+
+EXPORT_FORMAT = "ptl-splat-export"
+EXPORT_VERSION = 1
+SHADING_LOG_CLAMP = (-8.0, 4.0)
+
+
+class ExportError(ValueError):
+    """An export folder is missing, foreign or inconsistent."""
+
+
+def _set_arrays(gset) -> dict[str, np.ndarray]:
+    with torch.no_grad():
+        conic, radius = conic_from_scales(gset.scales(), gset.angles)
+        _, prec = ldl_matrices(gset.label_lower_used().double(), gset.label_diag().double())
+        k = prec.shape[1]
+        iu = torch.triu_indices(k, k)
+        arrays = {
+            "mean": gset.means.detach().float().numpy(),
+            "conic": conic.float().numpy(),
+            "radius": radius.float().numpy(),
+            "amp": gset.amps.detach().numpy().astype(np.float16),
+            "label_mean": gset.label_mean.detach().float().numpy(),
+            "label_prec": prec[:, iu[0], iu[1]].float().numpy(),
+        }
+        if gset.options.moving_mean:
+            arrays["shift"] = gset.shift.detach().numpy().astype(np.float16)
+    return arrays
+
+
+def _label_block(spec, data: TrainingSet | None) -> dict:
+    block = {"names": list(spec.names), "periodic": list(spec.periodic),
+             "divisor": [LABEL_NORMALISATION[n][0] for n in spec.names]}
+    if data is not None:
+        block["min"] = [float(data.labels[n].min()) for n in spec.names]
+        block["max"] = [float(data.labels[n].max()) for n in spec.names]
+    return block
+
+
+def write_export(model: SplatModel, folder: str | Path, data: TrainingSet | None = None) -> Path:
+    """Write ``splat.json`` + ``splat.bin`` into ``folder`` (atomically, .bin first); returns the JSON path."""
+    model = model.cpu()
+    folder = Path(folder)
+    blob = bytearray()
+    sets = {}
+    for name, gset in (("reflectance", model.reflectance), ("shading", model.shading)):
+        directory = {}
+        for key, arr in _set_arrays(gset).items():
+            blob.extend(b"\0" * (-len(blob) % 8))
+            directory[key] = {"offset": len(blob), "dtype": str(arr.dtype), "shape": list(arr.shape)}
+            blob.extend(np.ascontiguousarray(arr).astype(arr.dtype.newbyteorder("<")).tobytes())
+        sets[name] = {"count": gset.count, "channels": gset.channels, "label_dim": gset.spec.dim,
+                      "moving_mean": bool(gset.options.moving_mean), "arrays": directory}
+    with torch.no_grad():
+        exposure = float(model.exposure(None))
+    meta = {
+        "format": EXPORT_FORMAT, "version": EXPORT_VERSION,
+        "canvas": {"width": model.config.canvas_width, "height": model.config.canvas_height},
+        "labels": {"reflectance": _label_block(model.reflectance.spec, data),
+                   "shading": _label_block(model.shading.spec, data)},
+        "sets": sets,
+        "white_balance": {"w1": model.wb_hidden.weight.detach().tolist(), "b1": model.wb_hidden.bias.detach().tolist(),
+                          "w2": model.wb_out.weight.detach().tolist(), "b2": model.wb_out.bias.detach().tolist()},
+        "exposure": exposure, "shading_log_clamp": list(SHADING_LOG_CLAMP), "cutoff_q": 9.0,
+        "bin": "splat.bin", "bytes": len(blob),
+    }
+    atomic_write_bytes(folder / "splat.bin", bytes(blob))
+    return atomic_write_json(folder / "splat.json", meta)
+
+
+def read_export(folder: str | Path) -> dict:
+    """Read an export: the JSON metadata with ``arrays[set][name]`` numpy arrays added."""
+    folder = Path(folder)
+    jpath = folder / "splat.json"
+    try:
+        meta = json.loads(jpath.read_text())
+    except FileNotFoundError:
+        raise ExportError(f"{jpath}: export not found; run `ptl splat export`") from None
+    except json.JSONDecodeError as exc:
+        raise ExportError(f"{jpath}: corrupt JSON ({exc})") from exc
+    if meta.get("format") != EXPORT_FORMAT or meta.get("version") != EXPORT_VERSION:
+        raise ExportError(f"{jpath}: not a version-{EXPORT_VERSION} {EXPORT_FORMAT} file")
+    blob = (folder / meta["bin"]).read_bytes()
+    if len(blob) != meta["bytes"]:
+        raise ExportError(f"{folder / meta['bin']}: {len(blob)} bytes, the JSON says {meta['bytes']}")
+    meta["arrays"] = {}
+    for name, s in meta["sets"].items():
+        meta["arrays"][name] = {
+            key: np.frombuffer(blob, dtype=np.dtype(d["dtype"]).newbyteorder("<"), count=math.prod(d["shape"]),
+                               offset=d["offset"]).reshape(d["shape"])
+            for key, d in s["arrays"].items()}
+    return meta
+
+
+def _unpack_upper(packed: np.ndarray, k: int) -> np.ndarray:
+    iu = np.triu_indices(k)
+    full = np.zeros((packed.shape[0], k, k), np.float64)
+    full[:, iu[0], iu[1]] = packed
+    full[:, iu[1], iu[0]] = packed
+    return full
+
+
+def _set_image(arrays: dict, periodic: list[bool], labels: np.ndarray, h: int, w: int, s: float) -> np.ndarray:
+    k = len(periodic)
+    dl = labels[None, :].astype(np.float64) - arrays["label_mean"]
+    per = np.array(periodic, bool)
+    dl[:, per] -= np.round(dl[:, per])
+    prec = _unpack_upper(arrays["label_prec"], k)
+    weight = np.exp(-0.5 * np.einsum("ni,nij,nj->n", dl, prec, dl))
+    mean = arrays["mean"].astype(np.float64)
+    if "shift" in arrays:
+        mean = mean + np.einsum("nij,nj->ni", arrays["shift"].astype(np.float64), dl)
+    amp = arrays["amp"].astype(np.float64) * weight[:, None]
+    img = rasterize_windows(torch.from_numpy((mean + 0.5) * s - 0.5), torch.from_numpy(arrays["conic"] / s ** 2),
+                            torch.from_numpy(amp), torch.from_numpy(arrays["radius"] * s).double(), h, w)
+    return img.numpy()
+
+
+def render_export(export: dict, reflectance_labels: np.ndarray, shading_labels: np.ndarray,
+                  long_side: int | None = None) -> np.ndarray:
+    """The exported model's image (3, H, W) at normalised label vectors: the formulas of the docstring."""
+    h0, w0 = export["canvas"]["height"], export["canvas"]["width"]
+    s = 1.0 if long_side is None else long_side / max(h0, w0)
+    h, w = max(1, round(h0 * s)), max(1, round(w0 * s))
+    lr, ls = np.asarray(reflectance_labels, np.float64), np.asarray(shading_labels, np.float64)
+    r_per, s_per = export["labels"]["reflectance"]["periodic"], export["labels"]["shading"]["periodic"]
+    refl = _set_image(export["arrays"]["reflectance"], r_per, lr, h, w, s)
+    lo, hi = export["shading_log_clamp"]
+    shading = np.exp(np.clip(_set_image(export["arrays"]["shading"], s_per, ls, h, w, s), lo, hi))
+    per = np.array(s_per, bool)
+    ang = 2 * np.pi * ls
+    feat = np.concatenate([np.where(per, np.sin(ang), ls), np.cos(ang)[per]])
+    wb = export["white_balance"]
+    hidden = np.tanh(np.asarray(wb["w1"]) @ feat + np.asarray(wb["b1"]))
+    gain = np.exp(np.asarray(wb["w2"]) @ hidden + np.asarray(wb["b2"])) * export["exposure"]
+    return refl * shading * gain[:, None, None]

@@ -1,0 +1,440 @@
+"""Fitting a ``SplatModel`` to a ``TrainingSet``: initialisation, the loss, densify/prune, checkpoints.
+
+The pipeline (``fit``):
+
+1. ``initialise``: Gaussians are placed where pixels change over time (paper 6.1.5): positions are drawn with
+   probability ``uniform_share + (1 - uniform_share) * normalised temporal std``, each set with its own share
+   (reflectance covers everything, shading goes where things change). Image sizes follow the local density
+   (sigma = 0.7 / sqrt(density)); reflectance colours come from one random training image at the Gaussian's
+   position, scaled so the additive sum starts near the images; shading starts at S = 1 (zero log-amplitude).
+   Label means are a random training image's labels.
+2. Each step renders one training image at its labels plus label noise (std = ``label_noise`` times the mean
+   distance to the sample's 2 nearest neighbours in label space, so densely sampled label regions are not
+   blurred and sparse ones are smoothed) and takes an Adam step on the masked loss::
+
+       loss = (1 - ssim_weight) * L1 + ssim_weight * (1 - SSIM)         over covered pixels only
+            + gauge_weight * mean(log S)^2                               fixes the R x S scale ambiguity
+            + shading_l1 * mean(|log S|)                                 S = 1 unless R cannot explain it
+
+   Reflectance label widths have a floor (``reflectance_min_sigma_t``): R cannot follow one capture's
+   shadows, it can only change slowly over the months, so what varies with the sun must go to S.
+3. The first ``coarse_fraction`` of the steps run at half resolution (coarse-to-fine).
+4. Every ``densify_every`` steps until ``densify_until``: Gaussians whose contribution is negligible at every
+   training label vector are pruned; those with the largest accumulated image-space gradient are split in
+   two (half amplitude each, 0.8x size), up to ``max_gaussians``.
+5. A checkpoint is written every ``checkpoint_every`` steps (atomically); ``fit(..., checkpoint=path)``
+   resumes from it when it exists and was made with the same options and data.
+
+Training stops with ``TrainingError`` naming the step if the loss or a parameter turns NaN/inf.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ptl_core.metrics import ssim_map
+from ptl_core.project import atomic_path
+from ptl_core.splat.data import SplatDataError, TrainingSet, label_spec
+from ptl_core.splat.model import (
+    ModelConfig,
+    SplatModel,
+    model_from_payload,
+    model_payload,
+)
+
+log = logging.getLogger(__name__)
+
+
+class TrainingError(RuntimeError):
+    """Training diverged or cannot start (device, data)."""
+
+
+def resolve_device(name: str) -> torch.device:
+    """``cpu``, ``cuda`` or ``cuda:N``, with a clear error when it is not there."""
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise TrainingError(f"--device {name}: CUDA is not available here (torch {torch.__version__} sees no "
+                                "GPU); use --device cpu")
+        dev = torch.device(name)
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise TrainingError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) present")
+        return dev
+    if name != "cpu":
+        raise TrainingError(f"--device {name}: unknown device; use cpu or cuda")
+    return torch.device("cpu")
+
+
+@dataclass
+class TrainOptions:
+    """Options of ``fit``; every one is recorded in checkpoints and models."""
+
+    gaussians: int = 20000
+    iterations: int = 3000
+    long_side: int = 256
+    device: str = "cpu"
+    seed: int = 0
+    full_covariance: bool = True
+    moving_mean: bool = False
+    reflectance_share: float = 0.5
+    reflectance_uniform_share: float = 0.6
+    shading_uniform_share: float = 0.2
+    ssim_weight: float = 0.2
+    label_noise: float = 0.3
+    reflectance_min_sigma_t: float = 0.08
+    shading_min_sigma: float = 0.03
+    initial_label_sigma: float = 0.25
+    gauge_weight: float = 1.0
+    shading_l1: float = 0.01
+    coarse_fraction: float = 0.3
+    densify_every: int = 250
+    densify_until: float = 0.6
+    densify_fraction: float = 0.05
+    max_gaussians: int | None = None
+    checkpoint_every: int = 250
+    min_weight: float = 1e-3
+    lr_scale: float = 1.0
+    threads: int | None = 2
+    method: str = "windows"
+
+
+@dataclass
+class TrainReport:
+    steps: int = 0
+    seconds: float = 0.0
+    steps_per_second: float = 0.0
+    final_loss: float = float("nan")
+    n_reflectance: int = 0
+    n_shading: int = 0
+    resumed_from: int | None = None
+    losses: list = field(default_factory=list)
+
+
+def _resize_stack(images: np.ndarray, masks: np.ndarray, long_side: int) -> tuple[np.ndarray, np.ndarray]:
+    h, w = images.shape[1:3]
+    s = long_side / max(h, w)
+    size = (max(1, round(w * s)), max(1, round(h * s)))
+    if size == (w, h):
+        return images, masks
+    imgs = np.stack([cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in images])
+    ms = np.stack([cv2.resize(m.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0 for m in masks])
+    return imgs, ms
+
+
+def label_noise_std(labels: np.ndarray, periodic: np.ndarray, factor: float, k: int = 2) -> np.ndarray:
+    """Per-sample noise std: ``factor`` x mean distance to the ``k`` nearest other samples in label space."""
+    d = labels[:, None, :] - labels[None, :, :]
+    d = np.where(periodic, d - np.round(d), d)
+    dist = np.sqrt((d * d).sum(-1))
+    np.fill_diagonal(dist, np.inf)
+    k = min(k, max(1, len(labels) - 1))
+    near = np.sort(dist, axis=1)[:, :k]
+    near = np.where(np.isfinite(near), near, 0.0)
+    return (factor * near.mean(1)).astype(np.float32)
+
+
+def _sample_positions(prob: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` positions (x, y) in pixels drawn from a per-pixel probability map, jittered within the pixel,
+    and the local density (Gaussians per pixel) there."""
+    h, w = prob.shape
+    p = prob.ravel() / prob.sum()
+    flat = rng.choice(p.size, size=n, p=p)
+    ys, xs = np.divmod(flat, w)
+    pos = np.stack([xs, ys], 1) + rng.uniform(-0.5, 0.5, (n, 2))
+    density = n * p[flat]
+    return pos.astype(np.float32), density.astype(np.float32)
+
+
+def initialise(data: TrainingSet, options: TrainOptions, images: np.ndarray, masks: np.ndarray) -> SplatModel:
+    """A model placed by change (see the module docstring); ``images``/``masks`` at training size."""
+    rng = np.random.default_rng(options.seed)
+    m, h, w = masks.shape
+    h0, w0 = data.canvas_size
+    to_canvas = max(h0, w0) / max(h, w)
+    r_spec, s_spec = label_spec(data.reflectance_names), label_spec(data.shading_names)
+    n_r = max(1, int(round(options.gaussians * options.reflectance_share)))
+    n_s = max(1, options.gaussians - n_r)
+    cover = masks.sum(0)
+    weights = masks[..., None].astype(np.float32)
+    mean = (images * weights).sum(0) / np.maximum(cover, 1)[..., None]
+    var = (((images - mean) ** 2) * weights).sum(0).mean(-1) / np.maximum(cover, 1)
+    change = np.sqrt(var)
+    change = change / max(float(change.mean()), 1e-6)
+    covered = (cover > 0).astype(np.float32) + 1e-3  # almost never where nothing was ever seen
+
+    config = ModelConfig(
+        canvas_height=int(h0), canvas_width=int(w0),
+        reflectance_labels=r_spec.to_dict(), shading_labels=s_spec.to_dict(),
+        n_reflectance=n_r, n_shading=n_s, n_images=m,
+        reflectance_options={"full_covariance": options.full_covariance, "moving_mean": options.moving_mean,
+                             "min_label_sigma": (options.reflectance_min_sigma_t,) * r_spec.dim,
+                             "max_scale": 0.08 * max(h0, w0)},
+        shading_options={"full_covariance": options.full_covariance, "moving_mean": options.moving_mean,
+                         "min_label_sigma": (options.shading_min_sigma,) * s_spec.dim,
+                         "max_scale": 0.08 * max(h0, w0)},
+    )
+    model = SplatModel(config)
+    r_labels, s_labels = data.reflectance_labels, data.shading_labels
+    with torch.no_grad():
+        for gset, n, share, labels in ((model.reflectance, n_r, options.reflectance_uniform_share, r_labels),
+                                       (model.shading, n_s, options.shading_uniform_share, s_labels)):
+            prob = covered * (share + (1 - share) * change)
+            pos, density = _sample_positions(prob, n, rng)
+            sigma = 0.7 / np.sqrt(density)  # training pixels
+            src = rng.integers(0, m, n)
+            gset.means.copy_(torch.from_numpy((pos + 0.5) * to_canvas - 0.5))
+            gset.log_scales.copy_(torch.from_numpy(np.log(sigma * to_canvas))[:, None].expand(n, 2))
+            gset.angles.copy_(torch.from_numpy(rng.uniform(0, np.pi, n).astype(np.float32)))
+            gset.label_mean.copy_(torch.from_numpy(labels[src]))
+            floor2 = gset.min_sigma2
+            gset.label_log_d.copy_(torch.log((options.initial_label_sigma ** 2 - floor2).clamp(min=1e-6))
+                                   .expand(n, -1))
+            if gset is model.reflectance:
+                xi = np.clip(np.round(pos[:, 0]).astype(int), 0, w - 1)
+                yi = np.clip(np.round(pos[:, 1]).astype(int), 0, h - 1)
+                colour = np.where(masks[src, yi, xi][:, None], images[src, yi, xi], mean[yi, xi])
+                # Expected label weight over the training labels, and the additive overlap 2 pi sigma^2 rho.
+                wgt, _ = gset.label_terms_all(torch.from_numpy(labels))
+                active = wgt.mean(1).clamp(min=0.05).numpy()
+                overlap = 2 * np.pi * sigma ** 2 * density * 0.99
+                gset.amps.copy_(torch.from_numpy((colour / (overlap * active)[:, None]).astype(np.float32)))
+    return model
+
+
+def _param_groups(model: SplatModel, options: TrainOptions) -> list[dict]:
+    s = options.lr_scale
+    px = max(model.canvas_size) / 256.0  # learning rates of pixel quantities scale with the canvas
+    groups = []
+    for gset, amp_lr in ((model.reflectance, 0.01), (model.shading, 0.02)):
+        groups += [
+            {"params": [gset.means], "lr": 0.25 * px * s, "name": "means"},
+            {"params": [gset.log_scales], "lr": 0.01 * s},
+            {"params": [gset.angles], "lr": 0.01 * s},
+            {"params": [gset.amps], "lr": amp_lr * s},
+            {"params": [gset.label_mean], "lr": 0.003 * s},
+            {"params": [gset.label_log_d], "lr": 0.01 * s},
+        ]
+        if gset.options.full_covariance:
+            groups.append({"params": [gset.label_lower], "lr": 0.01 * s})
+        if gset.options.moving_mean:
+            groups.append({"params": [gset.shift], "lr": 0.05 * px * s, "name": "means"})
+    groups.append({"params": list(model.wb_hidden.parameters()) + list(model.wb_out.parameters()),
+                   "lr": 0.003 * s})
+    groups.append({"params": [model.exposure_embedding, *model.exposure_out.parameters()], "lr": 0.003 * s})
+    return groups
+
+
+def _densify(model: SplatModel, grad_acc: dict, options: TrainOptions, r_labels, s_labels, cap: int,
+             gen: torch.Generator) -> None:
+    """Prune negligible Gaussians, split the highest-gradient ones (see the module docstring)."""
+    for gset, labels in ((model.reflectance, r_labels), (model.shading, s_labels)):
+        with torch.no_grad():
+            w, _ = gset.label_terms_all(labels)
+            contrib = (gset.amps.abs().amax(1)[:, None] * w).amax(1)
+            keep = contrib >= options.min_weight
+            acc, cnt = grad_acc[id(gset)]
+            score = torch.where(keep, acc / cnt.clamp(min=1), torch.zeros_like(acc))
+            room = cap // 2 - int(keep.sum())
+            n_split = max(0, min(room, int(options.densify_fraction * gset.count)))
+            split = torch.zeros_like(keep)
+            if n_split > 0:
+                split[torch.topk(score, n_split).indices] = True
+                split &= score > 0
+            keep_idx = torch.nonzero(keep).squeeze(1)
+            split_idx = torch.nonzero(split).squeeze(1)
+            gset.select(torch.cat([keep_idx, split_idx]))
+            if split_idx.numel():
+                n_keep = keep_idx.numel()
+                new = torch.arange(n_keep, n_keep + split_idx.numel())
+                old = torch.searchsorted(keep_idx, split_idx)  # the kept copy of each split Gaussian
+                scales = gset.scales()[old]
+                jitter = torch.randn(new.numel(), 2, generator=gen).to(scales.device) * scales * 0.5
+                gset.means[new] += jitter
+                gset.means[old] -= jitter
+                gset.log_scales[new] += math.log(0.8)
+                gset.log_scales[old] += math.log(0.8)
+                gset.amps[new] *= 0.5 / 0.64  # half each, compensating the smaller footprint
+                gset.amps[old] *= 0.5 / 0.64
+        dev = gset.means.device
+        grad_acc[id(gset)] = (torch.zeros(gset.count, device=dev), torch.zeros(gset.count, device=dev))
+
+
+def _fingerprint(data: TrainingSet, options: TrainOptions) -> str:
+    h = hashlib.sha1()
+    h.update(np.ascontiguousarray(data.reflectance_labels).tobytes())
+    h.update(np.ascontiguousarray(data.shading_labels).tobytes())
+    h.update(str(data.images.shape).encode())
+    opts = asdict(options)
+    for k in ("device", "checkpoint_every", "threads", "iterations"):
+        opts.pop(k)  # these may change between a run and its resume
+    h.update(repr(sorted(opts.items())).encode())
+    return h.hexdigest()
+
+
+def _save_checkpoint(path: Path, model, opt, step, fingerprint, report, project_id, grad_acc) -> None:
+    stats = [[t.cpu() for t in grad_acc[id(g)]] for g in (model.reflectance, model.shading)]
+    payload = model_payload(model, project_id, {
+        "checkpoint": {"step": step, "fingerprint": fingerprint, "optimizer": opt.state_dict(),
+                       "report": asdict(report), "grad_stats": stats}})
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+
+
+def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str | Path | None = None,
+        progress: bool = False, project_id: str | None = None) -> SplatModel:
+    """Fit a time-splatting model to ``data``; returns the model (``model.report`` holds a ``TrainReport``).
+
+    Parameters
+    ----------
+    data : TrainingSet
+    options : TrainOptions
+    checkpoint : path, optional
+        Checkpoint file: written periodically; if it exists (same data and options) training resumes there.
+    progress : bool
+        Show a tqdm progress bar.
+    project_id : str, optional
+        Recorded in checkpoints so a model from another project is refused later.
+    """
+    options = options or TrainOptions()
+    if len(data) < 2:
+        raise SplatDataError(f"time splatting needs at least 2 training images, got {len(data)}")
+    if not np.isfinite(data.images).all():
+        raise SplatDataError("training images contain NaN or infinite values")
+    for name, lab in (("reflectance", data.reflectance_labels), ("shading", data.shading_labels)):
+        if not np.isfinite(lab).all():
+            raise SplatDataError(f"{name} labels contain NaN; fill or drop them first (see ptl_core.splat.data)")
+    device = resolve_device(options.device)
+    if options.threads:
+        torch.set_num_threads(options.threads)
+    images, masks = _resize_stack(data.images, data.masks, options.long_side)
+    fingerprint = _fingerprint(data, options)
+    report = TrainReport()
+    start = 0
+    opt_state = None
+    grad_stats = None
+    checkpoint = Path(checkpoint) if checkpoint is not None else None
+    if checkpoint is not None and checkpoint.exists():
+        payload = torch.load(checkpoint, map_location="cpu", weights_only=True)
+        info = payload.get("checkpoint", {}) if isinstance(payload, dict) else {}
+        if info.get("fingerprint") != fingerprint:
+            raise TrainingError(f"{checkpoint}: checkpoint was made with other data or options; delete it to "
+                                "start over, or run with the same options to resume")
+        model = model_from_payload(payload, str(checkpoint), project_id)
+        start = int(info["step"])
+        opt_state = info["optimizer"]
+        grad_stats = info.get("grad_stats")
+        report = TrainReport(**info["report"])
+        report.resumed_from = start
+        log.info("resuming from %s at step %d", checkpoint, start)
+    else:
+        model = initialise(data, options, images, masks)
+    model.to(device)
+
+    r_labels = torch.from_numpy(data.reflectance_labels).to(device)
+    s_labels = torch.from_numpy(data.shading_labels).to(device)
+    r_noise = torch.from_numpy(label_noise_std(data.reflectance_labels, np.array(model.reflectance.spec.periodic),
+                                               options.label_noise)).to(device)
+    s_noise = torch.from_numpy(label_noise_std(data.shading_labels, np.array(model.shading.spec.periodic),
+                                               options.label_noise)).to(device)
+    full = (torch.from_numpy(images).permute(0, 3, 1, 2).contiguous().to(device),
+            torch.from_numpy(masks).to(device)[:, None].float())
+    coarse = (F.avg_pool2d(full[0], 2), (F.avg_pool2d(full[1], 2) > 0.99).float())
+    cap = options.max_gaussians or int(1.25 * options.gaussians)
+    opt = torch.optim.Adam(_param_groups(model, options), eps=1e-15)
+    if opt_state is not None:
+        opt.load_state_dict(opt_state)
+    base_lrs = [g["lr"] for g in opt.param_groups]
+    grad_acc = {id(g): (torch.zeros(g.count, device=device), torch.zeros(g.count, device=device))
+                for g in (model.reflectance, model.shading)}
+    n_coarse = int(options.coarse_fraction * options.iterations)
+    densify_stop = int(options.densify_until * options.iterations)
+    if grad_stats is not None:
+        for gset, (acc, cnt) in zip((model.reflectance, model.shading), grad_stats, strict=True):
+            grad_acc[id(gset)] = (acc.to(device), cnt.to(device))
+    m = len(data)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=options.iterations, initial=start, desc="splat train", unit="step")
+    t0 = time.perf_counter()
+    loss_value = float("nan")
+    step = start
+    for step in range(start, options.iterations):
+        # Order and noise depend only on (seed, step): a resumed run sees what the killed run would have.
+        perm = np.random.default_rng(options.seed * 100003 + step // m).permutation(m)
+        j = int(perm[step % m])
+        g = torch.Generator(device="cpu").manual_seed(options.seed * 1000003 + step)
+        lr_noise = (torch.randn(r_labels.shape[1], generator=g).to(device) * r_noise[j])
+        ls_noise = (torch.randn(s_labels.shape[1], generator=g).to(device) * s_noise[j])
+        target_set = coarse if step < n_coarse else full
+        target, mask = target_set[0][j], target_set[1][j]
+        h, w = target.shape[1:]
+        frac = step / max(1, options.iterations - 1)
+        for group, base in zip(opt.param_groups, base_lrs, strict=True):
+            decay = 0.1 ** frac if group.get("name") == "means" else 1.0
+            group["lr"] = base * decay
+        out = model.render(r_labels[j] + lr_noise, s_labels[j] + ls_noise, long_side=max(h, w), image_index=j,
+                           min_weight=options.min_weight, method=options.method)
+        pred = out["image"]
+        covered = mask.sum().clamp(min=1)
+        l1 = ((pred - target).abs() * mask).sum() / (covered * 3)
+        ssim = (ssim_map(pred * mask, target * mask) * mask[0]).sum() / covered
+        log_s = torch.log(out["shading"])
+        loss = ((1 - options.ssim_weight) * l1 + options.ssim_weight * (1 - ssim)
+                + options.gauge_weight * ((log_s * mask).sum() / covered) ** 2
+                + options.shading_l1 * (log_s.abs() * mask).sum() / covered)
+        if not torch.isfinite(loss):
+            raise TrainingError(f"training diverged at step {step}: the loss is {loss.item()} "
+                                f"(image index {j}); try a smaller --lr-scale")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        loss_value = float(loss.detach())
+        with torch.no_grad():
+            for gset in (model.reflectance, model.shading):
+                gm = gset.means.grad
+                if gm is None:
+                    continue
+                if not torch.isfinite(gset.means).all() or not torch.isfinite(gset.amps).all():
+                    raise TrainingError(f"training diverged at step {step}: a parameter became NaN")
+                acc, cnt = grad_acc[id(gset)]
+                norm = gm.norm(dim=1)
+                acc += norm
+                cnt += (norm > 0).float()
+        if (options.densify_every and step > 0 and step % options.densify_every == 0 and step < densify_stop):
+            gen = torch.Generator().manual_seed(options.seed * 7919 + step)
+            _densify(model, grad_acc, options, r_labels, s_labels, cap, gen)
+            opt = torch.optim.Adam(_param_groups(model, options), eps=1e-15)
+            base_lrs = [g["lr"] for g in opt.param_groups]
+        if step % 50 == 0:
+            report.losses.append((step, loss_value))
+        if bar is not None:
+            bar.update(1)
+            if step % 20 == 0:
+                bar.set_postfix(loss=f"{loss_value:.4f}", gaussians=model.reflectance.count + model.shading.count)
+        if (checkpoint is not None and options.checkpoint_every and (step + 1) % options.checkpoint_every == 0
+                and step + 1 < options.iterations):
+            report.steps = step + 1
+            _save_checkpoint(checkpoint, model, opt, step + 1, fingerprint, report, project_id, grad_acc)
+    if bar is not None:
+        bar.close()
+    elapsed = time.perf_counter() - t0
+    done = options.iterations - start
+    report.steps = options.iterations
+    report.seconds += elapsed
+    report.steps_per_second = done / elapsed if elapsed > 0 else float("nan")
+    report.final_loss = loss_value
+    report.n_reflectance, report.n_shading = model.reflectance.count, model.shading.count
+    model.report = report
+    model.train_options = asdict(options)
+    return model
