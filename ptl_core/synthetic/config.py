@@ -58,6 +58,8 @@ class SynthConfig:
         Relative light fall-off at the image corners (0 = none).
     noise : float
         Scale of the sensor noise (0 = none).
+    parked_cars : bool
+        Whether cars park along the kerb, coming and going every few hours (transient objects).
     """
 
     n_sessions: int = 60
@@ -85,6 +87,7 @@ class SynthConfig:
     view_azimuth: float = 200.0
     vignetting: float = 0.3
     noise: float = 1.0
+    parked_cars: bool = True
 
     def __post_init__(self):
         problems = []

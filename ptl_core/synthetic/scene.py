@@ -250,6 +250,7 @@ class Scene:
         self.verge = np.zeros((H, W), bool)
         self.verge[g.y0:g.y1][verge] = True
         self.verge_tex = (0.55 + 0.45 * _tile(grass, H, W, rng)).astype(np.float32)
+        self._park(refl, relief, g, depth, rng, s)
 
         # street lamps along the pavement: poles by day, light pools by night
         lamp_field = np.zeros((H, W), np.float32)
@@ -348,6 +349,113 @@ class Scene:
             self._site_layers(rng, brick, s)
             if self.site_visible:
                 self.max_relief = max(self.max_relief, self.site_relief)
+
+    def _park(self, refl, relief, g: _Rect, depth: np.ndarray, rng, s: float) -> None:
+        """The verge is a small park: paved footpaths with benches, flower beds, and manhole covers."""
+        rows = np.arange(g.y0, g.y1)
+        # footpath: grey setts (the brick texture) with joints
+        for lo, hi in ((0.34, 0.4), (0.66, 0.7)):
+            self._footpath(refl, relief, rows[(depth >= lo) & (depth < hi)], rng, s)
+        self._flower_beds(g, rng, s)
+        self._manholes(refl, g, rng, s)
+
+    def _footpath(self, refl, relief, pr: np.ndarray, rng, s: float) -> None:
+        """A paved footpath across the park (rows ``pr``), with benches and bins along its far edge."""
+        W, H = self.canvas_size
+        ref_w = self.config.width
+        if pr.size:
+            sett = _tile(_gray_texture("brick", 0.35 * s), len(pr), W, rng)
+            refl[pr] = np.array([0.34, 0.33, 0.31], np.float32) * (0.6 + 0.4 * sett)[..., None]
+            self.verge[pr] = False
+            # benches and bins along the far edge of the path
+            bx = float(rng.uniform(0, 0.3 * ref_w))
+            while bx < W:
+                bw, bh = int(46 * s), int(14 * s)
+                y1 = int(pr[0] + 2 * s)
+                b = _Rect(int(bx), y1 - bh, int(bx) + bw, y1).clip(W, H)
+                if not b.empty:
+                    slat = (np.arange(b.y0, b.y1) // max(1, int(3 * s))) % 2 == 0
+                    seat = np.where(slat[:, None, None], np.array([0.30, 0.17, 0.08], np.float32),
+                                    np.array([0.12, 0.07, 0.04], np.float32))
+                    refl[b.y0:b.y1, b.x0:b.x1] = seat
+                    relief[b.y0:b.y1, b.x0:b.x1] = 14 * s
+                    self.verge[b.y0:b.y1, b.x0:b.x1] = False
+                cx = int(bx + bw + 20 * s)
+                c = _Rect(cx, y1 - int(20 * s), cx + int(10 * s), y1).clip(W, H)
+                if not c.empty:
+                    refl[c.y0:c.y1, c.x0:c.x1] = [0.04, 0.16, 0.08]
+                    relief[c.y0:c.y1, c.x0:c.x1] = 18 * s
+                    self.verge[c.y0:c.y1, c.x0:c.x1] = False
+                bx += float(rng.uniform(0.35, 0.6) * ref_w)
+
+    def _flower_beds(self, g: _Rect, rng, s: float) -> None:
+        """Flower beds in the verge: soil, and blossoms from spring to autumn (blended at render time)."""
+        W, H = self.canvas_size
+        ref_w, ref_h = self.config.width, self.config.height
+        yy, xx = np.mgrid[0:H, 0:W]
+        beds = np.zeros((H, W), bool)
+        n_beds = max(3, int(W * max(0, H - g.y0) / (0.08 * ref_w * ref_h)))
+        for _ in range(n_beds):
+            cx = rng.uniform(0, W)
+            cy = g.y0 + rng.uniform(0.22, max(0.3, (H - g.y0) / ref_h)) * ref_h
+            rx, ry = rng.uniform(30, 70) * s, rng.uniform(8, 18) * s
+            box = _Rect(int(cx - rx), int(cy - ry), int(cx + rx) + 1, int(cy + ry) + 1).clip(W, H)
+            if box.empty:
+                continue
+            sl = (slice(box.y0, box.y1), slice(box.x0, box.x1))
+            beds[sl] |= ((xx[sl] - cx) / rx) ** 2 + ((yy[sl] - cy) / ry) ** 2 < 1
+        beds &= self.verge
+        idx = np.flatnonzero(beds)
+        self.bed_idx = idx
+        soil_tex = _tile(_gray_texture("gravel", 0.4 * s), H, W, rng).ravel()[idx]
+        self.bed_soil = (np.array([0.11, 0.07, 0.045], np.float32) * (0.7 + 0.3 * soil_tex)[:, None])
+        # blossoms: clumps of a few pixels in one of four colours
+        clump = max(1, int(round(3 * s)))
+        blossom = rng.random((H // clump + 1, W // clump + 1)).astype(np.float32)
+        blossom = np.repeat(np.repeat(blossom, clump, axis=0), clump, axis=1)[:H, :W].ravel()[idx]
+        palette = np.array([[0.55, 0.05, 0.06], [0.7, 0.55, 0.05], [0.35, 0.1, 0.45], [0.75, 0.7, 0.65]],
+                           np.float32)
+        pick = np.minimum((blossom * 11).astype(int) % 4, 3)
+        flower = (blossom > 0.45)
+        self.bed_bloom = np.where(flower[:, None], palette[pick], self.bed_soil * 1.2 + [0.0, 0.05, 0.0])
+        self.verge[beds] = False
+
+    def _manholes(self, refl, g: _Rect, rng, s: float) -> None:
+        """Manhole covers in the road: the coins photo makes a fine cast-iron pattern."""
+        W, H = self.canvas_size
+        ref_w, ref_h = self.config.width, self.config.height
+        coins = _gray_texture("coins", 0.12 * s)
+        ch, cw = coins.shape
+        for _ in range(max(1, int(W / (0.5 * ref_w)))):
+            cx = int(rng.uniform(0, W - cw))
+            cy = int(g.y0 + rng.uniform(0.15, 0.18) * ref_h)
+            r = _Rect(cx, cy, cx + cw, cy + ch).clip(W, H)
+            if r.empty:
+                continue
+            ys, xs = np.mgrid[r.y0:r.y1, r.x0:r.x1]
+            disc = ((xs - cx - cw / 2) / (cw / 2)) ** 2 + ((ys - cy - ch / 2) / (ch / 2)) ** 2 < 1
+            patch = refl[r.y0:r.y1, r.x0:r.x1]
+            patch[disc] = (np.float32(0.12) * coins[: r.y1 - r.y0, : r.x1 - r.x0][disc])[:, None]
+
+    def _parked_cars(self, time: pd.Timestamp) -> list[tuple[int, int, int, int, np.ndarray]]:
+        """Cars parked along the kerb at ``time``: they come and go every few hours (transient objects)."""
+        if not self.config.parked_cars:
+            return []
+        W, _ = self.canvas_size
+        s = self.scale
+        bucket = int((time - pd.Timestamp("2000-01-01", tz="UTC")).total_seconds() // (5 * 3600))
+        rng = np.random.default_rng([self.config.seed, 7, bucket])
+        length, height = int(110 * s), int(38 * s)
+        y1 = int(self.y_ground + 0.125 * self.config.height)
+        cars = []
+        x = int(rng.uniform(0, length))
+        colours = np.array([[0.5, 0.03, 0.03], [0.05, 0.08, 0.25], [0.55, 0.55, 0.55], [0.03, 0.03, 0.03],
+                            [0.7, 0.7, 0.68], [0.08, 0.2, 0.1], [0.6, 0.4, 0.05]], np.float32)
+        while x < W:
+            if rng.random() < 0.45:
+                cars.append((x, y1 - height, x + length, y1, colours[rng.integers(len(colours))]))
+            x += length + int(rng.uniform(10, 60) * s)
+        return cars
 
     def _facade(self, refl, relief, sky, glow, r: _Rect, rng, brick, plaster, photos, signs, n, s) -> None:
         """One building: textured wall, a grid of windows (some lit at night), balconies, a poster."""
@@ -491,6 +599,10 @@ class Scene:
             sky[r.y0:r.y1, r.x0:r.x1][rows] = 0.0
 
         # ground: the grass verge follows the season (grass stays greener than trees); snow covers it all
+        bloom = float(np.clip(np.sin(2 * np.pi * (local.day_of_year + (182.6 if self.config.lat < 0 else 0)
+                                                  - 80) / 365.25) * 1.5, 0, 1))
+        flat = refl.reshape(-1, 3)
+        flat[self.bed_idx] = self.bed_soil * (1 - bloom) + self.bed_bloom * bloom
         g = refl[self.ground_rows]
         grass_col = 0.5 * foliage + 0.5 * np.array([0.07, 0.14, 0.04], np.float32)
         g += self.verge_g[..., None] * grass_col[None, None, :]
@@ -498,6 +610,13 @@ class Scene:
             cover = self.snow_cover_g[..., None]
             g *= 1 - cover
             g += (cover * self.snow_tex_g[..., None]) * snow_col[None, None, :]
+
+        ground = self.ground
+        cars = self._parked_cars(time)
+        if cars:
+            ground = ground.copy()
+            for x0, y0, x1, y1, colour in cars:
+                _draw_car(refl, relief, ground, x0, y0, x1, y1, colour, self.scale, snow)
 
         # trees over everything behind them (the site building included)
         tr = self.tree_rows
@@ -527,7 +646,7 @@ class Scene:
             sky_refl = (grey - self.sky_blue) * cloudy
             sky_refl += self.sky_blue
             np.copyto(refl[sr], sky_refl, where=(sky[sr] > 0.5)[..., None])
-        return {"reflectance": refl, "relief": relief, "sky": sky, "ground": self.ground,
+        return {"reflectance": refl, "relief": relief, "sky": sky, "ground": ground,
                 "snow": np.float32(snow), "floors": floors if self.site_visible else 0}
 
     # -- light -------------------------------------------------------------------------------------------
@@ -617,6 +736,36 @@ class Scene:
         shading = self.shading(surf, sun_azimuth, sun_altitude, cloud_cover)
         refl = surf["reflectance"]
         return {"image": refl * shading, "reflectance": refl, "shading": shading}
+
+
+def _draw_car(refl, relief, ground, x0: int, y0: int, x1: int, y1: int, colour: np.ndarray, s: float,
+              snow: bool) -> None:
+    """A side view of a small car: body, cabin with windows, wheels; it stands out of the ground plane."""
+    H, W = relief.shape
+    r = _Rect(x0, y0, x1, y1).clip(W, H)
+    if r.empty:
+        return
+    ys, xs = np.mgrid[r.y0:r.y1, r.x0:r.x1].astype(np.float32)
+    u = (xs - x0) / (x1 - x0)          # 0..1 along the car
+    v = (ys - y0) / (y1 - y0)          # 0 at the roof, 1 at the road
+    body = (v > 0.42) & (v < 0.85) & (u > 0.02) & (u < 0.98)
+    cabin = (v >= 0.05) & (v <= 0.42) & (u > 0.22 + 0.12 * (0.42 - v)) & (u < 0.8 - 0.1 * (0.42 - v))
+    window = cabin & (v > 0.12) & (np.abs(u - 0.5) > 0.015) & (u > 0.26) & (u < 0.76)
+    wheel_r = 0.27 * (y1 - y0)
+    wheels = np.zeros_like(body)
+    for cu in (0.2, 0.8):
+        wheels |= ((xs - (x0 + cu * (x1 - x0))) ** 2 + (ys - (y1 - wheel_r * 0.95)) ** 2) < wheel_r ** 2
+    sub = refl[r.y0:r.y1, r.x0:r.x1]
+    sub[body | cabin] = colour
+    sub[window] = [0.05, 0.06, 0.08]
+    if snow:
+        sub[cabin & (v < 0.12)] = [0.8, 0.82, 0.86]
+    lights = body & (v > 0.5) & (v < 0.6) & ((u < 0.05) | (u > 0.95))
+    sub[lights] = [0.7, 0.6, 0.3]
+    sub[wheels] = [0.02, 0.02, 0.02]
+    car = body | cabin | wheels
+    relief[r.y0:r.y1, r.x0:r.x1][car] = np.float32(45 * s)
+    ground[r.y0:r.y1, r.x0:r.x1][car] = 0.0
 
 
 def _as_utc(time) -> pd.Timestamp:
