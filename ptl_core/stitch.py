@@ -814,6 +814,12 @@ class Stitcher:
         report = StitchReport(canvas, notes=notes)
         if self.undistorter.active:
             report.notes.append(f"undistorting with K for {self.undistorter.calibration.image_size}")
+            if "undistorted" not in table.columns or not table.loc[reg_ok.index, "undistorted"].fillna(False).all():
+                # The homographies must relate undistorted pixels; ones fitted to raw keypoints misalign near
+                # the borders once the images are undistorted.
+                report.notes.append("warning: registration.parquet does not mark its homographies as fitted to "
+                                    "undistorted keypoints (column `undistorted`); register with the same "
+                                    "calibration or stitch without it")
         else:
             report.notes.append("no calibration given: images are not undistorted")
 

@@ -326,6 +326,11 @@ def test_calibration_that_does_not_fit_is_named(tmp_path):
     good = save_calibration(calibration_from_values(300, 300, 159.5, 119.5, 320, 240), tmp_path / "good.json")
     ok = st.Stitcher(undistorter=st.Undistorter.from_file(good)).run(sp.project, progress=False)
     assert ok.stitched == [0] and "undistorting" in ok.summary()
+    assert "does not mark its homographies as fitted to undistorted keypoints" in ok.summary()
+    reg = sp.project.read("registration")
+    sp.project.write("registration", reg.assign(undistorted=True))
+    again = st.Stitcher(undistorter=st.Undistorter.from_file(good)).run(sp.project, progress=False)
+    assert "does not mark" not in again.summary()
 
 
 def test_missing_tables_give_clear_errors(tmp_path):

@@ -47,7 +47,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     g.add_argument("--where", default=None, metavar="EXPR", help="filter expression (ptl_core.filters)")
     g.add_argument("--sunny", action="store_true", help="sun up and cloud cover <= 25%%")
     g.add_argument("--max-cloud", type=float, default=None, metavar="PERCENT", help="cloud cover below this")
-    g.add_argument("--sun-altitude", type=_range, default=None, metavar="MIN:MAX", help="degrees")
+    g.add_argument("--sun-altitude", type=_range, default=None, metavar="MIN:MAX",
+                   help="degrees (negative: --sun-altitude=-6:10)")
     g.add_argument("--hours", type=_range, default=None, metavar="START:END",
                    help="local time-of-day window, e.g. 11:14 or 22:2 (wraps)")
     g.add_argument("--days", type=_range, default=None, metavar="START:END",
