@@ -1,15 +1,18 @@
 """Global refinement: all images' homographies to the reference, jointly (beyond the paper).
 
 Chaining along a tree compounds each edge's error with the hop count. Panorama tools instead adjust every
-image at once against all the control points (Hugin's optimiser minimises their distance in the panorama).
-Here each registered image ``i`` has an 8-dof homography ``H_i`` (its pixels -> reference pixels; the
-reference stays the identity) and for every edge ``(i, j)`` of the graph and each of its verified inlier
-correspondences ``(p, q)`` the residual is ``pi(H_i p) - pi(H_j q)`` in reference pixels.
+image at once against all the control points, as in bundle adjustment. Here each registered image ``i`` has
+an 8-dof homography ``H_i`` (its pixels -> reference pixels; the reference stays the identity) and for every
+edge ``(i, j)`` of the graph and each of its verified inlier correspondences ``(p, q)`` the residuals are
+the reprojection errors in both images: ``pi(H_j^-1 H_i p) - q`` in image j's pixels and
+``pi(H_i^-1 H_j q) - p`` in image i's. (Residuals measured in the reference frame instead, as
+``pi(H_i p) - pi(H_j q)``, let every image far from the reference shrink towards a point: measured here,
+that biased the solution by several pixels.)
 
 The problem goes to ``scipy.optimize.least_squares`` (trust-region reflective, LSMR) with an analytic sparse
-Jacobian (16 non-zeros per residual row), a robust loss and the chained result as the start, so it scales to
-thousands of images; inliers are subsampled per edge. Coordinates are normalised per image (centre,
-half the longer side) so all parameters have similar size.
+Jacobian (16 non-zeros per residual row, derived through ``d(M^-1) = -M^-1 dM M^-1``), robust losses and the
+chained result as the start, so it scales to thousands of images; inliers are subsampled per edge.
+Coordinates are normalised per image (centre, half the longer side) so all parameters have similar size.
 
 Robustness: an edge whose correspondences disagree with the estimate (median residual) is a wrong link that
 happened to verify (repeated structure, a moved object). Edges off by more than ``max_edge_error`` pixels at
@@ -38,24 +41,31 @@ class RefineOptions:
         Run it at all (``--no-refine`` turns it off).
     max_points_per_edge : int
         Inlier correspondences kept per edge (seeded subsample).
-    loss, f_scale : str, float
-        Robust loss of ``least_squares`` and its scale in reference pixels.
+    first_loss, loss, f_scale : str, str, float
+        Robust losses of ``least_squares``: ``first_loss`` (convex, converges fast from a far start) at a
+        scale near the start's error, then ``loss`` (redescending: matched inliers have a long tail, measured
+        p95 2 px on synthetic data) at ``f_scale`` pixels.
     max_edge_error, final_edge_error : float
         Median residual (pixels) above which an edge is dropped, before and after the first solve.
     max_nfev : int
         Most function evaluations per solve.
     max_rounds : int
         Most solve / drop-inconsistent-edges rounds.
+    x_scale, tol : float
+        ``least_squares``'s parameter scale (parameters are normalised, so 1 suits) and its ftol/xtol/gtol.
     """
 
     enabled: bool = True
     max_points_per_edge: int = 60
-    loss: str = "huber"
-    f_scale: float = 1.5
+    first_loss: str = "soft_l1"
+    loss: str = "cauchy"
+    f_scale: float = 1.0
     max_edge_error: float = 150.0
     final_edge_error: float = 6.0
-    max_nfev: int = 60
+    max_nfev: int = 30
     max_rounds: int = 4
+    x_scale: str | float = 1.0
+    tol: float = 1e-6
 
 
 @dataclass
@@ -79,36 +89,33 @@ def _norm_matrix(width: float, height: float) -> np.ndarray:
     return np.array([[1 / s, 0, -(width - 1) / 2 / s], [0, 1 / s, -(height - 1) / 2 / s], [0, 0, 1]])
 
 
-def _project(m: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """pi(M p) for per-point 3x3 ``m`` (n, 3, 3) and points ``p`` (n, 2); also returns w and the result."""
-    u = m[:, 0, 0] * p[:, 0] + m[:, 0, 1] * p[:, 1] + m[:, 0, 2]
-    v = m[:, 1, 0] * p[:, 0] + m[:, 1, 1] * p[:, 1] + m[:, 1, 2]
-    w = m[:, 2, 0] * p[:, 0] + m[:, 2, 1] * p[:, 1] + m[:, 2, 2]
-    xy = np.stack([u / w, v / w], axis=1)
-    return xy, w, xy
+def _transfer(m_a: np.ndarray, g_b: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``pi(G_b M_a p)`` for per-point matrices and its Jacobians w.r.t. the 8 parameters of M_a and M_b.
 
-
-def _point_jacobian(p: np.ndarray, w: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """d pi(M p) / d (m0..m7) for each point: (n, 2, 8)."""
+    With ``z = G_b M_a p`` and ``G_b = M_b^-1``: ``dz/dM_a[r, c] = G_b[:, r] p_c`` and
+    ``dz/dM_b[r, c] = -G_b[:, r] z_c`` (from ``dG = -G dM G``).
+    """
     n = len(p)
-    j = np.zeros((n, 2, 8))
-    x, y = p[:, 0], p[:, 1]
-    j[:, 0, 0], j[:, 0, 1], j[:, 0, 2] = x / w, y / w, 1 / w
-    j[:, 1, 3], j[:, 1, 4], j[:, 1, 5] = x / w, y / w, 1 / w
-    j[:, 0, 6], j[:, 0, 7] = -xy[:, 0] * x / w, -xy[:, 0] * y / w
-    j[:, 1, 6], j[:, 1, 7] = -xy[:, 1] * x / w, -xy[:, 1] * y / w
-    return j
+    ph = np.c_[p, np.ones(n)]
+    z = np.einsum("nij,nj->ni", g_b @ m_a, ph)
+    w = z[:, 2]
+    xy = z[:, :2] / w[:, None]
+    proj = np.zeros((n, 2, 3))
+    proj[:, 0, 0] = proj[:, 1, 1] = 1 / w
+    proj[:, 0, 2] = -z[:, 0] / w**2
+    proj[:, 1, 2] = -z[:, 1] / w**2
+    ja = np.einsum("nar,nc->narc", g_b, ph).reshape(n, 3, 9)[:, :, :8]
+    jb = -np.einsum("nar,nc->narc", g_b, z).reshape(n, 3, 9)[:, :, :8]
+    return xy, proj @ ja, proj @ jb
 
 
 def residual_norms(h: dict[int, np.ndarray], points: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]],
                    ) -> dict[tuple[int, int], np.ndarray]:
-    """Per edge, ``|pi(H_i p) - pi(H_j q)|`` (reference pixels) of its correspondences."""
+    """Per edge, the transfer error ``|pi(H_j^-1 H_i p) - q|`` (pixels of image j) of its correspondences."""
     out = {}
     for (a, b), (p, q) in points.items():
         if a in h and b in h:
-            pa = _apply(h[a], p)
-            pb = _apply(h[b], q)
-            out[(a, b)] = np.linalg.norm(pa - pb, axis=1)
+            out[(a, b)] = np.linalg.norm(_apply(np.linalg.inv(h[b]) @ h[a], p) - q, axis=1)
     return out
 
 
@@ -157,9 +164,8 @@ def refine_homographies(h: dict[int, np.ndarray], reference: int, sizes: dict[in
     start_r = np.concatenate([norms[e] for e in edges]) if edges else np.zeros(1)
     f_first = float(np.clip(np.percentile(start_r, 75), options.f_scale, 50.0))
     for round_ in range(options.max_rounds):
-        result = _solve(h, reference, sizes, edges, options, f_scale=f_first)
-        if f_first > options.f_scale:
-            result = _solve(result, reference, sizes, edges, options, f_scale=options.f_scale)
+        result = _solve(h, reference, sizes, edges, options, f_scale=f_first, loss=options.first_loss)
+        result = _solve(result, reference, sizes, edges, options, f_scale=options.f_scale, loss=options.loss)
         med = {e: float(np.median(r)) for e, r in residual_norms(result, edges).items()}
         worst = max(med.values(), default=0.0)
         if worst <= options.final_edge_error or round_ == options.max_rounds - 1:
@@ -187,13 +193,12 @@ def _stats(r: np.ndarray) -> tuple[float, float]:
 
 def _solve(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[float, float]],
            edges: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], options: RefineOptions,
-           f_scale: float) -> dict[int, np.ndarray]:
+           f_scale: float, loss: str) -> dict[int, np.ndarray]:
     free = sorted(k for k in h if k != reference)
     if not free or not edges:
         return h
     col = {k: c for c, k in enumerate(free)}
     n_ref = _norm_matrix(*sizes[reference])
-    s_ref = 1.0 / n_ref[0, 0]
     norm = {k: _norm_matrix(*sizes[k]) for k in h}
     # start: M_i = N_ref H_i N_i^-1, scaled so M[2, 2] == 1
     m0 = np.empty((len(free), 9))
@@ -202,49 +207,52 @@ def _solve(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[floa
         m0[col[k]] = (m / m[2, 2]).ravel()
     x0 = m0[:, :8].ravel()
 
-    ia, ib, pa, pb = [], [], [], []
+    # both directions of every correspondence: p (image a) -> image b and q (image b) -> image a
+    src, dst, pts, obs, scale = [], [], [], [], []
     for (a, b), (p, q) in edges.items():
-        ia.append(np.full(len(p), col.get(a, -1)))
-        ib.append(np.full(len(p), col.get(b, -1)))
-        pa.append(_apply(norm[a], p))
-        pb.append(_apply(norm[b], q))
-    ia, ib = np.concatenate(ia), np.concatenate(ib)
-    pa, pb = np.concatenate(pa), np.concatenate(pb)
-    n = len(ia)
+        pa, pb = _apply(norm[a], p), _apply(norm[b], q)
+        for i, j, x, y in ((a, b, pa, pb), (b, a, pb, pa)):
+            src.append(np.full(len(x), col.get(i, -1)))
+            dst.append(np.full(len(x), col.get(j, -1)))
+            pts.append(x)
+            obs.append(y)
+            scale.append(np.full(len(x), 1.0 / norm[j][0, 0]))  # back to pixels of the target image
+    src, dst = np.concatenate(src), np.concatenate(dst)
+    pts, obs = np.concatenate(pts), np.concatenate(obs)
+    scale = np.concatenate(scale)[:, None]
+    n = len(src)
     eye = np.eye(3)
 
-    def mats(x: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    def mats(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         full = np.c_[x.reshape(-1, 8), np.ones(len(free))].reshape(-1, 3, 3)
-        out = np.empty((len(idx), 3, 3))
-        fixed = idx < 0
-        out[fixed] = eye
-        out[~fixed] = full[idx[~fixed]]
-        return out
+        full = np.concatenate([full, eye[None]])  # index -1: the reference, fixed at the identity
+        inv = np.linalg.inv(full)
+        return full[src], inv[dst], full, inv
 
     def fun(x: np.ndarray) -> np.ndarray:
-        xa, _, _ = _project(mats(x, ia), pa)
-        xb, _, _ = _project(mats(x, ib), pb)
-        return ((xa - xb) * s_ref).ravel()
+        m_a, g_b, _, _ = mats(x)
+        z = np.einsum("nij,nj->ni", g_b @ m_a, np.c_[pts, np.ones(n)])
+        return ((z[:, :2] / z[:, 2:] - obs) * scale).ravel()
 
     rows = np.repeat(np.arange(2 * n), 8).reshape(n, 2, 8)
+    par = np.arange(8)[None, None, :]
 
     def jac(x: np.ndarray) -> csr_matrix:
-        xa, wa, _ = _project(mats(x, ia), pa)
-        xb, wb, _ = _project(mats(x, ib), pb)
-        ja = _point_jacobian(pa, wa, xa) * s_ref
-        jb = -_point_jacobian(pb, wb, xb) * s_ref
+        m_a, g_b, _, _ = mats(x)
+        _, ja, jb = _transfer(m_a, g_b, pts)
         parts_r, parts_c, parts_v = [], [], []
-        for idx, jj in ((ia, ja), (ib, jb)):
+        for idx, jj in ((src, ja), (dst, jb)):
             ok = idx >= 0
-            cols = (idx[ok, None, None] * 8 + np.arange(8)[None, None, :]).repeat(2, axis=1)
+            cols = np.broadcast_to(idx[ok, None, None] * 8 + par, (int(ok.sum()), 2, 8))
             parts_r.append(rows[ok].ravel())
             parts_c.append(cols.ravel())
-            parts_v.append(jj[ok].ravel())
+            parts_v.append((jj[ok] * scale[ok, :, None]).ravel())
         return csr_matrix((np.concatenate(parts_v), (np.concatenate(parts_r), np.concatenate(parts_c))),
                           shape=(2 * n, 8 * len(free)))
 
-    sol = least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", loss=options.loss,
-                        f_scale=f_scale, x_scale="jac", max_nfev=options.max_nfev)
+    sol = least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", loss=loss,
+                        f_scale=f_scale, x_scale=options.x_scale, max_nfev=options.max_nfev,
+                        ftol=options.tol, xtol=options.tol, gtol=options.tol)
     out = dict(h)
     full = np.c_[sol.x.reshape(-1, 8), np.ones(len(free))].reshape(-1, 3, 3)
     inv_ref = np.linalg.inv(n_ref)

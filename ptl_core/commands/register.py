@@ -1,0 +1,65 @@
+"""Register every image of a project into one reference image's pixel frame.
+
+SIFT features (pycolmap, into PROJECT/colmap.db), session-aware pair selection, matching with geometric
+verification, the alignment graph (homography edges scored by inliers), a shortest-path tree from the most
+central image and a joint least-squares refinement of all homographies. Writes PROJECT/registration.parquet
+(or --out) and PROJECT/graph/. Re-running after adding photos extracts and matches only what is new.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from ptl_core.baselines import STRATEGIES
+from ptl_core.features import FeatureOptions, MatchOptions
+from ptl_core.graph import GraphOptions
+from ptl_core.pairs import PairOptions
+from ptl_core.refine import RefineOptions
+from ptl_core.register import RegistrationOptions, register
+
+log = logging.getLogger(__name__)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("project", metavar="PROJECT_DIR", help="project folder (made by `ptl ingest`)")
+    parser.add_argument("--strategy", choices=STRATEGIES, default="graph",
+                        help="graph (default) or the paper's baselines all-to-one / sequential")
+    parser.add_argument("--max-image-size", type=int, default=1024, help="longer side for SIFT (default 1024)")
+    parser.add_argument("--max-features", type=int, default=4096, help="SIFT features per image (default 4096)")
+    parser.add_argument("--exhaustive", action="store_true", help="match all pairs (small sets only)")
+    parser.add_argument("--reference", metavar="IMAGE", default=None,
+                        help="reference image (catalog `image` or image_id); default: most central")
+    parser.add_argument("--no-refine", action="store_true", help="skip the joint refinement")
+    parser.add_argument("--out", metavar="FILE", default=None,
+                        help="output table (.parquet or .csv; default PROJECT/registration.parquet)")
+    parser.add_argument("--session-window", type=int, default=20,
+                        help="primaries matched with the primaries of this many sessions before/after")
+    parser.add_argument("--secondary-window", type=int, default=4,
+                        help="secondaries matched with every image of this many sessions before/after")
+    parser.add_argument("--global-primaries", type=int, default=25,
+                        help="primaries spread over time that are matched with every primary")
+    parser.add_argument("--primary-by-centrality", action="store_true",
+                        help="pick each session's primary as its most central image (unlabelled folders)")
+
+
+def options_from_args(args: argparse.Namespace) -> RegistrationOptions:
+    """The RegistrationOptions the command-line flags ask for."""
+    return RegistrationOptions(
+        features=FeatureOptions(max_image_size=args.max_image_size, max_features=args.max_features),
+        matching=MatchOptions(),
+        pairs=PairOptions(session_window=args.session_window, secondary_window=args.secondary_window,
+                          global_primaries=args.global_primaries, exhaustive=args.exhaustive),
+        graph=GraphOptions(reference=args.reference),
+        refine=RefineOptions(enabled=not args.no_refine),
+        strategy=args.strategy,
+        primary_by_centrality=args.primary_by_centrality,
+        out=args.out,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    result = register(args.project, options_from_args(args))
+    print(result.summary())
+    print(f"wrote {result.out_path}")
+    return 0
