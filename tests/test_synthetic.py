@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 from datetime import UTC, datetime, timedelta
 
@@ -171,7 +172,10 @@ def _sun(scene, local):
 
 def test_shadows_move_between_morning_and_evening(scene):
     # the view looks south-south-west: morning sun lights the facades from behind the camera, evening sun
-    # stands behind the buildings and their shadows fall across the pavement
+    # stands behind the buildings and their shadows fall across the pavement (parked cars, which shadow the
+    # pavement in the morning, are left out)
+    scene = synthetic.Scene(dataclasses.replace(scene.config, parked_cars=False), scene.canvas_size, scene.H_ref,
+                            scene.K)
     t_am, az_am, alt_am = _sun(scene, "2025-06-21 08:00")
     t_pm, az_pm, alt_pm = _sun(scene, "2025-06-21 19:30")
     am = scene.render(t_am, az_am, alt_am, 0.0)["shading"][..., 0]
@@ -300,3 +304,18 @@ def test_presets():
     assert gaps.between(7 * 60, 13 * 60).all()
     hard = synthetic.preset("hard")
     assert hard.night_fraction > synthetic.preset("demo").night_fraction and hard.construction
+
+
+def test_parked_cars_come_and_go(scene):
+    y = scene.y_ground
+    band = slice(y + int(0.045 * scene.config.height), y + int(0.125 * scene.config.height))
+    t0 = pd.Timestamp("2000-01-01", tz="UTC") + pd.Timedelta(hours=5 * 50000 + 1)  # a parking period's start
+    same = [scene.surfaces(t, 20.0)["reflectance"][band] for t in (t0, t0 + pd.Timedelta(hours=2))]
+    later = scene.surfaces(t0 + pd.Timedelta(days=2), 20.0)["reflectance"][band]
+    assert np.array_equal(same[0], same[1])
+    assert np.abs(later - same[0]).max(axis=2).mean() > 0.02
+    still = synthetic.Scene(dataclasses.replace(scene.config, parked_cars=False), scene.canvas_size, scene.H_ref,
+                            scene.K)
+    a = still.surfaces(t0, 20.0)["reflectance"][band]
+    b = still.surfaces(t0 + pd.Timedelta(days=2), 20.0)["reflectance"][band]
+    assert np.array_equal(a, b)
