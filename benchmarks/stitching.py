@@ -128,7 +128,8 @@ def openstitching_full(images8, truth8):
     from stitching import Stitcher
 
     t = time.perf_counter()
-    pano = Stitcher(detector="sift", confidence_threshold=0.3, crop=False).stitch(
+    # warper "plane": the truth canvas is a plane, so its panorama is one homography away from the truth
+    pano = Stitcher(detector="sift", confidence_threshold=0.3, crop=False, warper_type="plane").stitch(
         [cv2.cvtColor(i, cv2.COLOR_RGB2BGR) for i in images8])
     seconds = time.perf_counter() - t
     sift = cv2.SIFT_create(4000)
@@ -397,7 +398,10 @@ def main(argv=None) -> int:
                       f"{v['mean_seconds']:.3f} s/session  ({v['sessions_scored']} sessions, "
                       f"{v['failures']} failed)")
         if "speed" in parts:
+            load_before = os.getloadavg()[0]
             result["speed"] = speed(tmp)
+            # The machine is shared: the load average says how contended these timings were.
+            result["speed"]["load_average_1min"] = [load_before, os.getloadavg()[0]]
             sp = result["speed"]
             print(f"speed: stitch_session {sp['stitch_session_seconds_per_session']:.2f} s/session, project step "
                   f"{sp['project_step_seconds_per_session']:.2f} s/session "
