@@ -87,7 +87,7 @@ def openstitching_compose(images8, homs, canvas):
 
     warped, masks, corners, sizes = [], [], [], []
     for img, H in zip(images8, homs, strict=True):
-        roi = st._roi(H, img.shape[1], img.shape[0], canvas)
+        roi = st.canvas_roi(H, img.shape[1], img.shape[0], canvas)
         x0, y0, x1, y1 = roi
         T = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]])
         bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)

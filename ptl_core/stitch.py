@@ -433,7 +433,8 @@ class Panorama:
         return np.round(np.clip(self.coverage, 0, 1) * 255.0).astype(np.uint8)
 
 
-def _roi(H: np.ndarray, width: int, height: int, canvas: Canvas) -> tuple[int, int, int, int] | None:
+def canvas_roi(H: np.ndarray, width: int, height: int, canvas: Canvas) -> tuple[int, int, int, int] | None:
+    """(x0, y0, x1, y1) of the canvas pixels a ``width`` x ``height`` image covers under ``H``; None if none."""
     q = project_points(H, image_corners(width, height))
     x0 = max(0, int(np.floor(q[:, 0].min())))
     y0 = max(0, int(np.floor(q[:, 1].min())))
@@ -548,7 +549,7 @@ def stitch_session(images: Sequence[np.ndarray], homographies: Sequence[np.ndarr
         except BadHomographyError as exc:
             skipped[i] = str(exc)
             continue
-        roi = _roi(H, w, h, canvas)
+        roi = canvas_roi(H, w, h, canvas)
         if roi is None:
             skipped[i] = f"{names[i]}: falls entirely outside the canvas"
             continue
