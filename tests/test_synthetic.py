@@ -304,6 +304,8 @@ def test_presets():
     assert gaps.between(7 * 60, 13 * 60).all()
     hard = synthetic.preset("hard")
     assert hard.night_fraction > synthetic.preset("demo").night_fraction and hard.construction
+    shots, scene, _ = synthetic.plan(synthetic.preset("hard", n_sessions=12, width=160, height=120))
+    assert shots["night"].sum() >= 3 and len(scene.snow_days) > 20
 
 
 def test_parked_cars_come_and_go(scene):
