@@ -118,8 +118,18 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
     }
   };
 
+  let lastInteraction = -1e9;
+  const interact = (): void => {
+    lastInteraction = performance.now();
+    renderer.interacting = true;
+    dirty = true;
+  };
   const frame = (): void => {
     rafId = requestAnimationFrame(frame);
+    if (renderer.interacting && performance.now() - lastInteraction > 200) {
+      renderer.interacting = false; // still for a moment: draw every edge again
+      dirty = true;
+    }
     if (!dirty) return;
     dirty = false;
     const f0 = performance.now();
@@ -311,7 +321,7 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
       box.style.height = `${Math.abs(y - drag.y) * k}px`;
     } else {
       renderer.center = [drag.cx - (x - drag.x) / renderer.scale, drag.cy - (y - drag.y) / renderer.scale];
-      dirty = true;
+      interact();
     }
   });
   canvas.addEventListener("pointerup", (ev) => {
@@ -354,7 +364,7 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
     // Keep the world point under the cursor fixed while zooming.
     const [nx, ny] = renderer.screenToWorld(x, y);
     renderer.center = [renderer.center[0] + wx - nx, renderer.center[1] + wy - ny];
-    dirty = true;
+    interact();
   }, { passive: false });
   treeButton.addEventListener("click", () => {
     model.set("tree_only", !model.get("tree_only"));

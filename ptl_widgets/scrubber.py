@@ -1,25 +1,26 @@
 """SplatScrubber: scrub a time-splatting model through dates, times of day, sun angles and cloud cover.
 
-The model (``ptl_core.splat.model.SplatModel``) goes to the browser once, as two binary buffers of per-Gaussian
-records (``pack_gaussians``); the browser renders it with WebGL2 (``js/lib/splat_render.ts``), evaluating the
-label weights in the shader, so moving a slider never waits for the kernel. Sliders: date, day of year and
-time of day (the sun angle follows from the scene's location, by NOAA's formula in the browser and pvlib
-here: they agree to about 0.02 degrees), or the sun's azimuth/altitude directly, and cloud cover. Views: image,
-reflectance, shading, or all three side by side; *relight* takes the reflectance from a second date. Play
-buttons sweep a day or the project's time range. Where WebGL2 float rendering is unavailable the browser
-says so (``webgl``) and this side renders JPEG frames with the model's own torch renderer.
+The model goes to the browser once, in the time-splatting step's browser export (``ptl_core.splat.export``:
+``splat.json`` + ``splat.bin``; formulas in that module's docstring), repacked here into per-Gaussian records
+of whole RGBA float texels (``pack_set``) and sent as two binary buffers. The browser renders them with WebGL2
+(``js/lib/splat_render.ts``), evaluating the label weights in the shader, so moving a slider never waits for
+the kernel. Sliders: date, day of year and time of day (the sun angle follows from the scene's location, by
+NOAA's formula in the browser and pvlib here: they agree to about 0.02 degrees), or the sun's azimuth/altitude
+directly, and cloud cover. Views: image, reflectance, shading, or all three side by side; *relight* takes the
+reflectance from a second date. Play buttons sweep a day or the project's time range. Where WebGL2 float
+rendering is unavailable the browser says so (``webgl``) and this side renders JPEG frames with the export's
+reference renderer (``ptl_core.splat.export``).
 
 Next to the reconstruction is the nearest real capture (the session whose labels are closest to the
 current ones, by the model's normalised label distance), so the user can tell data from what is filled in.
 
 Record layout of one Gaussian (float32, padded to whole RGBA texels)::
 
-    mean_x, mean_y, conic_a, conic_b | conic_c, half_width, amp_0, amp_1 | amp_2, 0, 0, 0 |
-    label_mean[k], precision upper triangle row by row [k(k+1)/2], shift row x [k], shift row y [k], pad
+    mean_x, mean_y, conic_a, conic_b | conic_c, radius, amp_0, amp_1 | amp_2, 0, 0, 0 |
+    label_mean[k], label_prec[k(k+1)/2], shift row x [k], shift row y [k], pad
 
-``conic`` is the inverse image covariance and ``half_width`` the 3-sigma radius, both in canvas pixels (as
-``ptl_core.splat.raster.conic_from_scales`` gives them); the precision is ``(L D L^T)^-1`` of the label
-covariance and the shift the moving-mean matrix ``B`` (zero without ``moving_mean``).
+with the export's arrays (canvas pixels; ``label_prec`` its packed upper triangle; ``shift`` zero without
+``moving_mean``; shading's single amplitude in ``amp_0``).
 """
 
 from __future__ import annotations
@@ -41,53 +42,73 @@ log = logging.getLogger(__name__)
 VIEWS = ("side by side", "image", "reflectance", "shading")
 
 
-def pack_gaussians(gset) -> tuple[np.ndarray, int]:
-    """Per-Gaussian float32 records of a ``GaussianSet`` for the WebGL renderer; returns (records, texels).
+def pack_set(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, int]:
+    """Records of one exported Gaussian set (``read_export(...)["arrays"][name]``); returns (records, texels).
 
-    ``records`` has shape (N, texels * 4); see the module docstring for the layout.
+    ``records`` is float32 of shape (N, texels * 4); see the module docstring for the layout.
     """
-    import torch
-
-    from ptl_core.splat.model import ldl_matrices
-    from ptl_core.splat.raster import conic_from_scales
-
-    with torch.no_grad():
-        n, k = gset.count, gset.spec.dim
-        conic, half = conic_from_scales(gset.scales(), gset.angles)
-        amps = torch.zeros(n, 3)
-        amps[:, : gset.channels] = gset.amps[:, :3]
-        _, prec = ldl_matrices(gset.label_lower_used(), gset.label_diag())
-        rows, cols = np.triu_indices(k)
-        upper = prec[:, rows, cols]
-        shift = gset.shift if gset.options.moving_mean else torch.zeros(n, 2, k)
-        head = torch.cat([gset.means, conic[:, :2], conic[:, 2:], half[:, None], amps, torch.zeros(n, 3)], dim=1)
-        tail = torch.cat([gset.label_mean, upper, shift[:, 0, :], shift[:, 1, :]], dim=1)
-        texels = 3 + -(-tail.shape[1] // 4)
-        out = np.zeros((n, texels * 4), np.float32)
-        out[:, :12] = head.numpy()
-        out[:, 12:12 + tail.shape[1]] = tail.numpy()
+    mean = np.asarray(arrays["mean"], np.float32)
+    n = len(mean)
+    k = arrays["label_mean"].shape[1]
+    amp = np.zeros((n, 3), np.float32)
+    amp[:, : arrays["amp"].shape[1]] = arrays["amp"][:, :3]
+    shift = arrays.get("shift")
+    shift = np.zeros((n, 2, k), np.float32) if shift is None else np.asarray(shift, np.float32)
+    head = np.concatenate([mean, arrays["conic"], arrays["radius"][:, None], amp, np.zeros((n, 3))], axis=1)
+    tail = np.concatenate([arrays["label_mean"], arrays["label_prec"], shift[:, 0], shift[:, 1]], axis=1)
+    texels = 3 + -(-tail.shape[1] // 4)
+    out = np.zeros((n, texels * 4), np.float32)
+    out[:, :12] = head
+    out[:, 12:12 + tail.shape[1]] = tail
     return out, texels
 
 
-def model_spec(model, long_side: int | None) -> dict:
-    """JSON part of the export: sizes, label names, normalisation, white-balance weights, exposure."""
-    import torch
+def export_of(model) -> dict:
+    """The browser export of a ``SplatModel`` (written to a temporary folder and read back)."""
+    import tempfile
 
-    from ptl_core.splat.data import LABEL_NORMALISATION
+    from ptl_core.splat.export import read_export, write_export
 
-    h, w, scale = model.output_size(long_side)
-    with torch.no_grad():
-        exposure = float(model.exposure(None))
-        wb = {"w1": model.wb_hidden.weight.tolist(), "b1": model.wb_hidden.bias.tolist(),
-              "w2": model.wb_out.weight.tolist(), "b2": model.wb_out.bias.tolist()}
+    with tempfile.TemporaryDirectory(prefix="ptl-scrub-") as tmp:
+        write_export(model, tmp)
+        export = read_export(tmp)
+    return export
 
-    def set_spec(gset):
-        return {"count": gset.count, "names": list(gset.spec.names), "periodic": list(gset.spec.periodic)}
 
-    return {"out_size": [h, w], "scale": float(scale), "canvas_size": list(model.canvas_size),
-            "reflectance": set_spec(model.reflectance), "shading": set_spec(model.shading),
-            "normalisation": {k: [float(d), bool(p)] for k, (d, p) in LABEL_NORMALISATION.items()},
-            "wb": wb, "exposure": exposure}
+def export_spec(export: dict, long_side: int | None) -> dict:
+    """JSON part for the browser: output size and scale, label names/normalisation, white balance, exposure."""
+    h0, w0 = export["canvas"]["height"], export["canvas"]["width"]
+    scale = 1.0 if long_side is None else long_side / max(h0, w0)
+    norm = {}
+    sets = {}
+    for name in ("reflectance", "shading"):
+        block = export["labels"][name]
+        for label, div, per in zip(block["names"], block["divisor"], block["periodic"], strict=True):
+            norm[label] = [float(div), bool(per)]
+        sets[name] = {"count": export["sets"][name]["count"], "names": list(block["names"]),
+                      "periodic": [bool(p) for p in block["periodic"]]}
+    return {"out_size": [max(1, round(h0 * scale)), max(1, round(w0 * scale))], "scale": float(scale),
+            "canvas_size": [h0, w0], "normalisation": norm, "wb": export["white_balance"],
+            "exposure": float(export["exposure"]), **sets}
+
+
+def render_views(export: dict, reflectance_labels: np.ndarray, shading_labels: np.ndarray,
+                 long_side: int | None) -> dict[str, np.ndarray]:
+    """``image``, ``reflectance``, ``shading`` (H, W, 3) linear float32 of an export, by its reference renderer."""
+    from ptl_core.splat.export import _set_image, render_export  # _set_image: the per-set half of it
+
+    h0, w0 = export["canvas"]["height"], export["canvas"]["width"]
+    s = 1.0 if long_side is None else long_side / max(h0, w0)
+    h, w = max(1, round(h0 * s)), max(1, round(w0 * s))
+    labels = export["labels"]
+    refl = _set_image(export["arrays"]["reflectance"], labels["reflectance"]["periodic"],
+                      np.asarray(reflectance_labels, np.float64), h, w, s)
+    lo, hi = export["shading_log_clamp"]
+    shade = np.exp(np.clip(_set_image(export["arrays"]["shading"], labels["shading"]["periodic"],
+                                      np.asarray(shading_labels, np.float64), h, w, s), lo, hi))
+    image = render_export(export, reflectance_labels, shading_labels, long_side)
+    as_hwc = lambda a: np.repeat(np.moveaxis(a, 0, 2), 3 // a.shape[0], axis=2).astype(np.float32)  # noqa: E731
+    return {"image": as_hwc(image), "reflectance": as_hwc(refl), "shading": as_hwc(shade)}
 
 
 def sun_at(time_utc, lat: float, lon: float) -> tuple[float, float]:
@@ -98,13 +119,26 @@ def sun_at(time_utc, lat: float, lon: float) -> tuple[float, float]:
     return float(sp["sun_azimuth"].iloc[0]), float(sp["sun_altitude"].iloc[0])
 
 
-def load_project_model(project: Project):
-    """The trained model of a project folder (``ptl splat train`` output)."""
-    try:
-        from ptl_core.splat import export as splat_export
-    except ImportError as exc:
-        raise FileNotFoundError(f"{project.root}: no model loader (ptl_core.splat.export) in this build") from exc
-    return splat_export.load_model(project)
+EXPORT_PLACES = ("splat/export", "splat")  # where a project keeps splat.json, first match wins
+MODEL_PLACES = ("splat/model.pt",)
+
+
+def load_project_export(project: Project) -> dict:
+    """A project's browser export (``splat/export/splat.json`` or ``splat/splat.json``), else its saved model
+    (``splat/model.pt``) exported on the fly."""
+    from ptl_core.splat.export import read_export
+
+    for place in EXPORT_PLACES:
+        if (project.root / place / "splat.json").exists():
+            return read_export(project.root / place)
+    for place in MODEL_PLACES:
+        if (project.root / place).exists():
+            from ptl_core.splat.model import load_model
+
+            return export_of(load_model(project.root / place))
+    raise FileNotFoundError(f"{project.root}: no splat model (looked for "
+                            f"{', '.join(p + '/splat.json' for p in EXPORT_PLACES)}, {', '.join(MODEL_PLACES)}); "
+                            "run `ptl splat train` and `ptl splat export`")
 
 
 class SplatScrubber(anywidget.AnyWidget):
@@ -112,9 +146,9 @@ class SplatScrubber(anywidget.AnyWidget):
 
     Parameters
     ----------
-    project : str, Path, Project or SplatModel
-        A project folder (its trained model is loaded; its catalog, labels and panoramas give the time range,
-        location and nearest captures) or a model object.
+    project : str, Path, Project, SplatModel or export dict
+        A project folder (its export or trained model is loaded; its catalog, labels and panoramas give the
+        time range, location and nearest captures), a model object or ``read_export(folder)``.
     long_side : int, optional
         Longer side of the rendered view in pixels (default 512; None renders at canvas size).
     lat, lon, utc_offset_min : float, optional
@@ -155,17 +189,18 @@ class SplatScrubber(anywidget.AnyWidget):
         from ptl_core.splat.model import SplatModel
 
         if isinstance(project, SplatModel):
-            self.project, self.model = None, project
+            self.project, self.export = None, export_of(project)
+        elif isinstance(project, dict):
+            self.project, self.export = None, project
         else:
             self.project = as_project(project)
-            self.model = load_project_model(self.project)
-        self.model.eval()
+            self.export = load_project_export(self.project)
         self.long_side = long_side
         self._samples = self._sample_labels()
         lat, lon, offset, t0, t1 = self._scene(lat, lon, utc_offset_min, time_range)
-        refl, refl_texels = pack_gaussians(self.model.reflectance)
-        shade, shade_texels = pack_gaussians(self.model.shading)
-        spec = model_spec(self.model, long_side)
+        refl, refl_texels = pack_set(self.export["arrays"]["reflectance"])
+        shade, shade_texels = pack_set(self.export["arrays"]["shading"])
+        spec = export_spec(self.export, long_side)
         spec["reflectance"]["texels"] = refl_texels
         spec["shading"]["texels"] = shade_texels
         with self.hold_sync():
@@ -236,18 +271,14 @@ class SplatScrubber(anywidget.AnyWidget):
         now = self.raw_labels()
         refl = self.raw_labels(self.relight_time_ms) if self.relight else now
         refl = {**now, "t": refl["t"]}
-        return (normalise_labels(refl, self.model.reflectance.spec.names)[0],
-                normalise_labels(now, self.model.shading.spec.names)[0])
+        return (normalise_labels(refl, self.export["labels"]["reflectance"]["names"])[0],
+                normalise_labels(now, self.export["labels"]["shading"]["names"])[0])
 
     def render(self) -> dict[str, np.ndarray]:
-        """The current state rendered by the model's torch renderer: ``image``, ``reflectance``, ``shading``
-        as (H, W, 3) linear float32 (shading repeated over 3 channels)."""
-        import torch
-
+        """The current state by the export's reference renderer: ``image``, ``reflectance``, ``shading`` as
+        (H, W, 3) linear float32 (shading repeated over 3 channels)."""
         lr, ls = self.label_vectors()
-        with torch.no_grad():
-            out = self.model.render(lr, ls, long_side=self.long_side)
-        return {k: np.repeat(v.permute(1, 2, 0).numpy(), 3 // v.shape[0], axis=2) for k, v in out.items()}
+        return render_views(self.export, lr, ls, self.long_side)
 
     def render_srgb(self) -> np.ndarray:
         """What the browser shows for ``view``: uint8 sRGB, views side by side."""
@@ -272,7 +303,7 @@ class SplatScrubber(anywidget.AnyWidget):
             return None
         from ptl_core.splat.data import LABEL_NORMALISATION, normalise_labels
 
-        names = [n for n in self.model.shading.spec.names if n in self._samples]
+        names = [n for n in self.export["labels"]["shading"]["names"] if n in self._samples]
         samples = self._samples.dropna(subset=names)
         if samples.empty:
             return None
@@ -328,4 +359,4 @@ def _session_jpeg(root: str, session: int, long_side: int) -> bytes:
     return _jpeg(read_image(proj.image_path(str(rows["image"].iloc[0])), max_size=long_side))
 
 
-__all__ = ["SplatScrubber", "model_spec", "pack_gaussians", "sun_at"]
+__all__ = ["SplatScrubber", "export_of", "export_spec", "load_project_export", "pack_set", "render_views", "sun_at"]

@@ -87,35 +87,40 @@ def shader_render(records: np.ndarray, k: int, periodic: list[bool], labels: np.
 
 
 @pytest.mark.parametrize("moving_mean", [True, False])
-def test_packed_records_reproduce_the_model_render(moving_mean):
+def test_packed_records_reproduce_the_export_and_model_render(moving_mean):
     from ptl_core.splat.data import normalise_labels
-    from ptl_widgets.scrubber import pack_gaussians
+    from ptl_widgets.scrubber import export_of, pack_set, render_views
 
     model = random_model(n_refl=120, n_shade=80, moving_mean=moving_mean)
+    export = export_of(model)
     raw = {"t": 0.4, "sun_azimuth": 355.0, "sun_altitude": 35.0, "cloud_cover": 40.0}
     lr = normalise_labels(raw, model.reflectance.spec.names)[0]
     ls = normalise_labels(raw, model.shading.spec.names)[0]
     h, w, scale = model.output_size(40)
-    with torch.no_grad():
-        ref = model.render(lr, ls, long_side=40, method="dense")
-    rec, texels = pack_gaussians(model.reflectance)
+    views = render_views(export, lr, ls, 40)
+    assert views["image"].shape == (h, w, 3) == (30, 40, 3)
+    rec, texels = pack_set(export["arrays"]["reflectance"])
     assert rec.shape == (120, texels * 4) and rec.dtype == np.float32 and texels == 4
     refl = shader_render(rec, 1, [False], lr, h, w, scale, 3)
-    np.testing.assert_allclose(refl, ref["reflectance"].permute(1, 2, 0).numpy(), atol=2e-5)
-    rec, texels = pack_gaussians(model.shading)
-    assert texels == 9  # 12 head floats + 4 means + 10 precision + 8 shift = 34 -> 9 texels
+    np.testing.assert_allclose(refl, views["reflectance"], atol=2e-5)
+    rec, texels = pack_set(export["arrays"]["shading"])
+    assert texels == 9  # 12 head + 4 means + 10 precision + 8 shift (zeros when fixed) floats
     log_s = shader_render(rec, 4, [False, True, False, False], ls, h, w, scale, 1)[..., 0]
-    np.testing.assert_allclose(np.exp(np.clip(log_s, -8, 4)), ref["shading"][0].numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.exp(np.clip(log_s, -8, 4)), views["shading"][..., 0], rtol=1e-4, atol=1e-5)
+    # The export (float16 amplitudes and shifts) renders what the model renders, within float16 rounding.
+    with torch.no_grad():
+        ref = model.render(lr, ls, long_side=40, method="dense")
+    np.testing.assert_allclose(views["image"], ref["image"].permute(1, 2, 0).numpy(), rtol=5e-3, atol=2e-3)
 
 
 def test_wrapped_label_difference_matters():
     """Azimuth 359 deg and 1 deg are 2 deg apart: a Gaussian at 0.999 must weigh both alike."""
-    from ptl_widgets.scrubber import pack_gaussians
+    from ptl_widgets.scrubber import export_of, pack_set
 
     model = random_model(n_refl=4, n_shade=4, moving_mean=False)
     with torch.no_grad():
         model.shading.label_mean[:, 1] = 0.999
-    rec, _ = pack_gaussians(model.shading)
+    rec, _ = pack_set(export_of(model)["arrays"]["shading"])
     a = shader_render(rec[:1], 4, [False, True, False, False], np.array([0.5, 359 / 360, 0.3, 0.2]), 48, 64, 1, 1)
     b = shader_render(rec[:1], 4, [False, True, False, False], np.array([0.5, 1 / 360, 0.3, 0.2]), 48, 64, 1, 1)
     assert np.abs(a).max() > 0
@@ -162,11 +167,11 @@ def test_browser_sun_formula_matches_pvlib(tmp_path, lat, lon):
 
 def test_browser_labels_and_white_balance_match_python(tmp_path):
     from ptl_core.splat.data import normalise_labels
-    from ptl_widgets.scrubber import model_spec
+    from ptl_widgets.scrubber import export_of, export_spec
 
     module = _bundle(tmp_path, "js/scrubber.ts")
     model = random_model(n_refl=5, n_shade=5)
-    spec = model_spec(model, 64)
+    spec = export_spec(export_of(model), 64)
     raw = {"t": 0.7, "sun_azimuth": 725.0, "sun_altitude": 20.0, "cloud_cover": 55.0}
     got = _node(tmp_path, module, "const v = m.labelVector(inp.spec.shading.names, inp.raw, inp.spec.normalisation);"
                 "console.log(JSON.stringify([v, m.whiteBalance(inp.spec, v)]));", {"spec": spec, "raw": raw})
@@ -207,7 +212,7 @@ def test_date_and_time_of_day_map_to_pvlib_sun(tmp_path, monkeypatch):
 
     proj = _tiny_project(tmp_path)
     model = random_model(n_refl=20, n_shade=20)
-    monkeypatch.setattr(scrub, "load_project_model", lambda project: model)
+    monkeypatch.setattr(scrub, "load_project_export", lambda project: scrub.export_of(model))
     s = scrub.SplatScrubber(proj, long_side=32)
     assert s.location == {"lat": 46.5, "lon": 6.6, "utc_offset_min": 120.0}
     t0, t1 = s.time_range
@@ -236,7 +241,7 @@ def test_nearest_capture_and_python_frames(tmp_path, monkeypatch):
 
     proj = _tiny_project(tmp_path)
     model = random_model(n_refl=30, n_shade=20)
-    monkeypatch.setattr(scrub, "load_project_model", lambda project: model)
+    monkeypatch.setattr(scrub, "load_project_export", lambda project: scrub.export_of(model))
     s = scrub.SplatScrubber(proj, long_side=32)
     s.time_ms = pd.Timestamp("2024-06-01 11:05", tz="UTC").value / 1e6
     s.cloud_cover = 75.0
@@ -265,3 +270,18 @@ def test_model_object_needs_location_and_time_range():
     assert s.spec["out_size"] == [12, 16] and s.spec["reflectance"]["count"] == 5
     assert len(s.reflectance) == 5 * s.spec["reflectance"]["texels"] * 16
     assert "without a project" in s.nearest_info["caption"]
+
+
+def test_project_export_is_found_and_missing_model_is_named(tmp_path):
+    from ptl_core.splat.export import write_export
+    from ptl_widgets.scrubber import SplatScrubber, load_project_export
+
+    proj = _tiny_project(tmp_path)
+    with pytest.raises(FileNotFoundError, match="no splat model.*splat/export/splat.json"):
+        load_project_export(proj)
+    model = random_model(n_refl=25, n_shade=15)
+    write_export(model, proj.root / "splat" / "export")
+    s = SplatScrubber(proj.root, long_side=32)
+    assert s.spec["reflectance"]["count"] == 25 and s.spec["shading"]["count"] == 15
+    assert s.spec["normalisation"]["sun_azimuth"] == [360.0, True]
+    assert s.render_srgb().shape == (24, 96, 3)

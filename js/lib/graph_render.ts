@@ -85,9 +85,9 @@ void main() {
   vec2 q = gl_PointCoord * 2.0 - 1.0;
   float r = length(q);
   if (r > 1.0) discard;
-  if (r > 1.0 - v_ring) { color = vec4(v_ringColor, 1.0); return; }
-  if (v_hollow > 0.5) { color = vec4(1.0, 1.0, 1.0, 1.0); return; }
-  color = vec4(v_fill, 1.0);
+  float edge = clamp((1.0 - r) / max(fwidth(r), 1e-4), 0.0, 1.0);  // one-pixel soft rim
+  vec3 c = r > 1.0 - v_ring ? v_ringColor : (v_hollow > 0.5 ? vec3(1.0) : v_fill);
+  color = vec4(c, edge);
 }`;
 
 export interface GraphData {
@@ -122,10 +122,14 @@ export class GraphRenderer {
   nodeSize = 7;
   range: [number, number] = [0, 1];
   treeOnly = false;
+  /** While panning/zooming a big graph, skip the (many) non-tree edges; the next still frame draws all. */
+  interacting = false;
+  static readonly LOD_EDGES = 20000;
 
   constructor(readonly canvas: HTMLCanvasElement) {
     // preserveDrawingBuffer: tests and screenshots read the pixels back after the frame.
-    const gl = canvas.getContext("webgl2", { antialias: true, preserveDrawingBuffer: true });
+    // No MSAA: software WebGL (SwiftShader) pays for every sample; node rims are smoothed in the shader.
+    const gl = canvas.getContext("webgl2", { antialias: false, preserveDrawingBuffer: true });
     if (!gl) throw new Error("WebGL2 is not available in this browser");
     this.gl = gl;
     this.edgeProg = compileProgram(gl, EDGE_VS, EDGE_FS);
@@ -259,7 +263,8 @@ export class GraphRenderer {
       gl.bindVertexArray(set.vao);
       gl.drawArraysInstanced(gl.TRIANGLES, 0, 6, set.count);
     };
-    if (!this.treeOnly) drawEdges(this.otherEdges, [0.45, 0.45, 0.5, 0.55]);
+    const skipOther = this.interacting && (this.otherEdges?.count ?? 0) > GraphRenderer.LOD_EDGES;
+    if (!this.treeOnly && !skipOther) drawEdges(this.otherEdges, [0.45, 0.45, 0.5, 0.55]);
     drawEdges(this.treeEdges, [0.2, 0.33, 0.55, 0.8]);
     drawEdges(this.pathEdges, [1.0, 0.35, 0.05, 1.0]);
     common(this.nodeProg);
