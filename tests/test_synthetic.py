@@ -321,3 +321,23 @@ def test_parked_cars_come_and_go(scene):
     a = still.surfaces(t0, 20.0)["reflectance"][band]
     b = still.surfaces(t0 + pd.Timedelta(days=2), 20.0)["reflectance"][band]
     assert np.array_equal(a, b)
+
+
+def test_ingest_and_labels_read_back_the_truth(small, truth, tmp_path):
+    """The pipeline's own readers recover sessions, times, sun and cloud cover from the files alone."""
+    catalog_mod = pytest.importorskip("ptl_core.catalog")
+    labels_mod = pytest.importorskip("ptl_core.labels")
+    catalog_mod.ingest(small / "images", tmp_path / "proj", catalog_mod.IngestOptions(), progress=False)
+    from ptl_core.project import Project
+
+    cat = Project(tmp_path / "proj").read("catalog")
+    m = cat.merge(truth, on="image", suffixes=("", "_truth"))
+    assert len(m) == len(truth)
+    assert (m["session"] == m["session_truth"]).all() and (m["is_primary"] == m["is_primary_truth"]).all()
+    assert (m["time"] == m["time_truth"]).all() and (m["utc_offset"] == m["utc_offset_truth"]).all()
+    opts = labels_mod.LabelOptions(weather=labels_mod.WeatherOptions(weather_file=small / "weather_hourly.csv.gz"))
+    labels, _ = labels_mod.compute_labels(cat, tmp_path / "weather", opts)
+    lab = labels.merge(cat[["image_id", "image"]], on="image_id").merge(truth, on="image", suffixes=("", "_t"))
+    assert np.allclose(lab["sun_altitude"], lab["sun_altitude_t"], atol=0.01)
+    assert np.allclose(lab["sun_azimuth"], lab["sun_azimuth_t"], atol=0.01)
+    assert np.allclose(lab["cloud_cover"], lab["cloud_cover_t"], atol=1e-6)
