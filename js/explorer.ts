@@ -487,10 +487,11 @@ function render({ model, el }: RenderProps<ExplorerModel>) {
     select: (hit, how) => {
       st.mask = combine(st.mask, hit, how);
       st.applySelection();
-      // tell the kernel first, then redraw: the message need not wait for the drawing
+      // tell the kernel first and redraw in the next task, so the message is not held up by the drawing
       model.set("selected_ids", encodeIds(st.selectedIds()));
       model.save_changes();
-      drawAll();
+      updateStatus();
+      setTimeout(drawAll, 0);
     },
     hover: (i, cx, cy) => {
       if (i === hovered) {
