@@ -4,9 +4,10 @@ Measures, for each preset asked for (default: demo and mini):
 - wall-clock and CPU time of a fresh ``generate`` (the machine's load average is recorded beside them:
   this machine is shared, so wall time alone says little);
 - photos, sessions, canvas size, night / snow / construction counts;
-- truth fit with an independent pipeline: SIFT matches between each secondary and its primary (OpenCV),
-  mapped through the truth homographies (photo -> canvas -> other photo); the median and 90th percentile of
-  the transfer error of the RANSAC inliers, and the fraction of all ratio-test matches within 2 px.
+- truth fit with an independent pipeline: SIFT matches (OpenCV) between each secondary and its primary, and
+  between consecutive sessions' primaries, mapped through the truth homographies (photo -> canvas -> other
+  photo); the median and 90th percentile of the transfer error of the RANSAC inliers, and the fraction of
+  all ratio-test matches within 2 px.
 
 Writes ``benchmarks/results/synthetic.json`` and prints a summary.
 
@@ -34,47 +35,59 @@ from ptl_core.synthetic import camera  # noqa: E402
 RESULTS = Path(__file__).resolve().parent / "results" / "synthetic.json"
 
 
+def _match_error(sift, matcher, out: Path, a, b) -> tuple[np.ndarray, np.ndarray] | None:
+    """SIFT matches of photo ``a`` to photo ``b``: transfer errors under the truth, and RANSAC inlier flags."""
+    ga = cv2.imread(str(out / "images" / a["image"]), cv2.IMREAD_GRAYSCALE)
+    gb = cv2.imread(str(out / "images" / b["image"]), cv2.IMREAD_GRAYSCALE)
+    kp_a, des_a = sift.detectAndCompute(ga, None)
+    kp_b, des_b = sift.detectAndCompute(gb, None)
+    if des_a is None or des_b is None or len(kp_a) < 8 or len(kp_b) < 8:
+        return None
+    good = [m for m, n in matcher.knnMatch(des_a, des_b, k=2) if m.distance < 0.75 * n.distance]
+    if len(good) < 8:
+        return None
+    src = np.float64([kp_a[m.queryIdx].pt for m in good])
+    dst = np.float64([kp_b[m.trainIdx].pt for m in good])
+    H = np.linalg.inv(synthetic.truth_homography(b)) @ synthetic.truth_homography(a)  # a -> canvas -> b
+    err = np.linalg.norm(camera.apply_homography(H, src) - dst, axis=1)
+    _, inl = cv2.findHomography(src.astype(np.float32), dst.astype(np.float32), cv2.RANSAC, 3.0)
+    inliers = np.zeros(len(err), bool) if inl is None else inl.ravel().astype(bool)
+    return err, inliers
+
+
 def truth_fit(out: Path, max_pairs: int) -> dict:
-    """Transfer error of SIFT matches under the truth homographies, secondary -> primary."""
+    """Transfer error of SIFT matches under the truth homographies.
+
+    Two kinds of pairs: each secondary with its primary (seconds apart) and each primary with the next
+    session's primary (hours to days apart: other light, season, cars).
+    """
     truth = synthetic.load_truth(out)
     sift = cv2.SIFT_create(nfeatures=2000)
     matcher = cv2.BFMatcher(cv2.NORM_L2)
-    errors, within, total, pairs = [], 0, 0, 0
-    for _, grp in truth.groupby("session"):
-        if len(grp) < 2 or pairs >= max_pairs:
-            continue
-        p = grp.iloc[0]
-        gp = cv2.imread(str(out / "images" / p["image"]), cv2.IMREAD_GRAYSCALE)
-        kp_p, des_p = sift.detectAndCompute(gp, None)
-        for _, q in grp.iloc[1:].iterrows():
-            if pairs >= max_pairs:
-                break
-            gq = cv2.imread(str(out / "images" / q["image"]), cv2.IMREAD_GRAYSCALE)
-            kp_q, des_q = sift.detectAndCompute(gq, None)
-            if des_p is None or des_q is None or len(kp_p) < 8 or len(kp_q) < 8:
+    within = [(q, grp.iloc[0]) for _, grp in truth.groupby("session") for _, q in grp.iloc[1:].iterrows()]
+    prim = truth[truth["is_primary"]].reset_index(drop=True)
+    across = [(prim.iloc[i + 1], prim.iloc[i]) for i in range(len(prim) - 1)]
+    result = {}
+    for kind, pairs in (("secondary_to_primary", within), ("primary_to_next_primary", across)):
+        errors, inlier_errors, n = [], [], 0
+        for a, b in pairs[:max_pairs]:
+            got = _match_error(sift, matcher, out, a, b)
+            if got is None:
                 continue
-            good = [m for m, n in matcher.knnMatch(des_q, des_p, k=2) if m.distance < 0.75 * n.distance]
-            if len(good) < 8:
-                continue
-            src = np.float32([kp_q[m.queryIdx].pt for m in good])
-            dst = np.float32([kp_p[m.trainIdx].pt for m in good])
-            # truth: secondary -> canvas -> primary
-            H = np.linalg.inv(synthetic.truth_homography(p)) @ synthetic.truth_homography(q)
-            err = np.linalg.norm(camera.apply_homography(H, src.astype(np.float64)) - dst, axis=1)
-            _, inl = cv2.findHomography(src, dst, cv2.RANSAC, 3.0)
-            if inl is not None:
-                errors.extend(err[inl.ravel().astype(bool)].tolist())
-            within += int((err < 2.0).sum())
-            total += len(err)
-            pairs += 1
-    e = np.asarray(errors)
-    return {
-        "pairs": pairs,
-        "ratio_test_matches": total,
-        "fraction_within_2px": within / total if total else None,
-        "inlier_transfer_error_median_px": float(np.median(e)) if e.size else None,
-        "inlier_transfer_error_p90_px": float(np.percentile(e, 90)) if e.size else None,
-    }
+            err, inl = got
+            errors.append(err)
+            inlier_errors.append(err[inl])
+            n += 1
+        e = np.concatenate(errors) if errors else np.zeros(0)
+        ei = np.concatenate(inlier_errors) if inlier_errors else np.zeros(0)
+        result[kind] = {
+            "pairs": n,
+            "ratio_test_matches": int(e.size),
+            "fraction_within_2px": float((e < 2).mean()) if e.size else None,
+            "inlier_transfer_error_median_px": float(np.median(ei)) if ei.size else None,
+            "inlier_transfer_error_p90_px": float(np.percentile(ei, 90)) if ei.size else None,
+        }
+    return result
 
 
 def bench_preset(name: str, max_pairs: int) -> dict:
@@ -122,12 +135,12 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.presets:
         r = bench_preset(name, args.pairs)
         results["presets"].append(r)
-        fit = r["truth_fit"]
         print(f"{name}: {r['photos']} photos / {r['sessions']} sessions at {r['image_size'][0]}x"
               f"{r['image_size'][1]} (canvas {r['canvas_size'][0]}x{r['canvas_size'][1]}) in "
-              f"{r['generate_wall_s']} s wall, {r['generate_cpu_s']} s CPU (load {r['load_average_at_start']}); "
-              f"SIFT inlier transfer error median {fit['inlier_transfer_error_median_px']} px over "
-              f"{fit['pairs']} pairs")
+              f"{r['generate_wall_s']} s wall, {r['generate_cpu_s']} s CPU (load {r['load_average_at_start']})")
+        for kind, fit in r["truth_fit"].items():
+            print(f"  {kind}: SIFT inlier transfer error median {fit['inlier_transfer_error_median_px']} px, "
+                  f"{fit['fraction_within_2px']} of ratio-test matches within 2 px, {fit['pairs']} pairs")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {RESULTS}")
