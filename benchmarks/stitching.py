@@ -299,23 +299,26 @@ def speed(workdir: Path, n_sessions: int = 3, per_session: int = 5, size=(1024, 
     reg = project.read("registration")
     stitcher = st.Stitcher()
     canvas = st.CanvasOptions().make(size)
-    times = []
+    times, cpu = [], []
     for _, rows in reg.groupby("session"):
         images = [read_image(project.image_path(r.image)) for r in rows.itertuples()]
         homs = [canvas.image_to_canvas(np.array([getattr(r, c) for c in H_COLS]).reshape(3, 3))
                 for r in rows.itertuples()]
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         stitcher.stitch(images, homs, canvas)
         times.append(time.perf_counter() - t)
-    t = time.perf_counter()
+        cpu.append(time.process_time() - c)  # CPU seconds (all threads): less sensitive to a shared machine
+    t, c = time.perf_counter(), time.process_time()
     report = stitcher.run(project, progress=False)
-    total = time.perf_counter() - t
+    total, total_cpu = time.perf_counter() - t, time.process_time() - c
     assert len(report.stitched) == n_sessions, report.summary()
     return {"images_per_session": per_session, "image_size": list(size),
             "canvas": [report.canvas.width, report.canvas.height],
             "stitch_session_seconds_per_session": float(np.median(times)),
+            "stitch_session_cpu_seconds_per_session": float(np.median(cpu)),
             "project_step_seconds_per_session": total / n_sessions,
             "project_step_seconds_per_image": total / (n_sessions * per_session),
+            "project_step_cpu_seconds_per_image": total_cpu / (n_sessions * per_session),
             "paper_seconds_per_image": 2.0, "cpu_threads_opencv": cv2.getNumThreads()}
 
 
@@ -403,7 +406,8 @@ def main(argv=None) -> int:
             # The machine is shared: the load average says how contended these timings were.
             result["speed"]["load_average_1min"] = [load_before, os.getloadavg()[0]]
             sp = result["speed"]
-            print(f"speed: stitch_session {sp['stitch_session_seconds_per_session']:.2f} s/session, project step "
+            print(f"speed: stitch_session {sp['stitch_session_seconds_per_session']:.2f} s/session "
+                  f"({sp['stitch_session_cpu_seconds_per_session']:.2f} CPU s), project step "
                   f"{sp['project_step_seconds_per_session']:.2f} s/session "
                   f"({sp['project_step_seconds_per_image']:.3f} s/image; paper 2 s/image)")
         if "memory" in parts:

@@ -106,3 +106,22 @@ def test_openpano_sets_stitch_with_their_registration(shared_data, tmp_path, nam
     rgb, alpha = st.read_panorama(project, st.panorama_table(project).iloc[0])
     assert rgb.shape[:2] == alpha.shape == (canvas.height, canvas.width)
     assert (alpha == 255).mean() > 0.5
+
+
+@pytest.mark.shared_data
+def test_too_wide_for_a_plane_is_reported_per_image(shared_data, tmp_path):
+    # 11 apartment photos (the 12th matches too weakly) span more than a plane can hold: the far ones are named
+    # and skipped, the rest stitch
+    folder = shared_data / "openpano" / "apartment"
+    files = sorted(folder.glob("*.jpg"))[:11]
+    imgs, H, ref = _register(files)
+    project = _project(tmp_path, folder, files, H, ref, imgs)
+    report = st.Stitcher(canvas=st.CanvasOptions(margin=1.0)).run(project, progress=False)
+    assert report.stitched == [0], report.summary()
+    skipped = report.skipped_images
+    assert skipped and all(("infinity" in s or "flips" in s or "folds" in s or "scales" in s or "outside" in s)
+                           for s in skipped), skipped
+    assert all(files[ref].name not in s for s in skipped)  # the reference and its neighbours are kept
+    assert len(skipped) <= len(files) - 3
+    names = {f.name for f in files}
+    assert all(any(n in s for n in names) for s in skipped)  # each message names its photo
