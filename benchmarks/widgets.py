@@ -12,6 +12,7 @@ Measured, per sample count (recorded, never asserted):
 - ``js_build_ms``: the part of that spent in the widget's render() (decoding + drawing, page clock).
 - ``brush_to_python_ms``: from the mouse button going up at the end of a brush to the kernel's
   ``selected_ids`` observer firing (wall clock shared by this process and the kernel), median of repeats.
+- ``redraw_all_views_ms``: redrawing every view (3 scatter plots, the histograms) after a brush (page clock).
 - ``python_to_page_ms``: from ``ex.select(...)`` being sent to the kernel until the page shows the new count.
 
 LabelTool (1k and 10k images, no image files): first render, click on a tile to the kernel's observer, and
@@ -97,6 +98,7 @@ def measure_explorer(ctx: BenchContext, n: int) -> dict:
         page.mouse.up()
         stamps = nb.wait_for(f"len(_sel_times) > {k} and _sel_times", timeout_s=120, interval_s=0.02)
         brush_ms.append((stamps[k] - t0) * 1000)
+    redraw_ms = float(root.get_attribute("data-draw-ms"))  # the redraw of every view after the last brush
     x0, y0, x1, y1 = boxes[-1]
     expected = nb.eval(f"int(((df.day_of_year >= {x0}) & (df.day_of_year <= {x1}) & (df.time_of_day >= {y1}) "
                        f"& (df.time_of_day <= {y0})).sum())")
@@ -116,6 +118,7 @@ def measure_explorer(ctx: BenchContext, n: int) -> dict:
         "n": n, "first_render_ms": round(first_ms, 1), "js_build_ms": round(js_ms, 1), "points_drawn": drawn,
         "brush_to_python_ms": round(statistics.median(brush_ms), 1), "brush_to_python_all_ms":
             [round(v, 1) for v in brush_ms], "brush_selected_ok": got == expected,
+        "redraw_all_views_ms": round(redraw_ms, 1),
         "python_to_page_ms": round(statistics.median(to_page), 1), "console_errors": errors,
     }
 
@@ -187,9 +190,9 @@ def main(argv: list[str] | None = None) -> int:
                 for n in args.sizes:
                     r = measure_explorer(ctx, n)
                     print(f"explorer n={n:>6}: first render {r['first_render_ms']:8.1f} ms (js {r['js_build_ms']:.1f}),"
-                          f" brush->python {r['brush_to_python_ms']:7.1f} ms, python->page "
-                          f"{r['python_to_page_ms']:7.1f} ms, drawn {r['points_drawn']}, ok={r['brush_selected_ok']}",
-                          flush=True)
+                          f" brush->python {r['brush_to_python_ms']:7.1f} ms, redraw {r['redraw_all_views_ms']:.1f} ms,"
+                          f" python->page {r['python_to_page_ms']:7.1f} ms, drawn {r['points_drawn']},"
+                          f" ok={r['brush_selected_ok']}", flush=True)
                     results["explorer"].append(r)
                     lab.close()
                 for n in (1000, 10_000):

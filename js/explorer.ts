@@ -475,8 +475,10 @@ function render({ model, el }: RenderProps<ExplorerModel>) {
     root.dataset.selected = String(st.count);
   };
   const drawAll = () => {
+    const t = performance.now();
     for (const p of panels) p.draw();
     updateStatus();
+    root.dataset.drawMs = (performance.now() - t).toFixed(1); // every view, for the benchmark
   };
 
   let hovered = -1;

@@ -425,7 +425,13 @@ function render({ model, el }: RenderProps<LabelModel>) {
     ["change:page_size", () => { refilter(); drawGrid(); }],
   ];
   for (const [ev, fn] of handlers) model.on(ev, fn);
+  // ask the kernel now and then whether the label file changed elsewhere (another notebook or process);
+  // it answers only when it did, with new tags
+  const poll = window.setInterval(() => {
+    if (document.visibilityState === "visible" && root.isConnected) model.send({ type: "sync" });
+  }, 3000);
   return () => {
+    window.clearInterval(poll);
     for (const [ev, fn] of handlers) model.off(ev as `change:${keyof LabelModel & string}`, fn);
     thumbs.dispose();
   };

@@ -109,6 +109,7 @@ class LabelTool(anywidget.AnyWidget):
         if group not in ("image", "session"):
             raise ValueError(f"group must be 'image' or 'session', not {group!r}")
         # read the user labels first: a damaged table must stop us with its own clear message
+        seen = self._file_stamp_of(as_project(project))
         labels = read_user_labels(as_project(project))
         table, proj = load_samples(project)
         self.project = proj
@@ -116,6 +117,7 @@ class LabelTool(anywidget.AnyWidget):
         self._table = self._table.reset_index(drop=True)
         self._ids = self._table["image_id"].to_numpy(np.int64)
         self._undo: list[LabelEdit] = []
+        self._seen = seen  # (mtime, size) of the label file when last read
         packed_tags, notes = pack_tags(self._ids, labels)
         if quick_tags is None:
             counts = pd.Series([t for cell in labels["tags"] for t in parse_tags(cell)]).value_counts()
@@ -182,12 +184,35 @@ class LabelTool(anywidget.AnyWidget):
 
     def refresh(self) -> None:
         """Re-read the label table from disk (e.g. after another process changed it)."""
+        stamp = self._file_stamp()
         try:
             labels = read_user_labels(self.project)
         except UserLabelsError as exc:
             self._fail(exc)
             return
+        self._seen = stamp
         self.tags, self.notes = pack_tags(self._ids, labels)
+
+    def sync(self) -> bool:
+        """Refresh if the label file changed since this tool last read it (another kernel or process).
+
+        The page calls this every few seconds; returns whether it refreshed.
+        """
+        if self._file_stamp() == self._seen:
+            return False
+        self.refresh()
+        return True
+
+    def _file_stamp(self) -> tuple[int, int] | None:
+        return self._file_stamp_of(self.project)
+
+    @staticmethod
+    def _file_stamp_of(project) -> tuple[int, int] | None:
+        try:
+            st = project.path("user_labels").stat()
+        except FileNotFoundError:
+            return None
+        return st.st_mtime_ns, st.st_size
 
     # -- internals -------------------------------------------------------------------------------
     def _edit(self, ids: np.ndarray, add=(), remove=(), note: str | None = None) -> None:
@@ -228,3 +253,5 @@ class LabelTool(anywidget.AnyWidget):
             self._edit(ids, note=str(content.get("note", "")))
         elif kind == "undo":
             self.undo()
+        elif kind == "sync":
+            self.sync()

@@ -13,7 +13,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent / "browser"))
 from sample_data import make_project  # noqa: E402
 
-from ptl_core.user_labels import UserLabelsError, read_user_labels  # noqa: E402
+from ptl_core.user_labels import UserLabelsError, edit_user_labels, read_user_labels  # noqa: E402
 from ptl_widgets.explorer import SampleExplorer  # noqa: E402
 from ptl_widgets.labeltool import LabelTool, pack_tags  # noqa: E402
 
@@ -116,3 +116,13 @@ def test_corrupt_label_file_is_reported_and_kept(project):
     with pytest.raises(UserLabelsError, match=r"user_labels\.parquet: cannot read the user labels"):
         LabelTool(project.root)
     assert path.read_bytes() == damaged
+
+
+def test_sync_picks_up_changes_from_elsewhere(project):
+    tool = LabelTool(project.root)
+    tool._on_message(tool, {"type": "sync"}, [])
+    assert tags_of(tool) == {}
+    edit_user_labels(project, [1009], add=["rain"])  # another kernel or process
+    tool._on_message(tool, {"type": "sync"}, [])
+    assert tags_of(tool) == {1009: ["rain"]}
+    assert tool.sync() is False  # nothing new

@@ -7,7 +7,7 @@ import pytest
 from harness import real_errors
 from sample_data import make_project
 
-from ptl_core.user_labels import read_user_labels
+from ptl_core.user_labels import edit_user_labels, read_user_labels
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -111,6 +111,13 @@ def test_labeltool_tags_notes_undo_and_links(lab, tmp_path):
     first.locator(".ptl-date-to").fill(hi)
     n_in = sum(lo <= d <= hi for d in dates)
     page.wait_for_selector(f".ptl-labeltool[data-total='{n_in}']", timeout=10_000)
+    # another process (this test) changes the label file: the open page picks it up by itself
+    edit_user_labels(project, [ids[0]], add=["from_elsewhere"])
+    first.locator(".ptl-tag-filter").select_option("")
+    first.locator(".ptl-date-from").fill("")
+    first.locator(".ptl-date-to").fill("")
+    page.wait_for_selector(f".ptl-labeltool >> nth=0 >> .ptl-tile[data-id='{ids[0]}'] >> text=from_elsewhere",
+                           timeout=15_000)
     nb.screenshot("labeltool", ".ptl-labeltool >> nth=0")
     nb.screenshot("labeltool_sessions", ".ptl-labeltool >> nth=1")
     assert real_errors(nb.console_errors) == []
