@@ -33,17 +33,28 @@ class SplatStep:
     """Train a small time-splatting model at the end of the pipeline (``None`` in ``Pipeline.splat`` skips it)."""
 
     size: int = 192
-    gaussians: int = 4000
-    iterations: int = 300
-    device: str = "auto"
+    gaussians: int = 6000
+    iterations: int = 400
+    device: str = "cpu"
 
     def __call__(self, project: Project, progress: bool = True) -> str:
-        from .splat.train import TrainOptions, train_project
+        import contextlib
+        import io
 
-        opts = TrainOptions(size=self.size, gaussians=self.gaussians, iterations=self.iterations,
-                            device=self.device)
-        result = train_project(project, opts, progress=progress)
-        return result.summary() if hasattr(result, "summary") else str(result)
+        from .commands import splat as splat_command
+
+        buf = io.StringIO()
+        args = ["train", str(project.root), "--size", str(self.size), "--gaussians", str(self.gaussians),
+                "--iterations", str(self.iterations), "--device", self.device]
+        import argparse
+
+        parser = argparse.ArgumentParser(prog="ptl splat")
+        splat_command.configure(parser)
+        with contextlib.redirect_stdout(buf):
+            code = splat_command.run(parser.parse_args(args))
+        if code:
+            raise RuntimeError(f"splat training failed:\n{buf.getvalue()}")
+        return buf.getvalue()
 
 
 @dataclass
