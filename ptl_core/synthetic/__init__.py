@@ -16,7 +16,8 @@ Examples
 >>> canvas = scene.render(row.time, row.sun_azimuth, row.sun_altitude, row.cloud_cover) # doctest: +SKIP
 
 Modules: ``config`` (SynthConfig, presets), ``schedule`` (capture times, weather), ``camera`` (poses,
-homographies, the image pipeline, EXIF), ``scene`` (the place and its renderer), ``generate`` (files).
+homographies, the image pipeline, EXIF), ``scene`` (the place and its renderer), ``textures`` (sample
+photos, tiling, noise, foliage colour), ``shadows`` (cast shadows of a height field), ``generate`` (files).
 """
 
 from .camera import undo_camera, vignetting_map
@@ -31,7 +32,8 @@ from .generate import (
                        plan,
                        truth_homography,
 )
-from .scene import Scene, season_colour
+from .scene import Scene
+from .textures import season_colour
 
 __all__ = [
     "GENERATOR_VERSION", "PRESETS", "Scene", "SynthConfig", "clean_view", "generate", "linear_photo",

@@ -31,9 +31,10 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from ..images import srgb_to_linear
 from .config import SynthConfig
 from .schedule import period
+from .shadows import cast_shadow
+from .textures import fbm, gray_texture, photo, season_colour, tile
 
 # horizontal projection of the ground plane: relief pixels per pixel of ground in the image
 GROUND_SLOPE = 1.0
@@ -47,69 +48,6 @@ SHADOW_REACH = 300
 def smoothstep(e0: float, e1: float, x):
     t = np.clip((np.asarray(x, dtype=np.float64) - e0) / (e1 - e0), 0.0, 1.0)
     return t * t * (3 - 2 * t)
-
-
-def _gray_texture(name: str, scale: float) -> np.ndarray:
-    """A scikit-image sample texture as float32 with mean 1 (a multiplicative detail map)."""
-    import skimage.data
-
-    tex = getattr(skimage.data, name)().astype(np.float32)
-    if tex.ndim == 3:
-        tex = tex[..., :3].mean(axis=2)
-    tex = cv2.resize(tex, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
-    return tex / tex.mean()
-
-
-def _photo(name: str, width: int) -> np.ndarray:
-    """A colour sample photo as linear reflectance (0.02..0.8), resized to ``width`` pixels across."""
-    import skimage.data
-
-    im = getattr(skimage.data, name)()
-    if im.ndim == 2:
-        im = np.repeat(im[..., None], 3, axis=2)
-    im = im[..., :3]
-    h = max(2, int(round(im.shape[0] * width / im.shape[1])))
-    im = cv2.resize(im, (max(2, width), h), interpolation=cv2.INTER_AREA)
-    return (0.02 + 0.78 * srgb_to_linear(im.astype(np.float32) / 255.0)).astype(np.float32)
-
-
-def _tile(tex: np.ndarray, h: int, w: int, rng: np.random.Generator) -> np.ndarray:
-    """``tex`` repeated to cover h x w, from a random offset."""
-    th, tw = tex.shape[:2]
-    oy, ox = int(rng.integers(0, th)), int(rng.integers(0, tw))
-    reps = (math.ceil((h + oy) / th), math.ceil((w + ox) / tw)) + ((1,) if tex.ndim == 3 else ())
-    return np.tile(tex, reps)[oy:oy + h, ox:ox + w]
-
-
-def _fbm(h: int, w: int, rng: np.random.Generator, base: float) -> np.ndarray:
-    """Fractal noise (sum of upsampled random grids), ranked to a uniform distribution on [0, 1]."""
-    out = np.zeros((h, w), np.float32)
-    amp, cell = 1.0, base
-    while cell >= 4:
-        gh, gw = max(2, int(h / cell) + 2), max(2, int(w / cell) + 2)
-        grid = rng.standard_normal((gh, gw)).astype(np.float32)
-        out += amp * cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC)
-        amp *= 0.55
-        cell /= 2
-    flat = out.ravel()
-    ranks = np.empty(flat.size, np.float32)
-    ranks[np.argsort(flat, kind="stable")] = np.linspace(0, 1, flat.size, dtype=np.float32)
-    return ranks.reshape(h, w)
-
-
-def season_colour(day_of_year: float, south: bool = False) -> np.ndarray:
-    """Linear reflectance of foliage on a day of the year: bare, fresh green, deep green, autumn, bare."""
-    d = (day_of_year + (182.6 if south else 0.0)) % 365.25
-    keys = np.array([0, 80, 125, 200, 265, 300, 335, 365.25])
-    cols = np.array([[0.09, 0.075, 0.06],   # winter: bare branches
-                     [0.10, 0.09, 0.05],    # late winter
-                     [0.12, 0.26, 0.05],    # spring: fresh green
-                     [0.05, 0.15, 0.035],   # summer: deep green
-                     [0.10, 0.14, 0.03],    # late summer
-                     [0.32, 0.15, 0.03],    # autumn: orange
-                     [0.16, 0.09, 0.05],    # late autumn: brown
-                     [0.09, 0.075, 0.06]])
-    return np.array([np.interp(d, keys, cols[:, c]) for c in range(3)], dtype=np.float32)
 
 
 @dataclass
@@ -179,18 +117,18 @@ class Scene:
         ground = np.zeros((H, W), np.float32)
         glow = np.zeros((H, W), np.float32)
 
-        brick = _gray_texture("brick", 0.5 * s)
-        gravel = _gray_texture("gravel", 0.6 * s)
-        grass = _gray_texture("grass", 0.5 * s)
-        plaster = 0.85 + 0.15 * _gray_texture("gravel", 1.2 * s)
+        brick = gray_texture("brick", 0.5 * s)
+        gravel = gray_texture("gravel", 0.6 * s)
+        grass = gray_texture("grass", 0.5 * s)
+        plaster = 0.85 + 0.15 * gray_texture("gravel", 1.2 * s)
 
         # sky: everything above the far hills; its colour is drawn at render time
         ys = np.arange(H, dtype=np.float32)[:, None]
-        hills = (y_ground - (0.10 + 0.06 * _fbm(1, W, rng, 200 * s)[0]) * ref_h).astype(np.float32)
+        hills = (y_ground - (0.10 + 0.06 * fbm(1, W, rng, 200 * s)[0]) * ref_h).astype(np.float32)
         sky[:] = (ys < hills[None, :]).astype(np.float32)
         far = (~sky.astype(bool)) & (ys < y_ground)
         haze = np.array([0.20, 0.24, 0.28], np.float32)
-        refl[far] = (haze[None, :] * (0.8 + 0.2 * _tile(gravel, H, W, rng)[far])[:, None])
+        refl[far] = (haze[None, :] * (0.8 + 0.2 * tile(gravel, H, W, rng)[far])[:, None])
         self.sky_gradient = np.clip((ys - (ty - 0.3 * ref_h)) / (hills.mean() - (ty - 0.3 * ref_h)), 0, 1)
 
         # facades: a row of buildings across the whole canvas, with one gap kept for the construction site
@@ -231,7 +169,7 @@ class Scene:
         kerb = (depth >= 0.07) & (depth < 0.08)
         road = (depth >= 0.08) & (depth < 0.2)
         verge = depth >= 0.2
-        tex = _tile(gravel, g.y1 - g.y0, W, rng)
+        tex = tile(gravel, g.y1 - g.y0, W, rng)
         base = np.zeros((g.y1 - g.y0, W, 3), np.float32)
         base[pav] = [0.30, 0.28, 0.25]
         base[kerb] = [0.45, 0.45, 0.43]
@@ -249,7 +187,7 @@ class Scene:
         relief[g.y0:g.y1][kerb] = 3 * s
         self.verge = np.zeros((H, W), bool)
         self.verge[g.y0:g.y1][verge] = True
-        self.verge_tex = (0.55 + 0.45 * _tile(grass, H, W, rng)).astype(np.float32)
+        self.verge_tex = (0.55 + 0.45 * tile(grass, H, W, rng)).astype(np.float32)
         self._park(refl, relief, g, depth, rng, s)
 
         # street lamps along the pavement: poles by day, light pools by night
@@ -284,7 +222,7 @@ class Scene:
         tree_relief = np.zeros((H, W), np.float32)
         crown = np.zeros((H, W), np.float32)
         trunk_refl = np.zeros((H, W, 3), np.float32)
-        leaf = _tile(grass, H, W, rng)
+        leaf = tile(grass, H, W, rng)
         tx_pos = float(rng.uniform(0, 0.3 * ref_w))
         while tx_pos < W:
             r = float(rng.uniform(28, 48) * s)
@@ -330,8 +268,8 @@ class Scene:
         self.sky0 = (sky * (1 - tree_alpha)).astype(np.float32)
         self.ground = (ground * (1 - tree_alpha)).astype(np.float32)
         # clouds are smooth: kept at a quarter of the resolution and drifted there
-        self.clouds = _fbm(H // CLOUD_SCALE + 2, W // CLOUD_SCALE + 2, rng, 260 * s / CLOUD_SCALE)
-        self.clouds2 = _fbm(H // CLOUD_SCALE + 2, W // CLOUD_SCALE + 2, rng, 120 * s / CLOUD_SCALE)
+        self.clouds = fbm(H // CLOUD_SCALE + 2, W // CLOUD_SCALE + 2, rng, 260 * s / CLOUD_SCALE)
+        self.clouds2 = fbm(H // CLOUD_SCALE + 2, W // CLOUD_SCALE + 2, rng, 120 * s / CLOUD_SCALE)
         grad = self.sky_gradient[self.sky_rows][..., None]
         self.sky_blue = (np.array([0.10, 0.22, 0.62], np.float32) * (1 - grad)
                          + np.array([0.42, 0.52, 0.68], np.float32) * grad).astype(np.float32)
@@ -364,7 +302,7 @@ class Scene:
         W, H = self.canvas_size
         ref_w = self.config.width
         if pr.size:
-            sett = _tile(_gray_texture("brick", 0.35 * s), len(pr), W, rng)
+            sett = tile(gray_texture("brick", 0.35 * s), len(pr), W, rng)
             refl[pr] = np.array([0.34, 0.33, 0.31], np.float32) * (0.6 + 0.4 * sett)[..., None]
             self.verge[pr] = False
             # benches and bins along the far edge of the path
@@ -407,7 +345,7 @@ class Scene:
         beds &= self.verge
         idx = np.flatnonzero(beds)
         self.bed_idx = idx
-        soil_tex = _tile(_gray_texture("gravel", 0.4 * s), H, W, rng).ravel()[idx]
+        soil_tex = tile(gray_texture("gravel", 0.4 * s), H, W, rng).ravel()[idx]
         self.bed_soil = (np.array([0.11, 0.07, 0.045], np.float32) * (0.7 + 0.3 * soil_tex)[:, None])
         # blossoms: clumps of a few pixels in one of four colours
         clump = max(1, int(round(3 * s)))
@@ -424,7 +362,7 @@ class Scene:
         """Manhole covers in the road: the coins photo makes a fine cast-iron pattern."""
         W, H = self.canvas_size
         ref_w, ref_h = self.config.width, self.config.height
-        coins = _gray_texture("coins", 0.12 * s)
+        coins = gray_texture("coins", 0.12 * s)
         ch, cw = coins.shape
         for _ in range(max(1, int(W / (0.5 * ref_w)))):
             cx = int(rng.uniform(0, W - cw))
@@ -463,11 +401,11 @@ class Scene:
         sl = (slice(r.y0, r.y1), slice(r.x0, r.x1))
         if rng.random() < 0.45:
             col = np.array(rng.choice([[0.35, 0.14, 0.09], [0.42, 0.2, 0.12], [0.3, 0.16, 0.12]]), np.float32)
-            tex = _tile(brick, h, w, rng)
+            tex = tile(brick, h, w, rng)
         else:
             col = np.array(rng.choice([[0.55, 0.5, 0.4], [0.45, 0.47, 0.5], [0.6, 0.52, 0.35], [0.5, 0.38, 0.32],
                                        [0.62, 0.6, 0.56]]), np.float32)
-            tex = _tile(plaster, h, w, rng)
+            tex = tile(plaster, h, w, rng)
         wall = col[None, None, :] * (0.7 + 0.3 * tex)[..., None]
         height = float(rng.uniform(30, 60) * s)
         rel = np.full((h, w), height, np.float32)
@@ -505,14 +443,14 @@ class Scene:
         if photos and rng.random() < 0.8:
             name = photos[n % len(photos)]
             pw = int(min(w * 0.7, rng.uniform(0.12, 0.2) * self.config.width))
-            poster = _photo(name, pw)
+            poster = photo(name, pw)
             ph = min(poster.shape[0], h - ground_floor + int(0.6 * floor_h), h)
             py = max(0, h - ph - int(0.15 * floor_h))
             px = int(rng.uniform(0.05, 0.95) * max(1, w - pw))
             wall[py:py + ph, px:px + pw] = poster[:ph, : min(pw, w - px)]
             rel[py:py + ph, px:px + pw] = height + 2 * s
         if signs and rng.random() < 0.6:
-            sign = _photo(signs[n % len(signs)], int(min(w * 0.5, 0.1 * self.config.width)))
+            sign = photo(signs[n % len(signs)], int(min(w * 0.5, 0.1 * self.config.width)))
             sh = min(sign.shape[0], max(0, ground_floor - 4))
             sx = int(rng.uniform(0, max(1, w - sign.shape[1])))
             sy = max(0, ground_floor - sh - 2)
@@ -531,7 +469,7 @@ class Scene:
         h, w = r.y1 - r.y0, r.x1 - r.x0
         floor_px = (self.site.y1 - self.site.y0) / CONSTRUCTION_FLOORS
         concrete = np.array([0.38, 0.37, 0.35], np.float32)[None, None, :] * (
-            0.8 + 0.2 * _tile(brick, h, w, rng))[..., None]
+            0.8 + 0.2 * tile(brick, h, w, rng))[..., None]
         done = concrete.copy()
         rows = np.arange(r.y0, r.y1)
         floor_of_row = np.floor((self.site.y1 - 1 - rows) / floor_px).astype(int)  # 0 = ground floor
@@ -680,7 +618,7 @@ class Scene:
             np.maximum(lam_f, 0, out=lam_f)
             hyp = math.hypot(L[0], L[1])
             if hyp > 1e-3:
-                lam_f *= 1 - _cast_shadow(relief[fr], (L[0] / hyp, L[1] / hyp), L[2] / hyp, soft,
+                lam_f *= 1 - cast_shadow(relief[fr], (L[0] / hyp, L[1] / hyp), L[2] / hyp, soft,
                                           self.max_relief, reach)
             lam_f *= 1 - ground[fr]
             shade[fr] += np.float32(sun) * lam_f
@@ -688,7 +626,7 @@ class Scene:
             y0 = self.y_ground
             top = max(0, y0 - reach)
             band = slice(top, min(H, y0 + reach))
-            lit = 1 - _cast_shadow(relief[band], (math.sin(d), -math.cos(d)), math.tan(a) * GROUND_SLOPE, soft,
+            lit = 1 - cast_shadow(relief[band], (math.sin(d), -math.cos(d)), math.tan(a) * GROUND_SLOPE, soft,
                                    self.max_relief, reach)
             gr = slice(y0, H)
             direct_g = ground[gr] * np.float32(sun * math.sin(a))
@@ -776,36 +714,3 @@ def _as_utc(time) -> pd.Timestamp:
 def _cloud_fraction(cloud_cover: float) -> float:
     c = float(cloud_cover)
     return 0.5 if math.isnan(c) else float(np.clip(c / 100.0, 0.0, 1.0))
-
-
-def _cast_shadow(relief: np.ndarray, direction: tuple[float, float], slope: float, softness: float,
-                 max_relief: float, max_reach: float) -> np.ndarray:
-    """Soft shadow mask (1 = shadow) of a height field lit from ``direction`` (image plane) at ``slope``.
-
-    A pixel is shadowed where, marching from it towards the light, the height field rises above the ray
-    ``h(p) + t * slope``. Marched at half resolution (shadows are smooth at that scale) on fixed steps up to
-    where the ray clears ``max_relief`` (at most ``max_reach`` pixels), then blurred by ``softness`` pixels
-    and brought back to full size.
-    """
-    H, W = relief.shape
-    small = cv2.resize(relief, (W // 2 + 1, H // 2 + 1), interpolation=cv2.INTER_AREA)
-    rel = small / 2.0  # heights in half-resolution pixels
-    h, w = rel.shape
-    top = max_relief / 2.0
-    reach = min(top / max(slope, 1e-3), max_reach / 2.0)
-    occ = np.zeros(rel.shape, dtype=bool)
-    if reach >= 1:
-        ts = np.unique(np.round(np.geomspace(1.0, reach, int(min(40, max(8, reach)))) * 4) / 4)
-        pad = int(math.ceil(reach)) + 2
-        padded = np.pad(rel, pad, mode="constant", constant_values=0.0)
-        best = np.full_like(rel, -np.inf)
-        for t in ts:
-            dx, dy = int(round(t * direction[0])), int(round(t * direction[1]))
-            if dx == 0 and dy == 0:
-                continue
-            seen = padded[pad + dy:pad + dy + h, pad + dx:pad + dx + w] - np.float32(t * slope)
-            np.maximum(best, seen, out=best)
-        occ = best > rel + 0.5
-    mask = occ.astype(np.float32)
-    mask = cv2.GaussianBlur(mask, (0, 0), max(0.5, softness / 2.0))
-    return cv2.resize(mask, (W, H), interpolation=cv2.INTER_LINEAR)
