@@ -34,6 +34,13 @@ def scene(small):
     return synthetic.load_scene(small)
 
 
+@pytest.fixture(scope="module")
+def scene_no_cars(scene):
+    """The same place without parked cars (they shadow the pavement and change between renders)."""
+    return synthetic.Scene(dataclasses.replace(scene.config, parked_cars=False), scene.canvas_size, scene.H_ref,
+                           scene.K)
+
+
 def read_rgb(small, name):
     return np.asarray(Image.open(small / "images" / name).convert("RGB"))
 
@@ -160,6 +167,11 @@ def test_render_contract(scene, truth):
     again = scene.render(row["time"], row["sun_azimuth"], row["sun_altitude"], row["cloud_cover"])
     assert np.array_equal(again["image"], out["image"])
     assert scene.H_ref.shape == (3, 3) and scene.K.shape == (3, 3)
+    # the primary of the first session sees (up to hand jitter) the reference window of the canvas
+    rows, cols = scene.reference_window
+    assert out["image"][rows, cols].shape == (scene.config.height, scene.config.width, 3)
+    centre = camera.apply_homography(synthetic.truth_homography(row), np.array([[159.5, 119.5]]))[0]
+    assert abs(centre[0] - (cols.start + 159.5)) < 40 and abs(centre[1] - (rows.start + 119.5)) < 40
 
 
 def _sun(scene, local):
@@ -170,12 +182,11 @@ def _sun(scene, local):
     return t, float(sp["azimuth"].iloc[0]), float(sp["apparent_elevation"].iloc[0])
 
 
-def test_shadows_move_between_morning_and_evening(scene):
+def test_shadows_move_between_morning_and_evening(scene_no_cars):
     # the view looks south-south-west: morning sun lights the facades from behind the camera, evening sun
     # stands behind the buildings and their shadows fall across the pavement (parked cars, which shadow the
     # pavement in the morning, are left out)
-    scene = synthetic.Scene(dataclasses.replace(scene.config, parked_cars=False), scene.canvas_size, scene.H_ref,
-                            scene.K)
+    scene = scene_no_cars
     t_am, az_am, alt_am = _sun(scene, "2025-06-21 08:00")
     t_pm, az_pm, alt_pm = _sun(scene, "2025-06-21 19:30")
     am = scene.render(t_am, az_am, alt_am, 0.0)["shading"][..., 0]
@@ -308,7 +319,7 @@ def test_presets():
     assert shots["night"].sum() >= 3 and len(scene.snow_days) > 20
 
 
-def test_parked_cars_come_and_go(scene):
+def test_parked_cars_come_and_go(scene, scene_no_cars):
     y = scene.y_ground
     band = slice(y + int(0.045 * scene.config.height), y + int(0.125 * scene.config.height))
     t0 = pd.Timestamp("2000-01-01", tz="UTC") + pd.Timedelta(hours=5 * 50000 + 1)  # a parking period's start
@@ -316,8 +327,7 @@ def test_parked_cars_come_and_go(scene):
     later = scene.surfaces(t0 + pd.Timedelta(days=2), 20.0)["reflectance"][band]
     assert np.array_equal(same[0], same[1])
     assert np.abs(later - same[0]).max(axis=2).mean() > 0.02
-    still = synthetic.Scene(dataclasses.replace(scene.config, parked_cars=False), scene.canvas_size, scene.H_ref,
-                            scene.K)
+    still = scene_no_cars
     a = still.surfaces(t0, 20.0)["reflectance"][band]
     b = still.surfaces(t0 + pd.Timedelta(days=2), 20.0)["reflectance"][band]
     assert np.array_equal(a, b)

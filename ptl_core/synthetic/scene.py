@@ -493,6 +493,12 @@ class Scene:
         self.site_relief = float(50 * s)
         self.site_rect = r
 
+    @property
+    def reference_window(self) -> tuple[slice, slice]:
+        """Rows and columns of the canvas that the reference view covers (``H_ref`` is a whole-pixel shift)."""
+        x0, y0 = int(round(self.H_ref[0, 2])), int(round(self.H_ref[1, 2]))
+        return slice(y0, y0 + self.config.height), slice(x0, x0 + self.config.width)
+
     # -- state of the place at a time -------------------------------------------------------------------
     def floors_built(self, time) -> int:
         """Floors of the construction-site building standing at ``time`` (0 before it starts)."""
