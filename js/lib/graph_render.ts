@@ -65,7 +65,7 @@ void main() {
   float t = (a_value - u_range.x) / max(u_range.y - u_range.x, 1e-12);
   v_fill = known ? viridis(t) : vec3(0.62);
   v_hollow = registered ? 0.0 : 1.0;
-  v_ring = root ? 0.28 : 0.16;
+  v_ring = root ? 0.28 : (registered ? 0.16 : 0.34);  // unregistered: a thick red ring, clearly apart
   v_ringColor = registered ? vec3(0.1) : vec3(0.85, 0.1, 0.1);
   if (root) v_ringColor = vec3(0.0);
   if ((state & 2) != 0) { v_ringColor = vec3(1.0, 0.35, 0.05); v_ring = 0.3; size *= 1.3; }
@@ -264,7 +264,7 @@ export class GraphRenderer {
       gl.drawArraysInstanced(gl.TRIANGLES, 0, 6, set.count);
     };
     const skipOther = this.interacting && (this.otherEdges?.count ?? 0) > GraphRenderer.LOD_EDGES;
-    if (!this.treeOnly && !skipOther) drawEdges(this.otherEdges, [0.45, 0.45, 0.5, 0.55]);
+    if (!this.treeOnly && !skipOther) drawEdges(this.otherEdges, [0.4, 0.4, 0.45, 0.7]);
     drawEdges(this.treeEdges, [0.2, 0.33, 0.55, 0.8]);
     drawEdges(this.pathEdges, [1.0, 0.35, 0.05, 1.0]);
     common(this.nodeProg);

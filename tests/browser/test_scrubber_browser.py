@@ -86,6 +86,16 @@ def test_webgl_render_matches_python_and_sliders_work(lab, tmp_path):
     assert np.abs(after.astype(int) - before).mean() > 1
     assert nb.wait_for(f"s.time_ms != {t_before} and abs(s.raw_labels()['time_of_day'] - 9) < 0.01", timeout_s=10)
 
+    # The day sweep moves the time of day on its own (and Python hears about it); pressing again stops it.
+    t_before = nb.eval("s.time_ms")
+    page.click(".ptl-scrub button:has-text('day')")
+    assert nb.wait_for(f"abs(s.time_ms - {t_before}) > 3600e3", timeout_s=30)
+    page.click(".ptl-scrub button:has-text('day')")
+    assert page.inner_text(".ptl-scrub button >> nth=0").startswith("▶")
+    t_stop = nb.eval("s.time_ms")
+    page.wait_for_timeout(1500)
+    assert nb.eval("s.time_ms") == t_stop
+
     # Side by side: image, reflectance and shading, three panels wide.
     n = frames(page)
     nb.execute("s.view = 'side by side'")
