@@ -2,8 +2,9 @@
 
 The canvas is the reference camera's image plane (see ``camera``). On it lies a 2.5-D street: sky, distant
 hills, a row of facades (brick and plaster textures, windows, balconies, posters cut from the photos that ship
-with scikit-image), trees, street lamps, a pavement, a road and a grass verge. Every pixel has a reflectance
-(linear RGB) and a height out of the picture plane (``relief``, pixels); facades, trees and lamps stand out.
+with scikit-image), trees, street lamps, a pavement, a road with manhole covers and parked cars, and a park
+with footpaths, benches and flower beds. Every pixel has a reflectance (linear RGB) and a height out of the
+picture plane (``relief``, pixels); facades, trees, lamps, benches and cars stand out.
 
 Light (all in linear units, one grey channel; ``image = reflectance * shading``):
 
@@ -15,8 +16,9 @@ Light (all in linear units, one grey channel; ``image = reflectance * shading``)
   buildings fall across the street and morning light rakes the facades;
 - clouds dim the sun, raise the ambient share and soften (blur) the shadows; the sky shows drifting clouds;
 - below the horizon only a faint ambient light remains; street lamps and some windows light up;
-- vegetation changes colour with the season, snow days whiten the ground and the trees, and a building rises
-  floor by floor over the capture period (when ``construction`` is on).
+- vegetation changes colour with the season and flower beds bloom from spring to autumn, snow days whiten
+  the ground, the trees and the car roofs, a building rises floor by floor over the capture period (when
+  ``construction`` is on), and cars park and leave every few hours (when ``parked_cars`` is on).
 
 The renderer is deterministic: ``Scene.render(time, sun_azimuth, sun_altitude, cloud_cover)`` depends only on
 its arguments and the scene (built from the config's seed).
@@ -83,6 +85,11 @@ class Scene:
         Radial distortion of the photos (0 = none).
     snow_days : list of str
         Local dates (YYYY-MM-DD) with snow on the ground.
+
+    Notes
+    -----
+    ``y_ground`` (the canvas row where the facades meet the pavement) and ``reference_window`` (the canvas
+    rows/columns of the reference view) locate the scene's parts for scoring.
     """
 
     config: SynthConfig
@@ -279,7 +286,8 @@ class Scene:
         top = int(rows_r.min()) if rows_r.size else y_ground
         if cfg.construction:
             top = min(top, max(0, self.site.y0))
-        self.facade_rows = slice(max(0, top - 1), min(H, y_ground + int(0.06 * ref_h) + 1))
+        # rows where upright things stand: facades, trees, lamps and the parked cars at the kerb
+        self.facade_rows = slice(max(0, top - 1), min(H, y_ground + int(0.14 * ref_h) + 1))
         rows_l = np.flatnonzero((self.lamp_field > 0).any(axis=1))
         self.lamp_rows = slice(int(rows_l.min()), int(rows_l.max()) + 1) if rows_l.size else slice(0, 0)
         self.site_visible = False
