@@ -107,6 +107,9 @@ def test_packed_records_reproduce_the_export_and_model_render(moving_mean):
     assert texels == 9  # 12 head + 4 means + 10 precision + 8 shift (zeros when fixed) floats
     log_s = shader_render(rec, 4, [False, True, False, False], ls, h, w, scale, 1)[..., 0]
     np.testing.assert_allclose(np.exp(np.clip(log_s, -8, 4)), views["shading"][..., 0], rtol=1e-4, atol=1e-5)
+    from ptl_core.splat.export import render_export
+
+    np.testing.assert_allclose(views["image"], np.moveaxis(render_export(export, lr, ls, 40), 0, 2), rtol=1e-5)
     # The export (float16 amplitudes and shifts) renders what the model renders, within float16 rounding.
     with torch.no_grad():
         ref = model.render(lr, ls, long_side=40, method="dense")
