@@ -351,3 +351,23 @@ def test_ingest_and_labels_read_back_the_truth(small, truth, tmp_path):
     assert np.allclose(lab["sun_altitude"], lab["sun_altitude_t"], atol=0.01)
     assert np.allclose(lab["sun_azimuth"], lab["sun_azimuth_t"], atol=0.01)
     assert np.allclose(lab["cloud_cover"], lab["cloud_cover_t"], atol=1e-6)
+
+
+def test_interrupted_run_is_redone_and_bad_files_are_named(tmp_path):
+    import json
+
+    out = synthetic.generate(tmp_path / "i", n_sessions=2, width=160, height=120, seed=6)
+    meta = json.loads((out / "scene.json").read_text())
+    meta["complete"] = False  # what an interrupted run leaves behind
+    (out / "scene.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="incomplete"):
+        synthetic.load_scene(out)
+    synthetic.generate(out, n_sessions=2, width=160, height=120, seed=6)  # redone without --overwrite
+    assert synthetic.load_scene(out).canvas_size[0] > 160
+    (out / "scene.json").write_text("{not json")
+    with pytest.raises(ValueError, match="scene.json.*corrupt"):
+        synthetic.load_scene(out)
+    with pytest.raises(FileNotFoundError, match="scene.json"):
+        synthetic.load_scene(tmp_path / "nothing")
+    with pytest.raises(Exception, match="truth.parquet"):
+        synthetic.load_truth(tmp_path / "nothing")
