@@ -8,6 +8,9 @@ one clean render per session -> each photo through the camera -> files. A folder
     OUT_DIR/scene.json                       config, canvas size, H_ref, K, k1, location, snow days
     OUT_DIR/weather_hourly.csv.gz            meteostat-format hourly weather for the site
 
+Each session is rendered once, at its primary's labels (the sun moves less than 0.1 degree within a session);
+its photos share that light, the session's cloud cover, exposure and white balance. Noise differs per photo.
+
 ``scene.json`` is written first with ``"complete": false`` and rewritten with ``true`` at the end, so an
 interrupted run is recognised and redone, and a finished folder with the same options is reused as is.
 """
