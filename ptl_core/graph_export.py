@@ -322,8 +322,10 @@ class ForceLayout:
 
     Each component is laid out on its own and the components are packed side by side, largest first, with
     nodes that have no edges at all in a grid below them. Repulsion acts only between nodes closer than
-    ``cutoff`` ideal edge lengths (found with a k-d tree), which keeps each iteration near linear; the start
-    is a radial layout of the shortest-path tree, so few iterations are needed.
+    ``cutoff`` ideal edge lengths (found with a k-d tree), which keeps each iteration near linear. The start
+    is already a good layout, so few iterations are needed: for large components the spectral layout (the
+    two smoothest eigenvectors of the normalised Laplacian, by shift-invert Lanczos), which does not fold
+    large meshes as force layouts from a poor start do; for small ones a radial layout of the tree.
 
     Parameters
     ----------
@@ -335,12 +337,15 @@ class ForceLayout:
         Attract along shortest-path-tree edges only (clearer trees); False uses every verified edge.
     seed : int
         Seed for the jitter that separates nodes starting at the same place.
+    spectral_min_nodes : int
+        Components of at least this many nodes start from the spectral layout.
     """
 
     iterations: int = 60
     cutoff: float = 3.0
     tree_only: bool = False
     seed: int = 0
+    spectral_min_nodes: int = 200
 
     def run(self, graph: AlignmentGraph) -> np.ndarray:
         """Positions, (N, 2) float64, roughly unit spacing between neighbours."""
@@ -357,7 +362,13 @@ class ForceLayout:
             emask = use & (graph.component[graph.edge_src] == c)
             es = np.array([local[int(v)] for v in graph.edge_src[emask]], dtype=np.int64)
             ed = np.array([local[int(v)] for v in graph.edge_dst[emask]], dtype=np.int64)
-            start = _radial_start(graph, nodes, rng)
+            start = None
+            if len(nodes) >= self.spectral_min_nodes:
+                all_s = np.array([local[int(v)] for v in graph.edge_src[graph.component[graph.edge_src] == c]])
+                all_d = np.array([local[int(v)] for v in graph.edge_dst[graph.component[graph.edge_src] == c]])
+                start = _spectral_start(len(nodes), all_s, all_d)
+            if start is None:
+                start = _radial_start(graph, nodes, rng)
             boxes.append((nodes, self._relax(start, es, ed, rng)))
         xy = _pack(boxes, xy)
         if isolated.any():
@@ -396,6 +407,27 @@ class ForceLayout:
             xy += disp / length[:, None] * np.minimum(length, temperature)[:, None]
             temperature -= cool
         return xy - xy.mean(0)
+
+
+def _spectral_start(n: int, src: np.ndarray, dst: np.ndarray) -> np.ndarray | None:
+    """Spectral layout of one connected component scaled to unit median edge length; None if it fails."""
+    from scipy.sparse import coo_matrix, csgraph
+    from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, eigsh
+
+    adjacency = coo_matrix((np.ones(len(src)), (src, dst)), shape=(n, n))
+    adjacency = ((adjacency + adjacency.T) > 0).astype(np.float64).tocsr()
+    laplacian = csgraph.laplacian(adjacency, normed=True)
+    try:
+        _, vecs = eigsh(laplacian, k=3, sigma=-1e-3, which="LM")
+    except (ArpackError, ArpackNoConvergence, RuntimeError):
+        return None
+    # Back from the normalised to the random-walk eigenvectors, then drop the constant one.
+    degree = np.asarray(adjacency.sum(1)).ravel()
+    xy = vecs[:, 1:3] / np.sqrt(np.maximum(degree, 1))[:, None]
+    length = np.median(np.linalg.norm(xy[src] - xy[dst], axis=1))
+    if not np.isfinite(length) or length <= 0:
+        return None
+    return xy / length
 
 
 def _radial_start(graph: AlignmentGraph, nodes: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -279,3 +279,27 @@ def test_label_values_for_dates_and_categories():
     assert legend == ["2024-01-01", "2024-01-11"] and rng == [0.0, 10.0]
     v, legend, rng = label_values(pd.Series(["b", "a", None]))
     assert v[:2].tolist() == [1.0, 0.0] and np.isnan(v[2]) and legend == ["a", "b"]
+
+
+def test_large_components_start_spectral_and_do_not_fold():
+    """A 25 x 25 grid graph must come out as a flat sheet: layout distance follows grid distance."""
+    side = 25
+    ids = np.arange(side * side)
+    r, c = np.divmod(ids, side)
+    right = ids[c < side - 1]
+    down = ids[r < side - 1]
+    edges = pd.DataFrame({"image_id1": np.r_[right, down], "image_id2": np.r_[right + 1, down + side],
+                          "inliers": 100})
+    reg = pd.DataFrame({"image_id": ids, "image": ids.astype(str), "reference": "312"})
+    g = graph_from_tables(reg, edges)
+    xy = ForceLayout(iterations=30).run(g)
+    rng = np.random.default_rng(0)
+    a, b = rng.integers(0, len(ids), (2, 3000))
+    grid = np.hypot(r[a] - r[b], c[a] - c[b])
+    lay = np.linalg.norm(xy[a] - xy[b], axis=1)
+    from scipy.stats import spearmanr
+
+    assert spearmanr(grid, lay).statistic > 0.95
+    # and the radial start alone (no spectral) is what folds: the option matters
+    folded = ForceLayout(iterations=30, spectral_min_nodes=10**9).run(g)
+    assert spearmanr(grid, np.linalg.norm(folded[a] - folded[b], axis=1)).statistic < 0.95
