@@ -40,6 +40,7 @@ interface ScrubModel {
   nearest_jpeg: DataView;
   nearest_info: Record<string, unknown>;
   zoom: number;
+  renderer: string;
 }
 
 const DAY = 86400000;
@@ -163,6 +164,7 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
 
   let renderer: SplatRenderer | null = null;
   try {
+    if (model.get("renderer") === "python") throw new Error("Python renderer requested");
     renderer = new SplatRenderer(canvas);
     model.set("webgl", renderer.precision);
   } catch (err) {
@@ -346,6 +348,12 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
     frameUrl = jpegUrl(model.get("frame_jpeg"), frameUrl);
     if (frameUrl) {
       fallbackImg.src = frameUrl;
+      const zoom = model.get("zoom") || 1;
+      const n = (VIEWS[model.get("view")] ?? [0]).length;
+      const [h, w] = model.get("spec").out_size;
+      fallbackImg.style.width = `${n * w * zoom}px`;
+      fallbackImg.style.height = `${h * zoom}px`;
+      fallbackImg.dataset.frames = String(Number(fallbackImg.dataset.frames || 0) + 1);
       reconCap.textContent = `reconstruction (${model.get("view")}), rendered in Python (${model.get("webgl")})`;
     }
   };

@@ -170,6 +170,8 @@ class SplatScrubber(anywidget.AnyWidget):
         The scene's location and UTC offset, where the project does not give them.
     time_range : (Timestamp, Timestamp), optional
         The capture-time span that ``t`` in [0, 1] covers, where the project does not give it.
+    renderer : {"webgl", "python"}
+        ``python`` sends frames rendered here even where the browser has WebGL2 (as it does without it).
     """
 
     _esm = static_esm("scrubber")
@@ -189,6 +191,7 @@ class SplatScrubber(anywidget.AnyWidget):
     relight = t.Bool(False).tag(sync=True)
     relight_time_ms = t.Float(0.0).tag(sync=True)
     zoom = t.Float(1.0).tag(sync=True)
+    renderer = t.Enum(("webgl", "python"), default_value="webgl").tag(sync=True)  # "python": frames from here
 
     webgl = t.Unicode("").tag(sync=True)  # set by the browser: "float32", "float16" or "unavailable: ..."
     frame_ms = t.Float(0.0).tag(sync=True)

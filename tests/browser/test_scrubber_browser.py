@@ -108,3 +108,22 @@ def test_webgl_render_matches_python_and_sliders_work(lab, tmp_path):
     assert np.abs(three - py3).mean() < tol_mean * 2
     nb.screenshot("scrubber_side_by_side", ".ptl-scrub")
     assert real_errors(nb.console_errors) == []
+
+
+def test_python_frames_where_webgl_is_not_used(lab, tmp_path):
+    nb = lab.open_notebook([SETUP.replace("view=\"image\", zoom=3", "view=\"image\", zoom=3, renderer=\"python\"")
+                            .replace("long_side=96", "long_side=48")])
+    nb.run_all()
+    page = nb.page
+    frame = ".ptl-scrub img.frame[data-frames]"
+    page.wait_for_selector(frame, timeout=60_000)
+    assert nb.cell_errors() == []
+    assert nb.eval("s.webgl").startswith("unavailable")
+    assert page.eval_on_selector(frame, "el => [el.naturalWidth, el.naturalHeight]") == [48, 36]
+    assert not page.is_visible(".ptl-scrub canvas")
+    n = int(page.get_attribute(frame, "data-frames"))
+    page.locator(".ptl-scrub input[data-name='time of day']").fill("8")
+    page.wait_for_function(f"document.querySelector('{frame}').dataset.frames > {n}", timeout=30_000)
+    assert nb.wait_for("abs(s.raw_labels()['time_of_day'] - 8) < 0.01", timeout_s=10)
+    nb.screenshot("scrubber_python_frames", ".ptl-scrub")
+    assert real_errors(nb.console_errors) == []
