@@ -49,8 +49,8 @@ class GraphOptions:
     min_inliers: int = 15
     max_scale: float = 4.0
     reference: int | str | None = None
-    exact_closeness_limit: int = 2000
-    max_reference_candidates: int = 400
+    exact_closeness_limit: int = 1000
+    max_reference_candidates: int = 200
 
 
 @dataclass
@@ -85,28 +85,25 @@ class AlignmentGraph:
 
     def homography(self, a: int, b: int) -> np.ndarray:
         """The edge's homography mapping image ``a``'s pixels to image ``b``'s."""
-        row = self._edge_row(a, b)
-        h = row[H_COLS].to_numpy(np.float64).reshape(3, 3)
-        if row["image_id1"] == a:
-            return h
+        k = self._edge_index(a, b)
+        if k is None:
+            raise KeyError(f"no edge between images {a} and {b}")
+        h = self._h[k]
+        if a < b:
+            return h.copy()
         h = np.linalg.inv(h)
         return h / h[2, 2]
 
-    def _edge_row(self, a: int, b: int) -> pd.Series:
-        if not hasattr(self, "_edge_lookup"):
-            self._edge_lookup = {(int(x), int(y)): k for k, (x, y) in
-                                 enumerate(zip(self.edges["image_id1"], self.edges["image_id2"], strict=True))}
-        k = self._edge_lookup.get((min(a, b), max(a, b)))
-        if k is None:
-            raise KeyError(f"no edge between images {a} and {b}")
-        return self.edges.iloc[k]
+    def _edge_index(self, a: int, b: int) -> int | None:
+        if not hasattr(self, "_lookup"):
+            e1 = self.edges["image_id1"].to_numpy(np.int64)
+            e2 = self.edges["image_id2"].to_numpy(np.int64)
+            self._lookup = {(int(x), int(y)): k for k, (x, y) in enumerate(zip(e1, e2, strict=True))}
+            self._h = self.edges[H_COLS].to_numpy(np.float64).reshape(-1, 3, 3)
+        return self._lookup.get((min(a, b), max(a, b)))
 
     def has_edge(self, a: int, b: int) -> bool:
-        try:
-            self._edge_row(a, b)
-            return True
-        except KeyError:
-            return False
+        return self._edge_index(a, b) is not None
 
     def to_networkx(self) -> nx.Graph:
         """The graph as networkx (nodes keyed by image_id; edges carry inliers, score, length, H)."""
@@ -134,25 +131,48 @@ def homography_is_plausible(h: np.ndarray, width: float, height: float, max_scal
     (orientation-flipping or non-convex corner quadrilaterals, which near-singular matrices give) and
     area changes beyond ``max_scale**2``. Returns ``(ok, reason)``.
     """
-    h = np.asarray(h, dtype=np.float64)
-    if h.shape != (3, 3) or not np.isfinite(h).all() or abs(h[2, 2]) < 1e-12:
-        return False, "not a finite homography"
-    h = h / h[2, 2]
-    w1, h1 = float(width) - 1.0, float(height) - 1.0
-    corners = np.array([[0, 0, 1], [w1, 0, 1], [w1, h1, 1], [0, h1, 1]], dtype=np.float64)
-    m = corners @ h.T
-    if (m[:, 2] <= 1e-8 * np.abs(m[:, :2]).max(initial=1.0)).any():
-        return False, "maps image corners to infinity (near-singular)"
-    q = m[:, :2] / m[:, 2:]
-    edges = np.roll(q, -1, axis=0) - q
-    cross = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1, axis=0)[:, 0]
-    if (cross <= 0).any():  # corners are clockwise on screen (y down): every turn must keep that sign
-        return False, "flips or folds the image (orientation change)"
-    area = 0.5 * abs(np.dot(q[:, 0], np.roll(q[:, 1], -1)) - np.dot(q[:, 1], np.roll(q[:, 0], -1)))
-    ratio = area / max(w1 * h1, 1e-9)
-    if not (1.0 / max_scale**2 <= ratio <= max_scale**2):
-        return False, f"extreme scale change (area x{ratio:.3g})"
-    return True, ""
+    ok, why = plausible_homographies(np.asarray(h, dtype=np.float64)[None], np.array([width]), np.array([height]),
+                                     max_scale)
+    return bool(ok[0]), str(why[0])
+
+
+def plausible_homographies(hs: np.ndarray, width: np.ndarray, height: np.ndarray, max_scale: float = 4.0,
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised :func:`homography_is_plausible` over (n, 3, 3) matrices: (ok bool array, reasons)."""
+    hs = np.asarray(hs, dtype=np.float64).reshape(-1, 3, 3)
+    n = len(hs)
+    ok = np.ones(n, bool)
+    why = np.full(n, "", dtype=object)
+
+    def reject(mask: np.ndarray, reason) -> None:
+        new = mask & ok
+        why[new] = reason if isinstance(reason, str) else reason[new]
+        ok[new] = False
+
+    finite = np.isfinite(hs).all(axis=(1, 2)) & (np.abs(hs[:, 2, 2]) > 1e-12)
+    reject(~finite, "not a finite homography")
+    hs = np.where(finite[:, None, None], hs, np.eye(3))
+    hs = hs / hs[:, 2:3, 2:3]
+    w1, h1 = np.asarray(width, float) - 1.0, np.asarray(height, float) - 1.0
+    z = np.zeros(n)
+    corners = np.stack([np.stack([z, z], 1), np.stack([w1, z], 1), np.stack([w1, h1], 1), np.stack([z, h1], 1)], 1)
+    m = np.einsum("nij,nkj->nki", hs, np.concatenate([corners, np.ones((n, 4, 1))], axis=2))
+    scale = np.abs(m[:, :, :2]).max(axis=(1, 2))
+    reject((m[:, :, 2] <= 1e-8 * np.maximum(scale, 1.0)[:, None]).any(axis=1),
+           "maps image corners to infinity (near-singular)")
+    wz = np.where(np.abs(m[:, :, 2:]) > 1e-300, m[:, :, 2:], 1.0)
+    q = m[:, :, :2] / wz
+    e = np.roll(q, -1, axis=1) - q
+    e_next = np.roll(e, -1, axis=1)
+    cross = e[:, :, 0] * e_next[:, :, 1] - e[:, :, 1] * e_next[:, :, 0]
+    # corners are clockwise on screen (y down): every turn must keep that sign
+    reject((cross <= 0).any(axis=1), "flips or folds the image (orientation change)")
+    area = 0.5 * np.abs((q[:, :, 0] * np.roll(q[:, :, 1], -1, axis=1)).sum(1)
+                        - (q[:, :, 1] * np.roll(q[:, :, 0], -1, axis=1)).sum(1))
+    ratio = area / np.maximum(w1 * h1, 1e-9)
+    bad = ~((1.0 / max_scale**2 <= ratio) & (ratio <= max_scale**2))
+    reject(bad, np.array([f"extreme scale change (area x{r:.3g})" for r in ratio], dtype=object))
+    return ok, why
 
 
 def build_graph(nodes: pd.DataFrame, pairs: pd.DataFrame, options: GraphOptions | None = None,
@@ -175,25 +195,28 @@ def build_graph(nodes: pd.DataFrame, pairs: pd.DataFrame, options: GraphOptions 
     if "is_homography" not in p:
         p["is_homography"] = True
     p = p[p["image_id1"].isin(size.index) & p["image_id2"].isin(size.index)]
-    hom = p[p["is_homography"].astype(bool) & (p["inliers"] >= options.min_inliers)]
-    keep = np.zeros(len(hom), dtype=bool)
-    reasons = []
+    hom = p[p["is_homography"].astype(bool) & (p["inliers"] >= options.min_inliers)].copy()
+    swap = (hom["image_id1"] > hom["image_id2"]).to_numpy()
+    if swap.any():  # store every edge as image_id1 < image_id2, with the homography inverted to match
+        hs_sw = np.linalg.inv(hom.loc[swap, H_COLS].to_numpy(np.float64).reshape(-1, 3, 3))
+        hom.loc[swap, H_COLS] = normalize_h(hs_sw).reshape(-1, 9)
+        hom.loc[swap, ["image_id1", "image_id2"]] = hom.loc[swap, ["image_id2", "image_id1"]].to_numpy()
+    hom = hom.drop_duplicates(["image_id1", "image_id2"])
     hs = hom[H_COLS].to_numpy(np.float64).reshape(-1, 3, 3)
     w1 = size.loc[hom["image_id1"], "width"].to_numpy(float)
     h1 = size.loc[hom["image_id1"], "height"].to_numpy(float)
     w2 = size.loc[hom["image_id2"], "width"].to_numpy(float)
     h2 = size.loc[hom["image_id2"], "height"].to_numpy(float)
-    for k in range(len(hom)):
-        ok, why = homography_is_plausible(hs[k], w1[k], h1[k], options.max_scale)
-        if ok:  # the inverse must be sane on the other image too (catches folds outside image 1)
-            try:
-                ok, why = homography_is_plausible(np.linalg.inv(hs[k]), w2[k], h2[k], options.max_scale)
-            except np.linalg.LinAlgError:
-                ok, why = False, "singular"
-        keep[k] = ok
-        reasons.append(why)
+    keep, reasons = plausible_homographies(hs, w1, h1, options.max_scale)
+    # the inverse must be sane on the other image too (catches folds outside image 1)
+    det = np.linalg.det(np.where(keep[:, None, None], hs, np.eye(3)))
+    keep &= np.abs(det) > 1e-12
+    inv = np.linalg.inv(np.where(keep[:, None, None], hs, np.eye(3)))
+    keep2, reasons2 = plausible_homographies(inv, w2, h2, options.max_scale)
+    reasons = np.where(keep, reasons2, reasons)
+    keep &= keep2
     rejected = hom.loc[~keep, ["image_id1", "image_id2", "inliers"]].copy()
-    rejected["reason"] = [r for r, k in zip(reasons, keep, strict=True) if not k]
+    rejected["reason"] = [str(r) or "singular" for r in reasons[~keep]]
     edges = hom.loc[keep, ["image_id1", "image_id2", "inliers", *H_COLS]].copy()
     edges[H_COLS] = normalize_h(edges[H_COLS].to_numpy(np.float64).reshape(-1, 3, 3)).reshape(-1, 9)
     max_inl = edges["inliers"].max() if len(edges) else 1

@@ -39,8 +39,9 @@ class RefineOptions:
     ----------
     enabled : bool
         Run it at all (``--no-refine`` turns it off).
-    max_points_per_edge : int
-        Inlier correspondences kept per edge (seeded subsample).
+    max_points_per_edge, max_points_total, min_points_per_edge : int
+        Inlier correspondences kept per edge: ``max_points_per_edge``, fewer (evenly strided, at least
+        ``min_points_per_edge``) when the edges together would exceed ``max_points_total``.
     first_loss, loss, f_scale : str, str, float
         Robust losses of ``least_squares``: ``first_loss`` (convex, converges fast from a far start) at a
         scale near the start's error, then ``loss`` (redescending: matched inliers have a long tail, measured
@@ -57,6 +58,8 @@ class RefineOptions:
 
     enabled: bool = True
     max_points_per_edge: int = 60
+    max_points_total: int = 150_000
+    min_points_per_edge: int = 8
     first_loss: str = "soft_l1"
     loss: str = "cauchy"
     f_scale: float = 1.0
@@ -152,6 +155,10 @@ def refine_homographies(h: dict[int, np.ndarray], reference: int, sizes: dict[in
     h = {k: np.asarray(v, float) / v[2, 2] for k, v in h.items()}
     h[reference] = np.eye(3)
     edges = {e: pq for e, pq in points.items() if e[0] in h and e[1] in h and len(pq[0])}
+    # bound the problem size: thousands of images with tens of edges each would give millions of residuals
+    cap = max(options.min_points_per_edge, min(options.max_points_per_edge,
+                                               options.max_points_total // max(len(edges), 1)))
+    edges = {e: (p[:: max(1, -(-len(p) // cap))], q[:: max(1, -(-len(p) // cap))]) for e, (p, q) in edges.items()}
     norms = residual_norms(h, edges)
     rep.before_median, rep.before_p95 = _stats(np.concatenate(list(norms.values())) if norms else np.zeros(0))
     # gross outliers first (a chain can be off by tens of pixels, a wrong edge by hundreds)

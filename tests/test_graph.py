@@ -131,13 +131,7 @@ def test_chaining_and_inversion_match_truth_and_components_are_reported():
     # two pieces: 0-1-2-3-4 (edges in both directions of storage) and 5-6; 7 isolated
     edges = [(0, 1), (2, 1), (2, 3), (4, 3), (1, 3), (5, 6)]
     pairs = pair_rows(truth, edges)
-    # storage contract: image_id1 < image_id2; flip rows given the other way round
-    for k, (a, b) in enumerate(edges):
-        if a > b:
-            h = pairs.loc[k, H_COLS].to_numpy(float).reshape(3, 3)
-            hi = np.linalg.inv(h)
-            pairs.loc[k, H_COLS] = (hi / hi[2, 2]).ravel()
-            pairs.loc[k, ["image_id1", "image_id2"]] = [b, a]
+    assert (pairs["image_id1"] > pairs["image_id2"]).sum() == 2  # build_graph stores them as id1 < id2
     g = build_graph(nodes_table(8), pairs)
     assert g.n_components == 3
     assert g.component.tolist() == [0, 0, 0, 0, 0, 1, 1, 2]
