@@ -17,6 +17,8 @@ interface GraphModel {
   edge_usage: DataView;
   edge_in_tree: DataView;
   value_label: string;
+  color_by: string;
+  color_options: string[];
   legend: string[];
   value_range: number[];
   summary: string;
@@ -68,10 +70,12 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
   fitButton.textContent = "fit";
   const clearButton = document.createElement("button");
   clearButton.textContent = "clear selection";
+  const colorSel = document.createElement("select");
+  colorSel.title = "colour nodes by";
   const legend = document.createElement("div");
   legend.className = "legend";
   const summary = document.createElement("span");
-  bar.append(treeButton, fitButton, clearButton, legend, summary);
+  bar.append(treeButton, fitButton, clearButton, colorSel, legend, summary);
   const canvas = document.createElement("canvas");
   const box = document.createElement("div");
   box.className = "box";
@@ -190,6 +194,19 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
     dirty = true;
   };
 
+  const updateColorOptions = (): void => {
+    colorSel.replaceChildren(...(model.get("color_options") || []).map((c) => new Option(c, c)));
+    colorSel.value = model.get("color_by");
+  };
+  colorSel.addEventListener("change", () => {
+    model.set("color_by", colorSel.value);
+    model.save_changes();
+  });
+  const onValues = (): void => {
+    data.value = typedFrom(Float32Array, model.get("node_value"));
+    renderer.setValues(data.value);
+    dirty = true;
+  };
   const updateLegend = (): void => {
     const r = model.get("value_range") || [0, 1];
     renderer.range = [r[0], r[1]];
@@ -382,7 +399,11 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
   const onTree = (): void => updateTree();
   const onInfo = (): void => scheduleInfo();
   const onSize = (): void => { renderer.nodeSize = model.get("node_size"); dirty = true; };
-  const dataKeys = ["node_xy", "node_ids", "node_value", "node_flags", "parent", "edge_nodes", "edge_usage", "edge_in_tree"];
+  const dataKeys = ["node_xy", "node_ids", "node_flags", "parent", "edge_nodes", "edge_usage", "edge_in_tree"];
+  const onColorBy = (): void => updateColorOptions();
+  model.on("change:node_value", onValues);
+  model.on("change:color_by", onColorBy);
+  model.on("change:color_options", onColorBy);
   for (const k of dataKeys) model.on(`change:${k}`, onData);
   model.on("change:selected", onState);
   model.on("change:clicked", onState);
@@ -398,6 +419,7 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
   observer.observe(main);
 
   renderer.nodeSize = model.get("node_size") || 7;
+  updateColorOptions();
   updateLegend();
   updateTree();
   loadData();
@@ -408,6 +430,9 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
     cancelAnimationFrame(rafId);
     observer.disconnect();
     for (const k of dataKeys) model.off(`change:${k}`, onData);
+    model.off("change:node_value", onValues);
+    model.off("change:color_by", onColorBy);
+    model.off("change:color_options", onColorBy);
     model.off("change:selected", onState);
     model.off("change:clicked", onState);
     model.off("change:legend", onLegend);

@@ -159,6 +159,7 @@ class AlignmentGraphView(anywidget.AnyWidget):
     frame_ms = t.Float(0.0).tag(sync=True)  # set by the browser: last redraw
 
     color_by = t.Unicode("time").tag(sync=True)
+    color_options = t.List(t.Unicode()).tag(sync=True)  # the columns offered in the browser's menu
 
     def __init__(self, project: Project | str | os.PathLike, color_by: str | None = None,
                  layout: ForceLayout | None = None, thumb_size: int = 480, **kwargs):
@@ -183,6 +184,9 @@ class AlignmentGraphView(anywidget.AnyWidget):
             plural = "s" if n_comp != 1 else ""
             self.summary = (f"{g.n_nodes} images, {int(g.registered.sum())} registered, {n_comp} component"
                             f"{plural}, {g.n_edges} verified edges ({int(g.in_tree.sum())} in tree)")
+            skip = {"image_id", "image", "sha1", "note", "tags", "reference", "time_source", "cloud_source"}
+            self.color_options = [c for c in self._table.columns
+                                  if c not in skip and not (c.startswith("h") and c[1:].isdigit())]
             if color_by is None:  # capture date when the catalog is there, else what registration knows
                 color_by = next(c for c in ("time", "session", "component") if c in self._table.columns)
             self.color_by = color_by

@@ -225,6 +225,8 @@ def test_widget_sends_binary_arrays(graph_project):
     assert np.frombuffer(view.node_value, np.float32).tolist() == [0, 0, 1, 1, 2, 3, 4, 4]
     assert view.value_range == [0.0, 4.0]
     assert "8 images, 5 registered, 3 components" in view.summary
+    assert {"session", "component", "hops", "registered"} <= set(view.color_options)
+    assert not {"image", "h0", "reference"} & set(view.color_options)
     with pytest.raises(ValueError, match="color_by='nope'"):
         view.color_by = "nope"
 

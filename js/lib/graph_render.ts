@@ -175,6 +175,13 @@ export class GraphRenderer {
     this.otherEdges = this.replaceEdges(this.otherEdges, d, other, () => 1.5);
   }
 
+  /** Replace the label values (colour) without touching positions or edges. */
+  setValues(values: Float32Array): void {
+    const gl = this.gl;
+    gl.bindBuffer(gl.ARRAY_BUFFER, this.nodeBuffers[1]);
+    gl.bufferData(gl.ARRAY_BUFFER, values, gl.STATIC_DRAW);
+  }
+
   /** Highlighted path as a list of node indices (consecutive pairs are drawn as edges). */
   setPath(d: GraphData, path: number[]): void {
     const pairs: number[] = [];

@@ -83,4 +83,12 @@ def test_graph_renders_click_reports_path_and_selection_syncs(lab, tmp_path):
     assert nb.wait_for("view.tree_only", timeout_s=10)
     assert "show all verified edges" in page.inner_text(".ptl-graph .bar")
     nb.screenshot("graph_selected_tree", ".ptl-graph")
+
+    # the colour menu re-colours from Python without moving anything
+    frames_before = int(page.get_attribute(CANVAS, "data-frames"))
+    page.select_option(".ptl-graph .bar select", "component")
+    assert nb.wait_for("view.color_by == 'component' and view.value_range == [0.0, 2.0]", timeout_s=10)
+    page.wait_for_function(f"document.querySelector('{CANVAS}').dataset.frames > {frames_before}")
+    moved = nb.eval("np.frombuffer(view.node_xy, np.float32).reshape(-1, 2).tolist()")
+    np.testing.assert_allclose(moved, xy)
     assert real_errors(nb.console_errors) == []
