@@ -69,8 +69,10 @@ def sample_table(project: Project | str | os.PathLike | pd.DataFrame) -> pd.Data
         if proj.has("labels"):
             labels = proj.read("labels").drop(columns=["session", "lat", "lon"], errors="ignore")
             df = df.merge(labels, on="image_id", how="left")
-    if proj is not None and proj.has("user_labels"):
-        ul = proj.read("user_labels")
+    if proj is not None:
+        from .user_labels import read_user_labels  # clear message for a damaged file, which is left as is
+
+        ul = read_user_labels(proj)
     else:
         ul = None
     tags = tag_columns(ul, df["image_id"])
