@@ -96,7 +96,7 @@ class Pipeline:
     labels: LabelOptions = field(default_factory=LabelOptions)
     registration: RegistrationOptions = field(default_factory=RegistrationOptions)
     stitcher: Stitcher = field(default_factory=Stitcher)
-    timelapse: TimelapseOptions = field(default_factory=lambda: TimelapseOptions(smooth=1.0, caption="%Y-%m-%d %H:%M"))
+    timelapse: TimelapseOptions = field(default_factory=lambda: TimelapseOptions(smooth=0.0, caption="%Y-%m-%d %H:%M"))
     timelapse_file: str = "timelapse.mp4"
     splat: SplatStep | None = field(default_factory=SplatStep)
 
