@@ -290,3 +290,19 @@ def test_cli_error_is_one_line(tmp_path, capsys):
     code = cli_main(["ingest", str(tmp_path / "nope"), str(tmp_path / "p")])
     err = capsys.readouterr().err.strip()
     assert code == 1 and len(err.splitlines()) == 1 and "image folder not found" in err
+
+
+def test_synthetic_sessions_and_primaries_exact(tmp_path):
+    from ptl_core import synthetic
+
+    out = synthetic.generate(tmp_path / "synth", "demo", n_sessions=6, width=160, height=120, seed=5)
+    truth = synthetic.load_truth(out)
+    rep = ingest(out / "images", tmp_path / "p")
+    assert not rep.skipped and rep.catalog["time_source"].eq("exif").all()
+    merged = rep.catalog.merge(truth, on="image", suffixes=("", "_true"))
+    assert len(merged) == len(truth)
+    # the same partition (numbering may differ) and the same primaries
+    assert (merged.groupby("session")["session_true"].nunique() == 1).all()
+    assert (merged.groupby("session_true")["session"].nunique() == 1).all()
+    assert (merged["is_primary"] == merged["is_primary_true"]).all()
+    assert (merged["time"] == pd.to_datetime(merged["time_true"], utc=True)).all()
