@@ -356,20 +356,29 @@ class ForceLayout:
         degree = np.bincount(np.r_[graph.edge_src, graph.edge_dst], minlength=n)
         isolated = degree == 0
         boxes = []
+        # Group nodes and edges by component once (many small components must not cost O(C * E)).
+        local = np.zeros(n, dtype=np.int64)
+        node_order = np.argsort(graph.component, kind="stable")
+        node_comp = graph.component[node_order]
+        edge_comp = graph.component[graph.edge_src]
+        edge_order = np.argsort(edge_comp, kind="stable")
+        small: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (nodes, start, attracting edges)
         for c in np.unique(graph.component[~isolated]):
-            nodes = np.flatnonzero((graph.component == c) & ~isolated)
-            local = {int(v): i for i, v in enumerate(nodes)}
-            emask = use & (graph.component[graph.edge_src] == c)
-            es = np.array([local[int(v)] for v in graph.edge_src[emask]], dtype=np.int64)
-            ed = np.array([local[int(v)] for v in graph.edge_dst[emask]], dtype=np.int64)
-            start = None
-            if len(nodes) >= self.spectral_min_nodes:
-                all_s = np.array([local[int(v)] for v in graph.edge_src[graph.component[graph.edge_src] == c]])
-                all_d = np.array([local[int(v)] for v in graph.edge_dst[graph.component[graph.edge_src] == c]])
-                start = _spectral_start(len(nodes), all_s, all_d)
+            nodes = node_order[np.searchsorted(node_comp, c):np.searchsorted(node_comp, c, side="right")]
+            nodes = np.sort(nodes[~isolated[nodes]])
+            local[nodes] = np.arange(len(nodes))
+            edges = edge_order[np.searchsorted(edge_comp, c, sorter=edge_order):
+                               np.searchsorted(edge_comp, c, side="right", sorter=edge_order)]
+            attract = edges[use[edges]]
+            if len(nodes) < self.spectral_min_nodes:
+                small.append((nodes, _radial_start(graph, nodes, rng), attract))
+                continue
+            start = _spectral_start(len(nodes), local[graph.edge_src[edges]], local[graph.edge_dst[edges]])
             if start is None:
                 start = _radial_start(graph, nodes, rng)
-            boxes.append((nodes, self._relax(start, es, ed, rng)))
+            boxes.append((nodes, self._relax(start, local[graph.edge_src[attract]],
+                                             local[graph.edge_dst[attract]], rng)))
+        boxes += self._relax_together(small, local, graph, rng)
         xy = _pack(boxes, xy)
         if isolated.any():
             iso = np.flatnonzero(isolated)
@@ -381,12 +390,29 @@ class ForceLayout:
             xy[iso, 1] = top + (k // side) * 1.5
         return xy
 
-    def _relax(self, xy: np.ndarray, es: np.ndarray, ed: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def _relax_together(self, parts, local: np.ndarray, graph: AlignmentGraph, rng: np.random.Generator):
+        """Relax many small components in one run (per-component runs cost milliseconds each): their starts
+        sit in grid cells far beyond the repulsion range, so they do not interact; then split them again."""
+        if not parts:
+            return []
+        cell = max(float(np.ptp(start, axis=0).max()) for _, start, _ in parts) + 4 * self.cutoff + 10.0
+        side = int(np.ceil(np.sqrt(len(parts))))
+        offsets = np.cumsum([0] + [len(nodes) for nodes, _, _ in parts])
+        xy = np.concatenate([start - start.mean(0) + cell * np.array([k % side, k // side])
+                             for k, (_, start, _) in enumerate(parts)])
+        es = np.concatenate([local[graph.edge_src[a]] + off for (_, _, a), off in zip(parts, offsets, strict=False)])
+        ed = np.concatenate([local[graph.edge_dst[a]] + off for (_, _, a), off in zip(parts, offsets, strict=False)])
+        largest = max(len(nodes) for nodes, _, _ in parts)
+        xy = self._relax(xy, es, ed, rng, size=largest, centre=False)
+        return [(nodes, xy[offsets[k]:offsets[k + 1]]) for k, (nodes, _, _) in enumerate(parts)]
+
+    def _relax(self, xy: np.ndarray, es: np.ndarray, ed: np.ndarray, rng: np.random.Generator,
+               size: int | None = None, centre: bool = True) -> np.ndarray:
         n = len(xy)
         if n <= 1:
             return np.zeros((n, 2))
         xy = xy + rng.normal(scale=1e-3, size=xy.shape)
-        temperature = 0.1 * np.sqrt(n)
+        temperature = 0.1 * np.sqrt(size or n)  # the largest step shrinks from here to 0
         cool = temperature / (self.iterations + 1)
         for _ in range(self.iterations):
             disp = np.zeros_like(xy)
@@ -406,7 +432,7 @@ class ForceLayout:
             length = np.sqrt(np.maximum((disp * disp).sum(1), 1e-12))
             xy += disp / length[:, None] * np.minimum(length, temperature)[:, None]
             temperature -= cool
-        return xy - xy.mean(0)
+        return xy - xy.mean(0) if centre else xy
 
 
 def _spectral_start(n: int, src: np.ndarray, dst: np.ndarray) -> np.ndarray | None:

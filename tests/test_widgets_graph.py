@@ -305,3 +305,19 @@ def test_large_components_start_spectral_and_do_not_fold():
     # and the radial start alone (no spectral) is what folds: the option matters
     folded = ForceLayout(iterations=30, spectral_min_nodes=10**9).run(g)
     assert spearmanr(grid, np.linalg.norm(folded[a] - folded[b], axis=1)).statistic < 0.95
+
+
+def test_many_small_components_are_each_compact_and_apart():
+    n = 600  # 300 matched pairs, nothing else: a graph in pieces
+    ids = np.arange(n)
+    edges = pd.DataFrame({"image_id1": ids[0::2], "image_id2": ids[1::2], "inliers": 50})
+    reg = pd.DataFrame({"image_id": ids, "image": ids.astype(str), "reference": "0"})
+    g = graph_from_tables(reg, edges)
+    assert len(np.unique(g.component)) == 300
+    xy = ForceLayout().run(g)
+    pair = np.linalg.norm(xy[0::2] - xy[1::2], axis=1)
+    assert 0.3 < pair.min() and pair.max() < 3.0
+    centres = (xy[0::2] + xy[1::2]) / 2
+    from scipy.spatial.distance import pdist
+
+    assert pdist(centres).min() > pair.max() / 2  # no two pairs drawn on top of each other
