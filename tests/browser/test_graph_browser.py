@@ -50,7 +50,7 @@ def test_graph_renders_click_reports_path_and_selection_syncs(lab, tmp_path):
     assert "8 images, 5 registered, 3 components" in page.inner_text(".ptl-graph")
     before = canvas_pixels(page)
     assert count_color(before, (255, 255, 255), 3) < before.shape[0] * before.shape[1]  # something drawn
-    assert count_color(before, (255, 89, 13)) == 0  # no path highlighted yet
+    assert count_color(before, (255, 89, 13)) < 10  # no path highlighted yet (a rim pixel may come close)
     nb.screenshot("graph_initial", ".ptl-graph")
 
     xy = np.array(nb.eval("np.frombuffer(view.node_xy, np.float32).reshape(-1, 2).tolist()"))
