@@ -352,9 +352,11 @@ fig = px.strip(registered, x="date", y="error", color="strategy", log_y=True, he
                labels={"error": "corner error (reference px)"}, title="Registration error vs ground truth")
 fig.show()
 
-reference_session = int(catalog.loc[catalog["image"] == tables["graph"]["reference"].iloc[0], "session"].iloc[0])
+# Each strategy has its own reference (the baselines use the first session's primary).
+reference_session = {name: int(catalog.loc[catalog["image"] == t["reference"].iloc[0], "session"].iloc[0])
+                     for name, t in tables.items()}
 drift = registered[registered["is_primary"]].assign(
-    sessions_from_reference=lambda d: (d["session"] - reference_session).abs())
+    sessions_from_reference=lambda d: (d["session"] - d["strategy"].map(reference_session)).abs())
 fig = px.line(drift.sort_values("sessions_from_reference"), x="sessions_from_reference", y="error",
               color="strategy", markers=True, log_y=True, height=360,
               labels={"error": "primary's corner error (px)",
@@ -418,17 +420,16 @@ samples = sample_table(project)
 lat, lon = float(samples["lat"].median()), float(samples["lon"].median())
 offset = pd.Timedelta(minutes=float(samples["utc_offset"].median()))
 year = pd.date_range(samples["time"].min().normalize(), periods=365 * 24, freq="h", tz="UTC")
-sky = sun_position(year, np.full(len(year), lat), np.full(len(year), lon))
-sky = sky[sky["sun_altitude"] > 0]
+sun = sun_position(year, np.full(len(year), lat), np.full(len(year), lon))
+up = (sun["sun_altitude"] > 0).to_numpy()
+sky = sun[up]
 
 fig = px.scatter(samples, x="day_of_year", y="time_of_day", color="cloud_cover", symbol="is_primary",
                  hover_data=["image", "session", "time"], height=420,
                  labels={"day_of_year": "day of year (local)", "time_of_day": "time of day (local hours)"},
                  title=f"{len(samples)} samples over the year and the day")
-local = year + offset
-daylight = pd.DataFrame({"doy": local.dayofyear, "hour": local.hour})[(sun_position(year, np.full(len(year), lat),
-                        np.full(len(year), lon))["sun_altitude"] > 0).to_numpy()]
-band = daylight.groupby("doy")["hour"].agg(["min", "max"])
+local = (year + offset)[up]
+band = pd.DataFrame({"doy": local.day_of_year, "hour": local.hour}).groupby("doy")["hour"].agg(["min", "max"])
 fig.add_trace(go.Scatter(x=band.index, y=band["min"], line_color="orange", name="sunrise (hour)"))
 fig.add_trace(go.Scatter(x=band.index, y=band["max"] + 1, line_color="orange", name="sunset (hour)"))
 fig.show()
@@ -441,7 +442,7 @@ fig.update_layout(xaxis_title="sun azimuth (deg from north)", yaxis_title="sun a
 fig.show()
 '''),
     code('''
-# How uneven: the share of the year's daylight hours (by month and by hour) that has any sample.
+# How uneven over the year: sessions per month (local time).
 samples["month"] = (samples["time"] + offset).dt.month
 coverage = samples.groupby("month")["session"].nunique().reindex(range(1, 13), fill_value=0)
 fig = px.bar(x=coverage.index, y=coverage.to_numpy(), height=280, labels={"x": "month", "y": "sessions"},
@@ -475,7 +476,7 @@ from ptl_core.user_labels import edit_user_labels, read_user_labels, undo_user_l
 truth = pd.read_parquet(PHOTOS_DIR / "truth.parquet")
 snowy_images = set(truth.loc[truth["snow"], "image"])
 snowy_ids = samples.loc[samples["image"].isin(snowy_images), "image_id"].to_numpy()
-edit = edit_user_labels(project, snowy_ids, add=["snow"])
+edit_user_labels(project, snowy_ids, add=["snow"])  # a second run finds them tagged and changes nothing
 print(f"tagged {len(snowy_ids)} images 'snow'")
 
 # An edit and its undo: a note on one image, then taken back.
@@ -544,9 +545,9 @@ baselines on held-out sessions, split into intrinsic images, relit over a day an
 opened in the scrubber.
 """),
     *common(params='''\
-LONG_SIDE = int(os.environ.get("PTL_SPLAT_LONG_SIDE", "96"))   # training resolution (longer side, px)
-GAUSSIANS = int(os.environ.get("PTL_SPLAT_GAUSSIANS", "2000"))
-ITERATIONS = int(os.environ.get("PTL_SPLAT_ITERATIONS", "200"))
+LONG_SIDE = int(os.environ.get("PTL_SPLAT_LONG_SIDE", "80"))   # training resolution (longer side, px)
+GAUSSIANS = int(os.environ.get("PTL_SPLAT_GAUSSIANS", "1500"))
+ITERATIONS = int(os.environ.get("PTL_SPLAT_ITERATIONS", "100"))
 HOLDOUT = 2   # held-out daytime sessions'''),
     code('''
 import pandas as pd
@@ -566,7 +567,7 @@ data.labels[["session", "t", "sun_azimuth", "sun_altitude", "cloud_cover"]].roun
     code('''
 from ptl_core.splat.train import TrainOptions, fit
 
-options = TrainOptions(gaussians=GAUSSIANS, iterations=ITERATIONS, long_side=LONG_SIDE, densify_every=50,
+options = TrainOptions(gaussians=GAUSSIANS, iterations=ITERATIONS, long_side=LONG_SIDE, densify_every=25,
                        checkpoint_every=50)
 checkpoint = project.splat_dir / f"notebook_{LONG_SIDE}px_{GAUSSIANS}g_{ITERATIONS}it.ckpt"
 project.splat_dir.mkdir(exist_ok=True)
@@ -642,7 +643,7 @@ from ptl_core.splat.data import moving_shadow_scene
 from ptl_core.splat.evaluate import intrinsic_scores
 
 scene_train, _scene, scene_truth = moving_shadow_scene(n_images=16)
-scene_model = fit(scene_train, TrainOptions(gaussians=800, iterations=ITERATIONS, long_side=64,
+scene_model = fit(scene_train, TrainOptions(gaussians=600, iterations=ITERATIONS, long_side=64,
                                             densify_every=50, checkpoint_every=10**9))
 intrinsic = intrinsic_scores(scene_model, scene_train, scene_truth)
 pd.DataFrame(intrinsic).T.round(5)
@@ -807,8 +808,11 @@ print(f"pipeline: {time.perf_counter() - t0:.0f} s")
     md("""
 ## What came out
 
-The catalog says what was read and what was skipped (and why); the registration says which images
-reached the reference; the panoramas and the time-lapse are below.
+The report above says what was read and what was skipped, and why: photos without a UTC offset (pass `TZ`),
+photos without a position (pass `LAT`, `LON`), images the stitcher left out. The panorama canvas is the
+reference photo's plane, which holds a rotation of up to about 120 degrees around it; images of a wider
+sweep (like the 360-degree `openpano/apartment` set) would land at infinity on it, so they are named and
+skipped, and the rest is stitched. A time-lapse of one place from one standpoint stays well inside that.
 """),
     code('''
 import base64

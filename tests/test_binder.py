@@ -26,8 +26,9 @@ from packaging.utils import canonicalize_name
 REPO = Path(__file__).resolve().parents[1]
 BINDER = REPO / "binder"
 NOTEBOOKS = REPO / "notebooks"
-# Needed to build and run the notebooks on Binder but not dependencies of the package itself.
-BINDER_ONLY = {"hatchling", "hatch-jupyter-builder", "ipykernel", "nbconvert", "nbval"}
+# Needed to build and run the notebooks on Binder but not dependencies of the package itself
+# (editables: hatchling's editable wheels, needed because postBuild builds without isolation).
+BINDER_ONLY = {"hatchling", "hatch-jupyter-builder", "editables", "ipykernel", "nbconvert", "nbval"}
 
 
 def read_requirements(path: Path) -> dict[str, Requirement]:
