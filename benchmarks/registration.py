@@ -67,8 +67,9 @@ def _map(h: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 
 # -- synthetic --------------------------------------------------------------------------------------------
-def synthetic_errors(table: pd.DataFrame, truth: pd.DataFrame) -> pd.DataFrame:
+def synthetic_errors(table: pd.DataFrame, truth: pd.DataFrame, catalog: pd.DataFrame) -> pd.DataFrame:
     """Per image: truth session, registered, largest corner error in reference pixels (inf unregistered)."""
+    table = table.merge(catalog[["image", "width", "height"]], on="image", how="left")
     t = table.merge(truth[["image", "session", *H_COLS]].rename(columns={"session": "truth_session",
                                                                          **{c: "t" + c for c in H_COLS}}),
                     on="image", how="left")
@@ -151,7 +152,7 @@ def run_synthetic(preset: str, n_sessions: int, max_image_size: int, max_feature
             r = register(project, options(strategy, refine))
             if strategy == "graph" and refine and preset != "demo":
                 log["stage_runs"].append({"set": f"synthetic-{preset}", "images": len(catalog), **r.timings})
-            s = summarise(synthetic_errors(r.table, truth))
+            s = summarise(synthetic_errors(r.table, truth, catalog))
             s["seconds_total"] = round(r.timings["total"], 2)
             s["seconds_solve"] = round(r.timings["solve"], 2)
             if r.refinement is not None:

@@ -49,6 +49,8 @@ class DatabaseError(RuntimeError):
 def _pycolmap():
     import pycolmap  # imported lazily: loading COLMAP costs ~0.5 s and is only needed here
 
+    # COLMAP's INFO lines (one per image and pair) drown our own report; keep its warnings and errors
+    pycolmap.logging.minloglevel = 0 if log.isEnabledFor(logging.DEBUG) else 1
     return pycolmap
 
 
@@ -375,10 +377,11 @@ def read_pair_geometries(db_path: str | os.PathLike, id_of_name: dict[str, int])
 
 def read_inlier_points(db_path: str | os.PathLike, id_of_name: dict[str, int],
                        pairs: Iterable[tuple[int, int]], max_per_pair: int = 100, seed: int = 0,
-                       ) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
+                       max_error: float = 4.0) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
     """Verified inlier correspondences of ``pairs`` (catalog image_ids), in OpenCV pixel coordinates.
 
-    Returns ``{(id1, id2): (points1, points2)}`` with (n, 2) float64 arrays, at most ``max_per_pair`` each
+    Only matches within ``max_error`` pixels of the pair's own homography are kept. Returns
+    ``{(id1, id2): (points1, points2)}`` with (n, 2) float64 arrays, at most ``max_per_pair`` each
     (a seeded uniform subsample, so runs are repeatable).
     """
     pycolmap = _pycolmap()
@@ -399,9 +402,19 @@ def read_inlier_points(db_path: str | os.PathLike, id_of_name: dict[str, int],
             ca, cb = cid_of_iid[a], cid_of_iid[b]
             g = db.read_two_view_geometry(ca, cb)  # inlier_matches come back in the asked order
             m = np.asarray(g.inlier_matches)
-            if len(m) == 0:
+            if len(m) == 0 or g.H is None:
                 continue
-            if len(m) > max_per_pair:
-                m = m[np.sort(rng.choice(len(m), max_per_pair, replace=False))]
-            out[(a, b)] = (kp(ca)[m[:, 0]], kp(cb)[m[:, 1]])
+            pa, pb = kp(ca)[m[:, 0]], kp(cb)[m[:, 1]]
+            # COLMAP's inlier list can hold matches that fit its F/E model but not the homography (measured:
+            # residuals of thousands of pixels on synthetic rotations); keep the homography's own inliers
+            h = _to_opencv_h(g.H)
+            t = np.c_[pa, np.ones(len(pa))] @ h.T
+            with np.errstate(divide="ignore", invalid="ignore"):
+                err = np.linalg.norm(t[:, :2] / t[:, 2:] - pb, axis=1)
+            keep = np.flatnonzero(np.isfinite(err) & (err <= max_error))
+            if len(keep) == 0:
+                continue
+            if len(keep) > max_per_pair:
+                keep = np.sort(rng.choice(keep, max_per_pair, replace=False))
+            out[(a, b)] = (pa[keep], pb[keep])
     return out

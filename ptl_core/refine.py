@@ -58,14 +58,14 @@ class RefineOptions:
 
     enabled: bool = True
     max_points_per_edge: int = 60
-    max_points_total: int = 150_000
+    max_points_total: int = 100_000
     min_points_per_edge: int = 8
     first_loss: str = "soft_l1"
     loss: str = "cauchy"
     f_scale: float = 1.0
     max_edge_error: float = 150.0
     final_edge_error: float = 6.0
-    max_nfev: int = 30
+    max_nfev: int = 20
     max_rounds: int = 4
     x_scale: str | float = 1.0
     tol: float = 1e-6
@@ -107,8 +107,8 @@ def _transfer(m_a: np.ndarray, g_b: np.ndarray, p: np.ndarray) -> tuple[np.ndarr
     proj[:, 0, 0] = proj[:, 1, 1] = 1 / w
     proj[:, 0, 2] = -z[:, 0] / w**2
     proj[:, 1, 2] = -z[:, 1] / w**2
-    ja = np.einsum("nar,nc->narc", g_b, ph).reshape(n, 3, 9)[:, :, :8]
-    jb = -np.einsum("nar,nc->narc", g_b, z).reshape(n, 3, 9)[:, :, :8]
+    ja = (g_b[:, :, :, None] * ph[:, None, None, :]).reshape(n, 3, 9)[:, :, :8]
+    jb = -(g_b[:, :, :, None] * z[:, None, None, :]).reshape(n, 3, 9)[:, :, :8]
     return xy, proj @ ja, proj @ jb
 
 
@@ -241,21 +241,23 @@ def _solve(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[floa
         z = np.einsum("nij,nj->ni", g_b @ m_a, np.c_[pts, np.ones(n)])
         return ((z[:, :2] / z[:, 2:] - obs) * scale).ravel()
 
+    # the sparsity pattern never changes: build the CSR structure once, refill its values per call
     rows = np.repeat(np.arange(2 * n), 8).reshape(n, 2, 8)
     par = np.arange(8)[None, None, :]
+    masks = [src >= 0, dst >= 0]
+    r_all = np.concatenate([rows[m].ravel() for m in masks])
+    c_all = np.concatenate([np.broadcast_to(idx[m, None, None] * 8 + par, (int(m.sum()), 2, 8)).ravel()
+                            for idx, m in zip((src, dst), masks, strict=True)])
+    shape = (2 * n, 8 * len(free))
+    pattern = csr_matrix((np.arange(1, len(r_all) + 1, dtype=np.float64), (r_all, c_all)), shape=shape)
+    order = pattern.data.astype(np.int64) - 1
+    indices, indptr = pattern.indices, pattern.indptr
 
     def jac(x: np.ndarray) -> csr_matrix:
         m_a, g_b, _, _ = mats(x)
         _, ja, jb = _transfer(m_a, g_b, pts)
-        parts_r, parts_c, parts_v = [], [], []
-        for idx, jj in ((src, ja), (dst, jb)):
-            ok = idx >= 0
-            cols = np.broadcast_to(idx[ok, None, None] * 8 + par, (int(ok.sum()), 2, 8))
-            parts_r.append(rows[ok].ravel())
-            parts_c.append(cols.ravel())
-            parts_v.append((jj[ok] * scale[ok, :, None]).ravel())
-        return csr_matrix((np.concatenate(parts_v), (np.concatenate(parts_r), np.concatenate(parts_c))),
-                          shape=(2 * n, 8 * len(free)))
+        vals = np.concatenate([(jj[m] * scale[m, :, None]).ravel() for jj, m in zip((ja, jb), masks, strict=True)])
+        return csr_matrix((vals[order], indices, indptr), shape=shape)
 
     sol = least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", loss=loss,
                         f_scale=f_scale, x_scale=options.x_scale, max_nfev=options.max_nfev,
