@@ -39,10 +39,10 @@ def sessions_from_time_gaps(times: pd.Series, gap_s: float = 3600.0) -> np.ndarr
     Gaps are total seconds between consecutive shots, so a gap across midnight or across days counts in full.
     Returns an int64 array aligned with ``times``.
     """
-    t = pd.to_datetime(times, utc=True)
-    order = np.argsort(t.to_numpy(), kind="stable")
-    ns = t.to_numpy()[order].astype("datetime64[ns]").astype(np.int64)
-    new = np.r_[True, np.diff(ns) > gap_s * 1e9]
+    t = pd.Series(pd.to_datetime(times, utc=True))
+    secs = (t - pd.Timestamp("1970-01-01", tz="UTC")).dt.total_seconds().to_numpy()
+    order = np.argsort(secs, kind="stable")
+    new = np.r_[True, np.diff(secs[order]) > gap_s]
     sess_sorted = np.cumsum(new) - 1
     out = np.empty(len(t), dtype=np.int64)
     out[order] = sess_sorted
