@@ -89,8 +89,11 @@ def to_uint8(image: np.ndarray) -> np.ndarray:
 
 
 def image_tag(image: np.ndarray, width: int = 320, fmt: str = "JPEG") -> str:
+    pic = Image.fromarray(to_uint8(image))
+    if pic.width > 2 * width:  # twice the shown width is sharp on high-DPI screens; more only bloats the file
+        pic = pic.resize((2 * width, max(1, round(pic.height * 2 * width / pic.width))), Image.LANCZOS)
     buf = io.BytesIO()
-    Image.fromarray(to_uint8(image)).save(buf, fmt, quality=90)
+    pic.save(buf, fmt, quality=90)
     data = base64.b64encode(buf.getvalue()).decode()
     return f'<img src="data:image/{fmt.lower()};base64,{data}" style="width:{width}px;margin:2px">'
 
@@ -548,7 +551,8 @@ opened in the scrubber.
 LONG_SIDE = int(os.environ.get("PTL_SPLAT_LONG_SIDE", "80"))   # training resolution (longer side, px)
 GAUSSIANS = int(os.environ.get("PTL_SPLAT_GAUSSIANS", "1500"))
 ITERATIONS = int(os.environ.get("PTL_SPLAT_ITERATIONS", "100"))
-HOLDOUT = 2   # held-out daytime sessions'''),
+HOLDOUT = 2       # held-out daytime sessions
+RENDER_SIDE = 256  # longer side of the relighting frames (px)'''),
     code('''
 import pandas as pd
 import torch
@@ -678,7 +682,7 @@ def render_at(times_utc, cloud_cover=10.0, reflectance_time=None):
         lr = normalise_labels({**raw, "t": t_refl}, model.reflectance.spec.names)[0]
         ls = normalise_labels(raw, model.shading.spec.names)[0]
         with torch.no_grad():
-            out = model.render(lr, ls)
+            out = model.render(lr, ls, long_side=RENDER_SIDE)
         frames.append(linear_to_srgb(np.clip(out["image"].permute(1, 2, 0).numpy(), 0, 1)))
     return frames, sun
 
