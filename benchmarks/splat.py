@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from dataclasses import asdict
@@ -100,17 +101,20 @@ def _time_steps(gs, h, w, method, steps):
 
 
 def speed(quick=False):
-    torch.set_num_threads(2)
     h, w = 192, 256
-    out = {"threads": torch.get_num_threads(), "size": [w, h]}
+    out = {"size": [w, h], "load_average_at_start": os.getloadavg()[0]}
     n = 20000
     gs = _speed_model(n, h, w)
-    for method in ("windows", "tiles"):
-        sec = _time_steps(gs, h, w, method, 3 if quick else 8)
-        out[f"{method}_step_seconds"] = sec
-        out[f"{method}_steps_per_second"] = 1 / sec
-        print(f"[speed] {method}: {1 / sec:.2f} steps/s ({sec * 1000:.0f} ms/step) at {w}x{h}, {n} Gaussians",
-              flush=True)
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        for method in ("windows", "tiles"):
+            sec = _time_steps(gs, h, w, method, 3 if quick else 6)
+            out[f"{method}_threads{threads}_step_seconds"] = sec
+            print(f"[speed] {method}, {threads} thread(s): {1 / sec:.2f} steps/s ({sec * 1000:.0f} ms/step) at "
+                  f"{w}x{h}, {n} Gaussians", flush=True)
+    out["windows_step_seconds"] = min(out["windows_threads1_step_seconds"], out["windows_threads2_step_seconds"])
+    out["windows_steps_per_second"] = 1 / out["windows_step_seconds"]
+    torch.set_num_threads(1)
     # Dense cost is exactly linear in the count: measure 1000 Gaussians, scale to 20000.
     n_dense = 1000
     dense = _speed_model(n_dense, h, w)
@@ -140,8 +144,7 @@ def main() -> None:
     ap.add_argument("--parts", default="speed,demo,mini")
     args = ap.parse_args()
     parts = args.parts.split(",")
-    torch.set_num_threads(2)
-    result = {"machine": {"cpu_threads": torch.get_num_threads(), "torch": torch.__version__,
+    result = {"machine": {"cpu_count": os.cpu_count(), "load_average": os.getloadavg()[0], "torch": torch.__version__,
                           "python": platform.python_version()}, "quick": args.quick}
     if RESULTS.exists():  # keep parts measured by an earlier run that this run does not redo
         try:
@@ -149,7 +152,7 @@ def main() -> None:
             result.update({k: v for k, v in previous.items() if k not in parts and k not in result})
         except json.JSONDecodeError:
             pass
-    iters = 300 if args.quick else 1500
+    iters = 300 if args.quick else 800
     ablations = [("diagonal_covariance", {"full_covariance": False}),
                  ("moving_mean", {"moving_mean": True})]
     if "speed" in parts:
@@ -161,9 +164,9 @@ def main() -> None:
                                  ablations=ablations)
     if "mini" in parts:
         result["mini"] = quality("mini", 70, 96, 128, [3, 17, 29, 42, 51, 60, 66],
-                                 train.TrainOptions(gaussians=6000, iterations=iters * 2, long_side=128,
+                                 train.TrainOptions(gaussians=5000, iterations=int(iters * 1.5), long_side=128,
                                                     densify_every=250, checkpoint_every=0),
-                                 seed=1, ablations=ablations)
+                                 seed=1, ablations=ablations if "mini-ablation" in parts else ())
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {RESULTS}")

@@ -66,7 +66,7 @@ class LpipsUnavailable(RuntimeError):
 @functools.lru_cache(maxsize=1)
 def _lpips_net():
     try:
-        import stlpips
+        from stlpips_pytorch import stlpips
     except ImportError as exc:
         raise LpipsUnavailable("LPIPS needs `pip install stlpips-pytorch torchvision` and "
                                f"`pip install --no-deps torchsummary` ({exc})") from exc

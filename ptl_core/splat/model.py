@@ -226,13 +226,15 @@ class SplatModel(nn.Module):
         self.reflectance = GaussianSet(config.n_reflectance, 3, r_spec, GaussianOptions(**config.reflectance_options))
         self.shading = GaussianSet(config.n_shading, 1, s_spec, GaussianOptions(**config.shading_options))
         n_feat = s_spec.dim + sum(s_spec.periodic)
-        self.wb_hidden = nn.Linear(n_feat, config.wb_hidden)
-        self.wb_out = nn.Linear(config.wb_hidden, 3)
+        with torch.random.fork_rng(devices=[]):  # the same model for the same config, every run
+            torch.manual_seed(0)
+            self.wb_hidden = nn.Linear(n_feat, config.wb_hidden)
+            self.wb_out = nn.Linear(config.wb_hidden, 3)
+            self.exposure_out = nn.Linear(config.exposure_dim, 1)
         nn.init.zeros_(self.wb_out.weight)  # L_wb starts at exactly 1
         nn.init.zeros_(self.wb_out.bias)
         g = torch.Generator().manual_seed(0)
         self.exposure_embedding = nn.Parameter(0.1 * torch.randn(config.n_images, config.exposure_dim, generator=g))
-        self.exposure_out = nn.Linear(config.exposure_dim, 1)
         nn.init.zeros_(self.exposure_out.weight)  # L_exp starts at exactly 1
         nn.init.zeros_(self.exposure_out.bias)
 

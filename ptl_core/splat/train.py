@@ -15,6 +15,9 @@ The pipeline (``fit``):
        loss = (1 - ssim_weight) * L1 + ssim_weight * (1 - SSIM)         over covered pixels only
             + gauge_weight * mean(log S)^2                               fixes the R x S scale ambiguity
             + shading_l1 * mean(|log S|)                                 S = 1 unless R cannot explain it
+            + exposure_weight * log(L_exp)^2                             lighting goes to labels, not to the
+                                                                         per-image exposure (which a held-out
+                                                                         render cannot know)
 
    Reflectance label widths have a floor (``reflectance_min_sigma_t``): R cannot follow one capture's
    shadows, it can only change slowly over the months, so what varies with the sun must go to S.
@@ -95,6 +98,7 @@ class TrainOptions:
     initial_label_sigma: float = 0.25
     gauge_weight: float = 1.0
     shading_l1: float = 0.01
+    exposure_weight: float = 1.0
     coarse_fraction: float = 0.3
     densify_every: int = 250
     densify_until: float = 0.6
@@ -103,7 +107,9 @@ class TrainOptions:
     checkpoint_every: int = 250
     min_weight: float = 1e-3
     lr_scale: float = 1.0
-    threads: int | None = 2
+    # 1: torch's OpenMP threads spin at barriers and collapse (20x slower, measured) when the 2 cores are
+    # shared with other work; pass 2 on an idle machine.
+    threads: int | None = 1
     method: str = "windows"
 
 
@@ -350,9 +356,9 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
     coarse = (F.avg_pool2d(full[0], 2), (F.avg_pool2d(full[1], 2) > 0.99).float())
     cap = options.max_gaussians or int(1.25 * options.gaussians)
     opt = torch.optim.Adam(_param_groups(model, options), eps=1e-15)
+    base_lrs = [g["lr"] for g in opt.param_groups]  # before loading a checkpoint's (decayed) rates
     if opt_state is not None:
         opt.load_state_dict(opt_state)
-    base_lrs = [g["lr"] for g in opt.param_groups]
     grad_acc = {id(g): (torch.zeros(g.count, device=device), torch.zeros(g.count, device=device))
                 for g in (model.reflectance, model.shading)}
     n_coarse = int(options.coarse_fraction * options.iterations)
@@ -392,7 +398,8 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         log_s = torch.log(out["shading"])
         loss = ((1 - options.ssim_weight) * l1 + options.ssim_weight * (1 - ssim)
                 + options.gauge_weight * ((log_s * mask).sum() / covered) ** 2
-                + options.shading_l1 * (log_s.abs() * mask).sum() / covered)
+                + options.shading_l1 * (log_s.abs() * mask).sum() / covered
+                + options.exposure_weight * torch.log(model.exposure(j)) ** 2)
         if not torch.isfinite(loss):
             raise TrainingError(f"training diverged at step {step}: the loss is {loss.item()} "
                                 f"(image index {j}); try a smaller --lr-scale")
