@@ -548,9 +548,9 @@ baselines on held-out sessions, split into intrinsic images, relit over a day an
 opened in the scrubber.
 """),
     *common(params='''\
-LONG_SIDE = int(os.environ.get("PTL_SPLAT_LONG_SIDE", "80"))   # training resolution (longer side, px)
-GAUSSIANS = int(os.environ.get("PTL_SPLAT_GAUSSIANS", "1500"))
-ITERATIONS = int(os.environ.get("PTL_SPLAT_ITERATIONS", "100"))
+LONG_SIDE = int(os.environ.get("PTL_SPLAT_LONG_SIDE", "128"))   # training resolution (longer side, px)
+GAUSSIANS = int(os.environ.get("PTL_SPLAT_GAUSSIANS", "3000"))
+ITERATIONS = int(os.environ.get("PTL_SPLAT_ITERATIONS", "200"))
 HOLDOUT = 2       # held-out daytime sessions
 RENDER_SIDE = 256  # longer side of the relighting frames (px)'''),
     code('''
@@ -563,20 +563,29 @@ data = load_project(project, long_side=LONG_SIDE)
 print(f"{len(data)} panoramas at {data.images.shape[2]}x{data.images.shape[1]}; skipped: {data.skipped or 'none'}")
 # Hold out daytime sessions spread over the period (never the first or last, which fix the time range).
 day = data.labels[(data.labels["sun_altitude"] > 5)].iloc[1:-1]
-holdout = day["session"].iloc[np.linspace(0, len(day) - 1, HOLDOUT).round().astype(int)].tolist() if len(day) else []
+picks = np.linspace(0, len(day) - 1, HOLDOUT).round().astype(int) if len(day) else []
+holdout = sorted({int(s) for s in day["session"].iloc[picks]})
 train, held = data.split(holdout)
 print(f"training on {len(train)} sessions, holding out sessions {holdout}")
 data.labels[["session", "t", "sun_azimuth", "sun_altitude", "cloud_cover"]].round(3)
 '''),
     code('''
-from ptl_core.splat.train import TrainOptions, fit
+from ptl_core.splat.train import TrainingError, TrainOptions, fit
 
 options = TrainOptions(gaussians=GAUSSIANS, iterations=ITERATIONS, long_side=LONG_SIDE, densify_every=25,
                        checkpoint_every=50)
 checkpoint = project.splat_dir / f"notebook_{LONG_SIDE}px_{GAUSSIANS}g_{ITERATIONS}it.ckpt"
 project.splat_dir.mkdir(exist_ok=True)
 t0 = time.perf_counter()
-model = fit(train, options, checkpoint=checkpoint, progress=False)  # resumes from the checkpoint when rerun
+try:
+    model = fit(train, options, checkpoint=checkpoint, progress=False)  # resumes from the checkpoint when rerun
+except TrainingError as exc:
+    if "checkpoint was made with other" not in str(exc):
+        raise
+    # made by an older version of this notebook or of ptl_core: keep it aside and train afresh
+    stale = checkpoint.rename(checkpoint.with_suffix(f".stale-{time.strftime('%Y%m%d-%H%M%S')}"))
+    print(f"{exc}\\nmoved it to {stale.name}; training from scratch")
+    model = fit(train, options, checkpoint=checkpoint, progress=False)
 report = model.report
 print(f"{report.steps} steps in {time.perf_counter() - t0:.0f} s ({report.steps_per_second:.1f} steps/s); "
       f"final loss {report.final_loss:.4f}; {report.n_reflectance} reflectance + {report.n_shading} shading "
