@@ -33,6 +33,7 @@ import logging
 import os
 import platform
 import re
+import shutil
 import time
 from pathlib import Path
 
@@ -112,6 +113,8 @@ def run_synthetic(preset: str, n_sessions: int, max_image_size: int, max_feature
     data = synthetic.generate(WORK / f"synth_{preset}_{n_sessions}", preset, n_sessions=n_sessions)
     truth = synthetic.load_truth(data)
     proj_dir = WORK / f"project_{preset}_{n_sessions}_{max_image_size}_{max_features}"
+    if proj_dir.exists():  # a fresh project each run, so the incremental counts and stage costs are real
+        shutil.rmtree(proj_dir)
     ingest(data / "images", proj_dir)
     project = Project(proj_dir)
     catalog = project.read("catalog")
@@ -237,7 +240,10 @@ def run_adobe(max_image_size: int, max_features: int, sets: list[str], log: dict
     for name in sets:
         folder = base / name
         cat = adobe_catalog(folder)
-        project = Project.create(WORK / f"adobe_{name}_{max_image_size}_{max_features}", folder)
+        proj_dir = WORK / f"adobe_{name}_{max_image_size}_{max_features}"
+        if proj_dir.exists():  # fresh, so the stage costs include extraction and matching
+            shutil.rmtree(proj_dir)
+        project = Project.create(proj_dir, folder)
         project.write("catalog", cat)
         res = {"images": len(cat)}
         for refine in (False, True):
@@ -383,24 +389,32 @@ def main() -> None:
               "max_image_size": args.max_image_size, "max_features": args.max_features,
               "synthetic_sessions": args.sessions}
     t0 = time.perf_counter()
+
+    def save() -> None:  # after every part, so an interrupted run keeps what it measured
+        result["seconds"] = round(time.perf_counter() - t0, 1)
+        result["machine"]["load_avg_at_end"] = os.getloadavg()[0]
+        RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        old = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+        old.update(result)
+        RESULTS.write_text(json.dumps(old, indent=2, default=str) + "\n")
+
     if "synthetic" in parts:
         result["synthetic"] = {p: run_synthetic(p, args.sessions, args.max_image_size, args.max_features, log)
                                for p in ("demo", "hard")}
+        save()
     if "adobe" in parts:
         result["adobe"] = run_adobe(args.max_image_size, args.max_features, args.adobe_sets.split(","), log)
+        save()
     if "cost" in parts:
         result["pairs_growth"] = pair_growth()
-        result["seconds_per_image"] = stage_costs(log)
+        if log["stage_runs"]:
+            result["seconds_per_image"] = stage_costs(log)
+        save()
     if "graph" in parts:
         sizes = [int(v) for v in args.graph_sizes.split(",")]
         refine = [int(v) for v in args.refine_sizes.split(",")]
         result["graph"] = run_graph(sorted(set(sizes + refine)), refine)
-    result["seconds"] = round(time.perf_counter() - t0, 1)
-    result["machine"]["load_avg_at_end"] = os.getloadavg()[0]
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    old = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
-    old.update({k: v for k, v in result.items()})
-    RESULTS.write_text(json.dumps(old, indent=2, default=str) + "\n")
+        save()
     print(f"wrote {RESULTS}")
 
 

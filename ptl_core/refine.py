@@ -54,6 +54,9 @@ class RefineOptions:
         Most solve / drop-inconsistent-edges rounds.
     x_scale, tol : float
         ``least_squares``'s parameter scale (parameters are normalised, so 1 suits) and its ftol/xtol/gtol.
+    lsmr_maxiter : int
+        Iterations of the inner LSMR solve per step (an inexact step is enough; unbounded, thousands of
+        images made each step take minutes).
     """
 
     enabled: bool = True
@@ -69,6 +72,7 @@ class RefineOptions:
     max_rounds: int = 4
     x_scale: str | float = 1.0
     tol: float = 1e-6
+    lsmr_maxiter: int = 100
 
 
 @dataclass
@@ -261,7 +265,8 @@ def _solve(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[floa
 
     sol = least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", loss=loss,
                         f_scale=f_scale, x_scale=options.x_scale, max_nfev=options.max_nfev,
-                        ftol=options.tol, xtol=options.tol, gtol=options.tol)
+                        ftol=options.tol, xtol=options.tol, gtol=options.tol,
+                        tr_options={"maxiter": options.lsmr_maxiter})
     out = dict(h)
     full = np.c_[sol.x.reshape(-1, 8), np.ones(len(free))].reshape(-1, 3, 3)
     inv_ref = np.linalg.inv(n_ref)
