@@ -48,6 +48,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--lr-scale", type=float, default=1.0, help="multiply every learning rate (1.0)")
     t.add_argument("--restart", action="store_true", help="ignore an existing checkpoint and start over")
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--threads", type=int, default=1,
+                   help="CPU threads (1: robust when cores are shared; 2 is faster on an idle machine)")
 
     r = sub.add_parser("render", help="render the canvas at one session's labels (mean exposure)")
     r.add_argument("project", type=Path, metavar="PROJECT_DIR")
@@ -146,7 +148,7 @@ def _train(args) -> int:
     tr, held = full.split(args.holdout) if args.holdout else (full, None)
     options = train.TrainOptions(gaussians=args.gaussians, iterations=args.iterations, long_side=args.size,
                                  device=args.device, seed=args.seed, full_covariance=not args.diagonal,
-                                 moving_mean=args.moving_mean, lr_scale=args.lr_scale)
+                                 moving_mean=args.moving_mean, lr_scale=args.lr_scale, threads=args.threads)
     train.resolve_device(options.device)  # fail before any work
     ckpt = project.splat_dir / "checkpoint.pt"
     if args.restart and ckpt.exists():
