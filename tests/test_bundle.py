@@ -1,0 +1,186 @@
+"""Rotation-model bundle adjustment (ptl_core.bundle) against exact rotations and the synthetic time-lapse."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.spatial.transform import Rotation
+
+from ptl_core.bundle import (
+    RotationRefineOptions,
+    camera_matrix,
+    estimate_focal,
+    nearest_rotation,
+    refine_rotations,
+    rotation_homography,
+)
+
+
+def rotation_problem(n_images: int, focal: float = 460.0, size: tuple[int, int] = (640, 480), noise: float = 0.3,
+                     points_per_edge: int = 200, perturb_deg: tuple[float, float] = (1.0, 3.0), seed: int = 0,
+                     columns: int = 4, step: tuple[float, float] = (8.0, 6.0)):
+    """Images on a grid of yaw/pitch (a hand-held sweep), their true homographies, noisy matches, a bad start.
+
+    Returns ``(h_true, h_start, sizes, points)``; image 0 is the reference. Edges join grid neighbours
+    (right, below, diagonal) with points drawn on the true rays both images see.
+    """
+    rng = np.random.default_rng(seed)
+    w, h = size
+    k = camera_matrix(focal, w, h)
+    cols = min(columns, n_images)
+    rot = {}
+    for i in range(n_images):
+        yaw, pitch = step[0] * (i % cols), -step[1] * (i // cols)
+        jitter = rng.normal(0, 1.0, 3)
+        rot[i] = Rotation.from_euler("yxz", [yaw + jitter[0], pitch + jitter[1], jitter[2]], degrees=True).as_matrix()
+    r0 = rot[0]
+    rot = {i: r0.T @ r for i, r in rot.items()}  # reference at identity
+    h_true = {i: rotation_homography(k, r, k) for i, r in rot.items()}
+    sizes = {i: (float(w), float(h)) for i in rot}
+    points = {}
+    for i in range(n_images):
+        for j in (i + 1, i + cols, i + cols + 1):
+            if j >= n_images or (j == i + 1 and j % cols == 0) or (j == i + cols + 1 and j % cols == 0):
+                continue
+            # pixels of image i, mapped to image j; keep those landing inside j
+            p = rng.uniform([0, 0], [w - 1, h - 1], (2000, 2))
+            hij = np.linalg.inv(h_true[j]) @ h_true[i]
+            z = np.c_[p, np.ones(len(p))] @ hij.T
+            ok = z[:, 2] > 0
+            q = z[:, :2] / z[:, 2:]
+            ok &= (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h - 1)
+            if ok.sum() < 8:
+                continue
+            sel = np.flatnonzero(ok)[:points_per_edge]
+            points[(i, j)] = (p[sel] + rng.normal(0, noise, (len(sel), 2)),
+                              q[sel] + rng.normal(0, noise, (len(sel), 2)))
+    h_start = {}
+    for i, r in rot.items():
+        if i == 0:
+            h_start[i] = np.eye(3)
+            continue
+        axis = rng.normal(size=3)
+        angle = np.radians(rng.uniform(*perturb_deg))
+        dr = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
+        h_start[i] = rotation_homography(k, dr @ r, k)
+    return h_true, h_start, sizes, points
+
+
+def corner_errors(h_est: dict[int, np.ndarray], h_true: dict[int, np.ndarray],
+                  sizes: dict[int, tuple[float, float]]) -> pd.Series:
+    """Per image, the largest distance (pixels) between estimated and true corners in the reference frame."""
+    out = {}
+    for i, ht in h_true.items():
+        w, h = sizes[i]
+        c = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float)
+        a, b = c @ h_est[i].T, c @ ht.T
+        out[i] = float(np.linalg.norm(a[:, :2] / a[:, 2:] - b[:, :2] / b[:, 2:], axis=1).max())
+    return pd.Series(out)
+
+
+def test_nearest_rotation_recovers_a_scaled_rotation():
+    r = Rotation.from_rotvec([0.3, -0.2, 0.1]).as_matrix()
+    np.testing.assert_allclose(nearest_rotation(-2.5 * r), r, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_exact_rotations_recovered_to_subpixel(seed):
+    h_true, h_start, sizes, points = rotation_problem(12, seed=seed)
+    before = corner_errors(h_start, h_true, sizes)
+    opts = RotationRefineOptions(max_points_per_edge=200)
+    refined, rep = refine_rotations(h_start, 0, sizes, points, opts)
+    after = corner_errors(refined, h_true, sizes)
+    # the same with the focal known (an EXIF prior of 1e-6): what is left is the rotations' own noise
+    known, _ = refine_rotations(h_start, 0, sizes, points, RotationRefineOptions(max_points_per_edge=200,
+                                                                                 focal_prior_sigma=1e-6),
+                                focal_guess=dict.fromkeys(h_start, 460.0))
+    after_known = corner_errors(known, h_true, sizes)
+    print(f"\nexact synthetic seed {seed}: corner error before median {before.median():.2f} max {before.max():.2f}"
+          f" px; after median {after.median():.3f} max {after.max():.3f} px, focal {rep.focal[0]:.2f} (true 460);"
+          f" focal known: median {after_known.median():.3f} max {after_known.max():.3f} px; {rep.seconds:.2f} s")
+    assert rep.status == "ok" and rep.n_images == 12 and rep.n_edges == len(points)
+    assert before.median() > 5.0  # the start really is off
+    # far corners extrapolate beyond every overlap, and a 0.05 % focal error moves them by ~0.5 px
+    assert after.median() < 0.3 and after.max() < 1.5
+    assert after_known.max() < 0.3
+    assert abs(rep.focal[0] / 460.0 - 1) < 0.01
+    np.testing.assert_array_equal(refined[0], np.eye(3))
+    assert rep.after_median < rep.before_median and rep.after_median < 0.6  # 0.3 px noise on both ends
+    assert rep.dropped_edges == [] and rep.weak_images == []
+
+
+def test_focal_estimated_without_a_guess():
+    h_true, _, sizes, points = rotation_problem(8, focal=780.0, seed=2)
+    f = estimate_focal(h_true, 0, sizes, points)
+    assert abs(f / 780.0 - 1) < 0.03
+
+
+def test_focal_guess_and_per_image_focals():
+    h_true, h_start, sizes, points = rotation_problem(12, seed=3)
+    opts = RotationRefineOptions(shared_focal=False, max_points_per_edge=200)
+    refined, rep = refine_rotations(h_start, 0, sizes, points, opts, focal_guess=dict.fromkeys(h_start, 490.0))
+    assert rep.focal_start == pytest.approx(490.0)
+    err = corner_errors(refined, h_true, sizes)
+    assert err.median() < 0.3 and err.max() < 1.5
+    assert all(abs(f / 460.0 - 1) < 0.02 for f in rep.focal.values())
+
+
+def test_wrong_edge_dropped_and_weak_image_kept_at_start():
+    h_true, h_start, sizes, points = rotation_problem(16, seed=4)
+    # a wrong link that verified: points of edge (1, 2) shifted by 40 px
+    p, q = points[(1, 2)]
+    points[(1, 2)] = (p, q + 40.0)
+    # image 15 reached only by a 3-point edge
+    for e in [e for e in points if 15 in e]:
+        del points[e]
+    p, q = points.get((14, 15), (None, None)) if (14, 15) in points else (None, None)
+    pa = np.array([[100.0, 100.0], [200.0, 150.0], [300.0, 300.0]])
+    qa = (np.c_[pa, np.ones(3)] @ (np.linalg.inv(h_true[15]) @ h_true[7]).T)
+    points[(7, 15)] = (pa, qa[:, :2] / qa[:, 2:])
+    refined, rep = refine_rotations(h_start, 0, sizes, points, RotationRefineOptions(max_points_per_edge=200))
+    err = corner_errors(refined, h_true, sizes)
+    assert (1, 2) in rep.dropped_edges
+    assert rep.weak_images == [15]
+    np.testing.assert_allclose(refined[15], h_start[15] / h_start[15][2, 2])
+    assert err.drop(15).median() < 0.3 and err.drop(15).max() < 1.5
+
+
+def test_jacobian_matches_finite_differences(monkeypatch):
+    import ptl_core.bundle as bundle
+
+    h_true, h_start, sizes, points = rotation_problem(6, points_per_edge=10, seed=5)
+    seen = {}
+    real = bundle.least_squares
+
+    def spy(fun, x0, jac, **kw):
+        x = x0 + np.random.default_rng(0).normal(0, 0.02, len(x0))
+        seen["analytic"] = jac(x).toarray()
+        eps = 1e-6
+        seen["numeric"] = np.stack([(fun(x + eps * e) - fun(x - eps * e)) / (2 * eps) for e in np.eye(len(x))], 1)
+        return real(fun, x0, jac=jac, **kw)
+
+    monkeypatch.setattr(bundle, "least_squares", spy)
+    for shared in (True, False):
+        refine_rotations(h_start, 0, sizes, points, RotationRefineOptions(shared_focal=shared, max_rounds=1,
+                                                                          focal_prior_sigma=0.1),
+                         focal_guess=dict.fromkeys(h_start, 470.0))
+        np.testing.assert_allclose(seen["analytic"], seen["numeric"], rtol=1e-4, atol=1e-4)
+
+
+def test_bad_input_named():
+    with pytest.raises(ValueError, match="reference 7"):
+        refine_rotations({0: np.eye(3)}, 7, {0: (10.0, 10.0)}, {})
+    with pytest.raises(ValueError, match="no image size"):
+        refine_rotations({0: np.eye(3), 1: np.eye(3)}, 0, {0: (10.0, 10.0)}, {})
+    with pytest.raises(ValueError, match="principal_point"):
+        refine_rotations({0: np.eye(3)}, 0, {0: (10.0, 10.0)}, {}, RotationRefineOptions(principal_point="free"))
+
+
+def test_focals_from_homography_closed_form():
+    from ptl_core.bundle import focals_from_homography
+
+    k = np.diag([350.0, 350.0, 1.0])
+    r = Rotation.from_euler("yx", [20, 5], degrees=True).as_matrix()
+    f0, f1 = focals_from_homography(k @ r @ np.linalg.inv(k))
+    assert f0 == pytest.approx(350.0, rel=1e-6) and f1 == pytest.approx(350.0, rel=1e-6)
