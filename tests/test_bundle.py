@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -184,3 +186,53 @@ def test_focals_from_homography_closed_form():
     r = Rotation.from_euler("yx", [20, 5], degrees=True).as_matrix()
     f0, f1 = focals_from_homography(k @ r @ np.linalg.inv(k))
     assert f0 == pytest.approx(350.0, rel=1e-6) and f1 == pytest.approx(350.0, rel=1e-6)
+
+
+def test_synthetic_timelapse_registration_refined(tmp_path):
+    """Chained COLMAP homographies of the synthetic time-lapse, refined as rotations, against the truth."""
+    from ptl_core import synthetic
+    from ptl_core.catalog import ingest
+    from ptl_core.features import colmap_names, read_inlier_points
+    from ptl_core.project import Project
+    from ptl_core.register import RegistrationOptions, register
+
+    out = synthetic.generate(tmp_path / "s", "demo", n_sessions=4, width=320, height=240, night_fraction=0.0,
+                             seed=3, secondaries=(1, 2))
+    ingest(out / "images", tmp_path / "p")
+    project = Project(tmp_path / "p")
+    opts = RegistrationOptions()
+    opts.features.max_image_size = 320
+    opts.refine.enabled = False  # chained only
+    register(project, opts)
+
+    reg, cat = project.read("registration"), project.read("catalog")
+    edges = pd.read_parquet(project.graph_dir / "edges.parquet")
+    names = colmap_names(cat)
+    id_of_name = {names[i]: int(i) for i in cat["image_id"]}
+    ok = reg[reg["registered"]]
+    h = dict(zip(ok["image_id"].astype(int), ok[[f"h{k}" for k in range(9)]].to_numpy(float).reshape(-1, 3, 3),
+                 strict=True))
+    reference = int(ok.loc[ok["image"] == ok["reference"].iloc[0], "image_id"].iloc[0])
+    sizes = {int(i): (float(w), float(hh)) for i, w, hh in zip(cat["image_id"], cat["width"], cat["height"],
+                                                                strict=True)}
+    points = read_inlier_points(project.colmap_db, id_of_name,
+                                zip(edges["image_id1"].astype(int), edges["image_id2"].astype(int), strict=True),
+                                max_per_pair=60)
+    truth = synthetic.load_truth(out).set_index("image")
+    image_of = dict(zip(cat["image_id"].astype(int), cat["image"], strict=True))
+    t_img = {i: synthetic.truth_homography(truth.loc[image_of[i]]) for i in h}
+    h_true = {i: np.linalg.inv(t_img[reference]) @ t_img[i] for i in h}
+    assert len(h) == len(cat) == 9 and len(points) >= 8
+
+    refined, rep = refine_rotations(h, reference, sizes, points)
+    chained, after = corner_errors(h, h_true, sizes), corner_errors(refined, h_true, sizes)
+    f_true = float(json.loads((out / "scene.json").read_text())["K"][0][0])
+    print(f"\nsynthetic time-lapse, {len(h)} images, {rep.n_edges} edges, {rep.n_points} points: corner error "
+          f"chained median {chained.median():.3f} max {chained.max():.3f} px -> rotations median "
+          f"{after.median():.3f} max {after.max():.3f} px; focal {rep.focal[reference]:.2f} (true {f_true:.2f}); "
+          f"residual median {rep.before_median:.3f} -> {rep.after_median:.3f} px; {rep.seconds:.2f} s")
+    assert rep.status == "ok" and rep.weak_images == []
+    assert after.median() < 0.5 and after.max() < 1.5
+    assert after.median() < 0.5 * chained.median() and after.max() < 0.5 * chained.max()
+    assert abs(rep.focal[reference] / f_true - 1) < 0.01
+    np.testing.assert_array_equal(refined[reference], np.eye(3))
