@@ -153,7 +153,7 @@ def run_synthetic(preset: str, n_sessions: int, max_image_size: int, max_feature
     for strategy in ("graph", "all-to-one", "sequential"):
         for refine in (False, True):
             r = register(project, options(strategy, refine))
-            if strategy == "graph" and refine and preset != "demo":
+            if strategy == "graph" and not refine and preset != "demo":  # the run that extracts and matches
                 log["stage_runs"].append({"set": f"synthetic-{preset}", "images": len(catalog), **r.timings})
             s = summarise(synthetic_errors(r.table, truth, catalog))
             s["seconds_total"] = round(r.timings["total"], 2)
