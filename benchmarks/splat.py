@@ -5,7 +5,8 @@ moving-mean ablations, and speed on this machine. Prints and writes benchmarks/r
 
 Scenes: ``ptl_core.splat.data.moving_shadow_scene`` (a block casting a sun-dependent shadow over textured
 ground, an object appearing half-way; exact reflectance and shading). "demo": 24 captures at 64x48;
-"mini": a 70-capture mini time-lapse at 128x96 with 7 held-out sessions.
+"mini": a 70-capture mini time-lapse at 128x96 with 7 held-out sessions. "synthetic" (``--synth DIR``): 40
+moments rendered by ``ptl_core.synthetic`` (the project's synthetic demo scene) at 128 px, 5 held out.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np
 import torch
 
 from ptl_core.splat import train
-from ptl_core.splat.data import moving_shadow_scene
+from ptl_core.splat.data import moving_shadow_scene, synthetic_scene_set
 from ptl_core.splat.evaluate import heldout_scores, intrinsic_scores
 from ptl_core.splat.model import GaussianOptions, GaussianSet, LabelSpec
 
@@ -36,8 +37,14 @@ def _scene_split(n, h, w, held, seed):
     return tr, te, {k: v[keep] for k, v in truth.items()}
 
 
-def quality(name, n, h, w, held, options, seed=0, lpips=True, ablations=()):
-    tr, te, truth = _scene_split(n, h, w, held, seed)
+def quality(name, n, h, w, held, options, seed=0, lpips=True, ablations=(), scene_dir=None):
+    if scene_dir is None:
+        tr, te, truth = _scene_split(n, h, w, held, seed)
+    else:
+        data, truth = synthetic_scene_set(scene_dir, n_images=n, long_side=max(h, w), seed=seed)
+        tr, te = data.split(held)
+        keep = np.nonzero(~np.isin(data.sessions, held))[0]
+        truth = {k: v[keep] for k, v in truth.items()}
     out = {"images": n, "size": [w, h], "heldout_sessions": held, "runs": {}}
     variants = [("full_covariance", {})] + list(ablations)
     for label, change in variants:
@@ -142,6 +149,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="fewer iterations (smoke run)")
     ap.add_argument("--parts", default="speed,demo,mini")
+    ap.add_argument("--synth", default=None, help="a `ptl synth` folder for the part 'synthetic'")
     args = ap.parse_args()
     parts = args.parts.split(",")
     result = {"machine": {"cpu_count": os.cpu_count(), "load_average": os.getloadavg()[0], "torch": torch.__version__,
@@ -167,6 +175,14 @@ def main() -> None:
                                  train.TrainOptions(gaussians=5000, iterations=int(iters * 1.5), long_side=128,
                                                     densify_every=250, checkpoint_every=0),
                                  seed=1, ablations=ablations if "mini-ablation" in parts else ())
+    if "synthetic" in parts:
+        if not args.synth:
+            raise SystemExit("--parts synthetic needs --synth DIR (a `ptl synth` output folder)")
+        result["synthetic"] = quality("synthetic", 40, 81, 128, [3, 11, 19, 27, 35],
+                                      train.TrainOptions(gaussians=5000, iterations=int(iters * 1.5),
+                                                         long_side=128, densify_every=250, checkpoint_every=0),
+                                      scene_dir=args.synth)
+        result["synthetic"]["scene"] = str(args.synth)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {RESULTS}")

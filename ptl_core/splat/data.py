@@ -316,3 +316,56 @@ def moving_shadow_scene(n_images: int = 24, height: int = 48, width: int = 64, s
     truth = {"reflectance": np.stack(refl), "shading": np.stack(shad), "shadow": np.stack(shadow),
              "exposure": np.array(expo)}
     return TrainingSet(np.stack(imgs), np.stack(masks), labels), scene, truth
+
+
+def synthetic_scene_set(scene_dir, n_images: int = 40, long_side: int = 128, seed: int = 0, noise: float = 0.01,
+                        exposure_ev: float = 0.15) -> tuple[TrainingSet, dict]:
+    """Captures of a ``ptl synth`` scene (``ptl_core.synthetic.load_scene``) at ``n_images`` daytime moments.
+
+    Moments are uniform over the scene's span at local hours 8-18 with the sun at least 3 degrees up (pvlib at
+    the scene's site) and random cloud cover; each is the exact canvas render, downscaled to ``long_side``,
+    with exposure jitter and noise. Truth: ``reflectance``, ``shading`` and ``shadow`` (shading below half
+    of that image's 90th percentile: where direct sun is blocked).
+    """
+    import json
+    from pathlib import Path
+
+    import pvlib
+
+    from ptl_core.synthetic import load_scene
+
+    scene = load_scene(scene_dir)
+    meta = json.loads((Path(scene_dir) / "scene.json").read_text())
+    loc, cfg = meta["location"], meta["config"]
+    rng = np.random.default_rng(seed)
+    start = pd.Timestamp(cfg["start"]).tz_localize(loc["tz"])
+    span = pd.Timedelta(days=float(cfg["span_days"]))
+    rows = []
+    while len(rows) < n_images:
+        day = start + span * rng.uniform(0, 1)
+        local = day.normalize() + pd.Timedelta(hours=rng.uniform(8, 18))
+        utc = local.tz_convert("UTC")
+        pos = pvlib.solarposition.get_solarposition(pd.DatetimeIndex([utc]), loc["lat"], loc["lon"])
+        alt = float(pos["apparent_elevation"].iloc[0])
+        if alt < 3:
+            continue
+        rows.append({"time": utc, "t": (utc - start.tz_convert("UTC")) / span,
+                     "sun_azimuth": float(pos["azimuth"].iloc[0]), "sun_altitude": alt,
+                     "cloud_cover": float(100 * rng.beta(0.6, 1.2))})
+    labels = pd.DataFrame(rows).sort_values("time").reset_index(drop=True)
+    labels.insert(0, "session", np.arange(len(labels)))
+    imgs, refl, shad = [], [], []
+    for r in labels.itertuples(index=False):
+        out = scene.render(r.time, r.sun_azimuth, r.sun_altitude, r.cloud_cover)
+        img = resize_to(out["image"], long_side)
+        e = 2.0 ** rng.uniform(-exposure_ev, exposure_ev)
+        imgs.append(np.clip(img * e + rng.normal(0, noise, img.shape), 0, None).astype(np.float32))
+        refl.append(resize_to(out["reflectance"], long_side))
+        shad.append(resize_to(out["shading"][..., 0], long_side))
+    shad = np.stack(shad).astype(np.float32)
+    p90 = np.percentile(shad.reshape(len(shad), -1), 90, axis=1)
+    truth = {"reflectance": np.stack(refl).astype(np.float32), "shading": shad,
+             "shadow": shad < 0.5 * p90[:, None, None]}
+    images = np.stack(imgs)
+    masks = np.ones(images.shape[:3], bool)
+    return TrainingSet(images, masks, labels.drop(columns=["time"]), canvas_size=images.shape[1:3]), truth
