@@ -54,9 +54,10 @@ class RotationRefineOptions:
     first_loss, loss, f_scale : str, str, float
         Robust losses of ``least_squares``: ``first_loss`` at a scale near the start's error, then ``loss`` at
         ``f_scale`` pixels.
-    max_points_per_edge, min_points_per_image : int
-        Correspondences kept per edge (evenly strided); images with fewer in all their edges together are
-        left at their start.
+    max_points_per_edge, max_points_total, min_points_per_edge, min_points_per_image : int
+        Correspondences kept per edge (evenly strided): ``max_points_per_edge``, fewer (at least
+        ``min_points_per_edge``) when the edges together would exceed ``max_points_total``. Images with
+        fewer than ``min_points_per_image`` in all their edges together are left at their start.
     max_edge_error, final_edge_error : float
         Median residual (pixels) above which an edge is dropped, at the start and after each solve.
     max_nfev, max_rounds : int
@@ -79,6 +80,8 @@ class RotationRefineOptions:
     loss: str = "cauchy"
     f_scale: float = 1.0
     max_points_per_edge: int = 60
+    max_points_total: int = 100_000
+    min_points_per_edge: int = 8
     min_points_per_image: int = 6
     max_edge_error: float = 150.0
     final_edge_error: float = 6.0
@@ -205,24 +208,29 @@ def focals_from_homography(h: np.ndarray) -> tuple[float, float]:
 
 
 def estimate_focal(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[float, float]],
-                   points: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]) -> float:
+                   points: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], max_edges: int = 300) -> float:
     """One focal length (pixels) for all images from start homographies and their correspondences.
 
     Candidates: ``focals_from_homography`` of every edge's start homography (principal points moved to
     the origin first, as it assumes) and a logarithmic grid from 0.3 to 5 times the longer image side; the
     winner has the lowest median transfer error once every start homography is replaced by its nearest
-    rotation under that focal.
+    rotation under that focal. At most ``max_edges`` edges (evenly strided) are used.
     """
     side = float(np.median([max(sizes[i]) for i in h]))
     cands = list(side * np.geomspace(0.3, 5.0, 25))
-    for a, b in points:
-        if a not in h or b not in h:
-            continue
+    # a few hundred edges tell the focal as well as thousands, and the score loops over them
+    keys = [e for e in points if e[0] in h and e[1] in h]
+    keys = keys[:: max(1, len(keys) // max_edges)]
+    points = {e: points[e] for e in keys}
+    closed = []
+    for a, b in keys:
         ta, tb = camera_matrix(1.0, *sizes[a]), camera_matrix(1.0, *sizes[b])
         h_ab = np.linalg.inv(tb) @ np.linalg.inv(h[b]) @ h[a] @ ta
         f0, f1 = focals_from_homography(h_ab / h_ab[2, 2])
         if np.isfinite(f0) and np.isfinite(f1):
-            cands.append(float(np.sqrt(f0 * f1)))
+            closed.append(float(np.sqrt(f0 * f1)))
+    if closed:  # their median and spread, not each of them
+        cands += list(np.percentile(closed, [10, 25, 50, 75, 90]))
     cands = [c for c in cands if 0.1 * side < c < 20 * side]
 
     def score(f: float) -> float:
@@ -278,7 +286,9 @@ def refine_rotations(h: dict[int, np.ndarray], reference: int, sizes: dict[int, 
     h[reference] = np.eye(3)
     edges = {(int(a), int(b)): (np.asarray(p, float), np.asarray(q, float)) for (a, b), (p, q) in points.items()
              if a in h and b in h and a != b and len(p)}
-    cap = options.max_points_per_edge
+    # bound the problem size as refine.py does: thousands of images with tens of edges each
+    cap = max(options.min_points_per_edge, min(options.max_points_per_edge,
+                                               options.max_points_total // max(len(edges), 1)))
     edges = {e: (p[:: max(1, -(-len(p) // cap))], q[:: max(1, -(-len(p) // cap))]) for e, (p, q) in edges.items()}
     start_err = transfer_errors(h, edges)
     rep.before_median, rep.before_p95 = _stats(list(start_err.values()))
