@@ -70,7 +70,8 @@ class RotationRefineOptions:
     lsmr_tol : float
         Tolerance of the inner LSMR solves. The focal length and the rotations are strongly correlated (a
         longer focal looks much like larger turns); with LSMR's default 1e-6 the steps along that direction
-        were measured to crawl for 100 evaluations and leave the focal 0.1 % off, with 1e-14 it converged in 3.
+        were measured to crawl for 100 evaluations and leave the focal 0.1 % off; with 1e-12 it converges in a
+        few (1e-14: same result, 3x slower).
     """
 
     enabled: bool = True
@@ -88,8 +89,8 @@ class RotationRefineOptions:
     max_nfev: int = 100
     max_rounds: int = 4
     focal_prior_sigma: float | None = None
-    tol: float = 1e-8
-    lsmr_tol: float = 1e-14
+    tol: float = 1e-6
+    lsmr_tol: float = 1e-12
 
 
 @dataclass
