@@ -39,6 +39,15 @@ class RefineOptions:
     ----------
     enabled : bool
         Run it at all (``--no-refine`` turns it off).
+    model : str
+        ``rotation``: every image is the one camera turned, ``H_i = K R_i K^-1`` with a shared focal length
+        (``ptl_core.bundle``), the physical model of a hand-held panorama, with 4 unknowns per image instead of
+        8, which keeps corners outside small overlaps in place; ``homography``: a free 8-dof homography per
+        image (this module), for planar scenes seen from moving positions; ``auto`` (default): the rotation
+        model unless its median residual exceeds ``rotation_max_residual`` pixels, then whichever of the two
+        fits the correspondences better.
+    rotation_max_residual : float
+        See ``model``.
     max_points_per_edge, max_points_total, min_points_per_edge : int
         Inlier correspondences kept per edge: ``max_points_per_edge``, fewer (evenly strided, at least
         ``min_points_per_edge``) when the edges together would exceed ``max_points_total``.
@@ -60,6 +69,8 @@ class RefineOptions:
     """
 
     enabled: bool = True
+    model: str = "auto"
+    rotation_max_residual: float = 1.0
     max_points_per_edge: int = 60
     max_points_total: int = 100_000
     min_points_per_edge: int = 8
@@ -89,6 +100,7 @@ class RefineReport:
     dropped_edges: list[tuple[int, int]] = field(default_factory=list)
     seconds: float = 0.0
     status: str = ""
+    model: str = "homography"
 
 
 def _norm_matrix(width: float, height: float) -> np.ndarray:

@@ -120,7 +120,8 @@ class RegistrationResult:
         ]
         if self.refinement is not None and self.refinement.status == "ok":
             r = self.refinement
-            lines.append(f"refinement: residual median {r.before_median:.3f} -> {r.after_median:.3f} px, "
+            lines.append(f"refinement ({getattr(r, 'model', 'homography')} model): residual median "
+                         f"{r.before_median:.3f} -> {r.after_median:.3f} px, "
                          f"p95 {r.before_p95:.3f} -> {r.after_p95:.3f} px over {r.n_points} points on "
                          f"{r.n_edges} edges ({len(r.dropped_edges)} edges dropped as inconsistent)")
         lines.append("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in self.timings.items()))
@@ -273,7 +274,25 @@ def register(project: Project | str | os.PathLike, options: RegistrationOptions 
         sizes = {int(i): (float(w), float(h)) for i, w, h in zip(cat["image_id"], cat["width"], cat["height"],
                                                                   strict=True)}
         start = {int(i): tree.H[graph.index.get_loc(i)] for i in reg_ids}
-        refined, refinement = refine_homographies(start, tree.reference, sizes, pts, options.refine)
+        model = options.refine.model
+        if model not in ("auto", "rotation", "homography"):
+            raise ValueError(f"unknown refinement model {model!r} (auto, rotation or homography)")
+        refined = refinement = None
+        if model in ("auto", "rotation"):
+            refined, refinement = _refine_rotations(start, tree.reference, sizes, pts, cat, options.refine)
+            fits = refinement.status == "ok" and refinement.after_median <= options.refine.rotation_max_residual
+            if model == "auto" and not fits:
+                # not a rotating camera (e.g. a planar scene from moving positions): keep the better fit
+                alt, alt_report = refine_homographies(start, tree.reference, sizes, pts, options.refine)
+                if alt_report.status == "ok" and not (refinement.status == "ok"
+                                                      and refinement.after_median <= alt_report.after_median):
+                    refined, refinement = alt, alt_report
+            elif getattr(refinement, "weak_images", None):
+                problems.append(f"refinement kept the chained result of {len(refinement.weak_images)} weakly "
+                                "connected images: " + ", ".join(str(i) for i in refinement.weak_images[:10]))
+        else:
+            refined, refinement = refine_homographies(start, tree.reference, sizes, pts, options.refine)
+        refinement.model = "rotation" if hasattr(refinement, "weak_images") else "homography"
         for i, h in refined.items():
             tree.H[graph.index.get_loc(i)] = h
         if refinement.dropped_edges:
@@ -299,6 +318,26 @@ def register(project: Project | str | os.PathLike, options: RegistrationOptions 
                                 out_path=out_path)
     atomic_write_text(project.graph_dir / "summary.txt", result.summary() + "\n")
     return result
+
+
+def _refine_rotations(start: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[float, float]],
+                      pts: dict, cat: pd.DataFrame, options: RefineOptions):
+    """The rotation-model bundle adjustment with the catalog's EXIF focal lengths as the start."""
+    from ptl_core.bundle import RotationRefineOptions, refine_rotations
+
+    guess = {}
+    by_id = cat.set_index("image_id")
+    for i in start:
+        f35 = float(by_id.loc[i, "focal_35mm"]) if "focal_35mm" in by_id else float("nan")
+        if np.isfinite(f35) and f35 > 0:
+            w, h = sizes[i]
+            guess[i] = f35 / 36.0 * max(w, h)  # 35 mm film is 36 mm along its long side
+    # one focal for all only when every image has the same size (one phone, one zoom, one orientation)
+    shared = len({sizes[i] for i in start}) == 1
+    opts = RotationRefineOptions(shared_focal=shared, max_points_per_edge=options.max_points_per_edge,
+                                 max_points_total=options.max_points_total, f_scale=options.f_scale,
+                                 final_edge_error=options.final_edge_error, max_edge_error=options.max_edge_error)
+    return refine_rotations(start, reference, sizes, pts, opts, focal_guess=guess or None)
 
 
 def _no_pairs() -> pd.DataFrame:

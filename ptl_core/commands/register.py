@@ -31,6 +31,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference", metavar="IMAGE", default=None,
                         help="reference image (catalog `image` or image_id); default: most central")
     parser.add_argument("--no-refine", action="store_true", help="skip the joint refinement")
+    parser.add_argument("--refine-model", choices=("auto", "rotation", "homography"), default="auto",
+                        help="joint refinement as rotations of one camera, free homographies, or auto (default): "
+                             "rotations unless they do not fit, then the better of the two")
     parser.add_argument("--out", metavar="FILE", default=None,
                         help="output table (.parquet or .csv; default PROJECT/registration.parquet)")
     parser.add_argument("--session-window", type=int, default=20,
@@ -51,7 +54,7 @@ def options_from_args(args: argparse.Namespace) -> RegistrationOptions:
         pairs=PairOptions(session_window=args.session_window, secondary_window=args.secondary_window,
                           global_primaries=args.global_primaries, exhaustive=args.exhaustive),
         graph=GraphOptions(reference=args.reference),
-        refine=RefineOptions(enabled=not args.no_refine),
+        refine=RefineOptions(enabled=not args.no_refine, model=args.refine_model),
         strategy=args.strategy,
         primary_by_centrality=args.primary_by_centrality,
         out=args.out,
