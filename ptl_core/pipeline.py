@@ -170,12 +170,33 @@ def run_demo(demo_dir: str | os.PathLike = "demo", sessions: int | None = None, 
     from . import synthetic
 
     demo_dir = Path(demo_dir).expanduser()
+    photos = demo_dir / "photos"
+    existing = _demo_sessions(photos)
+    if sessions is None and existing is not None:
+        sessions = existing  # reuse whatever demo is there (e.g. the notebooks' small one)
+    elif sessions is not None and existing is not None and existing != sessions:
+        raise ValueError(f"{photos} holds a {existing}-session demo, not {sessions}: pass --sessions {existing}, "
+                         "or use another folder")
     overrides = {"n_sessions": sessions} if sessions else {}
     if echo:
-        echo(f"== synthetic demo data -> {demo_dir / 'photos'}")
-    synthetic.generate(demo_dir / "photos", "demo", **overrides)
+        echo(f"== synthetic demo data -> {photos}")
+    synthetic.generate(photos, "demo", **overrides)
     pipeline = pipeline or Pipeline()
     weather = demo_dir / "photos" / "weather_hourly.csv.gz"
     if pipeline.labels.weather.weather_file is None and weather.exists():
         pipeline.labels.weather = WeatherOptions(weather_file=weather)
-    return pipeline.run(demo_dir / "photos" / "images", demo_dir / "project", progress=progress, echo=echo)
+    return pipeline.run(photos / "images", demo_dir / "project", progress=progress, echo=echo)
+
+
+def _demo_sessions(photos: Path) -> int | None:
+    """Sessions of a finished demo data set in ``photos``, or None when there is none."""
+    import json
+
+    scene = photos / "scene.json"
+    try:
+        meta = json.loads(scene.read_text())
+    except (OSError, ValueError):
+        return None
+    if not meta.get("complete"):
+        return None
+    return int(meta.get("config", {}).get("n_sessions", meta.get("n_sessions")))
