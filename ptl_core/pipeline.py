@@ -38,23 +38,13 @@ class SplatStep:
     device: str = "cpu"
 
     def __call__(self, project: Project, progress: bool = True) -> str:
-        import contextlib
-        import io
+        from .splat.train import TrainOptions, train_project
 
-        from .commands import splat as splat_command
-
-        buf = io.StringIO()
-        args = ["train", str(project.root), "--size", str(self.size), "--gaussians", str(self.gaussians),
-                "--iterations", str(self.iterations), "--device", self.device]
-        import argparse
-
-        parser = argparse.ArgumentParser(prog="ptl splat")
-        splat_command.configure(parser)
-        with contextlib.redirect_stdout(buf):
-            code = splat_command.run(parser.parse_args(args))
-        if code:
-            raise RuntimeError(f"splat training failed:\n{buf.getvalue()}")
-        return buf.getvalue()
+        opts = TrainOptions(gaussians=self.gaussians, iterations=self.iterations, long_side=self.size,
+                            device=self.device)
+        result = train_project(project, opts, progress=progress, project_id=project.identity())
+        lines = [f"skipped: {s}" for s in result["skipped"]] + [result["summary"], f"wrote {result['model_path']}"]
+        return "\n".join(lines)
 
 
 @dataclass

@@ -182,6 +182,14 @@ class Project:
         meta.update(values)
         atomic_write_json(self.meta_path, meta)
 
+    def identity(self) -> str:
+        """A stable id of this project: its image folder and creation time (models record it, so a model from
+        another project is refused)."""
+        import hashlib
+
+        meta = self.meta()
+        return hashlib.sha1(f"{meta['images_dir']}|{meta.get('created', '')}".encode()).hexdigest()[:16]
+
     @property
     def images_dir(self) -> Path:
         return Path(self.meta()["images_dir"])

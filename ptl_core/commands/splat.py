@@ -15,10 +15,7 @@ Held-out sessions are never shown to training.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import logging
-import os
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -82,9 +79,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def project_id(project) -> str:
-    """A stable id of a project folder: its image folder and creation time."""
-    meta = project.meta()
-    return hashlib.sha1(f"{meta['images_dir']}|{meta.get('created', '')}".encode()).hexdigest()[:16]
+    """A stable id of a project folder (``Project.identity``)."""
+    return project.identity()
 
 
 def _model(project):
@@ -135,47 +131,23 @@ def _write_png(path: Path, linear: np.ndarray) -> None:
 
 
 def _train(args) -> int:
-    from ptl_core.project import Project, atomic_write_json
-    from ptl_core.splat import data as sdata
-    from ptl_core.splat import evaluate, export, train
-    from ptl_core.splat.model import save_model
+    from ptl_core.project import Project
+    from ptl_core.splat import evaluate, train
 
-    project = Project(args.project)
-    pid = project_id(project)
-    full = sdata.load_project(project, long_side=args.size)
-    for note in full.skipped:
-        print(f"skipped: {note}")
-    tr, held = full.split(args.holdout) if args.holdout else (full, None)
     options = train.TrainOptions(gaussians=args.gaussians, iterations=args.iterations, long_side=args.size,
                                  device=args.device, seed=args.seed, full_covariance=not args.diagonal,
-                                 moving_mean=args.moving_mean, lr_scale=args.lr_scale, threads=args.threads)
-    train.resolve_device(options.device)  # fail before any work
-    ckpt = project.splat_dir / "checkpoint.pt"
-    if args.restart and ckpt.exists():
-        ckpt.unlink()
-    model = train.fit(tr, options, checkpoint=ckpt, progress=True, project_id=pid)
-    model_path = project.splat_dir / "model.pt"
-    if model_path.exists():  # keep the previous model rather than overwrite it silently
-        os.replace(model_path, project.splat_dir / "model.prev.pt")
-    save_model(model, model_path, project_id=pid)
-    export.write_export(model, project.splat_dir / "export", tr)
-    report = {"train": asdict(model.report), "options": asdict(options), "holdout": list(args.holdout),
-              "training_sessions": tr.sessions.tolist()}
-    if held is not None and len(held):
-        report["heldout_scores"] = evaluate.heldout_scores(model.cpu(), tr, held)
-    atomic_write_json(project.splat_dir / "report.json", report)
-    if ckpt.exists():
-        ckpt.unlink()  # finished: the next train starts fresh (the model is saved)
-    r = model.report
-    print(f"trained {r.steps} steps in {r.seconds:.0f} s ({r.steps_per_second:.2f} steps/s), "
-          f"{r.n_reflectance} reflectance + {r.n_shading} shading Gaussians, final loss {r.final_loss:.4f}"
-          + (f" (resumed at step {r.resumed_from})" if r.resumed_from else ""))
-    if "heldout_scores" in report:
-        s = report["heldout_scores"]
+                                 moving_mean=args.moving_mean, lr_scale=args.lr_scale)
+    result = train.train_project(Project(args.project), options, holdout=args.holdout, restart=args.restart,
+                                 progress=True, project_id=project_id(Project(args.project)))
+    for note in result["skipped"]:
+        print(f"skipped: {note}")
+    print(result["summary"])
+    if "heldout_scores" in result["report"]:
+        s = result["report"]["heldout_scores"]
         for name in evaluate.METHODS:
             if name in s:
                 print(f"held-out {name:15s} PSNR {s[name]['psnr']:.2f} dB  SSIM {s[name]['ssim']:.3f}")
-    print(f"wrote {model_path}, {project.splat_dir / 'export'}, {project.splat_dir / 'report.json'}")
+    print(f"wrote {result['model_path']}, {result['export']}, {result['report_path']}")
     return 0
 
 

@@ -445,3 +445,55 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
     model.report = report
     model.train_options = asdict(options)
     return model
+
+
+def train_project(project, options: TrainOptions | None = None, holdout: list[int] | tuple = (),
+                  restart: bool = False, progress: bool = True, project_id: str | None = None) -> dict:
+    """Fit a model to a project's panoramas and write ``PROJECT/splat/`` (``model.pt``, ``export/``,
+    ``report.json``); what ``ptl splat train`` and the pipeline's splat step run.
+
+    Held-out sessions are never shown to training and are scored against the baselines. A checkpoint left by
+    a killed run is resumed (``restart`` starts over); a previous model is kept as ``model.prev.pt``.
+
+    Returns
+    -------
+    dict with ``report`` (as written to report.json), ``summary`` (one line), ``skipped`` (images left out of
+    the training set, with reasons), ``model_path``, ``export`` and ``report_path``.
+    """
+    import os
+
+    from ptl_core.project import as_project, atomic_write_json
+    from ptl_core.splat import data as sdata
+    from ptl_core.splat import evaluate, export
+    from ptl_core.splat.model import save_model
+
+    project = as_project(project)
+    options = options or TrainOptions()
+    full = sdata.load_project(project, long_side=options.long_side)
+    holdout = list(holdout)
+    tr, held = full.split(holdout) if holdout else (full, None)
+    resolve_device(options.device)  # fail before any work
+    ckpt = project.splat_dir / "checkpoint.pt"
+    if restart and ckpt.exists():
+        ckpt.unlink()
+    model = fit(tr, options, checkpoint=ckpt, progress=progress, project_id=project_id)
+    model_path = project.splat_dir / "model.pt"
+    if model_path.exists():  # keep the previous model rather than overwrite it silently
+        os.replace(model_path, project.splat_dir / "model.prev.pt")
+    save_model(model, model_path, project_id=project_id)
+    export_dir = project.splat_dir / "export"
+    export.write_export(model, export_dir, tr)
+    report = {"train": asdict(model.report), "options": asdict(options), "holdout": holdout,
+              "training_sessions": tr.sessions.tolist()}
+    if held is not None and len(held):
+        report["heldout_scores"] = evaluate.heldout_scores(model.cpu(), tr, held)
+    report_path = project.splat_dir / "report.json"
+    atomic_write_json(report_path, report)
+    if ckpt.exists():
+        ckpt.unlink()  # finished: the next train starts fresh (the model is saved)
+    r = model.report
+    summary = (f"trained {r.steps} steps in {r.seconds:.0f} s ({r.steps_per_second:.2f} steps/s), "
+               f"{r.n_reflectance} reflectance + {r.n_shading} shading Gaussians, final loss {r.final_loss:.4f}"
+               + (f" (resumed at step {r.resumed_from})" if r.resumed_from else ""))
+    return {"report": report, "summary": summary, "skipped": list(full.skipped), "model_path": model_path,
+            "export": export_dir, "report_path": report_path}
