@@ -20,6 +20,7 @@ Layout (names are contracts)::
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import tempfile
@@ -112,7 +113,9 @@ def read_parquet(path: str | os.PathLike) -> pd.DataFrame:
     if not path.exists():
         raise ProjectError(f"{path}: table not found")
     try:
-        return pd.read_parquet(path)
+        # one read of the whole file: pyarrow opens a path more than once (footer, then pages), and a writer
+        # renaming a new version in between would pair one file's footer with the other's pages
+        return pd.read_parquet(io.BytesIO(path.read_bytes()))
     except Exception as exc:  # pyarrow raises several types for corrupt files
         raise ProjectError(f"{path}: cannot read table ({exc.__class__.__name__}: {exc})") from exc
 

@@ -17,6 +17,7 @@ same word typed twice is one tag.
 from __future__ import annotations
 
 import fcntl
+import io
 import os
 import re
 from collections.abc import Iterable, Iterator
@@ -109,7 +110,8 @@ def read_user_labels(project: Project | str | os.PathLike) -> pd.DataFrame:
     if not path.exists():
         return empty_user_labels()
     try:
-        df = pd.read_parquet(path)
+        # one read of the whole file, so a concurrent atomic replace cannot mix two versions (see project.py)
+        df = pd.read_parquet(io.BytesIO(path.read_bytes()))
     except Exception as exc:  # pyarrow raises several types for a damaged file
         raise UserLabelsError(
             f"{path}: cannot read the user labels ({exc.__class__.__name__}: {exc}). The file was left "
