@@ -20,19 +20,15 @@ import numpy as np
 import pandas as pd
 
 from .project import Project, as_project
+from .user_labels import normalise_tag, parse_tags, read_user_labels
 
 
 def tag_column(tag: str) -> str:
-    """The boolean column name for a tag: ``'Snow day'`` -> ``'tag_snow_day'``."""
-    name = re.sub(r"[^0-9a-zA-Z]+", "_", tag.strip().lower()).strip("_")
-    return f"tag_{name or 'empty'}"
-
-
-def split_tags(tags: str | None) -> list[str]:
-    """The user-label ``tags`` cell (comma-separated) as a sorted list without blanks or repeats."""
-    if tags is None or (isinstance(tags, float) and np.isnan(tags)):
-        return []
-    return sorted({t.strip() for t in str(tags).split(",") if t.strip()})
+    """The boolean column name for a tag: ``'Snow day'`` -> ``'tag_snow_day'`` (tags normalised as stored)."""
+    try:
+        return f"tag_{normalise_tag(tag)}"
+    except ValueError:  # no letters or digits: a column name that no stored tag can have
+        return "tag_empty"
 
 
 def tag_columns(user_labels: pd.DataFrame, image_ids: pd.Series) -> pd.DataFrame:
@@ -47,8 +43,8 @@ def tag_columns(user_labels: pd.DataFrame, image_ids: pd.Series) -> pd.DataFrame
     out["tags"] = tags.to_numpy()
     if "note" in ul:
         out["note"] = image_ids.map(ul["note"]).fillna("").astype(str).to_numpy()
-    all_tags = sorted({t for cell in ul["tags"] for t in split_tags(cell)})
-    lists = tags.map(split_tags)
+    all_tags = sorted({t for cell in ul["tags"] for t in parse_tags(cell)})
+    lists = tags.map(parse_tags)
     for t in all_tags:
         out[tag_column(t)] = lists.map(lambda lst, t=t: t in lst).to_numpy(bool)
     return out
@@ -70,9 +66,7 @@ def sample_table(project: Project | str | os.PathLike | pd.DataFrame) -> pd.Data
             labels = proj.read("labels").drop(columns=["session", "lat", "lon"], errors="ignore")
             df = df.merge(labels, on="image_id", how="left")
     if proj is not None:
-        from .user_labels import read_user_labels  # clear message for a damaged file, which is left as is
-
-        ul = read_user_labels(proj)
+        ul = read_user_labels(proj)  # clear message for a damaged file, which is left as is
     else:
         ul = None
     tags = tag_columns(ul, df["image_id"])
