@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ptl_core.splat import train
+from ptl_core.splat import compiled, train
 from ptl_core.splat.data import moving_shadow_scene, synthetic_scene_set
 from ptl_core.splat.evaluate import heldout_scores, intrinsic_scores
 from ptl_core.splat.model import GaussianOptions, GaussianSet, LabelSpec
@@ -112,15 +112,33 @@ def speed(quick=False):
     out = {"size": [w, h], "load_average_at_start": os.getloadavg()[0]}
     n = 20000
     gs = _speed_model(n, h, w)
+    methods = ["windows", "tiles"]
+    if compiled.available():
+        methods.append("compiled")
+    else:
+        out["compiled_unavailable"] = compiled.unavailable_reason()
+        print(f"[speed] compiled rasteriser unavailable: {out['compiled_unavailable']}", flush=True)
     for threads in (1, 2):
         torch.set_num_threads(threads)
-        for method in ("windows", "tiles"):
-            sec = _time_steps(gs, h, w, method, 3 if quick else 6)
+        for method in methods:
+            sec = _time_steps(gs, h, w, method, 3 if quick else (20 if method == "compiled" else 6))
             out[f"{method}_threads{threads}_step_seconds"] = sec
             print(f"[speed] {method}, {threads} thread(s): {1 / sec:.2f} steps/s ({sec * 1000:.0f} ms/step) at "
                   f"{w}x{h}, {n} Gaussians", flush=True)
     out["windows_step_seconds"] = min(out["windows_threads1_step_seconds"], out["windows_threads2_step_seconds"])
     out["windows_steps_per_second"] = 1 / out["windows_step_seconds"]
+    if "compiled" in methods:
+        best = min((1, 2), key=lambda t: out[f"compiled_threads{t}_step_seconds"])
+        out["compiled_best_threads"] = best
+        out["compiled_step_seconds"] = out[f"compiled_threads{best}_step_seconds"]
+        out["compiled_steps_per_second"] = 1 / out["compiled_step_seconds"]
+        out["speedup_compiled_vs_windows"] = out["windows_step_seconds"] / out["compiled_step_seconds"]
+        for t in (1, 2):
+            out[f"speedup_compiled_vs_windows_threads{t}"] = (out[f"windows_threads{t}_step_seconds"]
+                                                              / out[f"compiled_threads{t}_step_seconds"])
+        print(f"[speed] compiled: {out['compiled_steps_per_second']:.2f} steps/s ({best} thread(s)), "
+              f"{out['speedup_compiled_vs_windows']:.1f}x the PyTorch windows path (best of 1 and 2 threads each)",
+              flush=True)
     torch.set_num_threads(1)
     # Dense cost is exactly linear in the count: measure 1000 Gaussians, scale to 20000.
     n_dense = 1000
@@ -131,17 +149,24 @@ def speed(quick=False):
     out["speedup_windows_vs_dense"] = out["dense_step_seconds_20k_extrapolated"] / out["windows_step_seconds"]
     print(f"[speed] dense: {sec:.2f} s/step for {n_dense} Gaussians -> {sec * n / n_dense:.0f} s/step for {n} "
           f"(linear); windows is {out['speedup_windows_vs_dense']:.0f}x faster", flush=True)
-    # Render at 512x384 (forward only, no grad).
+    if "compiled" in methods:
+        out["speedup_compiled_vs_dense"] = out["dense_step_seconds_20k_extrapolated"] / out["compiled_step_seconds"]
+        print(f"[speed] compiled is {out['speedup_compiled_vs_dense']:.0f}x faster than dense", flush=True)
+    # Render at 512x384 (forward only, no grad), 1 thread.
     big = _speed_model(n, h, w)
     lab = torch.tensor([0.5])
-    with torch.no_grad():
-        times = []
-        for _ in range(4):
-            t0 = time.perf_counter()
-            big.render(lab, 384, 512, 2.0)
-            times.append(time.perf_counter() - t0)
-    out["render_512x384_seconds"] = float(np.median(times[1:]))
-    print(f"[speed] render 512x384: {out['render_512x384_seconds'] * 1000:.0f} ms/frame", flush=True)
+    for method, key in (("windows", "render_512x384_seconds"), ("compiled", "compiled_render_512x384_seconds")):
+        if method not in methods:
+            continue
+        with torch.no_grad():
+            times = []
+            for _ in range(4):
+                t0 = time.perf_counter()
+                big.render(lab, 384, 512, 2.0, method=method)
+                times.append(time.perf_counter() - t0)
+        out[key] = float(np.median(times[1:]))
+        print(f"[speed] render 512x384 ({method}): {out[key] * 1000:.0f} ms/frame", flush=True)
+    out["load_average_at_end"] = os.getloadavg()[0]
     return out
 
 

@@ -1,4 +1,4 @@
-"""Additive 2D Gaussian rasterisers in PyTorch: binned (fast) and dense (the reference).
+"""Additive 2D Gaussian rasterisers: binned windows (PyTorch and compiled C++), tiles and dense (the reference).
 
 Every rasteriser here computes the same image::
 
@@ -10,7 +10,7 @@ image-space covariance (the "conic"). The ``q <= 9`` cut (3 sigma along every di
 Gaussian's support exactly, so a bounding-box renderer, a tiled renderer and a WebGL point sprite all agree.
 Splats are additive, never alpha-composited: no depth order, hence no sort.
 
-Three implementations, all device-agnostic and differentiable by autograd:
+Three PyTorch implementations, all device-agnostic and differentiable by autograd, and a compiled one:
 
 ``rasterize_windows``
     Each Gaussian is evaluated only on the square window of pixels around its rounded centre that holds its
@@ -23,6 +23,14 @@ Three implementations, all device-agnostic and differentiable by autograd:
     windows for small Gaussians, kept for comparison and for GPUs.
 ``rasterize_dense``
     Every Gaussian at every pixel. Only for tests and as the speed baseline.
+``rasterize_compiled``
+    The windows renderer as a small C++ library built on first use (``ptl_core.splat.compiled``): the same
+    windows, ``q`` and cut, but only the pixels near each ellipse are visited, with a hand-written forward
+    and backward. CPU float32 only; the PyTorch ``rasterize_windows`` stays the reference it is tested
+    against.
+
+``rasterize(..., method="auto")`` (the default of rendering and training) takes the compiled renderer for
+CPU float32 tensors when it can be built here, ``rasterize_windows`` otherwise (GPU, float64, no compiler).
 """
 
 from __future__ import annotations
@@ -220,16 +228,42 @@ def rasterize_tiles(means: torch.Tensor, conic: torch.Tensor, amps: torch.Tensor
     return out.T.reshape(n_channels, height, width)
 
 
-RASTERIZERS = {"windows": rasterize_windows, "tiles": rasterize_tiles}
+def rasterize_compiled(means: torch.Tensor, conic: torch.Tensor, amps: torch.Tensor, half_width: torch.Tensor,
+                       height: int, width: int) -> torch.Tensor:
+    """``rasterize_windows``'s image from the compiled library (CPU float32 tensors only).
+
+    Same arguments as ``rasterize_windows``. Raises ``ptl_core.splat.compiled.BuildError`` where the
+    library cannot be built (``method="auto"`` falls back instead) and ``TypeError`` for other devices or
+    dtypes.
+    """
+    from ptl_core.splat import compiled  # imported here: it imports this module's constants
+
+    return compiled.rasterize_compiled(means, conic, amps, half_width, height, width)
+
+
+def rasterize_auto(means: torch.Tensor, conic: torch.Tensor, amps: torch.Tensor, half_width: torch.Tensor,
+                   height: int, width: int) -> torch.Tensor:
+    """``rasterize_compiled`` where it applies (CPU float32, library available), else ``rasterize_windows``."""
+    from ptl_core.splat import compiled
+
+    if compiled.supports(means, conic, amps, half_width) and compiled.available():
+        return compiled.rasterize_compiled(means, conic, amps, half_width, height, width)
+    return rasterize_windows(means, conic, amps, half_width, height, width)
+
+
+RASTERIZERS = {"auto": rasterize_auto, "compiled": rasterize_compiled, "windows": rasterize_windows,
+               "tiles": rasterize_tiles}
 
 
 def rasterize(means: torch.Tensor, conic: torch.Tensor, amps: torch.Tensor, half_width: torch.Tensor,
-              height: int, width: int, method: str = "windows") -> torch.Tensor:
-    """Render additive Gaussians with the named method (``windows``, ``tiles`` or ``dense``)."""
+              height: int, width: int, method: str = "auto") -> torch.Tensor:
+    """Render additive Gaussians with the named method (``auto``, ``compiled``, ``windows``, ``tiles`` or
+    ``dense``; see the module docstring)."""
     if method == "dense":
         return rasterize_dense(means, conic, amps, height, width)
     try:
         fn = RASTERIZERS[method]
     except KeyError:
-        raise ValueError(f"unknown rasteriser {method!r}; choose one of windows, tiles, dense") from None
+        raise ValueError(f"unknown rasteriser {method!r}; choose one of auto, compiled, windows, tiles, "
+                         "dense") from None
     return fn(means, conic, amps, half_width, height, width)
