@@ -165,7 +165,7 @@ class GaussianSet(nn.Module):
         return torch.exp(-0.5 * md), md
 
     def render(self, labels: torch.Tensor, height: int, width: int, scale: float, min_weight: float = 0.0,
-               method: str = "windows") -> torch.Tensor:
+               method: str = "auto") -> torch.Tensor:
         """Sum of the set's Gaussians at ``labels``, ``(C, height, width)``; ``scale`` = output px / canvas px.
 
         Gaussians whose label weight is below ``min_weight`` are skipped (training uses a small value; their
@@ -260,7 +260,7 @@ class SplatModel(nn.Module):
 
     def render(self, reflectance_labels, shading_labels, long_side: int | None = None,
                image_index: int | None = None, min_weight: float = 0.0,
-               method: str = "windows") -> dict[str, torch.Tensor]:
+               method: str = "auto") -> dict[str, torch.Tensor]:
         """Render at one label vector.
 
         Parameters

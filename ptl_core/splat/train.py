@@ -110,7 +110,7 @@ class TrainOptions:
     # 1: torch's OpenMP threads spin at barriers and collapse (20x slower, measured) when the 2 cores are
     # shared with other work; pass 2 on an idle machine.
     threads: int | None = 1
-    method: str = "windows"
+    method: str = "auto"  # rasteriser: "auto" is the compiled one on CPU where it builds, else "windows"
 
 
 @dataclass
