@@ -1,12 +1,15 @@
 """Time-splatting benchmark: held-out quality vs baselines, intrinsic images vs Weiss, covariance and
 moving-mean ablations, and speed on this machine. Prints and writes benchmarks/results/splat.json.
 
-    PYTHONPATH=. python3 benchmarks/splat.py [--quick] [--parts speed,demo,mini,ablation]
+    PYTHONPATH=. python3 benchmarks/splat.py [--quick] [--parts speed,demo,mini,synthetic,synthetic_mini]
 
 Scenes: ``ptl_core.splat.data.moving_shadow_scene`` (a block casting a sun-dependent shadow over textured
-ground, an object appearing half-way; exact reflectance and shading). "demo": 24 captures at 64x48;
-"mini": a 70-capture mini time-lapse at 128x96 with 7 held-out sessions. "synthetic" (``--synth DIR``): 40
-moments rendered by ``ptl_core.synthetic`` (the project's synthetic demo scene) at 128 px, 5 held out.
+ground, an object appearing half-way; exact reflectance and shading). "demo": 24 captures at 64x48 with 3
+held out; "mini": a 70-capture time-lapse of it over a year at 128x96 with 7 held out. The project's own
+synthetic street (``ptl_core.synthetic``; moments rendered exactly by ``synthetic_scene_set`` at 128 px):
+"synthetic": 40 moments over a year of the demo preset's scene, 5 held out; "synthetic_mini": the "mini"
+preset, a 70-capture mini time-lapse of one day, 7 held out. Ablations (demo, mini): diagonal label
+covariance, moving mean, and the reflectance priors off.
 """
 
 from __future__ import annotations
@@ -74,6 +77,14 @@ def quality(name, n, h, w, held, options, seed=0, lpips=True, ablations=(), scen
                 print(f"[{name}] LPIPS " + " ".join(f"{k} {v['lpips']:.3f}" for k, v in scores.items()
                                                     if isinstance(v, dict) and "lpips" in v), flush=True)
     return out
+
+
+def _synth_scene(preset: str, overrides: dict) -> Path:
+    """A `ptl synth` folder of ``preset`` (only its scene is used: moments are rendered exactly), made once."""
+    from ptl_core.synthetic import generate
+
+    out = Path(__file__).resolve().parent / ".cache" / f"synth-{preset}"
+    return generate(out, preset, width=320, height=240, **overrides)
 
 
 def _speed_model(n, h0, w0, seed=0):
@@ -166,15 +177,35 @@ def speed(quick=False):
                 times.append(time.perf_counter() - t0)
         out[key] = float(np.median(times[1:]))
         print(f"[speed] render 512x384 ({method}): {out[key] * 1000:.0f} ms/frame", flush=True)
+    out["full_training_step"] = full_training_steps(methods, quick)
     out["load_average_at_end"] = os.getloadavg()[0]
+    return out
+
+
+def full_training_steps(methods, quick=False):
+    """Whole ``train.fit`` steps (both Gaussian sets, label terms, white balance, exposure, sRGB L1 + SSIM,
+    the TV prior, Adam) at 256x192 with 20k Gaussians: what a user's `ptl splat train` runs."""
+    data, _, _ = moving_shadow_scene(n_images=8, height=192, width=256, seed=0)
+    iters = 20 if quick else 60
+    out = {"images": 8, "size": [256, 192], "gaussians": 20000, "iterations": iters}
+    for method in [m for m in methods if m in ("windows", "compiled")]:
+        opts = train.TrainOptions(gaussians=20000, iterations=iters, long_side=256, densify_every=0,
+                                  checkpoint_every=0, coarse_fraction=0.0, method=method, threads=1)
+        model = train.fit(data, opts)
+        out[f"{method}_steps_per_second"] = model.report.steps_per_second
+        print(f"[speed] full training step ({method}, 1 thread): {model.report.steps_per_second:.2f} steps/s "
+              f"at 256x192, 20k Gaussians", flush=True)
+    if "compiled_steps_per_second" in out:
+        out["speedup_compiled_vs_windows"] = out["compiled_steps_per_second"] / out["windows_steps_per_second"]
     return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="fewer iterations (smoke run)")
-    ap.add_argument("--parts", default="speed,demo,mini")
-    ap.add_argument("--synth", default=None, help="a `ptl synth` folder for the part 'synthetic'")
+    ap.add_argument("--parts", default="speed,demo,mini,synthetic,synthetic_mini")
+    ap.add_argument("--synth", default=None, help="a `ptl synth` folder for the part 'synthetic' (default: the "
+                    "demo preset's scene with 12 sessions, generated under benchmarks/.cache/)")
     args = ap.parse_args()
     parts = args.parts.split(",")
     result = {"machine": {"cpu_count": os.cpu_count(), "load_average": os.getloadavg()[0], "torch": torch.__version__,
@@ -185,29 +216,33 @@ def main() -> None:
             result.update({k: v for k, v in previous.items() if k not in parts and k not in result})
         except json.JSONDecodeError:
             pass
-    iters = 300 if args.quick else 800
+    iters = 400 if args.quick else 1600
     ablations = [("diagonal_covariance", {"full_covariance": False}),
-                 ("moving_mean", {"moving_mean": True})]
+                 ("moving_mean", {"moving_mean": True}),
+                 ("no_reflectance_priors", {"reflectance_tv": 0.0, "reflectance_prior": 0.0})]
     if "speed" in parts:
         result["speed"] = speed(args.quick)
     if "demo" in parts:
         result["demo"] = quality("demo", 24, 48, 64, [5, 12, 19],
-                                 train.TrainOptions(gaussians=2000, iterations=iters, long_side=64,
+                                 train.TrainOptions(gaussians=4000, iterations=iters, long_side=64,
                                                     densify_every=150, checkpoint_every=0),
                                  ablations=ablations)
     if "mini" in parts:
         result["mini"] = quality("mini", 70, 96, 128, [3, 17, 29, 42, 51, 60, 66],
-                                 train.TrainOptions(gaussians=5000, iterations=int(iters * 1.5), long_side=128,
+                                 train.TrainOptions(gaussians=10000, iterations=int(iters * 1.125), long_side=128,
                                                     densify_every=250, checkpoint_every=0),
-                                 seed=1, ablations=ablations if "mini-ablation" in parts else ())
-    if "synthetic" in parts:
-        if not args.synth:
-            raise SystemExit("--parts synthetic needs --synth DIR (a `ptl synth` output folder)")
-        result["synthetic"] = quality("synthetic", 40, 81, 128, [3, 11, 19, 27, 35],
-                                      train.TrainOptions(gaussians=5000, iterations=int(iters * 1.5),
-                                                         long_side=128, densify_every=250, checkpoint_every=0),
-                                      scene_dir=args.synth)
-        result["synthetic"]["scene"] = str(args.synth)
+                                 seed=1, ablations=ablations)
+    for part, preset, overrides, n, held in (
+            ("synthetic", "demo", {"n_sessions": 12}, 40, [3, 11, 19, 27, 35]),
+            ("synthetic_mini", "mini", {}, 70, [3, 17, 29, 42, 51, 60, 66])):
+        if part not in parts:
+            continue
+        scene_dir = Path(args.synth) if (args.synth and part == "synthetic") else _synth_scene(preset, overrides)
+        result[part] = quality(part, n, 81, 128, held,
+                               train.TrainOptions(gaussians=15000, iterations=int(iters * 1.5), long_side=128,
+                                                  densify_every=250, checkpoint_every=0),
+                               scene_dir=scene_dir)
+        result[part]["scene"] = {"preset": preset, "overrides": overrides} if not args.synth else str(scene_dir)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {RESULTS}")

@@ -28,24 +28,34 @@ def psnr(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None, pe
 
 
 @functools.lru_cache(maxsize=8)
-def _gauss_window(size: int, sigma: float, device: str, dtype: torch.dtype) -> torch.Tensor:
+def _gauss_taps(size: int, sigma: float, device: str, dtype: torch.dtype) -> torch.Tensor:
     x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
     g = torch.exp(-0.5 * (x / sigma) ** 2)
-    g = g / g.sum()
-    return (g[:, None] * g[None, :])[None, None]
+    return g / g.sum()
+
+
+def _blur_separable(z: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
+    """Gaussian blur of every (H, W) plane of ``z`` (K, H, W): two 1-D passes, reflect padding."""
+    k, n = z.shape[0], taps.numel()
+    pad = n // 2
+    out = F.conv2d(F.pad(z[None], (pad, pad, pad, pad), mode="reflect"), taps.view(1, 1, 1, n).expand(k, 1, 1, n),
+                   groups=k)
+    return F.conv2d(out, taps.view(1, 1, n, 1).expand(k, 1, n, 1), groups=k)[0]
 
 
 def ssim_map(x: torch.Tensor, y: torch.Tensor, window: int = 11, sigma: float = 1.5) -> torch.Tensor:
-    """Per-pixel SSIM of (C, H, W) tensors (Wang et al. 2004 constants, data range 1), averaged over C."""
+    """Per-pixel SSIM of (C, H, W) tensors (Wang et al. 2004 constants, data range 1), averaged over C.
+
+    ``y`` is the reference: no gradient flows into it (the training loss's target).
+    """
     c = x.shape[0]
-    w = _gauss_window(window, sigma, str(x.device), x.dtype).expand(c, 1, window, window)
-    pad = window // 2
-
-    def blur(z):
-        return F.conv2d(F.pad(z[None], (pad, pad, pad, pad), mode="reflect"), w, groups=c)[0]
-
-    mx, my = blur(x), blur(y)
-    sxx, syy, sxy = blur(x * x) - mx * mx, blur(y * y) - my * my, blur(x * y) - mx * my
+    taps = _gauss_taps(window, sigma, str(x.device), x.dtype)
+    # Separable window, moments batched, the reference's moments without autograd: the loss's hot spot
+    # (about 2x faster than an 11x11 convolution of five separate images, forward and backward).
+    mx, exx, exy = _blur_separable(torch.cat([x, x * x, x * y.detach()]), taps).split(c)
+    with torch.no_grad():
+        my, eyy = _blur_separable(torch.cat([y, y * y]), taps).split(c)
+    sxx, syy, sxy = exx - mx * mx, eyy - my * my, exy - mx * my
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
     return s.mean(0)

@@ -10,10 +10,11 @@ import torch
 
 from ptl_core.splat import baselines, compiled, export, raster, train
 from ptl_core.splat.data import SplatDataError, TrainingSet, moving_shadow_scene
-from ptl_core.splat.evaluate import heldout_scores, intrinsic_scores
+from ptl_core.splat.evaluate import heldout_scores, intrinsic_scores, shadow_reflectance_error
 from ptl_core.splat.model import (
     ModelFileError,
     ldl_matrices,
+    ldl_precision_times,
     ldl_solve_norm,
     load_model,
     save_model,
@@ -135,10 +136,13 @@ def test_reflectance_times_shading_beats_baselines_on_a_moving_shadow(shadow_fit
     scores = heldout_scores(model, tr, te)
     for name in ("nearest_time", "lowpass_time", "nearest_labels"):
         assert scores["splat"]["psnr"] > scores[name]["psnr"], (name, scores)
-    # Intrinsic images are scored against Weiss in benchmarks/splat.py; here only that they are sane:
-    # shading is darker inside cast shadows than outside.
+    # Intrinsic images: better than Weiss (2001) overall and inside cast shadows (the temporal TV prior on R
+    # is what wins the shadows; benchmarks/splat.py measures it at size), and sane: shading is darker inside
+    # cast shadows than outside.
     intrinsic = intrinsic_scores(model, tr, truth)
     assert np.isfinite(intrinsic["splat"]["si_mse_shad"])
+    for key in ("si_mse_refl", "si_mse_shad", "si_mse_refl_shadow"):
+        assert intrinsic["splat"][key] < intrinsic["weiss"][key], (key, intrinsic)
     from ptl_core.splat.evaluate import render_like
 
     inside, outside = [], []
@@ -149,6 +153,40 @@ def test_reflectance_times_shading_beats_baselines_on_a_moving_shadow(shadow_fit
             inside.append(shading[sh].mean())
             outside.append(shading[m].mean())
     assert inside and np.mean(inside) < 0.8 * np.mean(outside)
+
+
+def test_reflectance_priors_keep_shadows_out_of_reflectance(shadow_fit):
+    model, tr, _, truth = shadow_fit
+    opts = train.TrainOptions(**{**model.train_options, "reflectance_tv": 0.0, "reflectance_prior": 0.0})
+    plain = train.fit(tr, opts)
+    with_tv = intrinsic_scores(model, tr, truth)["splat"]["si_mse_refl_shadow"]
+    without = intrinsic_scores(plain, tr, truth)["splat"]["si_mse_refl_shadow"]
+    assert with_tv < 0.8 * without, (with_tv, without)
+
+
+def test_reflectance_rate_is_the_time_derivative_of_reflectance(shadow_fit):
+    model = shadow_fit[0]
+    with torch.no_grad():
+        out = model.render_with_reflectance_rate([0.4], [0.4, 0.5, 0.4, 0.3])
+        eps = 1e-3
+        hi = model.render([0.4 + eps], [0.4, 0.5, 0.4, 0.3])["reflectance"]
+        lo = model.render([0.4 - eps], [0.4, 0.5, 0.4, 0.3])["reflectance"]
+        plain = model.render([0.4], [0.4, 0.5, 0.4, 0.3])
+    numeric = (hi - lo) / (2 * eps)
+    assert torch.allclose(out["reflectance"], plain["reflectance"], atol=1e-6)
+    scale = float(numeric.abs().max())
+    assert scale > 0
+    assert float((out["reflectance_rate"] - numeric).abs().max()) < 0.02 * scale
+
+
+def test_ldl_precision_times_matches_the_explicit_precision():
+    g = torch.Generator().manual_seed(3)
+    n, k = 6, 4
+    dl = torch.randn(n, k, generator=g, dtype=torch.float64)
+    lower = torch.randn(n, k * (k - 1) // 2, generator=g, dtype=torch.float64)
+    diag = torch.rand(n, k, generator=g, dtype=torch.float64) + 0.1
+    _, prec = ldl_matrices(lower, diag)
+    assert torch.allclose(ldl_precision_times(dl, lower, diag), (prec @ dl[:, :, None])[..., 0], atol=1e-10)
 
 
 def test_save_load_round_trip(shadow_fit, tmp_path):
@@ -433,3 +471,33 @@ def test_concurrent_builds_leave_one_complete_library(fresh_compiled):
     assert not errors
     assert [p.name for p in fresh_compiled.iterdir()] == [compiled.library_path().name]
     assert compiled.available()
+
+
+def test_masked_percentile_matches_numpy_and_the_reference_sees_past_shadows():
+    rng = np.random.default_rng(0)
+    vals, valid = rng.random((9, 40, 3)), rng.random((9, 40)) > 0.3
+    valid[:, 0] = False  # a pixel nothing covers
+    ours = train._masked_percentile(vals, valid, 80)
+    with np.errstate(all="ignore"), pytest.warns(RuntimeWarning):
+        ref = np.nanpercentile(np.where(valid[..., None], vals, np.nan), 80, axis=0)
+    assert np.isnan(ours[0]).all() and np.allclose(ours[1:], ref[1:])
+
+    data, _, truth = moving_shadow_scene(n_images=30, height=24, width=32, seed=4)
+    ref = train.shadow_free_reference(data.images, data.masks, data.reflectance_labels[:, 0], 90)
+    assert ref.shape == data.images.shape
+    errs_img, errs_ref = [], []
+    for i in range(len(data)):
+        sh = truth["shadow"][i] & data.masks[i]
+        if sh.sum() < 4:
+            continue
+        for pred, errs in ((data.images[i], errs_img), (ref[i], errs_ref)):
+            errs.append(shadow_reflectance_error(pred, truth["reflectance"][i], data.masks[i], sh))
+    assert errs_ref and np.mean(errs_ref) < 0.5 * np.mean(errs_img)
+
+
+def test_coarse_to_fine_handles_odd_canvas_sizes():
+    data, _, _ = moving_shadow_scene(n_images=4, height=15, width=20, seed=5)
+    opts = train.TrainOptions(gaussians=200, iterations=12, long_side=20, densify_every=0, coarse_fraction=0.5,
+                              checkpoint_every=0)
+    model = train.fit(data, opts)
+    assert model.report.steps == 12 and np.isfinite(model.report.final_loss)

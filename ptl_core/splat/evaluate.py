@@ -86,12 +86,13 @@ def intrinsic_scores(model: SplatModel, train: TrainingSet, truth: dict) -> dict
             rows[name]["shad"].append(metrics.scale_invariant_mse(shad, truth["shading"][i], m))
             if sh.sum() >= 4:
                 # Reflectance error where a shadow falls, at the scale fitted over the whole image.
-                rows[name]["refl_shadow"].append(_shadow_error(refl, truth["reflectance"][i], m, sh))
+                rows[name]["refl_shadow"].append(shadow_reflectance_error(refl, truth["reflectance"][i], m, sh))
     return {name: {f"si_mse_{k}": float(np.mean(v)) if v else float("nan") for k, v in r.items()}
             for name, r in rows.items()}
 
 
-def _shadow_error(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, shadow: np.ndarray) -> float:
+def shadow_reflectance_error(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, shadow: np.ndarray) -> float:
+    """MSE of ``pred`` against ``truth`` inside ``shadow``, at the one scale fitted over all of ``mask``."""
     p, t = pred[mask].astype(np.float64), truth[mask].astype(np.float64)
     a = float((p * t).sum() / max((p * p).sum(), 1e-12))
     return float(((a * pred[shadow] - truth[shadow]) ** 2).mean())

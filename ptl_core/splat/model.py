@@ -89,6 +89,31 @@ def ldl_solve_norm(dl: torch.Tensor, lower: torch.Tensor, diag: torch.Tensor) ->
     return (y * y / diag).sum(dim=1)
 
 
+def ldl_precision_times(dl: torch.Tensor, lower: torch.Tensor, diag: torch.Tensor) -> torch.Tensor:
+    """``(L D L^T)^-1 dl`` for each row (forward then back substitution; same layout as ``ldl_solve_norm``)."""
+    k = dl.shape[1]
+    index = {}
+    pos = 0
+    for r in range(k):
+        for c in range(r):
+            index[r, c] = pos
+            pos += 1
+    ys = []
+    for r in range(k):  # L y = dl
+        y = dl[:, r]
+        for c in range(r):
+            y = y - lower[:, index[r, c]] * ys[c]
+        ys.append(y)
+    zs = [ys[r] / diag[:, r] for r in range(k)]
+    xs = [None] * k
+    for r in reversed(range(k)):  # L^T x = z
+        x = zs[r]
+        for c in range(r + 1, k):
+            x = x - lower[:, index[c, r]] * xs[c]
+        xs[r] = x
+    return torch.stack(xs, dim=1)
+
+
 def ldl_matrices(lower: torch.Tensor, diag: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Full ``(N, k, k)`` covariance ``L D L^T`` and precision ``L^-T D^-1 L^-1`` (for export and tests)."""
     n, k = diag.shape
@@ -165,14 +190,20 @@ class GaussianSet(nn.Module):
         return torch.exp(-0.5 * md), md
 
     def render(self, labels: torch.Tensor, height: int, width: int, scale: float, min_weight: float = 0.0,
-               method: str = "auto") -> torch.Tensor:
+               method: str = "auto", derivative_dim: int | None = None) -> torch.Tensor:
         """Sum of the set's Gaussians at ``labels``, ``(C, height, width)``; ``scale`` = output px / canvas px.
 
         Gaussians whose label weight is below ``min_weight`` are skipped (training uses a small value; their
-        gradient would be about zero anyway).
+        gradient would be about zero anyway). With ``derivative_dim``, ``2C`` channels come back: the sum and
+        its derivative along that label (through the label weights; a moving mean's motion is not included),
+        from one rasterisation.
         """
         w, means = self.label_terms(labels)
         amps = self.amps * w[:, None]
+        if derivative_dim is not None:
+            dl = wrapped_difference(labels[None, :], self.label_mean, self.periodic)
+            dlog_w = -ldl_precision_times(dl, self.label_lower_used(), self.label_diag())[:, derivative_dim]
+            amps = torch.cat([amps, amps * dlog_w[:, None]], dim=1)
         if min_weight > 0:
             keep = torch.nonzero(w.detach() >= min_weight).squeeze(1)
         else:
@@ -285,6 +316,22 @@ class SplatModel(nn.Module):
         shading = torch.exp(log_shading.clamp(-8.0, 4.0))
         gain = self.white_balance(ls)[:, None, None] * self.exposure(image_index)
         return {"image": refl * shading * gain, "reflectance": refl, "shading": shading}
+
+    def render_with_reflectance_rate(self, reflectance_labels, shading_labels, long_side: int | None = None,
+                                     image_index: int | None = None, min_weight: float = 0.0,
+                                     method: str = "auto") -> dict[str, torch.Tensor]:
+        """``render`` plus ``reflectance_rate`` (3, H, W): dR/dt, the reflectance's derivative along capture
+        time (label 0), from the same rasterisation as R (the training loss's temporal prior uses it)."""
+        dev = self.reflectance.means.device
+        lr = torch.as_tensor(reflectance_labels, dtype=torch.float32, device=dev).reshape(-1)
+        ls = torch.as_tensor(shading_labels, dtype=torch.float32, device=dev).reshape(-1)
+        h, w, scale = self.output_size(long_side)
+        both = self.reflectance.render(lr, h, w, scale, min_weight, method, derivative_dim=0)
+        refl, rate = both[:3], both[3:]
+        log_shading = self.shading.render(ls, h, w, scale, min_weight, method)
+        shading = torch.exp(log_shading.clamp(-8.0, 4.0))
+        gain = self.white_balance(ls)[:, None, None] * self.exposure(image_index)
+        return {"image": refl * shading * gain, "reflectance": refl, "shading": shading, "reflectance_rate": rate}
 
     def config_dict(self) -> dict:
         return asdict(self.config)

@@ -5,22 +5,37 @@ The pipeline (``fit``):
 1. ``initialise``: Gaussians are placed where pixels change over time (paper 6.1.5): positions are drawn with
    probability ``uniform_share + (1 - uniform_share) * normalised temporal std``, each set with its own share
    (reflectance covers everything, shading goes where things change). Image sizes follow the local density
-   (sigma = 0.7 / sqrt(density)); reflectance colours come from one random training image at the Gaussian's
-   position, scaled so the additive sum starts near the images; shading starts at S = 1 (zero log-amplitude).
-   Label means are a random training image's labels.
+   (sigma = 0.7 / sqrt(density)); reflectance amplitudes are scaled so the additive sum starts near the
+   images; shading starts at S = 1 (zero log-amplitude).
+   Label means are a random training image's labels. Reflectance colours are a shadow-free estimate
+   (``shadow_free_colours``: a high percentile over brightness-normalised captures near the Gaussian's time)
+   rather than one capture, which may hold a shadow.
 2. Each step renders one training image at its labels plus label noise (std = ``label_noise`` times the mean
    distance to the sample's 2 nearest neighbours in label space, so densely sampled label regions are not
    blurred and sparse ones are smoothed) and takes an Adam step on the masked loss::
 
-       loss = (1 - ssim_weight) * L1 + ssim_weight * (1 - SSIM)         over covered pixels only
+       loss = (1 - ssim_weight) * L1 + ssim_weight * (1 - SSIM)         sRGB-encoded, covered pixels only
+            + reflectance_tv * mean |dR/dt|                              reflectance is piecewise constant
+                                                                         in time; shadows are not
+            + reflectance_prior * mean |log R - log R_ref - c|           R near a shadow-free estimate of the
+                                                                         capture, up to the scale c (median)
             + gauge_weight * mean(log S)^2                               fixes the R x S scale ambiguity
-            + shading_l1 * mean(|log S|)                                 S = 1 unless R cannot explain it
+            + shading_l1 * mean(|log S|)                                 (off by default: it pushes shadows
+                                                                         that most captures share into R)
             + exposure_weight * log(L_exp)^2                             lighting goes to labels, not to the
                                                                          per-image exposure (which a held-out
                                                                          render cannot know)
 
-   Reflectance label widths have a floor (``reflectance_min_sigma_t``): R cannot follow one capture's
-   shadows, it can only change slowly over the months, so what varies with the sun must go to S.
+   L1 and SSIM are taken on sRGB-encoded values (``loss_space``), as the images are seen and scored: in
+   linear light a cast shadow weighs a fraction of a lit region. ``dR/dt`` comes from the same rasterisation
+   as R (``SplatModel.render_with_reflectance_rate``). Reflectance label widths have a floor
+   (``reflectance_min_sigma_t``): R cannot follow one capture's shadows, it can only change over the months,
+   so what varies with the sun must go to S. ``R_ref`` (``shadow_free_reference``) is, per pixel, a high
+   percentile over the brightness-normalised captures within 0.15 in t of the capture: shadows only darken,
+   so it sees past them, and it follows a reflectance change because only nearby times count (where Weiss's
+   one median over the whole sequence cannot). Measured on the moving-shadow scenes (benchmarks/splat.py):
+   without these two priors R keeps the shadows that most captures share and loses to Weiss inside cast
+   shadows; with them it wins there and everywhere else.
 3. The first ``coarse_fraction`` of the steps run at half resolution (coarse-to-fine).
 4. Every ``densify_every`` steps until ``densify_until``: Gaussians whose contribution is negligible at every
    training label vector are pruned; those with the largest accumulated image-space gradient are split in
@@ -91,13 +106,13 @@ class TrainOptions:
     reflectance_share: float = 0.5
     reflectance_uniform_share: float = 0.6
     shading_uniform_share: float = 0.2
-    ssim_weight: float = 0.2
+    ssim_weight: float = 0.3
     label_noise: float = 0.3
     reflectance_min_sigma_t: float = 0.08
     shading_min_sigma: float = 0.03
     initial_label_sigma: float = 0.25
     gauge_weight: float = 1.0
-    shading_l1: float = 0.01
+    shading_l1: float = 0.0
     exposure_weight: float = 1.0
     coarse_fraction: float = 0.3
     densify_every: int = 250
@@ -111,6 +126,18 @@ class TrainOptions:
     # shared with other work; pass 2 on an idle machine.
     threads: int | None = 1
     method: str = "auto"  # rasteriser: "auto" is the compiled one on CPU where it builds, else "windows"
+    # Loss on sRGB-encoded values (as scored and as seen), not linear light: dark regions such as cast
+    # shadows otherwise weigh a fraction of bright ones.
+    loss_space: str = "srgb"
+    # L1 of the reflectance's derivative along capture time (a total-variation prior over t): reflectance is
+    # piecewise constant in time (it changes when something is built or painted), shadows are not.
+    reflectance_tv: float = 0.1
+    # Reflectance colours start at a high percentile over nearby times (``shadow_free_colours``), not at one
+    # random capture that may hold a shadow; 0 keeps the one-capture start.
+    reflectance_init_percentile: float = 80.0
+    # L1 of log R against the shadow-free estimate of each capture (``shadow_free_reference``), up to scale.
+    reflectance_prior: float = 0.3
+    reflectance_prior_percentile: float = 90.0
 
 
 @dataclass
@@ -123,6 +150,12 @@ class TrainReport:
     n_shading: int = 0
     resumed_from: int | None = None
     losses: list = field(default_factory=list)
+
+
+def srgb_encode(x: torch.Tensor) -> torch.Tensor:
+    """Linear light to sRGB encoding (differentiable; values above 1 continue the power curve)."""
+    x = x.clamp(min=0.0)
+    return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * x.clamp(min=0.0031308) ** (1 / 2.4) - 0.055)
 
 
 def _resize_stack(images: np.ndarray, masks: np.ndarray, long_side: int) -> tuple[np.ndarray, np.ndarray]:
@@ -146,6 +179,79 @@ def label_noise_std(labels: np.ndarray, periodic: np.ndarray, factor: float, k: 
     near = np.sort(dist, axis=1)[:, :k]
     near = np.where(np.isfinite(near), near, 0.0)
     return (factor * near.mean(1)).astype(np.float32)
+
+
+def _median_brightness(images: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    """Per capture, the median over covered pixels of the channel mean (1 where nothing is covered)."""
+    out = [np.median(im.mean(-1)[mk]) if mk.any() else 1.0 for im, mk in zip(images, masks, strict=True)]
+    return np.maximum(np.asarray(out, dtype=np.float32), 1e-6)
+
+
+def _masked_percentile(vals: np.ndarray, valid: np.ndarray, percentile: float) -> np.ndarray:
+    """Percentile along axis 0 over the entries where ``valid`` (linear interpolation, as numpy's default);
+    NaN where none is valid. ``vals`` (k, n, c), ``valid`` (k, n)."""
+    v = np.where(valid[..., None], vals, np.inf)
+    v.sort(axis=0)
+    count = valid.sum(0)  # (n,)
+    pos = np.clip((count - 1) * (percentile / 100.0), 0, None)
+    lo = np.floor(pos).astype(int)
+    hi = np.minimum(lo + 1, np.maximum(count - 1, 0))
+    frac = (pos - lo)[:, None]
+    take = np.arange(v.shape[1])
+    a, b = v[lo, take], v[hi, take]
+    out = a + (b - a) * frac
+    out[count == 0] = np.nan
+    return out
+
+
+def shadow_free_colours(images: np.ndarray, masks: np.ndarray, t: np.ndarray, t_query: np.ndarray, xi: np.ndarray,
+                        yi: np.ndarray, percentile: float = 80.0, window: float = 0.15, min_images: int = 5
+                        ) -> np.ndarray:
+    """A shadow-free colour estimate at pixels ``(xi, yi)`` around capture times ``t_query``.
+
+    Each image is divided by its median brightness (so overcast and sunny captures compare), then per pixel
+    the ``percentile`` over the covering images within ``window`` of ``t_query`` (widened to the
+    ``min_images`` nearest in time where fewer) is taken, and the median brightness put back. Shadows only
+    darken, so a high percentile sees past them; a reflectance change stays, since only nearby times count.
+    Returns (n, 3).
+    """
+    m = len(images)
+    bright = _median_brightness(images, masks)
+    vals = images[:, yi, xi] / bright[:, None, None]  # (m, n, 3)
+    seen = masks[:, yi, xi]  # (m, n)
+    dt = np.abs(t[:, None] - t_query[None, :])  # (m, n)
+    kth = np.sort(dt, axis=0)[min(min_images, m) - 1]
+    near = (dt <= np.maximum(window, kth)[None, :]) & seen
+    near |= ~near.any(0, keepdims=True) & seen  # nothing nearby: any covering image
+    out = _masked_percentile(vals, near, percentile)
+    never = ~np.isfinite(out[:, 0])
+    out[never] = 1.0  # never covered: the median brightness
+    return (out * float(np.median(bright))).astype(np.float32)
+
+
+def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, percentile: float = 90.0,
+                          window: float = 0.15, min_images: int = 5) -> np.ndarray:
+    """``shadow_free_colours`` at every pixel for every capture's own time: (M, H, W, 3).
+
+    Captures are processed in groups of equal neighbourhoods in time, so the cost is one masked percentile
+    over the nearby captures per capture, not over all of them.
+    """
+    m, h, w = masks.shape
+    bright = _median_brightness(images, masks)
+    level = float(np.median(bright))
+    flat = (images / bright[:, None, None, None]).reshape(m, h * w, 3)
+    seen = masks.reshape(m, h * w)
+    out = np.empty((m, h * w, 3), np.float32)
+    for j in range(m):
+        dt = np.abs(t - t[j])
+        kth = np.sort(dt)[min(min_images, m) - 1]
+        near = np.nonzero(dt <= max(window, kth))[0]
+        ref = _masked_percentile(flat[near], seen[near], percentile)
+        gap = ~np.isfinite(ref[:, 0])
+        if gap.any():  # no nearby capture covers these pixels: any covering capture
+            ref[gap] = _masked_percentile(flat[:, gap], seen[:, gap], percentile)
+        out[j] = np.nan_to_num(ref, nan=1.0) * level
+    return out.reshape(m, h, w, 3)
 
 
 def _sample_positions(prob: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -207,7 +313,11 @@ def initialise(data: TrainingSet, options: TrainOptions, images: np.ndarray, mas
             if gset is model.reflectance:
                 xi = np.clip(np.round(pos[:, 0]).astype(int), 0, w - 1)
                 yi = np.clip(np.round(pos[:, 1]).astype(int), 0, h - 1)
-                colour = np.where(masks[src, yi, xi][:, None], images[src, yi, xi], mean[yi, xi])
+                if options.reflectance_init_percentile > 0:
+                    colour = shadow_free_colours(images, masks, labels[:, 0], labels[src, 0], xi, yi,
+                                                 options.reflectance_init_percentile)
+                else:
+                    colour = np.where(masks[src, yi, xi][:, None], images[src, yi, xi], mean[yi, xi])
                 # Expected label weight over the training labels, and the additive overlap 2 pi sigma^2 rho.
                 wgt, _ = gset.label_terms_all(torch.from_numpy(labels))
                 active = wgt.mean(1).clamp(min=0.05).numpy()
@@ -280,8 +390,8 @@ def _fingerprint(data: TrainingSet, options: TrainOptions) -> str:
     h.update(np.ascontiguousarray(data.shading_labels).tobytes())
     h.update(str(data.images.shape).encode())
     opts = asdict(options)
-    for k in ("device", "checkpoint_every", "threads", "iterations"):
-        opts.pop(k)  # these may change between a run and its resume
+    for k in ("device", "checkpoint_every", "threads", "iterations", "method"):
+        opts.pop(k)  # these may change between a run and its resume (the rasterisers agree to float tolerance)
     h.update(repr(sorted(opts.items())).encode())
     return h.hexdigest()
 
@@ -353,7 +463,19 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
                                                options.label_noise)).to(device)
     full = (torch.from_numpy(images).permute(0, 3, 1, 2).contiguous().to(device),
             torch.from_numpy(masks).to(device)[:, None].float())
-    coarse = (F.avg_pool2d(full[0], 2), (F.avg_pool2d(full[1], 2) > 0.99).float())
+    # Coarse targets at exactly the size the model renders for half the long side (odd sizes round there,
+    # where a 2x2 pooling would floor).
+    coarse_size = model.output_size(max(images.shape[1:3]) // 2)[:2]
+
+    def halve(x):
+        return F.interpolate(x, size=coarse_size, mode="area")
+
+    coarse = (halve(full[0]), (halve(full[1]) > 0.99).float())
+    if options.reflectance_prior > 0:
+        ref = torch.from_numpy(shadow_free_reference(images, masks, data.reflectance_labels[:, 0],
+                                                     options.reflectance_prior_percentile))
+        ref = ref.permute(0, 3, 1, 2).contiguous().to(device)
+        full, coarse = (*full, ref), (*coarse, halve(ref))
     cap = options.max_gaussians or int(1.25 * options.gaussians)
     opt = torch.optim.Adam(_param_groups(model, options), eps=1e-15)
     base_lrs = [g["lr"] for g in opt.param_groups]  # before loading a checkpoint's (decayed) rates
@@ -389,14 +511,25 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         for group, base in zip(opt.param_groups, base_lrs, strict=True):
             decay = 0.1 ** frac if group.get("name") == "means" else 1.0
             group["lr"] = base * decay
-        out = model.render(r_labels[j] + lr_noise, s_labels[j] + ls_noise, long_side=max(h, w), image_index=j,
-                           min_weight=options.min_weight, method=options.method)
+        render = model.render_with_reflectance_rate if options.reflectance_tv > 0 else model.render
+        out = render(r_labels[j] + lr_noise, s_labels[j] + ls_noise, long_side=max(h, w), image_index=j,
+                     min_weight=options.min_weight, method=options.method)
         pred = out["image"]
+        if options.loss_space == "srgb":
+            pred, target = srgb_encode(pred), srgb_encode(target)
         covered = mask.sum().clamp(min=1)
         l1 = ((pred - target).abs() * mask).sum() / (covered * 3)
         ssim = (ssim_map(pred * mask, target * mask) * mask[0]).sum() / covered
         log_s = torch.log(out["shading"])
-        loss = ((1 - options.ssim_weight) * l1 + options.ssim_weight * (1 - ssim)
+        tv = 0.0
+        if options.reflectance_tv > 0:
+            tv = options.reflectance_tv * (out["reflectance_rate"].abs() * mask).sum() / (covered * 3)
+        if options.reflectance_prior > 0:
+            ref = target_set[2][j]
+            d = torch.log(out["reflectance"].clamp(min=1e-4)) - torch.log(ref.clamp(min=1e-4))
+            d = d - d[:, mask[0] > 0].median().detach()
+            tv = tv + options.reflectance_prior * (d.abs() * mask).sum() / (covered * 3)
+        loss = ((1 - options.ssim_weight) * l1 + options.ssim_weight * (1 - ssim) + tv
                 + options.gauge_weight * ((log_s * mask).sum() / covered) ** 2
                 + options.shading_l1 * (log_s.abs() * mask).sum() / covered
                 + options.exposure_weight * torch.log(model.exposure(j)) ** 2)
