@@ -59,8 +59,7 @@ def quality(name, n, h, w, held, options, seed=0, lpips=True, ablations=(), scen
         run = {"options_changed": change, "fit_seconds": round(fit_s, 1),
                "steps_per_second": model.report.steps_per_second,
                "gaussians": model.reflectance.count + model.shading.count, "heldout": scores}
-        if label == "full_covariance":
-            run["intrinsic"] = intrinsic_scores(model, tr, truth)
+        run["intrinsic"] = intrinsic_scores(model, tr, truth)
         out["runs"][label] = run
         s = scores
         print(f"[{name}] {label:16s} fit {fit_s:6.1f}s  splat PSNR {s['splat']['psnr']:.2f} SSIM "
@@ -73,7 +72,7 @@ def quality(name, n, h, w, held, options, seed=0, lpips=True, ablations=(), scen
                   f"{i['splat']['si_mse_shad']:.5f} {i['splat']['si_mse_refl_shadow']:.5f} | Weiss "
                   f"{i['weiss']['si_mse_refl']:.5f} {i['weiss']['si_mse_shad']:.5f} "
                   f"{i['weiss']['si_mse_refl_shadow']:.5f}", flush=True)
-            if lpips:
+            if lpips and label == "full_covariance":
                 print(f"[{name}] LPIPS " + " ".join(f"{k} {v['lpips']:.3f}" for k, v in scores.items()
                                                     if isinstance(v, dict) and "lpips" in v), flush=True)
     return out

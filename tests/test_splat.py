@@ -167,7 +167,7 @@ def test_reflectance_priors_keep_shadows_out_of_reflectance(shadow_fit):
 def test_reflectance_rate_is_the_time_derivative_of_reflectance(shadow_fit):
     model = shadow_fit[0]
     with torch.no_grad():
-        out = model.render_with_reflectance_rate([0.4], [0.4, 0.5, 0.4, 0.3])
+        out = model.render([0.4], [0.4, 0.5, 0.4, 0.3], reflectance_rate=True)
         eps = 1e-3
         hi = model.render([0.4 + eps], [0.4, 0.5, 0.4, 0.3])["reflectance"]
         lo = model.render([0.4 - eps], [0.4, 0.5, 0.4, 0.3])["reflectance"]

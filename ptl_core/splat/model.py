@@ -291,7 +291,7 @@ class SplatModel(nn.Module):
 
     def render(self, reflectance_labels, shading_labels, long_side: int | None = None,
                image_index: int | None = None, min_weight: float = 0.0,
-               method: str = "auto") -> dict[str, torch.Tensor]:
+               method: str = "auto", reflectance_rate: bool = False) -> dict[str, torch.Tensor]:
         """Render at one label vector.
 
         Parameters
@@ -302,6 +302,9 @@ class SplatModel(nn.Module):
             Output size (longer side, px); the canvas size if None.
         image_index : int, optional
             A training image's exposure embedding; None uses the mean embedding (render time).
+        reflectance_rate : bool
+            Also return ``reflectance_rate`` (3, H, W): dR/dt, the reflectance's derivative along capture
+            time (label 0), from the same rasterisation as R (the training loss's temporal prior uses it).
 
         Returns
         -------
@@ -311,27 +314,15 @@ class SplatModel(nn.Module):
         lr = torch.as_tensor(reflectance_labels, dtype=torch.float32, device=dev).reshape(-1)
         ls = torch.as_tensor(shading_labels, dtype=torch.float32, device=dev).reshape(-1)
         h, w, scale = self.output_size(long_side)
-        refl = self.reflectance.render(lr, h, w, scale, min_weight, method)
+        refl = self.reflectance.render(lr, h, w, scale, min_weight, method,
+                                       derivative_dim=0 if reflectance_rate else None)
+        out = {}
+        if reflectance_rate:
+            refl, out["reflectance_rate"] = refl[:3], refl[3:]
         log_shading = self.shading.render(ls, h, w, scale, min_weight, method)
         shading = torch.exp(log_shading.clamp(-8.0, 4.0))
         gain = self.white_balance(ls)[:, None, None] * self.exposure(image_index)
-        return {"image": refl * shading * gain, "reflectance": refl, "shading": shading}
-
-    def render_with_reflectance_rate(self, reflectance_labels, shading_labels, long_side: int | None = None,
-                                     image_index: int | None = None, min_weight: float = 0.0,
-                                     method: str = "auto") -> dict[str, torch.Tensor]:
-        """``render`` plus ``reflectance_rate`` (3, H, W): dR/dt, the reflectance's derivative along capture
-        time (label 0), from the same rasterisation as R (the training loss's temporal prior uses it)."""
-        dev = self.reflectance.means.device
-        lr = torch.as_tensor(reflectance_labels, dtype=torch.float32, device=dev).reshape(-1)
-        ls = torch.as_tensor(shading_labels, dtype=torch.float32, device=dev).reshape(-1)
-        h, w, scale = self.output_size(long_side)
-        both = self.reflectance.render(lr, h, w, scale, min_weight, method, derivative_dim=0)
-        refl, rate = both[:3], both[3:]
-        log_shading = self.shading.render(ls, h, w, scale, min_weight, method)
-        shading = torch.exp(log_shading.clamp(-8.0, 4.0))
-        gain = self.white_balance(ls)[:, None, None] * self.exposure(image_index)
-        return {"image": refl * shading * gain, "reflectance": refl, "shading": shading, "reflectance_rate": rate}
+        return {"image": refl * shading * gain, "reflectance": refl, "shading": shading, **out}
 
     def config_dict(self) -> dict:
         return asdict(self.config)

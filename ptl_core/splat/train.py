@@ -28,7 +28,7 @@ The pipeline (``fit``):
 
    L1 and SSIM are taken on sRGB-encoded values (``loss_space``), as the images are seen and scored: in
    linear light a cast shadow weighs a fraction of a lit region. ``dR/dt`` comes from the same rasterisation
-   as R (``SplatModel.render_with_reflectance_rate``). Reflectance label widths have a floor
+   as R (``SplatModel.render(..., reflectance_rate=True)``). Reflectance label widths have a floor
    (``reflectance_min_sigma_t``): R cannot follow one capture's shadows, it can only change over the months,
    so what varies with the sun must go to S. ``R_ref`` (``shadow_free_reference``) is, per pixel, a high
    percentile over the brightness-normalised captures within 0.15 in t of the capture: shadows only darken,
@@ -511,9 +511,9 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         for group, base in zip(opt.param_groups, base_lrs, strict=True):
             decay = 0.1 ** frac if group.get("name") == "means" else 1.0
             group["lr"] = base * decay
-        render = model.render_with_reflectance_rate if options.reflectance_tv > 0 else model.render
-        out = render(r_labels[j] + lr_noise, s_labels[j] + ls_noise, long_side=max(h, w), image_index=j,
-                     min_weight=options.min_weight, method=options.method)
+        out = model.render(r_labels[j] + lr_noise, s_labels[j] + ls_noise, long_side=max(h, w), image_index=j,
+                           min_weight=options.min_weight, method=options.method,
+                           reflectance_rate=options.reflectance_tv > 0)
         pred = out["image"]
         if options.loss_space == "srgb":
             pred, target = srgb_encode(pred), srgb_encode(target)
