@@ -199,7 +199,8 @@ def _masked_percentile(vals: np.ndarray, valid: np.ndarray, percentile: float) -
     frac = (pos - lo)[:, None]
     take = np.arange(v.shape[1])
     a, b = v[lo, take], v[hi, take]
-    out = a + (b - a) * frac
+    with np.errstate(invalid="ignore"):  # inf - inf where nothing is valid; set to NaN below
+        out = a + (b - a) * frac
     out[count == 0] = np.nan
     return out
 
