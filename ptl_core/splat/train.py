@@ -33,9 +33,12 @@ The pipeline (``fit``):
    so what varies with the sun must go to S. ``R_ref`` (``shadow_free_reference``) is, per pixel, a high
    percentile over the brightness-normalised captures within 0.15 in t of the capture: shadows only darken,
    so it sees past them, and it follows a reflectance change because only nearby times count (where Weiss's
-   one median over the whole sequence cannot). Measured on the moving-shadow scenes (benchmarks/splat.py):
-   without these two priors R keeps the shadows that most captures share and loses to Weiss inside cast
-   shadows; with them it wins there and everywhere else.
+   one median over the whole sequence cannot). Both priors fall to ``prior_decay`` (0.3) of their weight
+   by the last step: they set the R/S split early, the data term then sharpens the fit (+0.9 dB held out
+   on the 24-capture toy set for a slightly larger in-shadow error, still well below Weiss). Measured on the
+   moving-shadow scenes (benchmarks/splat.py): without these two priors R keeps the shadows that most
+   captures share and loses to Weiss inside cast shadows; with them it wins there. On the synthetic street
+   Weiss still wins (its snow, clouds and cars reach the percentile reference).
 3. The first ``coarse_fraction`` of the steps run at half resolution (coarse-to-fine).
 4. Every ``densify_every`` steps until ``densify_until``: Gaussians whose contribution is negligible at every
    training label vector are pruned; those with the largest accumulated image-space gradient are split in
@@ -138,6 +141,9 @@ class TrainOptions:
     # L1 of log R against the shadow-free estimate of each capture (``shadow_free_reference``), up to scale.
     reflectance_prior: float = 0.3
     reflectance_prior_percentile: float = 90.0
+    # Both reflectance priors fall geometrically to this fraction of their weight by the last step: they set
+    # the R/S split early, then let the data term sharpen the fit.
+    prior_decay: float = 0.3
 
 
 @dataclass
@@ -509,6 +515,7 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         target, mask = target_set[0][j], target_set[1][j]
         h, w = target.shape[1:]
         frac = step / max(1, options.iterations - 1)
+        prior_scale = options.prior_decay ** frac
         for group, base in zip(opt.param_groups, base_lrs, strict=True):
             decay = 0.1 ** frac if group.get("name") == "means" else 1.0
             group["lr"] = base * decay
@@ -524,12 +531,12 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         log_s = torch.log(out["shading"])
         tv = 0.0
         if options.reflectance_tv > 0:
-            tv = options.reflectance_tv * (out["reflectance_rate"].abs() * mask).sum() / (covered * 3)
+            tv = prior_scale * options.reflectance_tv * (out["reflectance_rate"].abs() * mask).sum() / (covered * 3)
         if options.reflectance_prior > 0:
             ref = target_set[2][j]
             d = torch.log(out["reflectance"].clamp(min=1e-4)) - torch.log(ref.clamp(min=1e-4))
             d = d - d[:, mask[0] > 0].median().detach()
-            tv = tv + options.reflectance_prior * (d.abs() * mask).sum() / (covered * 3)
+            tv = tv + prior_scale * options.reflectance_prior * (d.abs() * mask).sum() / (covered * 3)
         loss = ((1 - options.ssim_weight) * l1 + options.ssim_weight * (1 - ssim) + tv
                 + options.gauge_weight * ((log_s * mask).sum() / covered) ** 2
                 + options.shading_l1 * (log_s.abs() * mask).sum() / covered
