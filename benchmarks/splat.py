@@ -183,7 +183,7 @@ def speed(quick=False):
 
 def full_training_steps(methods, quick=False):
     """Whole ``train.fit`` steps (both Gaussian sets, label terms, white balance, exposure, sRGB L1 + SSIM,
-    the TV prior, Adam) at 256x192 with 20k Gaussians: what a user's `ptl splat train` runs."""
+    the reflectance priors, Adam) at 256x192 with 20k Gaussians: what a user's `ptl splat train` runs."""
     data, _, _ = moving_shadow_scene(n_images=8, height=192, width=256, seed=0)
     iters = 20 if quick else 60
     out = {"images": 8, "size": [256, 192], "gaussians": 20000, "iterations": iters}

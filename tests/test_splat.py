@@ -159,9 +159,9 @@ def test_reflectance_priors_keep_shadows_out_of_reflectance(shadow_fit):
     model, tr, _, truth = shadow_fit
     opts = train.TrainOptions(**{**model.train_options, "reflectance_tv": 0.0, "reflectance_prior": 0.0})
     plain = train.fit(tr, opts)
-    with_tv = intrinsic_scores(model, tr, truth)["splat"]["si_mse_refl_shadow"]
+    with_priors = intrinsic_scores(model, tr, truth)["splat"]["si_mse_refl_shadow"]
     without = intrinsic_scores(plain, tr, truth)["splat"]["si_mse_refl_shadow"]
-    assert with_tv < 0.8 * without, (with_tv, without)
+    assert with_priors < 0.8 * without, (with_priors, without)
 
 
 def test_reflectance_rate_is_the_time_derivative_of_reflectance(shadow_fit):

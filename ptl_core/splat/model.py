@@ -76,35 +76,33 @@ def ldl_solve_norm(dl: torch.Tensor, lower: torch.Tensor, diag: torch.Tensor) ->
     diag : (N, k) tensor
         The positive diagonal ``D``.
     """
-    k = dl.shape[1]
+    y = torch.stack(_unit_lower_solve(dl, lower), dim=1)
+    return (y * y / diag).sum(dim=1)
+
+
+def _lower_index(k: int) -> dict[tuple[int, int], int]:
+    """Column of entry (r, c), r > c, in the row-by-row strictly-lower layout: (1,0), (2,0), (2,1), ..."""
+    pairs = [(r, c) for r in range(k) for c in range(r)]
+    return {rc: i for i, rc in enumerate(pairs)}
+
+
+def _unit_lower_solve(dl: torch.Tensor, lower: torch.Tensor) -> list[torch.Tensor]:
+    """Columns of ``y`` with ``L y = dl`` by forward substitution (k <= 5, so a Python loop is cheapest)."""
+    index = _lower_index(dl.shape[1])
     ys = []
-    pos = 0
-    for r in range(k):  # forward substitution L y = dl (k <= 5, so a Python loop is cheapest)
+    for r in range(dl.shape[1]):
         y = dl[:, r]
         for c in range(r):
-            y = y - lower[:, pos] * ys[c]
-            pos += 1
+            y = y - lower[:, index[r, c]] * ys[c]
         ys.append(y)
-    y = torch.stack(ys, dim=1)
-    return (y * y / diag).sum(dim=1)
+    return ys
 
 
 def ldl_precision_times(dl: torch.Tensor, lower: torch.Tensor, diag: torch.Tensor) -> torch.Tensor:
     """``(L D L^T)^-1 dl`` for each row (forward then back substitution; same layout as ``ldl_solve_norm``)."""
     k = dl.shape[1]
-    index = {}
-    pos = 0
-    for r in range(k):
-        for c in range(r):
-            index[r, c] = pos
-            pos += 1
-    ys = []
-    for r in range(k):  # L y = dl
-        y = dl[:, r]
-        for c in range(r):
-            y = y - lower[:, index[r, c]] * ys[c]
-        ys.append(y)
-    zs = [ys[r] / diag[:, r] for r in range(k)]
+    index = _lower_index(k)
+    zs = [y / diag[:, r] for r, y in enumerate(_unit_lower_solve(dl, lower))]
     xs = [None] * k
     for r in reversed(range(k)):  # L^T x = z
         x = zs[r]

@@ -7,9 +7,9 @@ The pipeline (``fit``):
    (reflectance covers everything, shading goes where things change). Image sizes follow the local density
    (sigma = 0.7 / sqrt(density)); reflectance amplitudes are scaled so the additive sum starts near the
    images; shading starts at S = 1 (zero log-amplitude).
-   Label means are a random training image's labels. Reflectance colours are a shadow-free estimate
-   (``shadow_free_colours``: a high percentile over brightness-normalised captures near the Gaussian's time)
-   rather than one capture, which may hold a shadow.
+   Label means are a random training image's labels. Reflectance colours are that image's shadow-free
+   estimate (``shadow_free_reference``: a high percentile over brightness-normalised captures near its time)
+   rather than the capture itself, which may hold a shadow.
 2. Each step renders one training image at its labels plus label noise (std = ``label_noise`` times the mean
    distance to the sample's 2 nearest neighbours in label space, so densely sampled label regions are not
    blurred and sparse ones are smoothed) and takes an Adam step on the masked loss::
@@ -135,8 +135,8 @@ class TrainOptions:
     # L1 of the reflectance's derivative along capture time (a total-variation prior over t): reflectance is
     # piecewise constant in time (it changes when something is built or painted), shadows are not.
     reflectance_tv: float = 0.1
-    # Reflectance colours start at a high percentile over nearby times (``shadow_free_colours``), not at one
-    # random capture that may hold a shadow; 0 keeps the one-capture start.
+    # Reflectance colours start at a high percentile over nearby times (``shadow_free_reference``), not at
+    # one random capture that may hold a shadow; 0 keeps the one-capture start.
     reflectance_init_percentile: float = 80.0
     # L1 of log R against the shadow-free estimate of each capture (``shadow_free_reference``), up to scale.
     reflectance_prior: float = 0.3
@@ -211,37 +211,15 @@ def _masked_percentile(vals: np.ndarray, valid: np.ndarray, percentile: float) -
     return out
 
 
-def shadow_free_colours(images: np.ndarray, masks: np.ndarray, t: np.ndarray, t_query: np.ndarray, xi: np.ndarray,
-                        yi: np.ndarray, percentile: float = 80.0, window: float = 0.15, min_images: int = 5
-                        ) -> np.ndarray:
-    """A shadow-free colour estimate at pixels ``(xi, yi)`` around capture times ``t_query``.
-
-    Each image is divided by its median brightness (so overcast and sunny captures compare), then per pixel
-    the ``percentile`` over the covering images within ``window`` of ``t_query`` (widened to the
-    ``min_images`` nearest in time where fewer) is taken, and the median brightness put back. Shadows only
-    darken, so a high percentile sees past them; a reflectance change stays, since only nearby times count.
-    Returns (n, 3).
-    """
-    m = len(images)
-    bright = _median_brightness(images, masks)
-    vals = images[:, yi, xi] / bright[:, None, None]  # (m, n, 3)
-    seen = masks[:, yi, xi]  # (m, n)
-    dt = np.abs(t[:, None] - t_query[None, :])  # (m, n)
-    kth = np.sort(dt, axis=0)[min(min_images, m) - 1]
-    near = (dt <= np.maximum(window, kth)[None, :]) & seen
-    near |= ~near.any(0, keepdims=True) & seen  # nothing nearby: any covering image
-    out = _masked_percentile(vals, near, percentile)
-    never = ~np.isfinite(out[:, 0])
-    out[never] = 1.0  # never covered: the median brightness
-    return (out * float(np.median(bright))).astype(np.float32)
-
-
 def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, percentile: float = 90.0,
                           window: float = 0.15, min_images: int = 5) -> np.ndarray:
-    """``shadow_free_colours`` at every pixel for every capture's own time: (M, H, W, 3).
+    """A shadow-free estimate of every capture at its own time: (M, H, W, 3).
 
-    Captures are processed in groups of equal neighbourhoods in time, so the cost is one masked percentile
-    over the nearby captures per capture, not over all of them.
+    Each image is divided by its median brightness (so overcast and sunny captures compare), then per pixel
+    the ``percentile`` over the covering captures within ``window`` of the capture's ``t`` (widened to the
+    ``min_images`` nearest in time where fewer; any covering capture where none of those covers the pixel) is
+    taken, and the median brightness put back; 1 x that where no capture covers the pixel. Shadows only
+    darken, so a high percentile sees past them; a reflectance change stays, since only nearby times count.
     """
     m, h, w = masks.shape
     bright = _median_brightness(images, masks)
@@ -321,8 +299,8 @@ def initialise(data: TrainingSet, options: TrainOptions, images: np.ndarray, mas
                 xi = np.clip(np.round(pos[:, 0]).astype(int), 0, w - 1)
                 yi = np.clip(np.round(pos[:, 1]).astype(int), 0, h - 1)
                 if options.reflectance_init_percentile > 0:
-                    colour = shadow_free_colours(images, masks, labels[:, 0], labels[src, 0], xi, yi,
-                                                 options.reflectance_init_percentile)
+                    ref = shadow_free_reference(images, masks, labels[:, 0], options.reflectance_init_percentile)
+                    colour = ref[src, yi, xi]
                 else:
                     colour = np.where(masks[src, yi, xi][:, None], images[src, yi, xi], mean[yi, xi])
                 # Expected label weight over the training labels, and the additive overlap 2 pi sigma^2 rho.
@@ -529,15 +507,14 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         l1 = ((pred - target).abs() * mask).sum() / (covered * 3)
         ssim = (ssim_map(pred * mask, target * mask) * mask[0]).sum() / covered
         log_s = torch.log(out["shading"])
-        tv = 0.0
+        priors = 0.0  # the reflectance priors, both scaled by prior_scale
         if options.reflectance_tv > 0:
-            tv = prior_scale * options.reflectance_tv * (out["reflectance_rate"].abs() * mask).sum() / (covered * 3)
+            priors = prior_scale * options.reflectance_tv * (out["reflectance_rate"].abs() * mask).sum() / (covered * 3)
         if options.reflectance_prior > 0:
-            ref = target_set[2][j]
-            d = torch.log(out["reflectance"].clamp(min=1e-4)) - torch.log(ref.clamp(min=1e-4))
-            d = d - d[:, mask[0] > 0].median().detach()
-            tv = tv + prior_scale * options.reflectance_prior * (d.abs() * mask).sum() / (covered * 3)
-        loss = ((1 - options.ssim_weight) * l1 + options.ssim_weight * (1 - ssim) + tv
+            d = torch.log(out["reflectance"].clamp(min=1e-4)) - torch.log(target_set[2][j].clamp(min=1e-4))
+            d = d - d[:, mask[0] > 0].median().detach()  # up to scale
+            priors = priors + prior_scale * options.reflectance_prior * (d.abs() * mask).sum() / (covered * 3)
+        loss = ((1 - options.ssim_weight) * l1 + options.ssim_weight * (1 - ssim) + priors
                 + options.gauge_weight * ((log_s * mask).sum() / covered) ** 2
                 + options.shading_l1 * (log_s.abs() * mask).sum() / covered
                 + options.exposure_weight * torch.log(model.exposure(j)) ** 2)
