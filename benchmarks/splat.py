@@ -9,7 +9,9 @@ held out; "mini": a 70-capture time-lapse of it over a year at 128x96 with 7 hel
 synthetic street (``ptl_core.synthetic``; moments rendered exactly by ``synthetic_scene_set`` at 128 px):
 "synthetic": 40 moments over a year of the demo preset's scene, 5 held out; "synthetic_mini": the "mini"
 preset, a 70-capture mini time-lapse of one day, 7 held out. Ablations (demo, mini): diagonal label
-covariance, moving mean, and the reflectance priors off.
+covariance, moving mean, and the reflectance priors off. Every set also runs "reflectance_t_cloud" (beyond
+the paper: reflectance over t and cloud cover, SSIM weight 0.5). Reflectance error "in shadow" counts cast
+shadows (on the street: dark now, lit at other moments); "dark" also counts surfaces the sun never reaches.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ def _scene_split(n, h, w, held, seed):
     return tr, te, {k: v[keep] for k, v in truth.items()}
 
 
-def quality(name, n, h, w, held, options, seed=0, lpips=True, ablations=(), scene_dir=None):
+def quality(name, n, h, w, held, options, seed=0, lpips=True, ablations=(), scene_dir=None, lpips_runs=()):
     if scene_dir is None:
         tr, te, truth = _scene_split(n, h, w, held, seed)
     else:
@@ -55,7 +57,8 @@ def quality(name, n, h, w, held, options, seed=0, lpips=True, ablations=(), scen
         t0 = time.perf_counter()
         model = train.fit(tr, opts)
         fit_s = time.perf_counter() - t0
-        scores = heldout_scores(model, tr, te, with_lpips=lpips and label == "full_covariance")
+        with_lpips = lpips and (label == "full_covariance" or label in lpips_runs)
+        scores = heldout_scores(model, tr, te, with_lpips=with_lpips)
         run = {"options_changed": change, "fit_seconds": round(fit_s, 1),
                "steps_per_second": model.report.steps_per_second,
                "gaussians": model.reflectance.count + model.shading.count, "heldout": scores}
@@ -72,7 +75,11 @@ def quality(name, n, h, w, held, options, seed=0, lpips=True, ablations=(), scen
                   f"{i['splat']['si_mse_shad']:.5f} {i['splat']['si_mse_refl_shadow']:.5f} | Weiss "
                   f"{i['weiss']['si_mse_refl']:.5f} {i['weiss']['si_mse_shad']:.5f} "
                   f"{i['weiss']['si_mse_refl_shadow']:.5f}", flush=True)
-            if lpips and label == "full_covariance":
+            if "si_mse_refl_dark" in i["splat"]:
+                print(f"[{name}] reflectance in every dark region (never-lit facades too): splat "
+                      f"{i['splat']['si_mse_refl_dark']:.5f} | Weiss {i['weiss']['si_mse_refl_dark']:.5f}",
+                      flush=True)
+            if with_lpips:
                 print(f"[{name}] LPIPS " + " ".join(f"{k} {v['lpips']:.3f}" for k, v in scores.items()
                                                     if isinstance(v, dict) and "lpips" in v), flush=True)
     return out
@@ -216,21 +223,24 @@ def main() -> None:
         except json.JSONDecodeError:
             pass
     iters = 400 if args.quick else 1600
+    # Beyond the paper: reflectance also over cloud cover (the sky's clouds are colour the one-channel
+    # shading cannot carry), with more SSIM in the loss.
+    t_cloud = ("reflectance_t_cloud", {"reflectance_labels": ("t", "cloud_cover"), "ssim_weight": 0.5})
     ablations = [("diagonal_covariance", {"full_covariance": False}),
                  ("moving_mean", {"moving_mean": True}),
-                 ("no_reflectance_priors", {"reflectance_tv": 0.0, "reflectance_prior": 0.0})]
+                 ("no_reflectance_priors", {"reflectance_tv": 0.0, "reflectance_prior": 0.0}), t_cloud]
     if "speed" in parts:
         result["speed"] = speed(args.quick)
     if "demo" in parts:
         result["demo"] = quality("demo", 24, 48, 64, [5, 12, 19],
                                  train.TrainOptions(gaussians=4000, iterations=iters, long_side=64,
                                                     densify_every=150, checkpoint_every=0),
-                                 ablations=ablations)
+                                 ablations=ablations, lpips_runs=("reflectance_t_cloud",))
     if "mini" in parts:
         result["mini"] = quality("mini", 70, 96, 128, [3, 17, 29, 42, 51, 60, 66],
                                  train.TrainOptions(gaussians=10000, iterations=int(iters * 1.125), long_side=128,
                                                     densify_every=250, checkpoint_every=0),
-                                 seed=1, ablations=ablations)
+                                 seed=1, ablations=ablations, lpips_runs=("reflectance_t_cloud",))
     for part, preset, overrides, n, held in (
             ("synthetic", "demo", {"n_sessions": 12}, 40, [3, 11, 19, 27, 35]),
             ("synthetic_mini", "mini", {}, 70, [3, 17, 29, 42, 51, 60, 66])):
@@ -240,7 +250,7 @@ def main() -> None:
         result[part] = quality(part, n, 81, 128, held,
                                train.TrainOptions(gaussians=15000, iterations=int(iters * 1.5), long_side=128,
                                                   densify_every=250, checkpoint_every=0),
-                               scene_dir=scene_dir)
+                               scene_dir=scene_dir, ablations=[t_cloud], lpips_runs=("reflectance_t_cloud",))
         result[part]["scene"] = {"preset": preset, "overrides": overrides} if not args.synth else str(scene_dir)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(result, indent=2) + "\n")

@@ -501,3 +501,42 @@ def test_coarse_to_fine_handles_odd_canvas_sizes():
                               checkpoint_every=0)
     model = train.fit(data, opts)
     assert model.report.steps == 12 and np.isfinite(model.report.final_loss)
+
+
+def test_street_truth_counts_cast_shadows_not_surfaces_the_sun_never_reaches(tmp_path):
+    from ptl_core.splat.data import synthetic_scene_set
+    from ptl_core.synthetic import generate
+
+    scene = generate(tmp_path / "synth", "mini", width=160, height=120, n_sessions=2, mini_timelapse=2, noise=0.0)
+    data, truth = synthetic_scene_set(scene, n_images=8, long_side=64, seed=0)
+    shad, shadow, dark = truth["shading"], truth["shadow"], truth["dark"]
+    assert shadow.shape == dark.shape == shad.shape == data.images.shape[:3]
+    assert shadow.any() and not (shadow & ~dark).any()
+    # Dark in every capture with hardly changing light (facades turned away from the sun): dark, never shadow.
+    steady = (shad.max(0) < 1.5 * shad.min(0)) & dark.all(0)
+    assert steady.mean() > 0.05
+    assert not shadow[:, steady].any()
+    # Every cast-shadow pixel is lit (at least twice as bright) in some other capture.
+    ys, xs = np.nonzero(shadow.any(0))
+    for y, x in zip(ys[:50], xs[:50], strict=True):
+        i = np.nonzero(shadow[:, y, x])[0][0]
+        assert shad[:, y, x].max() >= 2 * shad[i, y, x]
+
+
+def test_reflectance_over_time_and_cloud_cover_is_an_option_the_model_keeps(caplog):
+    from ptl_core.splat.evaluate import render_like
+
+    data, _, _ = moving_shadow_scene(n_images=8, height=16, width=24, seed=2)
+    opts = dict(gaussians=120, iterations=6, long_side=24, densify_every=0, checkpoint_every=0, coarse_fraction=0)
+    model = train.fit(data, train.TrainOptions(reflectance_labels=("t", "cloud_cover"), **opts))
+    assert model.reflectance.spec.names == ("t", "cloud_cover") and model.reflectance.label_mean.shape[1] == 2
+    assert data.reflectance_names == ("t",)  # the caller's set is not changed
+    out = render_like(model, data, 3)  # labels looked up by the model's own names
+    assert out["image"].shape == (16, 24, 3) and np.isfinite(out["image"]).all()
+    # A label the data lacks is left out with a warning; t must come first.
+    no_cloud = TrainingSet(data.images, data.masks, data.labels, shading_names=("t", "sun_azimuth", "sun_altitude"))
+    with caplog.at_level("WARNING"):
+        model = train.fit(no_cloud, train.TrainOptions(reflectance_labels=("t", "cloud_cover"), **opts))
+    assert model.reflectance.spec.names == ("t",) and "cloud_cover" in caplog.text
+    with pytest.raises(SplatDataError, match="start with 't'"):
+        train.fit(data, train.TrainOptions(reflectance_labels=("cloud_cover",), **opts))

@@ -79,3 +79,17 @@ def test_missing_device_and_foreign_model_are_one_line_errors(project, tmp_path,
         (other.splat_dir / "model.pt").write_bytes(model.read_bytes())
         assert main(["splat", "export", str(other.root)]) == 1
         assert "another project" in capsys.readouterr().err
+
+
+def test_train_with_reflectance_over_cloud_cover_renders_like_a_session(project, tmp_path, capsys):
+    rc = main(["splat", "train", str(project.root), "--size", "32", "--gaussians", "200", "--iterations", "20",
+               "--reflectance-labels", "t,cloud_cover", "--restart"])
+    assert rc == 0
+    meta = read_export(project.splat_dir / "export")
+    assert meta["labels"]["reflectance"]["names"] == ["t", "cloud_cover"]
+    png = tmp_path / "like.png"
+    assert main(["splat", "render", str(project.root), "--like", "3", "--out", str(png)]) == 0
+    assert cv2.imread(str(png)).shape[:2] == (24, 32)
+    with pytest.raises(SystemExit):
+        main(["splat", "train", str(project.root), "--reflectance-labels", "cloud_cover"])
+    assert "t first" in capsys.readouterr().err

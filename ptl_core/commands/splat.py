@@ -31,6 +31,17 @@ def _sessions(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"--holdout wants session numbers like 3,17,42, not {text!r}") from None
 
 
+def _names(text: str) -> tuple[str, ...]:
+    from ptl_core.splat.data import LABEL_NORMALISATION
+
+    names = tuple(s.strip() for s in text.split(",") if s.strip())
+    unknown = [n for n in names if n not in LABEL_NORMALISATION]
+    if not names or names[0] != "t" or unknown:
+        raise argparse.ArgumentTypeError(f"--reflectance-labels wants t first, then known labels "
+                                         f"({', '.join(sorted(LABEL_NORMALISATION))}), not {text!r}")
+    return names
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="splat_command", metavar="ACTION", required=True)
     t = sub.add_parser("train", help="fit a model to the project's panoramas")
@@ -43,6 +54,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--diagonal", action="store_true", help="diagonal label covariance (the paper's code)")
     t.add_argument("--moving-mean", action="store_true", help="image-space means shift with the labels")
     t.add_argument("--lr-scale", type=float, default=1.0, help="multiply every learning rate (1.0)")
+    t.add_argument("--reflectance-labels", type=_names, default=("t",), metavar="t[,cloud_cover]",
+                   help="labels reflectance is a Gaussian over (t); t,cloud_cover lets the sky's clouds go to "
+                        "reflectance")
     t.add_argument("--restart", action="store_true", help="ignore an existing checkpoint and start over")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=1,
@@ -136,7 +150,8 @@ def _train(args) -> int:
 
     options = train.TrainOptions(gaussians=args.gaussians, iterations=args.iterations, long_side=args.size,
                                  device=args.device, seed=args.seed, full_covariance=not args.diagonal,
-                                 moving_mean=args.moving_mean, lr_scale=args.lr_scale)
+                                 moving_mean=args.moving_mean, lr_scale=args.lr_scale,
+                                 reflectance_labels=args.reflectance_labels)
     result = train.train_project(Project(args.project), options, holdout=args.holdout, restart=args.restart,
                                  progress=True, project_id=project_id(Project(args.project)))
     for note in result["skipped"]:

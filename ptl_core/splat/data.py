@@ -324,8 +324,9 @@ def synthetic_scene_set(scene_dir, n_images: int = 40, long_side: int = 128, see
 
     Moments are uniform over the scene's span at local hours 8-18 with the sun at least 3 degrees up (pvlib at
     the scene's site) and random cloud cover; each is the exact canvas render, downscaled to ``long_side``,
-    with exposure jitter and noise. Truth: ``reflectance``, ``shading`` and ``shadow`` (shading below half
-    of that image's 90th percentile: where direct sun is blocked).
+    with exposure jitter and noise. Truth: ``reflectance``, ``shading``, ``dark`` (shading below half of that
+    image's 90th percentile) and ``shadow``, the cast shadows: dark, and below half of the pixel's own lit
+    level (its 90th percentile over the captures), so the sun reaches it at other moments.
     """
     import json
     from pathlib import Path
@@ -364,8 +365,13 @@ def synthetic_scene_set(scene_dir, n_images: int = 40, long_side: int = 128, see
         shad.append(resize_to(out["shading"][..., 0], long_side))
     shad = np.stack(shad).astype(np.float32)
     p90 = np.percentile(shad.reshape(len(shad), -1), 90, axis=1)
+    dark = shad < 0.5 * p90[:, None, None]
+    # A cast shadow is dark now and lit at other moments: below half the pixel's own lit level (its 90th
+    # percentile over the captures). Surfaces the sun never reaches (facades turned away from it) are dark in
+    # every capture; no image sequence can tell their shading from their reflectance, so they are not counted.
+    lit = np.percentile(shad, 90, axis=0)
     truth = {"reflectance": np.stack(refl).astype(np.float32), "shading": shad,
-             "shadow": shad < 0.5 * p90[:, None, None]}
+             "shadow": dark & (shad < 0.5 * lit[None]), "dark": dark}
     images = np.stack(imgs)
     masks = np.ones(images.shape[:3], bool)
     return TrainingSet(images, masks, labels.drop(columns=["time"]), canvas_size=images.shape[1:3]), truth

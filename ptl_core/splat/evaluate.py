@@ -14,7 +14,7 @@ import torch
 from ptl_core import metrics
 from ptl_core.images import linear_to_srgb
 from ptl_core.splat import baselines
-from ptl_core.splat.data import TrainingSet
+from ptl_core.splat.data import TrainingSet, normalise_labels
 from ptl_core.splat.model import SplatModel
 
 METHODS = ("splat", "nearest_time", "lowpass_time", "nearest_labels")
@@ -24,8 +24,11 @@ def render_like(model: SplatModel, data: TrainingSet, index: int, long_side: int
     """Render the model at the labels of ``data``'s image ``index`` (mean exposure); numpy (H, W, C) arrays."""
     if long_side is None:
         long_side = max(data.images.shape[1:3])
+    # The model's own label names: it may take more reflectance labels than the data's default.
+    row = data.labels.iloc[[index]]
     with torch.no_grad():
-        out = model.render(data.reflectance_labels[index], data.shading_labels[index], long_side=long_side)
+        out = model.render(normalise_labels(row, model.reflectance.spec.names)[0],
+                           normalise_labels(row, model.shading.spec.names)[0], long_side=long_side)
     return {k: v.permute(1, 2, 0).cpu().numpy() for k, v in out.items()}
 
 
@@ -69,24 +72,27 @@ def heldout_scores(model: SplatModel | None, train: TrainingSet, held: TrainingS
 def intrinsic_scores(model: SplatModel, train: TrainingSet, truth: dict) -> dict:
     """SI-MSE of reflectance and shading vs truth for the model and for Weiss, on the training images.
 
-    ``truth`` holds ``reflectance`` (M, H, W, 3), ``shading`` (M, H, W) and ``shadow`` (M, H, W) bool for
-    the images of ``train`` in order. Shading is compared per image; reflectance per image for the model
-    (it may change over time) and the single Weiss reflectance against each image's truth.
+    ``truth`` holds ``reflectance`` (M, H, W, 3), ``shading`` (M, H, W) and ``shadow`` (M, H, W) bool, the
+    cast shadows, for the images of ``train`` in order; an optional ``dark`` (M, H, W) bool (every dark
+    region, lit or not at other moments) is scored too, as ``si_mse_refl_dark``. Shading is compared per
+    image; reflectance per image for the model (it may change over time) and the single Weiss reflectance
+    against each image's truth.
     """
     w_refl, w_shad = baselines.weiss_intrinsic(train.images, train.masks)
-    rows = {"splat": {"refl": [], "shad": [], "refl_shadow": []},
-            "weiss": {"refl": [], "shad": [], "refl_shadow": []}}
+    regions = [k for k in ("shadow", "dark") if k in truth]
+    rows = {name: {"refl": [], "shad": [], **{f"refl_{k}": [] for k in regions}} for name in ("splat", "weiss")}
     for i in range(len(train)):
         out = render_like(model, train, i)
         m = train.masks[i]
-        sh = truth["shadow"][i] & m
         for name, refl, shad in (("splat", out["reflectance"], out["shading"][..., 0]),
                                  ("weiss", w_refl, w_shad[i])):
             rows[name]["refl"].append(metrics.scale_invariant_mse(refl, truth["reflectance"][i], m))
             rows[name]["shad"].append(metrics.scale_invariant_mse(shad, truth["shading"][i], m))
-            if sh.sum() >= 4:
-                # Reflectance error where a shadow falls, at the scale fitted over the whole image.
-                rows[name]["refl_shadow"].append(shadow_reflectance_error(refl, truth["reflectance"][i], m, sh))
+            for k in regions:
+                sh = truth[k][i] & m
+                if sh.sum() >= 4:
+                    # Reflectance error where a shadow falls, at the scale fitted over the whole image.
+                    rows[name][f"refl_{k}"].append(shadow_reflectance_error(refl, truth["reflectance"][i], m, sh))
     return {name: {f"si_mse_{k}": float(np.mean(v)) if v else float("nan") for k, v in r.items()}
             for name, r in rows.items()}
 

@@ -38,7 +38,14 @@ The pipeline (``fit``):
    on the 24-capture toy set for a slightly larger in-shadow error, still well below Weiss). Measured on the
    moving-shadow scenes (benchmarks/splat.py): without these two priors R keeps the shadows that most
    captures share and loses to Weiss inside cast shadows; with them it wins there. On the synthetic street
-   Weiss still wins (its snow, clouds and cars reach the percentile reference).
+   ours is lower inside the year set's cast shadows but Weiss lower over whole images and on the one-day set
+   (facades the sun never reaches are dark in every capture: no sequence tells their shading from their
+   reflectance; snow, clouds and cars also reach the percentile reference).
+   Reflectance is a Gaussian over ``t`` as in the paper; ``reflectance_labels=("t", "cloud_cover")`` (beyond
+   the paper) also lets it follow the weather: on the synthetic street the sky's clouds are colour (white on
+   blue) that the one-channel shading cannot carry; with SSIM weight 0.5 held-out PSNR rises by 1.3 / 0.3 dB
+   (year / one day) and LPIPS falls (0.216 -> 0.201, 0.028 -> 0.024). On the toy scenes, whose clouds only
+   dim the sun, it costs 0.7 / 3.3 dB, so it is not the default (benchmarks/splat.py, "reflectance_t_cloud").
 3. The first ``coarse_fraction`` of the steps run at half resolution (coarse-to-fine).
 4. Every ``densify_every`` steps until ``densify_until``: Gaussians whose contribution is negligible at every
    training label vector are pruned; those with the largest accumulated image-space gradient are split in
@@ -55,7 +62,7 @@ import hashlib
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -65,7 +72,7 @@ import torch.nn.functional as F
 
 from ptl_core.metrics import ssim_map
 from ptl_core.project import atomic_path
-from ptl_core.splat.data import SplatDataError, TrainingSet, label_spec
+from ptl_core.splat.data import REFLECTANCE_LABELS, SplatDataError, TrainingSet, label_spec
 from ptl_core.splat.model import (
     ModelConfig,
     SplatModel,
@@ -93,6 +100,20 @@ def resolve_device(name: str) -> torch.device:
     if name != "cpu":
         raise TrainingError(f"--device {name}: unknown device; use cpu or cuda")
     return torch.device("cpu")
+
+
+def reflectance_names_for(data: TrainingSet, wanted: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """The reflectance labels ``fit`` uses for ``data``: ``wanted`` less those the data lacks (its shading
+    labels say which it has), with ``t`` first."""
+    wanted = tuple(wanted)
+    if not wanted or wanted[0] != "t":
+        raise SplatDataError(f"reflectance labels must start with 't' (got {list(wanted)})")
+    label_spec(wanted)  # unknown names are an error naming them
+    names = tuple(n for n in wanted if n == "t" or n in data.shading_names)
+    if names != wanted:
+        log.warning("reflectance labels %s are missing from the data; reflectance is over %s",
+                    [n for n in wanted if n not in names], list(names))
+    return names
 
 
 @dataclass
@@ -141,9 +162,16 @@ class TrainOptions:
     # L1 of log R against the shadow-free estimate of each capture (``shadow_free_reference``), up to scale.
     reflectance_prior: float = 0.3
     reflectance_prior_percentile: float = 90.0
+    # Half-width in t of the captures the shadow-free estimate of a capture looks at (0.5 on the one-day
+    # street set: lower reflectance error, 0.5 dB lower held-out PSNR; measured, not the default).
+    reflectance_prior_window: float = 0.15
     # Both reflectance priors fall geometrically to this fraction of their weight by the last step: they set
     # the R/S split early, then let the data term sharpen the fit.
     prior_decay: float = 0.3
+    # The labels reflectance is a Gaussian over; "t" first (the priors act along it). Adding "cloud_cover"
+    # lets what the weather changes in colour (the sky's clouds over its blue) go to R, which the one-channel
+    # shading cannot carry; a label the data lacks is left out with a note.
+    reflectance_labels: tuple[str, ...] = REFLECTANCE_LABELS
 
 
 @dataclass
@@ -299,7 +327,8 @@ def initialise(data: TrainingSet, options: TrainOptions, images: np.ndarray, mas
                 xi = np.clip(np.round(pos[:, 0]).astype(int), 0, w - 1)
                 yi = np.clip(np.round(pos[:, 1]).astype(int), 0, h - 1)
                 if options.reflectance_init_percentile > 0:
-                    ref = shadow_free_reference(images, masks, labels[:, 0], options.reflectance_init_percentile)
+                    ref = shadow_free_reference(images, masks, labels[:, 0], options.reflectance_init_percentile,
+                                                options.reflectance_prior_window)
                     colour = ref[src, yi, xi]
                 else:
                     colour = np.where(masks[src, yi, xi][:, None], images[src, yi, xi], mean[yi, xi])
@@ -414,6 +443,9 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         if not np.isfinite(lab).all():
             raise SplatDataError(f"{name} labels contain NaN; fill or drop them first (see ptl_core.splat.data)")
     device = resolve_device(options.device)
+    r_names = reflectance_names_for(data, options.reflectance_labels)
+    if r_names != data.reflectance_names:
+        data = replace(data, reflectance_names=r_names)
     if options.threads:
         torch.set_num_threads(options.threads)
     images, masks = _resize_stack(data.images, data.masks, options.long_side)
@@ -458,7 +490,8 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
     coarse = (halve(full[0]), (halve(full[1]) > 0.99).float())
     if options.reflectance_prior > 0:
         ref = torch.from_numpy(shadow_free_reference(images, masks, data.reflectance_labels[:, 0],
-                                                     options.reflectance_prior_percentile))
+                                                     options.reflectance_prior_percentile,
+                                                     options.reflectance_prior_window))
         ref = ref.permute(0, 3, 1, 2).contiguous().to(device)
         full, coarse = (*full, ref), (*coarse, halve(ref))
     cap = options.max_gaussians or int(1.25 * options.gaussians)
