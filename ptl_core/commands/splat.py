@@ -32,14 +32,14 @@ def _sessions(text: str) -> list[int]:
 
 
 def _names(text: str) -> tuple[str, ...]:
-    from ptl_core.splat.data import LABEL_NORMALISATION
+    from ptl_core.splat.data import SplatDataError
+    from ptl_core.splat.train import check_reflectance_labels
 
-    names = tuple(s.strip() for s in text.split(",") if s.strip())
-    unknown = [n for n in names if n not in LABEL_NORMALISATION]
-    if not names or names[0] != "t" or unknown:
-        raise argparse.ArgumentTypeError(f"--reflectance-labels wants t first, then known labels "
-                                         f"({', '.join(sorted(LABEL_NORMALISATION))}), not {text!r}")
-    return names
+    try:
+        return check_reflectance_labels([s.strip() for s in text.split(",") if s.strip()])
+    except SplatDataError as exc:
+        raise argparse.ArgumentTypeError(f"--reflectance-labels wants t first, then known labels, not {text!r}: "
+                                         f"{exc}") from None
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

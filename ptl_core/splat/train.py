@@ -102,13 +102,20 @@ def resolve_device(name: str) -> torch.device:
     return torch.device("cpu")
 
 
-def reflectance_names_for(data: TrainingSet, wanted: tuple[str, ...] | list[str]) -> tuple[str, ...]:
-    """The reflectance labels ``fit`` uses for ``data``: ``wanted`` less those the data lacks (its shading
-    labels say which it has), with ``t`` first."""
+def check_reflectance_labels(wanted: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """``wanted`` as a tuple if it can be reflectance's labels (known names, ``t`` first: the priors act
+    along it); else ``SplatDataError`` naming the problem."""
     wanted = tuple(wanted)
     if not wanted or wanted[0] != "t":
         raise SplatDataError(f"reflectance labels must start with 't' (got {list(wanted)})")
     label_spec(wanted)  # unknown names are an error naming them
+    return wanted
+
+
+def reflectance_names_for(data: TrainingSet, wanted: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """The reflectance labels ``fit`` uses for ``data``: ``wanted`` (see ``check_reflectance_labels``) less
+    those the data lacks (its shading labels say which it has)."""
+    wanted = check_reflectance_labels(wanted)
     names = tuple(n for n in wanted if n == "t" or n in data.shading_names)
     if names != wanted:
         log.warning("reflectance labels %s are missing from the data; reflectance is over %s",
@@ -170,7 +177,7 @@ class TrainOptions:
     prior_decay: float = 0.3
     # The labels reflectance is a Gaussian over; "t" first (the priors act along it). Adding "cloud_cover"
     # lets what the weather changes in colour (the sky's clouds over its blue) go to R, which the one-channel
-    # shading cannot carry; a label the data lacks is left out with a note.
+    # shading cannot carry; a label the data lacks is left out with a warning.
     reflectance_labels: tuple[str, ...] = REFLECTANCE_LABELS
 
 
