@@ -10,8 +10,10 @@ synthetic street (``ptl_core.synthetic``; moments rendered exactly by ``syntheti
 "synthetic": 40 moments over a year of the demo preset's scene, 5 held out; "synthetic_mini": the "mini"
 preset, a 70-capture mini time-lapse of one day, 7 held out. Ablations (demo, mini): diagonal label
 covariance, moving mean, and the reflectance priors off. Every set also runs "reflectance_t_cloud" (beyond
-the paper: reflectance over t and cloud cover, SSIM weight 0.5). Reflectance error "in shadow" counts cast
-shadows (on the street: dark now, lit at other moments); "dark" also counts surfaces the sun never reaches.
+the paper: reflectance over t and cloud cover, SSIM weight 0.5) and "rgb_shading" (that, with RGB shading;
+on the street also with its chroma weight swept).
+Reflectance error "in shadow" counts cast shadows (on the street: dark now, lit at other moments); "dark"
+also counts surfaces the sun never reaches.
 """
 
 from __future__ import annotations
@@ -216,31 +218,30 @@ def main() -> None:
     parts = args.parts.split(",")
     result = {"machine": {"cpu_count": os.cpu_count(), "load_average": os.getloadavg()[0], "torch": torch.__version__,
                           "python": platform.python_version()}, "quick": args.quick}
-    if RESULTS.exists():  # keep parts measured by an earlier run that this run does not redo
-        try:
-            previous = json.loads(RESULTS.read_text())
-            result.update({k: v for k, v in previous.items() if k not in parts and k not in result})
-        except json.JSONDecodeError:
-            pass
     iters = 400 if args.quick else 1600
     # Beyond the paper: reflectance also over cloud cover (the sky's clouds are colour the one-channel
     # shading cannot carry), with more SSIM in the loss.
     t_cloud = ("reflectance_t_cloud", {"reflectance_labels": ("t", "cloud_cover"), "ssim_weight": 0.5})
+    # ... and RGB shading (the light's colour, kept near grey by ``shading_chroma``) on top of it.
+    rgb = ("rgb_shading", {"reflectance_labels": ("t", "cloud_cover"), "shading_channels": 3, "ssim_weight": 0.5})
     ablations = [("diagonal_covariance", {"full_covariance": False}),
                  ("moving_mean", {"moving_mean": True}),
-                 ("no_reflectance_priors", {"reflectance_tv": 0.0, "reflectance_prior": 0.0}), t_cloud]
+                 ("no_reflectance_priors", {"reflectance_tv": 0.0, "reflectance_prior": 0.0}), t_cloud, rgb]
+    # The chroma weight of RGB shading, swept on the street (it trades SSIM for LPIPS on the clouds).
+    chroma_sweep = [(f"rgb_shading_chroma_{c}", {**rgb[1], "shading_chroma": c}) for c in (0.2, 0.65, 0.8)]
+    extra_lpips = ("reflectance_t_cloud", "rgb_shading") + tuple(name for name, _ in chroma_sweep)
     if "speed" in parts:
         result["speed"] = speed(args.quick)
     if "demo" in parts:
         result["demo"] = quality("demo", 24, 48, 64, [5, 12, 19],
                                  train.TrainOptions(gaussians=4000, iterations=iters, long_side=64,
                                                     densify_every=150, checkpoint_every=0),
-                                 ablations=ablations, lpips_runs=("reflectance_t_cloud",))
+                                 ablations=ablations, lpips_runs=extra_lpips)
     if "mini" in parts:
         result["mini"] = quality("mini", 70, 96, 128, [3, 17, 29, 42, 51, 60, 66],
                                  train.TrainOptions(gaussians=10000, iterations=int(iters * 1.125), long_side=128,
                                                     densify_every=250, checkpoint_every=0),
-                                 seed=1, ablations=ablations, lpips_runs=("reflectance_t_cloud",))
+                                 seed=1, ablations=ablations, lpips_runs=extra_lpips)
     for part, preset, overrides, n, held in (
             ("synthetic", "demo", {"n_sessions": 12}, 40, [3, 11, 19, 27, 35]),
             ("synthetic_mini", "mini", {}, 70, [3, 17, 29, 42, 51, 60, 66])):
@@ -250,9 +251,16 @@ def main() -> None:
         result[part] = quality(part, n, 81, 128, held,
                                train.TrainOptions(gaussians=15000, iterations=int(iters * 1.5), long_side=128,
                                                   densify_every=250, checkpoint_every=0),
-                               scene_dir=scene_dir, ablations=[t_cloud], lpips_runs=("reflectance_t_cloud",))
+                               scene_dir=scene_dir, ablations=[t_cloud, rgb, *chroma_sweep], lpips_runs=extra_lpips)
         result[part]["scene"] = {"preset": preset, "overrides": overrides} if not args.synth else str(scene_dir)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    # Keep the parts this run does not redo, read at the end: two runs (one per core) may share the file.
+    if RESULTS.exists():
+        try:
+            latest = json.loads(RESULTS.read_text())
+            result = {**{k: v for k, v in latest.items() if k not in parts}, **result}
+        except json.JSONDecodeError:
+            pass
     RESULTS.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {RESULTS}")
 

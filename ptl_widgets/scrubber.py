@@ -20,7 +20,7 @@ Record layout of one Gaussian (float32, padded to whole RGBA texels)::
     label_mean[k], label_prec[k(k+1)/2], shift row x [k], shift row y [k], pad
 
 with the export's arrays (canvas pixels; ``label_prec`` its packed upper triangle; ``shift`` zero without
-``moving_mean``; shading's single amplitude in ``amp_0``).
+``moving_mean``; grey shading's single amplitude repeated in ``amp_0..2``, RGB shading's three there).
 """
 
 from __future__ import annotations
@@ -50,8 +50,8 @@ def pack_set(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, int]:
     mean = np.asarray(arrays["mean"], np.float32)
     n = len(mean)
     k = arrays["label_mean"].shape[1]
-    amp = np.zeros((n, 3), np.float32)
-    amp[:, : arrays["amp"].shape[1]] = arrays["amp"][:, :3]
+    # one channel (grey shading) goes to all three, so the compose pass reads S.rgb for either kind
+    amp = np.broadcast_to(np.asarray(arrays["amp"], np.float32)[:, :3], (n, 3))
     shift = arrays.get("shift")
     shift = np.zeros((n, 2, k), np.float32) if shift is None else np.asarray(shift, np.float32)
     head = np.concatenate([mean, arrays["conic"], arrays["radius"][:, None], amp, np.zeros((n, 3))], axis=1)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -540,3 +541,38 @@ def test_reflectance_over_time_and_cloud_cover_is_an_option_the_model_keeps(capl
     assert model.reflectance.spec.names == ("t",) and "cloud_cover" in caplog.text
     with pytest.raises(SplatDataError, match="start with 't'"):
         train.fit(data, train.TrainOptions(reflectance_labels=("cloud_cover",), **opts))
+
+
+def test_rgb_shading_carries_a_coloured_light_that_grey_shading_cannot():
+    """Same moment, two sun positions; in the second, half the scene is lit by bluish light. Reflectance
+    (over t) cannot tell the two apart and white balance is one gain per image, so only RGB shading fits."""
+    import pandas as pd
+
+    from ptl_core.splat.evaluate import grey_split, render_like
+
+    h, w = 16, 20
+    rng = np.random.default_rng(0)
+    refl = cv2.resize(rng.uniform(0.2, 0.8, (4, 5, 3)).astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    cast = np.ones((h, w, 3), np.float32)
+    cast[:, : w // 2] = (0.45, 0.65, 1.0)
+    labels = pd.DataFrame({"session": [0, 1], "t": [0.5, 0.5], "sun_azimuth": [90.0, 270.0],
+                           "sun_altitude": [40.0, 40.0], "cloud_cover": [50.0, 50.0]})
+    data = TrainingSet(np.stack([refl, refl * cast]), np.ones((2, h, w), bool), labels)
+    errors, colour = {}, {}
+    for channels, chroma in ((1, 0.0), (3, 0.0), (3, 0.5)):
+        opts = train.TrainOptions(gaussians=400, iterations=250, long_side=w, densify_every=0, coarse_fraction=0,
+                                  label_noise=0.0, checkpoint_every=0, shading_channels=channels,
+                                  shading_chroma=chroma)
+        model = train.fit(data, opts)
+        out = render_like(model, data, 1)
+        assert out["shading"].shape == (h, w, channels)
+        errors[channels, chroma] = np.abs(out["image"] - data.images[1]).mean()
+        r, s = grey_split(out["reflectance"], out["shading"])  # the product is kept
+        np.testing.assert_allclose(r * s[..., None], out["reflectance"] * out["shading"], rtol=1e-5)
+        log_s = np.log(out["shading"])
+        colour[channels, chroma] = np.abs(log_s - log_s.mean(-1, keepdims=True)).mean()
+    assert errors[3, 0.0] < 0.02 and errors[3, 0.0] < 0.5 * errors[1, 0.0]
+    # The chroma prior keeps shading nearer grey: less colour, a looser fit of the coloured light.
+    assert colour[3, 0.5] < 0.7 * colour[3, 0.0] and errors[3, 0.5] > errors[3, 0.0]
+    with pytest.raises(SplatDataError, match="shading_channels"):
+        train.fit(data, train.TrainOptions(iterations=2, shading_channels=2))

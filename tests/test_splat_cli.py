@@ -93,3 +93,19 @@ def test_train_with_reflectance_over_cloud_cover_renders_like_a_session(project,
     with pytest.raises(SystemExit):
         main(["splat", "train", str(project.root), "--reflectance-labels", "cloud_cover"])
     assert "t first" in capsys.readouterr().err
+
+
+def test_train_with_rgb_shading_exports_three_shading_channels(project, tmp_path, capsys):
+    rc = main(["splat", "train", str(project.root), "--size", "32", "--gaussians", "200", "--iterations", "20",
+               "--shading-channels", "3", "--ssim-weight", "0.5", "--restart"])
+    assert rc == 0
+    meta = read_export(project.splat_dir / "export")
+    assert meta["sets"]["shading"]["channels"] == 3 and meta["arrays"]["shading"]["amp"].shape[1] == 3
+    report = json.loads((project.splat_dir / "report.json").read_text())
+    assert report["options"]["shading_channels"] == 3 and report["options"]["ssim_weight"] == 0.5
+    png = tmp_path / "shading.png"
+    assert main(["splat", "render", str(project.root), "--like", "3", "--part", "shading", "--out", str(png)]) == 0
+    assert cv2.imread(str(png)).shape == (24, 32, 3)
+    with pytest.raises(SystemExit):
+        main(["splat", "train", str(project.root), "--shading-channels", "2"])
+    assert "invalid choice" in capsys.readouterr().err

@@ -19,7 +19,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def random_model(n_refl: int = 300, n_shade: int = 150, height: int = 48, width: int = 64, seed: int = 0,
-                 moving_mean: bool = True):
+                 moving_mean: bool = True, shading_channels: int = 1):
     """A SplatModel with random (not trained) parameters that exercise every term of the formula."""
     from ptl_core.splat.data import REFLECTANCE_LABELS, SHADING_LABELS, label_spec
     from ptl_core.splat.model import ModelConfig, SplatModel
@@ -27,7 +27,8 @@ def random_model(n_refl: int = 300, n_shade: int = 150, height: int = 48, width:
     cfg = ModelConfig(canvas_height=height, canvas_width=width,
                       reflectance_labels=label_spec(REFLECTANCE_LABELS).to_dict(),
                       shading_labels=label_spec(SHADING_LABELS).to_dict(), n_reflectance=n_refl,
-                      n_shading=n_shade, n_images=4, shading_options={"moving_mean": moving_mean})
+                      n_shading=n_shade, n_images=4, shading_options={"moving_mean": moving_mean},
+                      shading_channels=shading_channels)
     model = SplatModel(cfg)
     g = torch.Generator().manual_seed(seed)
 
@@ -86,12 +87,12 @@ def shader_render(records: np.ndarray, k: int, periodic: list[bool], labels: np.
     return out[..., :channels]
 
 
-@pytest.mark.parametrize("moving_mean", [True, False])
-def test_packed_records_reproduce_the_export_and_model_render(moving_mean):
+@pytest.mark.parametrize(("moving_mean", "shading_channels"), [(True, 1), (False, 1), (False, 3)])
+def test_packed_records_reproduce_the_export_and_model_render(moving_mean, shading_channels):
     from ptl_core.splat.data import normalise_labels
     from ptl_widgets.scrubber import export_of, pack_set, render_views
 
-    model = random_model(n_refl=120, n_shade=80, moving_mean=moving_mean)
+    model = random_model(n_refl=120, n_shade=80, moving_mean=moving_mean, shading_channels=shading_channels)
     export = export_of(model)
     raw = {"t": 0.4, "sun_azimuth": 355.0, "sun_altitude": 35.0, "cloud_cover": 40.0}
     lr = normalise_labels(raw, model.reflectance.spec.names)[0]
@@ -105,8 +106,11 @@ def test_packed_records_reproduce_the_export_and_model_render(moving_mean):
     np.testing.assert_allclose(refl, views["reflectance"], atol=2e-5)
     rec, texels = pack_set(export["arrays"]["shading"])
     assert texels == 9  # 12 head + 4 means + 10 precision + 8 shift (zeros when fixed) floats
-    log_s = shader_render(rec, 4, [False, True, False, False], ls, h, w, scale, 1)[..., 0]
-    np.testing.assert_allclose(np.exp(np.clip(log_s, -8, 4)), views["shading"][..., 0], rtol=1e-4, atol=1e-5)
+    # The compose pass reads S.rgb: grey shading is in all three channels, RGB shading one per channel.
+    log_s = shader_render(rec, 4, [False, True, False, False], ls, h, w, scale, 3)
+    np.testing.assert_allclose(np.exp(np.clip(log_s, -8, 4)), views["shading"], rtol=1e-4, atol=1e-5)
+    spread = np.ptp(views["shading"], axis=2).max()
+    assert (spread > 1e-3) if shading_channels == 3 else (spread == 0)
     from ptl_core.splat.export import render_export
 
     np.testing.assert_allclose(views["image"], np.moveaxis(render_export(export, lr, ls, 40), 0, 2), rtol=1e-5)

@@ -126,8 +126,9 @@ void main() {
   ivec2 p = ivec2(gl_FragCoord.xy - u_origin);
   ivec2 src = ivec2(p.x, int(u_size.y) - 1 - p.y);  // top row of the image at the top of the canvas
   vec3 R = texelFetch(u_refl, src, 0).rgb;
-  float S = exp(clamp(texelFetch(u_shade, src, 0).r, -8.0, 4.0));
-  vec3 lin = u_view == 0 ? R * S * u_gain : (u_view == 1 ? R : vec3(S));
+  // grey shading is packed into all three channels, RGB shading (shading_channels=3) one per channel
+  vec3 S = exp(clamp(texelFetch(u_shade, src, 0).rgb, -8.0, 4.0));
+  vec3 lin = u_view == 0 ? R * S * u_gain : (u_view == 1 ? R : S);
   color = vec4(srgb(lin), 1.0);
 }`;
 

@@ -57,6 +57,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--reflectance-labels", type=_names, default=("t",), metavar="t[,cloud_cover]",
                    help="labels reflectance is a Gaussian over (t); t,cloud_cover lets the sky's clouds go to "
                         "reflectance")
+    t.add_argument("--shading-channels", type=int, choices=(1, 3), default=1,
+                   help="1: grey shading (the paper); 3: RGB shading, the light's colour")
+    t.add_argument("--ssim-weight", type=float, default=None, help="SSIM's share of the image loss (0.3)")
     t.add_argument("--restart", action="store_true", help="ignore an existing checkpoint and start over")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=1,
@@ -151,7 +154,9 @@ def _train(args) -> int:
     options = train.TrainOptions(gaussians=args.gaussians, iterations=args.iterations, long_side=args.size,
                                  device=args.device, seed=args.seed, full_covariance=not args.diagonal,
                                  moving_mean=args.moving_mean, lr_scale=args.lr_scale,
-                                 reflectance_labels=args.reflectance_labels)
+                                 reflectance_labels=args.reflectance_labels,
+                                 shading_channels=args.shading_channels,
+                                 **({} if args.ssim_weight is None else {"ssim_weight": args.ssim_weight}))
     result = train.train_project(Project(args.project), options, holdout=args.holdout, restart=args.restart,
                                  progress=True, project_id=project_id(Project(args.project)))
     for note in result["skipped"]:

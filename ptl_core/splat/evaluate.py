@@ -75,8 +75,8 @@ def intrinsic_scores(model: SplatModel, train: TrainingSet, truth: dict) -> dict
     ``truth`` holds ``reflectance`` (M, H, W, 3), ``shading`` (M, H, W) and ``shadow`` (M, H, W) bool, the
     cast shadows, for the images of ``train`` in order; an optional ``dark`` (M, H, W) bool (every dark
     region, lit or not at other moments) is scored too, as ``si_mse_refl_dark``. Shading is compared per
-    image; reflectance per image for the model (it may change over time) and the single Weiss reflectance
-    against each image's truth.
+    image (RGB shading by its brightness, see ``grey_split``); reflectance per image for the model (it may
+    change over time) and the single Weiss reflectance against each image's truth.
     """
     w_refl, w_shad = baselines.weiss_intrinsic(train.images, train.masks)
     regions = [k for k in ("shadow", "dark") if k in truth]
@@ -84,7 +84,8 @@ def intrinsic_scores(model: SplatModel, train: TrainingSet, truth: dict) -> dict
     for i in range(len(train)):
         out = render_like(model, train, i)
         m = train.masks[i]
-        for name, refl, shad in (("splat", out["reflectance"], out["shading"][..., 0]),
+        refl_i, shad_i = grey_split(out["reflectance"], out["shading"])
+        for name, refl, shad in (("splat", refl_i, shad_i),
                                  ("weiss", w_refl, w_shad[i])):
             rows[name]["refl"].append(metrics.scale_invariant_mse(refl, truth["reflectance"][i], m))
             rows[name]["shad"].append(metrics.scale_invariant_mse(shad, truth["shading"][i], m))
@@ -95,6 +96,16 @@ def intrinsic_scores(model: SplatModel, train: TrainingSet, truth: dict) -> dict
                     rows[name][f"refl_{k}"].append(shadow_reflectance_error(refl, truth["reflectance"][i], m, sh))
     return {name: {f"si_mse_{k}": float(np.mean(v)) if v else float("nan") for k, v in r.items()}
             for name, r in rows.items()}
+
+
+def grey_split(reflectance: np.ndarray, shading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(reflectance (H, W, 3), grey shading (H, W)) of a render whose shading has 1 or 3 channels.
+
+    RGB shading is split into its brightness (the geometric mean of the channels, what the grey truth
+    holds) and its colour, which goes with the reflectance: the product is unchanged.
+    """
+    grey = np.exp(np.log(np.maximum(shading, 1e-12)).mean(-1))
+    return reflectance * (shading / grey[..., None]), grey
 
 
 def shadow_reflectance_error(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, shadow: np.ndarray) -> float:

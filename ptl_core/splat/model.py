@@ -20,7 +20,9 @@ The image (paper eq. 6)::
 
     R(x) = sum_i  c_i  w_i(l_R) g_i(x)              reflectance, RGB, additive
     S(x) = exp( sum_j s_j w_j(l_S) g_j(x) )          shading, one channel, additive in log space (S > 0, S = 1
-                                                     where no shading Gaussian reaches)
+                                                     where no shading Gaussian reaches); optionally
+                                                     (``shading_channels=3``, beyond the paper) RGB: the
+                                                     light's colour, e.g. a blue sky lighting a shadow
     I(x) = R(x) * S(x) * L_wb(l_S) * L_exp(e)        L_wb: 2-layer tanh MLP -> exp(3 outputs);
                                                      L_exp: exp(linear(per-image embedding)); mean embedding
                                                      at render time
@@ -236,6 +238,8 @@ class ModelConfig:
     shading_options: dict = field(default_factory=dict)
     wb_hidden: int = 16
     exposure_dim: int = 4
+    # 1: grey shading (the paper); 3: RGB shading, whose colour is the light's (beyond the paper)
+    shading_channels: int = 1
 
 
 def _label_features(labels: torch.Tensor, periodic: torch.Tensor) -> torch.Tensor:
@@ -253,7 +257,8 @@ class SplatModel(nn.Module):
         r_spec = LabelSpec.from_dict(config.reflectance_labels)
         s_spec = LabelSpec.from_dict(config.shading_labels)
         self.reflectance = GaussianSet(config.n_reflectance, 3, r_spec, GaussianOptions(**config.reflectance_options))
-        self.shading = GaussianSet(config.n_shading, 1, s_spec, GaussianOptions(**config.shading_options))
+        self.shading = GaussianSet(config.n_shading, config.shading_channels, s_spec,
+                                   GaussianOptions(**config.shading_options))
         n_feat = s_spec.dim + sum(s_spec.periodic)
         with torch.random.fork_rng(devices=[]):  # the same model for the same config, every run
             torch.manual_seed(0)
@@ -306,7 +311,8 @@ class SplatModel(nn.Module):
 
         Returns
         -------
-        dict with ``image`` (3, H, W), ``reflectance`` (3, H, W), ``shading`` (1, H, W) in linear light.
+        dict with ``image`` (3, H, W), ``reflectance`` (3, H, W), ``shading`` (C, H, W) in linear light (C the
+        model's ``shading_channels``, 1 by default).
         """
         dev = self.reflectance.means.device
         lr = torch.as_tensor(reflectance_labels, dtype=torch.float32, device=dev).reshape(-1)

@@ -22,6 +22,8 @@ The pipeline (``fit``):
             + gauge_weight * mean(log S)^2                               fixes the R x S scale ambiguity
             + shading_l1 * mean(|log S|)                                 (off by default: it pushes shadows
                                                                          that most captures share into R)
+            + shading_chroma * mean |log S_c - mean_c log S|             RGB shading only: its colour stays
+                                                                         near grey unless the data needs it
             + exposure_weight * log(L_exp)^2                             lighting goes to labels, not to the
                                                                          per-image exposure (which a held-out
                                                                          render cannot know)
@@ -46,6 +48,12 @@ The pipeline (``fit``):
    blue) that the one-channel shading cannot carry; with SSIM weight 0.5 held-out PSNR rises by 1.3 / 0.3 dB
    (year / one day) and LPIPS falls (0.216 -> 0.201, 0.028 -> 0.024). On the toy scenes, whose clouds only
    dim the sun, it costs 0.7 / 3.3 dB, so it is not the default (benchmarks/splat.py, "reflectance_t_cloud").
+   ``shading_channels=3`` (beyond the paper) makes S RGB: the light's colour, and the colour the weather
+   changes, follow all four shading labels. ``shading_chroma`` keeps that colour near grey unless the data
+   needs it. On the street's sky, whose drifting clouds no label predicts, colour in S trades SSIM for
+   LPIPS: more colour looks more like a sky (LPIPS), less is closer to the smooth mean (SSIM). The chroma
+   weight sets the trade (swept in benchmarks/splat.py, "rgb_shading*"). Intrinsic scores split RGB shading
+   into its brightness and a colour that goes with the reflectance (``evaluate.grey_split``).
 3. The first ``coarse_fraction`` of the steps run at half resolution (coarse-to-fine).
 4. Every ``densify_every`` steps until ``densify_until``: Gaussians whose contribution is negligible at every
    training label vector are pruned; those with the largest accumulated image-space gradient are split in
@@ -179,6 +187,12 @@ class TrainOptions:
     # lets what the weather changes in colour (the sky's clouds over its blue) go to R, which the one-channel
     # shading cannot carry; a label the data lacks is left out with a warning.
     reflectance_labels: tuple[str, ...] = REFLECTANCE_LABELS
+    # 1: grey shading, as in the paper. 3 (beyond the paper): RGB shading, so the light's colour (and what
+    # the weather changes in colour) can follow all the shading labels; ``shading_chroma`` is an L1 on its
+    # colour (log S minus its channel mean) that keeps it grey unless the data asks for colour (no effect on
+    # grey shading). Its weight trades SSIM for LPIPS on the street's unpredictable clouds (benchmarks).
+    shading_channels: int = 1
+    shading_chroma: float = 0.5
 
 
 @dataclass
@@ -306,7 +320,7 @@ def initialise(data: TrainingSet, options: TrainOptions, images: np.ndarray, mas
     config = ModelConfig(
         canvas_height=int(h0), canvas_width=int(w0),
         reflectance_labels=r_spec.to_dict(), shading_labels=s_spec.to_dict(),
-        n_reflectance=n_r, n_shading=n_s, n_images=m,
+        n_reflectance=n_r, n_shading=n_s, n_images=m, shading_channels=options.shading_channels,
         reflectance_options={"full_covariance": options.full_covariance, "moving_mean": options.moving_mean,
                              "min_label_sigma": (options.reflectance_min_sigma_t,) * r_spec.dim,
                              "max_scale": 0.08 * max(h0, w0)},
@@ -449,6 +463,8 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
     for name, lab in (("reflectance", data.reflectance_labels), ("shading", data.shading_labels)):
         if not np.isfinite(lab).all():
             raise SplatDataError(f"{name} labels contain NaN; fill or drop them first (see ptl_core.splat.data)")
+    if options.shading_channels not in (1, 3):
+        raise SplatDataError(f"shading_channels must be 1 (grey) or 3 (RGB), got {options.shading_channels}")
     device = resolve_device(options.device)
     r_names = reflectance_names_for(data, options.reflectance_labels)
     if r_names != data.reflectance_names:
@@ -547,6 +563,8 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         l1 = ((pred - target).abs() * mask).sum() / (covered * 3)
         ssim = (ssim_map(pred * mask, target * mask) * mask[0]).sum() / covered
         log_s = torch.log(out["shading"])
+        chroma = log_s - log_s.mean(0, keepdim=True)  # zero for grey shading
+        log_s = log_s.mean(0, keepdim=True)  # the gauge and the L1 act on the brightness part
         priors = 0.0  # the reflectance priors, both scaled by prior_scale
         if options.reflectance_tv > 0:
             priors = prior_scale * options.reflectance_tv * (out["reflectance_rate"].abs() * mask).sum() / (covered * 3)
@@ -557,6 +575,7 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         loss = ((1 - options.ssim_weight) * l1 + options.ssim_weight * (1 - ssim) + priors
                 + options.gauge_weight * ((log_s * mask).sum() / covered) ** 2
                 + options.shading_l1 * (log_s.abs() * mask).sum() / covered
+                + options.shading_chroma * (chroma.abs() * mask).sum() / (covered * chroma.shape[0])
                 + options.exposure_weight * torch.log(model.exposure(j)) ** 2)
         if not torch.isfinite(loss):
             raise TrainingError(f"training diverged at step {step}: the loss is {loss.item()} "
