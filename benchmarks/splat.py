@@ -11,7 +11,11 @@ synthetic street (``ptl_core.synthetic``; moments rendered exactly by ``syntheti
 preset, a 70-capture mini time-lapse of one day, 7 held out. Ablations (demo, mini): diagonal label
 covariance, moving mean, and the reflectance priors off. Every set also runs "reflectance_t_cloud" (beyond
 the paper: reflectance over t and cloud cover, SSIM weight 0.5) and "rgb_shading" (that, with RGB shading;
-on the street also with its chroma weight swept).
+on the street also with its chroma weight swept). "street_prior" adds the shadow-free estimate's window in
+days and its large scales from Weiss (``reflectance_prior_days`` 60, ``reflectance_prior_lowpass`` 0.031),
+"street_prior_chroma_0.2" that with chroma weight 0.2; on the street one of the two is picked on 5 validation
+sessions taken from the training set (``evaluate.choose_options``; "validation_choice" in the JSON).
+``--variants a,b`` runs only those and merges them into the results file's earlier runs of each part.
 Reflectance error "in shadow" counts cast shadows (on the street: dark now, lit at other moments); "dark"
 also counts surfaces the sun never reaches.
 """
@@ -31,7 +35,7 @@ import torch
 
 from ptl_core.splat import compiled, train
 from ptl_core.splat.data import moving_shadow_scene, synthetic_scene_set
-from ptl_core.splat.evaluate import heldout_scores, intrinsic_scores
+from ptl_core.splat.evaluate import choose_options, heldout_scores, intrinsic_scores
 from ptl_core.splat.model import GaussianOptions, GaussianSet, LabelSpec
 
 RESULTS = Path(__file__).resolve().parent / "results" / "splat.json"
@@ -44,7 +48,8 @@ def _scene_split(n, h, w, held, seed):
     return tr, te, {k: v[keep] for k, v in truth.items()}
 
 
-def quality(name, n, h, w, held, options, seed=0, lpips=True, ablations=(), scene_dir=None, lpips_runs=()):
+def quality(name, n, h, w, held, options, seed=0, lpips=True, ablations=(), scene_dir=None, lpips_runs=(),
+            only=None, choose=None):
     if scene_dir is None:
         tr, te, truth = _scene_split(n, h, w, held, seed)
     else:
@@ -54,6 +59,8 @@ def quality(name, n, h, w, held, options, seed=0, lpips=True, ablations=(), scen
         truth = {k: v[keep] for k, v in truth.items()}
     out = {"images": n, "size": [w, h], "heldout_sessions": held, "runs": {}}
     variants = [("full_covariance", {})] + list(ablations)
+    if only is not None:
+        variants = [v for v in variants if v[0] in only]
     for label, change in variants:
         opts = train.TrainOptions(**{**asdict(options), **change})
         t0 = time.perf_counter()
@@ -84,6 +91,16 @@ def quality(name, n, h, w, held, options, seed=0, lpips=True, ablations=(), scen
             if with_lpips:
                 print(f"[{name}] LPIPS " + " ".join(f"{k} {v['lpips']:.3f}" for k, v in scores.items()
                                                     if isinstance(v, dict) and "lpips" in v), flush=True)
+    if choose and (only is None or any(c in only for c in choose)):
+        # One of the variants picked on validation sessions from the training set (never the held-out
+        # ones), as the low-pass baseline's width is: its held-out scores are that variant's run above.
+        t0 = time.perf_counter()
+        chosen, val = choose_options(tr, options, {c: dict(ablations)[c] for c in choose})
+        out["validation_choice"] = {"candidates": list(choose), "chosen": chosen, "validation_scores": val,
+                                    "n_validation": 5, "seconds": round(time.perf_counter() - t0, 1)}
+        print(f"[{name}] chosen on validation: {chosen} " + " | ".join(
+            f"{c} PSNR {v['psnr']:.2f} SSIM {v['ssim']:.4f} LPIPS {v['lpips']:.4f}" for c, v in val.items()),
+            flush=True)
     return out
 
 
@@ -212,6 +229,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="fewer iterations (smoke run)")
     ap.add_argument("--parts", default="speed,demo,mini,synthetic,synthetic_mini")
+    ap.add_argument("--variants", default=None, help="only these runs (comma-separated labels, e.g. "
+                    "street_prior); they are merged into the parts' runs already in the results file")
     ap.add_argument("--synth", default=None, help="a `ptl synth` folder for the part 'synthetic' (default: the "
                     "demo preset's scene with 12 sessions, generated under benchmarks/.cache/)")
     args = ap.parse_args()
@@ -229,19 +248,27 @@ def main() -> None:
                  ("no_reflectance_priors", {"reflectance_tv": 0.0, "reflectance_prior": 0.0}), t_cloud, rgb]
     # The chroma weight of RGB shading, swept on the street (it trades SSIM for LPIPS on the clouds).
     chroma_sweep = [(f"rgb_shading_chroma_{c}", {**rgb[1], "shading_chroma": c}) for c in (0.2, 0.65, 0.8)]
-    extra_lpips = ("reflectance_t_cloud", "rgb_shading") + tuple(name for name, _ in chroma_sweep)
+    # The shadow-free estimate's window in days (60: the whole of a one-day time-lapse, about 0.15 of a
+    # year) and its large scales from Weiss; at two chroma weights, on the street one picked on validation
+    # sessions. The toy scenes run them too; they have no capture times, so their window stays 0.15 in t.
+    prior = {**rgb[1], "reflectance_prior_lowpass": 0.031, "reflectance_prior_days": 60.0}
+    street = [("street_prior", prior), ("street_prior_chroma_0.2", {**prior, "shading_chroma": 0.2})]
+    ablations += street
+    extra_lpips = (("reflectance_t_cloud", "rgb_shading") + tuple(name for name, _ in chroma_sweep)
+                   + tuple(name for name, _ in street))
+    only = set(args.variants.split(",")) if args.variants else None
     if "speed" in parts:
         result["speed"] = speed(args.quick)
     if "demo" in parts:
         result["demo"] = quality("demo", 24, 48, 64, [5, 12, 19],
                                  train.TrainOptions(gaussians=4000, iterations=iters, long_side=64,
                                                     densify_every=150, checkpoint_every=0),
-                                 ablations=ablations, lpips_runs=extra_lpips)
+                                 ablations=ablations, lpips_runs=extra_lpips, only=only)
     if "mini" in parts:
         result["mini"] = quality("mini", 70, 96, 128, [3, 17, 29, 42, 51, 60, 66],
                                  train.TrainOptions(gaussians=10000, iterations=int(iters * 1.125), long_side=128,
                                                     densify_every=250, checkpoint_every=0),
-                                 seed=1, ablations=ablations, lpips_runs=extra_lpips)
+                                 seed=1, ablations=ablations, lpips_runs=extra_lpips, only=only)
     for part, preset, overrides, n, held in (
             ("synthetic", "demo", {"n_sessions": 12}, 40, [3, 11, 19, 27, 35]),
             ("synthetic_mini", "mini", {}, 70, [3, 17, 29, 42, 51, 60, 66])):
@@ -251,13 +278,20 @@ def main() -> None:
         result[part] = quality(part, n, 81, 128, held,
                                train.TrainOptions(gaussians=15000, iterations=int(iters * 1.5), long_side=128,
                                                   densify_every=250, checkpoint_every=0),
-                               scene_dir=scene_dir, ablations=[t_cloud, rgb, *chroma_sweep], lpips_runs=extra_lpips)
+                               scene_dir=scene_dir, ablations=[t_cloud, rgb, *chroma_sweep, *street],
+                               lpips_runs=extra_lpips, only=only, choose=[name for name, _ in street])
         result[part]["scene"] = {"preset": preset, "overrides": overrides} if not args.synth else str(scene_dir)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     # Keep the parts this run does not redo, read at the end: two runs (one per core) may share the file.
     if RESULTS.exists():
         try:
             latest = json.loads(RESULTS.read_text())
+            if args.variants:  # merge the runs made now into each part's earlier runs
+                for part in parts:
+                    if part in latest and part in result:
+                        merged = {**latest[part], **{k: v for k, v in result[part].items() if k != "runs"}}
+                        merged["runs"] = {**latest[part].get("runs", {}), **result[part]["runs"]}
+                        result[part] = merged
             result = {**{k: v for k, v in latest.items() if k not in parts}, **result}
         except json.JSONDecodeError:
             pass

@@ -109,3 +109,25 @@ def test_train_with_rgb_shading_exports_three_shading_channels(project, tmp_path
     with pytest.raises(SystemExit):
         main(["splat", "train", str(project.root), "--shading-channels", "2"])
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_prior_in_days_reads_capture_times_from_the_catalog(project, caplog):
+    from ptl_core.splat.data import load_project
+
+    assert load_project(project, long_side=32).capture_days is None  # no catalog yet
+    labels = project.read("labels")
+    times = [pd.Timestamp("2026-01-01", tz="UTC") + pd.Timedelta(days=365 * t) for t in labels["t"]]
+    # two images in session 0, one of them without a time: the session keeps the other's
+    catalog = pd.DataFrame({"image_id": list(range(len(labels))) + [99],
+                            "session": labels["session"].tolist() + [0], "time": times + [pd.NaT]})
+    project.write("catalog", catalog)
+    data = load_project(project, long_side=32)
+    assert np.allclose(data.capture_days, 365 * (data.labels["t"] - data.labels["t"].min()), atol=1e-6)
+    rc = main(["splat", "train", str(project.root), "--size", "32", "--gaussians", "200", "--iterations", "20",
+               "--prior-days", "30", "--prior-lowpass", "0.05", "--shading-chroma", "0.2", "--restart"])
+    assert rc == 0
+    report = json.loads((project.splat_dir / "report.json").read_text())
+    opts = report["options"]
+    chosen = (opts["reflectance_prior_days"], opts["reflectance_prior_lowpass"], opts["shading_chroma"])
+    assert chosen == (30, 0.05, 0.2)
+    assert "no capture times" not in caplog.text

@@ -60,6 +60,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--shading-channels", type=int, choices=(1, 3), default=1,
                    help="1: grey shading (the paper); 3: RGB shading, the light's colour")
     t.add_argument("--ssim-weight", type=float, default=None, help="SSIM's share of the image loss (0.3)")
+    t.add_argument("--shading-chroma", type=float, default=None,
+                   help="weight of the prior that keeps RGB shading grey (0.5)")
+    t.add_argument("--prior-days", type=float, default=None, metavar="DAYS",
+                   help="half-width in days of the captures the shadow-free reflectance estimate looks at "
+                        "(default: 0.15 of the time span)")
+    t.add_argument("--prior-lowpass", type=float, default=None, metavar="SIGMA",
+                   help="take that estimate's large scales from Weiss's median of log-gradients, below this "
+                        "Gaussian sigma as a fraction of the long side (0: off)")
     t.add_argument("--restart", action="store_true", help="ignore an existing checkpoint and start over")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=1,
@@ -156,7 +164,10 @@ def _train(args) -> int:
                                  moving_mean=args.moving_mean, lr_scale=args.lr_scale,
                                  reflectance_labels=args.reflectance_labels,
                                  shading_channels=args.shading_channels,
-                                 **({} if args.ssim_weight is None else {"ssim_weight": args.ssim_weight}))
+                                 **{name: value for name, value in (
+                                     ("ssim_weight", args.ssim_weight), ("shading_chroma", args.shading_chroma),
+                                     ("reflectance_prior_days", args.prior_days),
+                                     ("reflectance_prior_lowpass", args.prior_lowpass)) if value is not None})
     result = train.train_project(Project(args.project), options, holdout=args.holdout, restart=args.restart,
                                  progress=True, project_id=project_id(Project(args.project)))
     for note in result["skipped"]:

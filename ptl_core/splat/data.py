@@ -104,6 +104,14 @@ class TrainingSet:
     def shading_labels(self) -> np.ndarray:
         return normalise_labels(self.labels, self.shading_names)
 
+    @property
+    def capture_days(self) -> np.ndarray | None:
+        """Days since the first capture (the ``days`` column), or None where capture times are unknown."""
+        if "days" not in self.labels:
+            return None
+        days = self.labels["days"].to_numpy(dtype=np.float64)
+        return days if np.isfinite(days).all() else None
+
     def subset(self, index: np.ndarray) -> TrainingSet:
         index = np.asarray(index)
         return TrainingSet(self.images[index], self.masks[index], self.labels.iloc[index].reset_index(drop=True),
@@ -161,6 +169,19 @@ def session_labels(labels: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def session_days(catalog: pd.DataFrame) -> dict[int, float]:
+    """Per session, the median capture time in days since the catalog's first capture (sessions without a
+    time are left out)."""
+    if "time" not in catalog or "session" not in catalog:
+        return {}
+    time = pd.to_datetime(catalog["time"], utc=True)
+    ok = time.notna().to_numpy()
+    if not ok.any():
+        return {}
+    days = (time[ok] - time[ok].min()) / pd.Timedelta(days=1)
+    return {int(k): float(v) for k, v in days.groupby(catalog["session"][ok].to_numpy()).median().items()}
+
+
 def resize_to(image: np.ndarray, long_side: int | None, interpolation=cv2.INTER_AREA) -> np.ndarray:
     if long_side is None or max(image.shape[:2]) == long_side:
         return image
@@ -211,6 +232,8 @@ def load_project(project: Project | str, long_side: int | None = 256, min_images
         raise SplatDataError(f"{project.path('panoramas')}: {len(images)} usable panoramas; time splatting "
                              f"needs at least {min_images}" + (f" ({len(skipped)} skipped)" if skipped else ""))
     table = pd.DataFrame(rows).reset_index(drop=True)
+    days = session_days(project.read("catalog")) if project.has("catalog") else {}
+    table["days"] = table["session"].map(days).astype(float)  # NaN where unknown: no capture_days
     table, shading_names, notes = _check_labels(table, SHADING_LABELS, str(project.path("labels")))
     data = TrainingSet(np.stack(images), np.stack(masks), table, REFLECTANCE_LABELS, shading_names,
                        canvas_size=canvas, skipped=skipped + notes)
@@ -355,6 +378,7 @@ def synthetic_scene_set(scene_dir, n_images: int = 40, long_side: int = 128, see
                      "cloud_cover": float(100 * rng.beta(0.6, 1.2))})
     labels = pd.DataFrame(rows).sort_values("time").reset_index(drop=True)
     labels.insert(0, "session", np.arange(len(labels)))
+    labels["days"] = (labels["time"] - labels["time"].min()) / pd.Timedelta(days=1)
     imgs, refl, shad = [], [], []
     for r in labels.itertuples(index=False):
         out = scene.render(r.time, r.sun_azimuth, r.sun_altitude, r.cloud_cover)

@@ -8,6 +8,8 @@ everywhere and inside cast shadows, next to Weiss (2001) computed on the same tr
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import torch
 
@@ -16,6 +18,7 @@ from ptl_core.images import linear_to_srgb
 from ptl_core.splat import baselines
 from ptl_core.splat.data import TrainingSet, normalise_labels
 from ptl_core.splat.model import SplatModel
+from ptl_core.splat.train import TrainOptions, fit
 
 METHODS = ("splat", "nearest_time", "lowpass_time", "nearest_labels")
 
@@ -113,3 +116,31 @@ def shadow_reflectance_error(pred: np.ndarray, truth: np.ndarray, mask: np.ndarr
     p, t = pred[mask].astype(np.float64), truth[mask].astype(np.float64)
     a = float((p * t).sum() / max((p * p).sum(), 1e-12))
     return float(((a * pred[shadow] - truth[shadow]) ** 2).mean())
+
+
+def choose_options(train: TrainingSet, options: TrainOptions, candidates: dict[str, dict], n_validation: int = 5,
+                   with_lpips: bool = True) -> tuple[str, dict]:
+    """Pick among option changes by how they reconstruct validation sessions taken from ``train``.
+
+    ``n_validation`` sessions spread over time are held out of ``train``; a model is fitted for each of
+    ``candidates`` (name -> ``TrainOptions`` fields to change) on the rest and scored on them. The choice has
+    the best mean rank over PSNR, SSIM and (``with_lpips``) LPIPS, the first candidate on a tie. Sessions held
+    out for testing are never seen: only ``train`` is used. Returns (name, {name: validation scores}).
+    """
+    sessions = np.sort(train.sessions)
+    if len(sessions) < n_validation + 2:
+        raise ValueError(f"{len(sessions)} training sessions are too few to hold {n_validation} out for validation")
+    pick = np.linspace(0, len(sessions) - 1, n_validation + 2)[1:-1].round().astype(int)
+    fit_set, val_set = train.split(sessions[pick].tolist())
+    scores = {}
+    for name, change in candidates.items():
+        model = fit(fit_set, replace(options, **change))
+        scores[name] = heldout_scores(model, fit_set, val_set, with_lpips=with_lpips)["splat"]
+    metrics_used = [("psnr", True), ("ssim", True)] + ([("lpips", False)] if with_lpips else [])
+    names = list(candidates)
+    rank = {n: 0.0 for n in names}
+    for key, higher in metrics_used:
+        order = sorted(names, key=lambda n: -scores[n][key] if higher else scores[n][key])
+        for r, n in enumerate(order):
+            rank[n] += r / len(metrics_used)
+    return min(names, key=lambda n: (rank[n], names.index(n))), scores

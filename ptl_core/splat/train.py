@@ -39,10 +39,15 @@ The pipeline (``fit``):
    by the last step: they set the R/S split early, the data term then sharpens the fit (+0.9 dB held out
    on the 24-capture toy set for a slightly larger in-shadow error, still well below Weiss). Measured on the
    moving-shadow scenes (benchmarks/splat.py): without these two priors R keeps the shadows that most
-   captures share and loses to Weiss inside cast shadows; with them it wins there. On the synthetic street
-   ours is lower inside the year set's cast shadows but Weiss lower over whole images and on the one-day set
-   (facades the sun never reaches are dark in every capture: no sequence tells their shading from their
-   reflectance; snow, clouds and cars also reach the percentile reference).
+   captures share and loses to Weiss inside cast shadows; with them it wins there. The percentile alone
+   makes every surface's brightest moment S = 1: on the synthetic street's one-day set the facades, lit
+   only in the morning, then get their morning light as reflectance and Weiss is lower over whole images.
+   Two options (beyond the paper) fix that: ``reflectance_prior_days`` puts the window in days (capture
+   times known: 60 days is the whole of a one-day time-lapse and about 0.15 of a year), and
+   ``reflectance_prior_lowpass`` takes the estimate's large scales from Weiss over the same captures (the
+   median of log-gradients balances surfaces by what most captures agree on) and keeps the percentile's
+   fine ones (it sees past a shadow that most captures share). With RGB shading they put ours below Weiss
+   on all three intrinsic errors of both street sets (benchmarks/splat.py, "street_prior*").
    Reflectance is a Gaussian over ``t`` as in the paper; ``reflectance_labels=("t", "cloud_cover")`` (beyond
    the paper) also lets it follow the weather: on the synthetic street the sky's clouds are colour (white on
    blue) that the one-channel shading cannot carry; with SSIM weight 0.5 held-out PSNR rises by 1.3 / 0.3 dB
@@ -80,6 +85,7 @@ import torch.nn.functional as F
 
 from ptl_core.metrics import ssim_map
 from ptl_core.project import atomic_path
+from ptl_core.splat.baselines import weiss_intrinsic
 from ptl_core.splat.data import REFLECTANCE_LABELS, SplatDataError, TrainingSet, label_spec
 from ptl_core.splat.model import (
     ModelConfig,
@@ -180,6 +186,14 @@ class TrainOptions:
     # Half-width in t of the captures the shadow-free estimate of a capture looks at (0.5 on the one-day
     # street set: lower reflectance error, 0.5 dB lower held-out PSNR; measured, not the default).
     reflectance_prior_window: float = 0.15
+    # Large scales of the estimate from Weiss over the same captures (Gaussian sigma, fraction of the long
+    # side; 0: the percentile alone). See ``shadow_free_reference``.
+    reflectance_prior_lowpass: float = 0.0
+    # The window in days instead, where the data knows its capture times (``TrainingSet.capture_days``):
+    # reflectance changes over weeks whether the time-lapse spans a day or years, and a window in t (a
+    # fraction of the span) is hours on a one-day time-lapse, where the facades' morning sun then looks
+    # like reflectance. None: ``reflectance_prior_window`` in t.
+    reflectance_prior_days: float | None = None
     # Both reflectance priors fall geometrically to this fraction of their weight by the last step: they set
     # the R/S split early, then let the data term sharpen the fit.
     prior_decay: float = 0.3
@@ -261,7 +275,7 @@ def _masked_percentile(vals: np.ndarray, valid: np.ndarray, percentile: float) -
 
 
 def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, percentile: float = 90.0,
-                          window: float = 0.15, min_images: int = 5) -> np.ndarray:
+                          window: float = 0.15, min_images: int = 5, lowpass: float = 0.0) -> np.ndarray:
     """A shadow-free estimate of every capture at its own time: (M, H, W, 3).
 
     Each image is divided by its median brightness (so overcast and sunny captures compare), then per pixel
@@ -269,6 +283,13 @@ def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, 
     ``min_images`` nearest in time where fewer; any covering capture where none of those covers the pixel) is
     taken, and the median brightness put back; 1 x that where no capture covers the pixel. Shadows only
     darken, so a high percentile sees past them; a reflectance change stays, since only nearby times count.
+
+    ``lowpass`` > 0 (a Gaussian sigma as a fraction of the long side) takes the large scales of log R from
+    Weiss (2001) over the same nearby captures instead: the percentile makes every surface's brightest
+    moment S = 1, so a surface lit by the sun only at some hours (a facade facing away after the morning)
+    gets reflectance for what is light; the median of log-gradients balances surfaces against each other
+    by what most captures agree on. The fine scales stay the percentile's, which sees past a shadow that
+    lies on a pixel in most captures, where Weiss's median keeps it.
     """
     m, h, w = masks.shape
     bright = _median_brightness(images, masks)
@@ -276,6 +297,8 @@ def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, 
     flat = (images / bright[:, None, None, None]).reshape(m, h * w, 3)
     seen = masks.reshape(m, h * w)
     out = np.empty((m, h * w, 3), np.float32)
+    weiss_of: dict[tuple, np.ndarray] = {}  # nearby sets repeat (a whole-span window: one set)
+    sigma = lowpass * max(h, w)
     for j in range(m):
         dt = np.abs(t - t[j])
         kth = np.sort(dt)[min(min_images, m) - 1]
@@ -284,8 +307,38 @@ def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, 
         gap = ~np.isfinite(ref[:, 0])
         if gap.any():  # no nearby capture covers these pixels: any covering capture
             ref[gap] = _masked_percentile(flat[:, gap], seen[:, gap], percentile)
-        out[j] = np.nan_to_num(ref, nan=1.0) * level
+        ref = np.nan_to_num(ref, nan=1.0)
+        if sigma > 0:
+            key = tuple(near.tolist())
+            if key not in weiss_of:
+                weiss_of[key] = _weiss_large_scales(images[near], masks[near], sigma)
+            log_w, cover = weiss_of[key]
+            d = log_w - np.log(np.maximum(ref.reshape(h, w, 3), 1e-6))
+            wgt = cv2.GaussianBlur(cover.astype(np.float32), (0, 0), sigma)[..., None]
+            d_low = cv2.GaussianBlur(np.where(cover[..., None], d, 0).astype(np.float32), (0, 0), sigma)
+            d_low = d_low / np.maximum(wgt, 1e-6)
+            d_low -= d_low[cover].mean(0)  # the percentile's overall level and colour balance stay
+            ref = ref * np.exp(np.where(cover[..., None], d_low, 0)).reshape(h * w, 3)
+        out[j] = ref * level
     return out.reshape(m, h, w, 3)
+
+
+def prior_window(data: TrainingSet, options: TrainOptions) -> tuple[np.ndarray, float]:
+    """(capture times, half-width) of the shadow-free estimate's window: days where
+    ``options.reflectance_prior_days`` is set and the data has capture days, else ``t``."""
+    days = data.capture_days
+    if options.reflectance_prior_days is not None:
+        if days is not None:
+            return days, float(options.reflectance_prior_days)
+        log.warning("reflectance_prior_days is set but the training set has no capture times; the prior's "
+                    "window is reflectance_prior_window = %s in t", options.reflectance_prior_window)
+    return data.reflectance_labels[:, 0], float(options.reflectance_prior_window)
+
+
+def _weiss_large_scales(images: np.ndarray, masks: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """(log of the Weiss reflectance of ``images``, the pixels any of them covers)."""
+    refl, _ = weiss_intrinsic(images, masks)
+    return np.log(np.maximum(refl, 1e-6)), masks.any(0)
 
 
 def _sample_positions(prob: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -348,8 +401,9 @@ def initialise(data: TrainingSet, options: TrainOptions, images: np.ndarray, mas
                 xi = np.clip(np.round(pos[:, 0]).astype(int), 0, w - 1)
                 yi = np.clip(np.round(pos[:, 1]).astype(int), 0, h - 1)
                 if options.reflectance_init_percentile > 0:
-                    ref = shadow_free_reference(images, masks, labels[:, 0], options.reflectance_init_percentile,
-                                                options.reflectance_prior_window)
+                    when, window = prior_window(data, options)
+                    ref = shadow_free_reference(images, masks, when, options.reflectance_init_percentile, window,
+                                                lowpass=options.reflectance_prior_lowpass)
                     colour = ref[src, yi, xi]
                 else:
                     colour = np.where(masks[src, yi, xi][:, None], images[src, yi, xi], mean[yi, xi])
@@ -424,6 +478,8 @@ def _fingerprint(data: TrainingSet, options: TrainOptions) -> str:
     h.update(np.ascontiguousarray(data.reflectance_labels).tobytes())
     h.update(np.ascontiguousarray(data.shading_labels).tobytes())
     h.update(str(data.images.shape).encode())
+    if options.reflectance_prior_days is not None and data.capture_days is not None:
+        h.update(data.capture_days.tobytes())
     opts = asdict(options)
     for k in ("device", "checkpoint_every", "threads", "iterations", "method"):
         opts.pop(k)  # these may change between a run and its resume (the rasterisers agree to float tolerance)
@@ -512,9 +568,9 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
 
     coarse = (halve(full[0]), (halve(full[1]) > 0.99).float())
     if options.reflectance_prior > 0:
-        ref = torch.from_numpy(shadow_free_reference(images, masks, data.reflectance_labels[:, 0],
-                                                     options.reflectance_prior_percentile,
-                                                     options.reflectance_prior_window))
+        when, window = prior_window(data, options)
+        ref = torch.from_numpy(shadow_free_reference(images, masks, when, options.reflectance_prior_percentile,
+                                                     window, lowpass=options.reflectance_prior_lowpass))
         ref = ref.permute(0, 3, 1, 2).contiguous().to(device)
         full, coarse = (*full, ref), (*coarse, halve(ref))
     cap = options.max_gaussians or int(1.25 * options.gaussians)
