@@ -12,7 +12,8 @@ preset, a 70-capture mini time-lapse of one day, 7 held out. Ablations (demo, mi
 covariance, moving mean, and the reflectance priors off. Every set also runs "reflectance_t_cloud" (beyond
 the paper: reflectance over t and cloud cover, SSIM weight 0.5) and "rgb_shading" (that, with RGB shading;
 on the street also with its chroma weight swept). "street_prior" adds the shadow-free estimate's window in
-days and its large scales from Weiss (``reflectance_prior_days`` 60, ``reflectance_prior_lowpass`` 0.031),
+days and its large scales from Weiss (``reflectance_prior_days`` 60, ``reflectance_prior_lowpass`` 0.031,
+``prior_decay`` 0.1),
 "street_prior_chroma_0.2" that with chroma weight 0.2; on the street one of the two is picked on 5 validation
 sessions taken from the training set (``evaluate.choose_options``; "validation_choice" in the JSON).
 ``--variants a,b`` runs only those and merges them into the results file's earlier runs of each part.
@@ -249,9 +250,10 @@ def main() -> None:
     # The chroma weight of RGB shading, swept on the street (it trades SSIM for LPIPS on the clouds).
     chroma_sweep = [(f"rgb_shading_chroma_{c}", {**rgb[1], "shading_chroma": c}) for c in (0.2, 0.65, 0.8)]
     # The shadow-free estimate's window in days (60: the whole of a one-day time-lapse, about 0.15 of a
-    # year) and its large scales from Weiss; at two chroma weights, on the street one picked on validation
-    # sessions. The toy scenes run them too; they have no capture times, so their window stays 0.15 in t.
-    prior = {**rgb[1], "reflectance_prior_lowpass": 0.031, "reflectance_prior_days": 60.0}
+    # year) and its large scales from Weiss, the priors falling to 0.1 of their weight (they set the split,
+    # then let go); at two chroma weights, on the street one picked on validation sessions. The toy scenes
+    # run them too; they have no capture times, so their window stays 0.15 in t.
+    prior = {**rgb[1], "reflectance_prior_lowpass": 0.031, "reflectance_prior_days": 60.0, "prior_decay": 0.1}
     street = [("street_prior", prior), ("street_prior_chroma_0.2", {**prior, "shading_chroma": 0.2})]
     ablations += street
     extra_lpips = (("reflectance_t_cloud", "rgb_shading") + tuple(name for name, _ in chroma_sweep)

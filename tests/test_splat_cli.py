@@ -124,10 +124,12 @@ def test_prior_in_days_reads_capture_times_from_the_catalog(project, caplog):
     data = load_project(project, long_side=32)
     assert np.allclose(data.capture_days, 365 * (data.labels["t"] - data.labels["t"].min()), atol=1e-6)
     rc = main(["splat", "train", str(project.root), "--size", "32", "--gaussians", "200", "--iterations", "20",
-               "--prior-days", "30", "--prior-lowpass", "0.05", "--shading-chroma", "0.2", "--restart"])
+               "--prior-days", "30", "--prior-lowpass", "0.05", "--shading-chroma", "0.2", "--prior-decay", "0.1",
+               "--restart"])
     assert rc == 0
     report = json.loads((project.splat_dir / "report.json").read_text())
     opts = report["options"]
-    chosen = (opts["reflectance_prior_days"], opts["reflectance_prior_lowpass"], opts["shading_chroma"])
-    assert chosen == (30, 0.05, 0.2)
+    chosen = (opts["reflectance_prior_days"], opts["reflectance_prior_lowpass"], opts["shading_chroma"],
+              opts["prior_decay"])
+    assert chosen == (30, 0.05, 0.2, 0.1)
     assert "no capture times" not in caplog.text

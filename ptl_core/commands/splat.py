@@ -68,6 +68,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--prior-lowpass", type=float, default=None, metavar="SIGMA",
                    help="take that estimate's large scales from Weiss's median of log-gradients, below this "
                         "Gaussian sigma as a fraction of the long side (0: off)")
+    t.add_argument("--prior-decay", type=float, default=None, metavar="FRACTION",
+                   help="the reflectance priors fall to this fraction of their weight by the last step (0.3)")
     t.add_argument("--restart", action="store_true", help="ignore an existing checkpoint and start over")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=1,
@@ -167,7 +169,8 @@ def _train(args) -> int:
                                  **{name: value for name, value in (
                                      ("ssim_weight", args.ssim_weight), ("shading_chroma", args.shading_chroma),
                                      ("reflectance_prior_days", args.prior_days),
-                                     ("reflectance_prior_lowpass", args.prior_lowpass)) if value is not None})
+                                     ("reflectance_prior_lowpass", args.prior_lowpass),
+                                     ("prior_decay", args.prior_decay)) if value is not None})
     result = train.train_project(Project(args.project), options, holdout=args.holdout, restart=args.restart,
                                  progress=True, project_id=project_id(Project(args.project)))
     for note in result["skipped"]:

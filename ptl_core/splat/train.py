@@ -46,8 +46,10 @@ The pipeline (``fit``):
    times known: 60 days is the whole of a one-day time-lapse and about 0.15 of a year), and
    ``reflectance_prior_lowpass`` takes the estimate's large scales from Weiss over the same captures (the
    median of log-gradients balances surfaces by what most captures agree on) and keeps the percentile's
-   fine ones (it sees past a shadow that most captures share). With RGB shading they put ours below Weiss
-   on all three intrinsic errors of both street sets (benchmarks/splat.py, "street_prior*").
+   fine ones (it sees past a shadow that most captures share). With RGB shading, reflectance over t and
+   cloud cover and ``prior_decay`` 0.1, ours is below Weiss on all three intrinsic errors of both street
+   sets and ahead of every baseline held out (benchmarks/splat.py, "street_prior"). On the toy scenes they
+   lose to Weiss inside cast shadows, where the defaults win: they are options, not the default.
    Reflectance is a Gaussian over ``t`` as in the paper; ``reflectance_labels=("t", "cloud_cover")`` (beyond
    the paper) also lets it follow the weather: on the synthetic street the sky's clouds are colour (white on
    blue) that the one-channel shading cannot carry; with SSIM weight 0.5 held-out PSNR rises by 1.3 / 0.3 dB
