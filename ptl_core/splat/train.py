@@ -299,7 +299,7 @@ def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, 
     flat = (images / bright[:, None, None, None]).reshape(m, h * w, 3)
     seen = masks.reshape(m, h * w)
     out = np.empty((m, h * w, 3), np.float32)
-    weiss_of: dict[tuple, np.ndarray] = {}  # nearby sets repeat (a whole-span window: one set)
+    weiss_of: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # nearby sets repeat (a whole-span window: one)
     sigma = lowpass * max(h, w)
     for j in range(m):
         dt = np.abs(t - t[j])
