@@ -14,9 +14,10 @@ the paper: reflectance over t and cloud cover, SSIM weight 0.5) and "rgb_shading
 on the street also with its chroma weight swept). "street_prior" adds the shadow-free estimate's window in
 days and its large scales from Weiss (``reflectance_prior_days`` 60, ``reflectance_prior_lowpass`` 0.031,
 ``prior_decay`` 0.1),
-"street_prior_chroma_0.2" that with chroma weight 0.2; on the street one of the two is picked on 5 validation
-sessions taken from the training set (``evaluate.choose_options``; "validation_choice" in the JSON).
-``--variants a,b`` runs only those and merges them into the results file's earlier runs of each part.
+"street_prior_chroma_0.2" that with chroma weight 0.2. Every set picks between the defaults and "street_prior"
+on 5 validation sessions taken from its training set (``evaluate.choose_options``; "validation_choice" in the
+JSON). ``--variants a,b`` runs only those and merges them into the results file's earlier runs of each part
+("validation_choice" alone makes only the choice).
 Reflectance error "in shadow" counts cast shadows (on the street: dark now, lit at other moments); "dark"
 also counts surfaces the sun never reaches.
 """
@@ -92,11 +93,12 @@ def quality(name, n, h, w, held, options, seed=0, lpips=True, ablations=(), scen
             if with_lpips:
                 print(f"[{name}] LPIPS " + " ".join(f"{k} {v['lpips']:.3f}" for k, v in scores.items()
                                                     if isinstance(v, dict) and "lpips" in v), flush=True)
-    if choose and (only is None or any(c in only for c in choose)):
+    if choose and (only is None or "validation_choice" in only or any(c in only for c in choose)):
         # One of the variants picked on validation sessions from the training set (never the held-out
-        # ones), as the low-pass baseline's width is: its held-out scores are that variant's run above.
+        # ones), as the low-pass baseline's width is: its held-out scores are that variant's run.
         t0 = time.perf_counter()
-        chosen, val = choose_options(tr, options, {c: dict(ablations)[c] for c in choose})
+        known = {"full_covariance": {}, **dict(ablations)}
+        chosen, val = choose_options(tr, options, {c: known[c] for c in choose})
         out["validation_choice"] = {"candidates": list(choose), "chosen": chosen, "validation_scores": val,
                                     "n_validation": 5, "seconds": round(time.perf_counter() - t0, 1)}
         print(f"[{name}] chosen on validation: {chosen} " + " | ".join(
@@ -249,28 +251,30 @@ def main() -> None:
                  ("no_reflectance_priors", {"reflectance_tv": 0.0, "reflectance_prior": 0.0}), t_cloud, rgb]
     # The chroma weight of RGB shading, swept on the street (it trades SSIM for LPIPS on the clouds).
     chroma_sweep = [(f"rgb_shading_chroma_{c}", {**rgb[1], "shading_chroma": c}) for c in (0.2, 0.65, 0.8)]
-    # The shadow-free estimate's window in days (60: the whole of a one-day time-lapse, about 0.15 of a
-    # year) and its large scales from Weiss, the priors falling to 0.1 of their weight (they set the split,
-    # then let go); at two chroma weights, on the street one picked on validation sessions. The toy scenes
-    # run them too; they have no capture times, so their window stays 0.15 in t.
+    # The street options: the shadow-free estimate's window in days (60: the whole of a one-day
+    # time-lapse, about 0.15 of a year) and its large scales from Weiss, the priors falling to 0.1 of their
+    # weight (they set the split, then let go); also at chroma 0.2. Every set runs them (the toy scenes have
+    # no capture times: their window stays 0.15 in t), and every set picks between the defaults and the
+    # street options on validation sessions.
     prior = {**rgb[1], "reflectance_prior_lowpass": 0.031, "reflectance_prior_days": 60.0, "prior_decay": 0.1}
     street = [("street_prior", prior), ("street_prior_chroma_0.2", {**prior, "shading_chroma": 0.2})]
     ablations += street
     extra_lpips = (("reflectance_t_cloud", "rgb_shading") + tuple(name for name, _ in chroma_sweep)
                    + tuple(name for name, _ in street))
     only = set(args.variants.split(",")) if args.variants else None
+    choose = ["full_covariance", "street_prior"]
     if "speed" in parts:
         result["speed"] = speed(args.quick)
     if "demo" in parts:
         result["demo"] = quality("demo", 24, 48, 64, [5, 12, 19],
                                  train.TrainOptions(gaussians=4000, iterations=iters, long_side=64,
                                                     densify_every=150, checkpoint_every=0),
-                                 ablations=ablations, lpips_runs=extra_lpips, only=only)
+                                 ablations=ablations, lpips_runs=extra_lpips, only=only, choose=choose)
     if "mini" in parts:
         result["mini"] = quality("mini", 70, 96, 128, [3, 17, 29, 42, 51, 60, 66],
                                  train.TrainOptions(gaussians=10000, iterations=int(iters * 1.125), long_side=128,
                                                     densify_every=250, checkpoint_every=0),
-                                 seed=1, ablations=ablations, lpips_runs=extra_lpips, only=only)
+                                 seed=1, ablations=ablations, lpips_runs=extra_lpips, only=only, choose=choose)
     for part, preset, overrides, n, held in (
             ("synthetic", "demo", {"n_sessions": 12}, 40, [3, 11, 19, 27, 35]),
             ("synthetic_mini", "mini", {}, 70, [3, 17, 29, 42, 51, 60, 66])):
@@ -281,7 +285,7 @@ def main() -> None:
                                train.TrainOptions(gaussians=15000, iterations=int(iters * 1.5), long_side=128,
                                                   densify_every=250, checkpoint_every=0),
                                scene_dir=scene_dir, ablations=[t_cloud, rgb, *chroma_sweep, *street],
-                               lpips_runs=extra_lpips, only=only, choose=[name for name, _ in street])
+                               lpips_runs=extra_lpips, only=only, choose=choose)
         result[part]["scene"] = {"preset": preset, "overrides": overrides} if not args.synth else str(scene_dir)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     # Keep the parts this run does not redo, read at the end: two runs (one per core) may share the file.

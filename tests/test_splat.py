@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -541,10 +542,12 @@ def test_prior_window_in_days_where_capture_times_are_known(caplog):
     data, _, _ = moving_shadow_scene(n_images=6, height=12, width=16, seed=0)
     assert data.capture_days is None
     opts = train.TrainOptions(reflectance_prior_days=30.0)
-    with caplog.at_level("WARNING", logger="ptl_core.splat.train"):
-        when, window = train.prior_window(data, opts)
+    when, window = train.prior_window(data, opts)
     assert window == opts.reflectance_prior_window and np.allclose(when, data.reflectance_labels[:, 0])
-    assert "no capture times" in caplog.text
+    tiny = replace(opts, gaussians=50, iterations=2, long_side=16, densify_every=0, checkpoint_every=0)
+    with caplog.at_level("WARNING", logger="ptl_core.splat.train"):
+        train.fit(data, tiny)
+    assert caplog.text.count("no capture times") == 1  # said once, by fit
     data.labels["days"] = np.arange(6) * 20.0
     when, window = train.prior_window(data, opts)
     assert window == 30.0 and np.allclose(when, data.capture_days)

@@ -329,11 +329,8 @@ def prior_window(data: TrainingSet, options: TrainOptions) -> tuple[np.ndarray, 
     """(capture times, half-width) of the shadow-free estimate's window: days where
     ``options.reflectance_prior_days`` is set and the data has capture days, else ``t``."""
     days = data.capture_days
-    if options.reflectance_prior_days is not None:
-        if days is not None:
-            return days, float(options.reflectance_prior_days)
-        log.warning("reflectance_prior_days is set but the training set has no capture times; the prior's "
-                    "window is reflectance_prior_window = %s in t", options.reflectance_prior_window)
+    if options.reflectance_prior_days is not None and days is not None:
+        return days, float(options.reflectance_prior_days)
     return data.reflectance_labels[:, 0], float(options.reflectance_prior_window)
 
 
@@ -524,6 +521,9 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
     if options.shading_channels not in (1, 3):
         raise SplatDataError(f"shading_channels must be 1 (grey) or 3 (RGB), got {options.shading_channels}")
     device = resolve_device(options.device)
+    if options.reflectance_prior_days is not None and data.capture_days is None:
+        log.warning("reflectance_prior_days is set but the training set has no capture times; the prior's "
+                    "window is reflectance_prior_window = %s in t", options.reflectance_prior_window)
     r_names = reflectance_names_for(data, options.reflectance_labels)
     if r_names != data.reflectance_names:
         data = replace(data, reflectance_names=r_names)
