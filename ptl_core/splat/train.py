@@ -313,7 +313,8 @@ def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, 
         if sigma > 0:
             key = tuple(near.tolist())
             if key not in weiss_of:
-                weiss_of[key] = _weiss_large_scales(images[near], masks[near], sigma)
+                weiss_of[key] = (np.log(np.maximum(weiss_intrinsic(images[near], masks[near])[0], 1e-6)),
+                                 masks[near].any(0))
             log_w, cover = weiss_of[key]
             d = log_w - np.log(np.maximum(ref.reshape(h, w, 3), 1e-6))
             wgt = cv2.GaussianBlur(cover.astype(np.float32), (0, 0), sigma)[..., None]
@@ -332,12 +333,6 @@ def prior_window(data: TrainingSet, options: TrainOptions) -> tuple[np.ndarray, 
     if options.reflectance_prior_days is not None and days is not None:
         return days, float(options.reflectance_prior_days)
     return data.reflectance_labels[:, 0], float(options.reflectance_prior_window)
-
-
-def _weiss_large_scales(images: np.ndarray, masks: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
-    """(log of the Weiss reflectance of ``images``, the pixels any of them covers)."""
-    refl, _ = weiss_intrinsic(images, masks)
-    return np.log(np.maximum(refl, 1e-6)), masks.any(0)
 
 
 def _sample_positions(prob: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
