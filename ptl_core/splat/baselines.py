@@ -21,6 +21,7 @@ Intrinsic images:
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -143,7 +144,9 @@ def weiss_intrinsic(images: np.ndarray, masks: np.ndarray, eps: float = 1e-3) ->
     for c in range(3):
         gx = np.where(ok_x, logs[:, :, 1:, c] - logs[:, :, :-1, c], np.nan)
         gy = np.where(ok_y, logs[:, 1:, :, c] - logs[:, :-1, :, c], np.nan)
-        with np.errstate(all="ignore"):
+        # pixels no capture covers are all-NaN: their gradient is 0 (nan_to_num), not worth a warning
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
             mx = np.nan_to_num(np.nanmedian(gx, axis=0))
             my = np.nan_to_num(np.nanmedian(gy, axis=0))
         fx = np.zeros(images.shape[1:3])
