@@ -32,8 +32,7 @@ def _sessions(text: str) -> list[int]:
 
 
 def _names(text: str) -> tuple[str, ...]:
-    from ptl_core.splat.data import SplatDataError
-    from ptl_core.splat.train import check_reflectance_labels
+    from ptl_core.splat.data import SplatDataError, check_reflectance_labels
 
     try:
         return check_reflectance_labels([s.strip() for s in text.split(",") if s.strip()])
@@ -157,31 +156,40 @@ def _write_png(path: Path, linear: np.ndarray) -> None:
     atomic_write_with(path, writer, suffix=".png")
 
 
+def train_options(args):
+    """The ``TrainOptions`` of ``ptl splat train``'s flags (a flag left out keeps the option's default)."""
+    from ptl_core.splat.options import ModelOptions, OptimOptions, PriorOptions, TrainOptions
+
+    def given(**values):
+        return {name: value for name, value in values.items() if value is not None}
+
+    return TrainOptions(
+        gaussians=args.gaussians, iterations=args.iterations, long_side=args.size, device=args.device,
+        seed=args.seed, threads=args.threads,
+        model=ModelOptions(full_covariance=not args.diagonal, moving_mean=args.moving_mean,
+                           reflectance_labels=args.reflectance_labels, shading_channels=args.shading_channels),
+        optim=OptimOptions(lr_scale=args.lr_scale, **given(ssim_weight=args.ssim_weight)),
+        priors=PriorOptions(**given(shading_chroma=args.shading_chroma, reflectance_prior_days=args.prior_days,
+                                    reflectance_prior_lowpass=args.prior_lowpass, prior_decay=args.prior_decay)))
+
+
 def _train(args) -> int:
     from ptl_core.project import Project
-    from ptl_core.splat import evaluate, train
+    from ptl_core.splat import evaluate
+    from ptl_core.splat.step import train_project
 
-    options = train.TrainOptions(gaussians=args.gaussians, iterations=args.iterations, long_side=args.size,
-                                 device=args.device, seed=args.seed, full_covariance=not args.diagonal,
-                                 moving_mean=args.moving_mean, lr_scale=args.lr_scale,
-                                 reflectance_labels=args.reflectance_labels,
-                                 shading_channels=args.shading_channels,
-                                 **{name: value for name, value in (
-                                     ("ssim_weight", args.ssim_weight), ("shading_chroma", args.shading_chroma),
-                                     ("reflectance_prior_days", args.prior_days),
-                                     ("reflectance_prior_lowpass", args.prior_lowpass),
-                                     ("prior_decay", args.prior_decay)) if value is not None})
-    result = train.train_project(Project(args.project), options, holdout=args.holdout, restart=args.restart,
-                                 progress=True, project_id=project_id(Project(args.project)))
-    for note in result["skipped"]:
+    project = Project(args.project)
+    result = train_project(project, train_options(args), holdout=args.holdout, restart=args.restart,
+                           progress=True, project_id=project_id(project))
+    for note in result.skipped:
         print(f"skipped: {note}")
-    print(result["summary"])
-    if "heldout_scores" in result["report"]:
-        s = result["report"]["heldout_scores"]
+    print(result.summary())
+    scores = result.heldout_scores
+    if scores is not None:
         for name in evaluate.METHODS:
-            if name in s:
-                print(f"held-out {name:15s} PSNR {s[name]['psnr']:.2f} dB  SSIM {s[name]['ssim']:.3f}")
-    print(f"wrote {result['model_path']}, {result['export']}, {result['report_path']}")
+            if name in scores:
+                print(f"held-out {name:15s} PSNR {scores[name]['psnr']:.2f} dB  SSIM {scores[name]['ssim']:.3f}")
+    print(f"wrote {result.model_path}, {result.export_dir}, {result.report_path}")
     return 0
 
 
@@ -218,7 +226,8 @@ def run(args) -> int:
         print(f"wrote {args.out}")
         return 0
     if args.splat_command == "sweep":
-        from ptl_core.splat import relight as rl
+        # The module, not ``ptl_core.splat.relight`` (the package binds that name to the function).
+        from ptl_core.splat.relight import day_labels, render_sweep, write_video, year_labels
 
         cat = project.read("catalog")
         labels = project.read("labels")
@@ -228,11 +237,11 @@ def run(args) -> int:
         t_range = (cat["time"].min(), cat["time"].max())
         offset = float(cat["utc_offset"].median()) if cat["utc_offset"].notna().any() else 0.0
         if args.day:
-            raw = rl.day_labels(args.day, lat, lon, t_range, offset, args.cloud, args.frames)
+            raw = day_labels(args.day, lat, lon, t_range, offset, args.cloud, args.frames)
         else:
-            raw = rl.year_labels(args.year, args.hour, lat, lon, t_range, offset, args.cloud, args.frames)
-        frames = rl.render_sweep(model, raw, args.size)
-        rl.write_video(frames, args.out)
+            raw = year_labels(args.year, args.hour, lat, lon, t_range, offset, args.cloud, args.frames)
+        frames = render_sweep(model, raw, args.size)
+        write_video(frames, args.out)
         print(f"wrote {args.out} ({len(frames)} frames)")
         return 0
     raise ValueError(f"unknown splat action {args.splat_command}")

@@ -33,7 +33,7 @@ from pathlib import Path
 import torch
 from torch.autograd.function import once_differentiable
 
-from ptl_core.splat.raster import CUTOFF_Q, WINDOW_HALF_WIDTHS
+from ptl_core.splat._constants import CUTOFF_Q, WINDOW_HALF_WIDTHS
 
 log = logging.getLogger(__name__)
 

@@ -29,21 +29,11 @@ import pandas as pd
 
 from ptl_core.images import ImageReadError, read_image, srgb_to_linear
 from ptl_core.project import Project, ProjectError, as_project
+from ptl_core.splat._constants import LABEL_NORMALISATION, REFLECTANCE_LABELS, SHADING_LABELS
 from ptl_core.splat.model import LabelSpec
 
 log = logging.getLogger(__name__)
 
-# label -> (divisor, periodic)
-LABEL_NORMALISATION = {
-    "t": (1.0, False),
-    "sun_azimuth": (360.0, True),
-    "sun_altitude": (90.0, False),
-    "cloud_cover": (100.0, False),
-    "day_of_year": (366.0, True),
-    "time_of_day": (24.0, True),
-}
-REFLECTANCE_LABELS = ("t",)
-SHADING_LABELS = ("t", "sun_azimuth", "sun_altitude", "cloud_cover")
 
 
 class SplatDataError(ValueError):
@@ -56,6 +46,16 @@ def label_spec(names: Sequence[str]) -> LabelSpec:
     if unknown:
         raise SplatDataError(f"unknown label(s) {unknown}; known: {sorted(LABEL_NORMALISATION)}")
     return LabelSpec(tuple(names), tuple(LABEL_NORMALISATION[n][1] for n in names))
+
+
+def check_reflectance_labels(wanted: Sequence[str]) -> tuple[str, ...]:
+    """``wanted`` as a tuple if it can be reflectance's labels (known names, ``t`` first: the priors act
+    along it); else ``SplatDataError`` naming the problem."""
+    wanted = tuple(wanted)
+    if not wanted or wanted[0] != "t":
+        raise SplatDataError(f"reflectance labels must start with 't' (got {list(wanted)})")
+    label_spec(wanted)  # unknown names are an error naming them
+    return wanted
 
 
 def normalise_labels(raw: pd.DataFrame | dict, names: Sequence[str]) -> np.ndarray:

@@ -8,8 +8,6 @@ everywhere and inside cast shadows, next to Weiss (2001) computed on the same tr
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import torch
 
@@ -123,9 +121,10 @@ def choose_options(train: TrainingSet, options: TrainOptions, candidates: dict[s
     """Pick among option changes by how they reconstruct validation sessions taken from ``train``.
 
     ``n_validation`` sessions spread over time are held out of ``train``; a model is fitted for each of
-    ``candidates`` (name -> ``TrainOptions`` fields to change) on the rest and scored on them. The choice has
-    the best mean rank over PSNR, SSIM and (``with_lpips``) LPIPS, the first candidate on a tie. Sessions held
-    out for testing are never seen: only ``train`` is used. Returns (name, {name: validation scores}).
+    ``candidates`` (name -> option changes, flat names as ``TrainOptions.replace`` takes them) on the rest
+    and scored on them. The choice has the best mean rank over PSNR, SSIM and (``with_lpips``) LPIPS, the
+    first candidate on a tie. Sessions held out for testing are never seen: only ``train`` is used.
+    Returns (name, {name: validation scores}).
     """
     sessions = np.sort(train.sessions)
     if len(sessions) < n_validation + 2:
@@ -134,7 +133,7 @@ def choose_options(train: TrainingSet, options: TrainOptions, candidates: dict[s
     fit_set, val_set = train.split(sessions[pick].tolist())
     scores = {}
     for name, change in candidates.items():
-        model = fit(fit_set, replace(options, **change))
+        model = fit(fit_set, options.replace(**change))
         scores[name] = heldout_scores(model, fit_set, val_set, with_lpips=with_lpips)["splat"]
     metrics_used = [("psnr", True), ("ssim", True)] + ([("lpips", False)] if with_lpips else [])
     names = list(candidates)

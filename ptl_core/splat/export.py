@@ -64,6 +64,7 @@ import numpy as np
 import torch
 
 from ptl_core.project import atomic_write_bytes, atomic_write_json
+from ptl_core.splat._constants import CUTOFF_Q
 from ptl_core.splat.data import LABEL_NORMALISATION, TrainingSet
 from ptl_core.splat.model import SplatModel, ldl_matrices
 from ptl_core.splat.raster import conic_from_scales, rasterize_windows
@@ -129,7 +130,7 @@ def write_export(model: SplatModel, folder: str | Path, data: TrainingSet | None
         "sets": sets,
         "white_balance": {"w1": model.wb_hidden.weight.detach().tolist(), "b1": model.wb_hidden.bias.detach().tolist(),
                           "w2": model.wb_out.weight.detach().tolist(), "b2": model.wb_out.bias.detach().tolist()},
-        "exposure": exposure, "shading_log_clamp": list(SHADING_LOG_CLAMP), "cutoff_q": 9.0,
+        "exposure": exposure, "shading_log_clamp": list(SHADING_LOG_CLAMP), "cutoff_q": CUTOFF_Q,
         "bin": "splat.bin", "bytes": len(blob),
     }
     atomic_write_bytes(folder / "splat.bin", bytes(blob))

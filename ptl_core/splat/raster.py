@@ -39,8 +39,8 @@ import math
 
 import torch
 
-CUTOFF_Q = 9.0  # support: Mahalanobis distance squared <= 9 (3 sigma)
-WINDOW_HALF_WIDTHS = (2, 4, 8, 16, 32, 64, 128)
+from ptl_core.splat import compiled
+from ptl_core.splat._constants import CUTOFF_Q, WINDOW_HALF_WIDTHS
 
 
 def conic_from_scales(scales: torch.Tensor, angles: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -236,16 +236,12 @@ def rasterize_compiled(means: torch.Tensor, conic: torch.Tensor, amps: torch.Ten
     library cannot be built (``method="auto"`` falls back instead) and ``TypeError`` for other devices or
     dtypes.
     """
-    from ptl_core.splat import compiled  # imported here: it imports this module's constants
-
     return compiled.rasterize_compiled(means, conic, amps, half_width, height, width)
 
 
 def rasterize_auto(means: torch.Tensor, conic: torch.Tensor, amps: torch.Tensor, half_width: torch.Tensor,
                    height: int, width: int) -> torch.Tensor:
     """``rasterize_compiled`` where it applies (CPU float32, library available), else ``rasterize_windows``."""
-    from ptl_core.splat import compiled
-
     if compiled.supports(means, conic, amps, half_width) and compiled.available():
         return compiled.rasterize_compiled(means, conic, amps, half_width, height, width)
     return rasterize_windows(means, conic, amps, half_width, height, width)

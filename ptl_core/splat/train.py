@@ -1,6 +1,7 @@
-"""Fitting a ``SplatModel`` to a ``TrainingSet``: initialisation, the loss, densify/prune, checkpoints.
+"""Fitting a ``SplatModel`` to a ``TrainingSet`` (paper Sec. 6, time splatting): initialisation, the loss,
+the training loop, checkpoints.
 
-The pipeline (``fit``):
+The pipeline (``fit``; options in ``ptl_core.splat.options``):
 
 1. ``initialise``: Gaussians are placed where pixels change over time (paper 6.1.5): positions are drawn with
    probability ``uniform_share + (1 - uniform_share) * normalised temporal std``, each set with its own share
@@ -35,47 +36,40 @@ The pipeline (``fit``):
    so what varies with the sun must go to S. ``R_ref`` (``shadow_free_reference``) is, per pixel, a high
    percentile over the brightness-normalised captures within 0.15 in t of the capture: shadows only darken,
    so it sees past them, and it follows a reflectance change because only nearby times count (where Weiss's
-   one median over the whole sequence cannot). Both priors fall to ``prior_decay`` (0.3) of their weight
-   by the last step: they set the R/S split early, the data term then sharpens the fit (+0.9 dB held out
-   on the 24-capture toy set for a slightly larger in-shadow error, still well below Weiss). Measured on the
-   moving-shadow scenes (benchmarks/splat.py): without these two priors R keeps the shadows that most
-   captures share and loses to Weiss inside cast shadows; with them it wins there. The percentile alone
-   makes every surface's brightest moment S = 1: on the synthetic street's one-day set the facades, lit
-   only in the morning, then get their morning light as reflectance and Weiss is lower over whole images.
-   Two options (beyond the paper) fix that: ``reflectance_prior_days`` puts the window in days (capture
-   times known: 60 days is the whole of a one-day time-lapse and about 0.15 of a year), and
-   ``reflectance_prior_lowpass`` takes the estimate's large scales from Weiss over the same captures (the
-   median of log-gradients balances surfaces by what most captures agree on) and keeps the percentile's
-   fine ones (it sees past a shadow that most captures share). With RGB shading, reflectance over t and
-   cloud cover and ``prior_decay`` 0.1, ours is below Weiss on all three intrinsic errors of both street
-   sets and ahead of every baseline held out (benchmarks/splat.py, "street_prior"). On the toy scenes they
-   lose to Weiss inside cast shadows, where the defaults win: they are options, not the default.
+   one median over the whole sequence cannot). Without these two priors R keeps the shadows that most
+   captures share. Both fall to ``prior_decay`` of their weight by the last step: they set the R/S split
+   early, the data term then sharpens the fit.
+   The percentile alone makes every surface's brightest moment S = 1: a facade lit only in the morning then
+   gets its morning light as reflectance. Two options (beyond the paper) address that:
+   ``reflectance_prior_days`` puts the window in days (capture times known: 60 days is the whole of a one-day
+   time-lapse and about 0.15 of a year), and ``reflectance_prior_lowpass`` takes the estimate's large scales
+   from Weiss over the same captures (the median of log-gradients balances surfaces by what most captures
+   agree on) and keeps the percentile's fine ones (it sees past a shadow that most captures share). They
+   are options, not the default; ``benchmarks/splat.py`` ("street_prior") compares them.
    Reflectance is a Gaussian over ``t`` as in the paper; ``reflectance_labels=("t", "cloud_cover")`` (beyond
-   the paper) also lets it follow the weather: on the synthetic street the sky's clouds are colour (white on
-   blue) that the one-channel shading cannot carry; with SSIM weight 0.5 held-out PSNR rises by 1.3 / 0.3 dB
-   (year / one day) and LPIPS falls (0.216 -> 0.201, 0.028 -> 0.024). On the toy scenes, whose clouds only
-   dim the sun, it costs 0.7 / 3.3 dB, so it is not the default (benchmarks/splat.py, "reflectance_t_cloud").
+   the paper) also lets it follow the weather: a sky's clouds are colour (white on blue) that one-channel
+   shading cannot carry ("reflectance_t_cloud" in the benchmark).
    ``shading_channels=3`` (beyond the paper) makes S RGB: the light's colour, and the colour the weather
    changes, follow all four shading labels. ``shading_chroma`` keeps that colour near grey unless the data
-   needs it. On the street's sky, whose drifting clouds no label predicts, colour in S trades SSIM for
-   LPIPS: more colour looks more like a sky (LPIPS), less is closer to the smooth mean (SSIM). The chroma
-   weight sets the trade (swept in benchmarks/splat.py, "rgb_shading*"). Intrinsic scores split RGB shading
-   into its brightness and a colour that goes with the reflectance (``evaluate.grey_split``).
+   needs it; on a sky whose drifting clouds no label predicts, colour in S trades SSIM for LPIPS (more
+   colour looks more like a sky, less is closer to the smooth mean), and the weight sets the trade
+   ("rgb_shading*" in the benchmark). Intrinsic scores split RGB shading into its brightness and a colour
+   that goes with the reflectance (``evaluate.grey_split``).
 3. The first ``coarse_fraction`` of the steps run at half resolution (coarse-to-fine).
-4. Every ``densify_every`` steps until ``densify_until``: Gaussians whose contribution is negligible at every
-   training label vector are pruned; those with the largest accumulated image-space gradient are split in
-   two (half amplitude each, 0.8x size), up to ``max_gaussians``.
+4. Densification (``ptl_core.splat.densify.DensifyStrategy``): every ``densify.every`` steps until
+   ``densify.until``, Gaussians whose contribution is negligible at every training label vector are pruned;
+   those with the largest accumulated image-space gradient are split in two.
 5. A checkpoint is written every ``checkpoint_every`` steps (atomically); ``fit(..., checkpoint=path)``
    resumes from it when it exists and was made with the same options and data.
 
-Training stops with ``TrainingError`` naming the step if the loss or a parameter turns NaN/inf.
+Training stops with ``TrainingError`` naming the step if the loss or a parameter turns NaN/inf. Training a
+project's folder (``PROJECT/splat/``) is ``ptl_core.splat.step.train_project``.
 """
 
 from __future__ import annotations
 
 import hashlib
 import logging
-import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -88,13 +82,14 @@ import torch.nn.functional as F
 from ptl_core.metrics import ssim_map
 from ptl_core.project import atomic_path
 from ptl_core.splat.baselines import weiss_intrinsic
-from ptl_core.splat.data import REFLECTANCE_LABELS, SplatDataError, TrainingSet, label_spec
-from ptl_core.splat.model import (
-    ModelConfig,
-    SplatModel,
-    model_from_payload,
-    model_payload,
-)
+from ptl_core.splat.data import SplatDataError, TrainingSet, check_reflectance_labels, label_spec
+from ptl_core.splat.densify import DensifyStrategy
+from ptl_core.splat.model import ModelConfig, SplatModel, model_from_payload, model_payload
+from ptl_core.splat.options import DensifyOptions, ModelOptions, OptimOptions, PriorOptions, TrainOptions
+
+__all__ = ["DensifyOptions", "ModelOptions", "OptimOptions", "PriorOptions", "TrainOptions", "TrainReport",
+           "TrainingError", "fit", "initialise", "label_noise_std", "prior_window", "resolve_device",
+           "shadow_free_reference", "srgb_encode"]
 
 log = logging.getLogger(__name__)
 
@@ -118,16 +113,6 @@ def resolve_device(name: str) -> torch.device:
     return torch.device("cpu")
 
 
-def check_reflectance_labels(wanted: tuple[str, ...] | list[str]) -> tuple[str, ...]:
-    """``wanted`` as a tuple if it can be reflectance's labels (known names, ``t`` first: the priors act
-    along it); else ``SplatDataError`` naming the problem."""
-    wanted = tuple(wanted)
-    if not wanted or wanted[0] != "t":
-        raise SplatDataError(f"reflectance labels must start with 't' (got {list(wanted)})")
-    label_spec(wanted)  # unknown names are an error naming them
-    return wanted
-
-
 def reflectance_names_for(data: TrainingSet, wanted: tuple[str, ...] | list[str]) -> tuple[str, ...]:
     """The reflectance labels ``fit`` uses for ``data``: ``wanted`` (see ``check_reflectance_labels``) less
     those the data lacks (its shading labels say which it has)."""
@@ -137,78 +122,6 @@ def reflectance_names_for(data: TrainingSet, wanted: tuple[str, ...] | list[str]
         log.warning("reflectance labels %s are missing from the data; reflectance is over %s",
                     [n for n in wanted if n not in names], list(names))
     return names
-
-
-@dataclass
-class TrainOptions:
-    """Options of ``fit``; every one is recorded in checkpoints and models."""
-
-    gaussians: int = 20000
-    iterations: int = 3000
-    long_side: int = 256
-    device: str = "cpu"
-    seed: int = 0
-    full_covariance: bool = True
-    moving_mean: bool = False
-    reflectance_share: float = 0.5
-    reflectance_uniform_share: float = 0.6
-    shading_uniform_share: float = 0.2
-    ssim_weight: float = 0.3
-    label_noise: float = 0.3
-    reflectance_min_sigma_t: float = 0.08
-    shading_min_sigma: float = 0.03
-    initial_label_sigma: float = 0.25
-    gauge_weight: float = 1.0
-    shading_l1: float = 0.0
-    exposure_weight: float = 1.0
-    coarse_fraction: float = 0.3
-    densify_every: int = 250
-    densify_until: float = 0.6
-    densify_fraction: float = 0.05
-    max_gaussians: int | None = None
-    checkpoint_every: int = 250
-    min_weight: float = 1e-3
-    lr_scale: float = 1.0
-    # 1: torch's OpenMP threads spin at barriers and collapse (20x slower, measured) when the 2 cores are
-    # shared with other work; pass 2 on an idle machine.
-    threads: int | None = 1
-    method: str = "auto"  # rasteriser: "auto" is the compiled one on CPU where it builds, else "windows"
-    # Loss on sRGB-encoded values (as scored and as seen), not linear light: dark regions such as cast
-    # shadows otherwise weigh a fraction of bright ones.
-    loss_space: str = "srgb"
-    # L1 of the reflectance's derivative along capture time (a total-variation prior over t): reflectance is
-    # piecewise constant in time (it changes when something is built or painted), shadows are not.
-    reflectance_tv: float = 0.1
-    # Reflectance colours start at a high percentile over nearby times (``shadow_free_reference``), not at
-    # one random capture that may hold a shadow; 0 keeps the one-capture start.
-    reflectance_init_percentile: float = 80.0
-    # L1 of log R against the shadow-free estimate of each capture (``shadow_free_reference``), up to scale.
-    reflectance_prior: float = 0.3
-    reflectance_prior_percentile: float = 90.0
-    # Half-width in t of the captures the shadow-free estimate of a capture looks at (0.5 on the one-day
-    # street set: lower reflectance error, 0.5 dB lower held-out PSNR; measured, not the default).
-    reflectance_prior_window: float = 0.15
-    # Large scales of the estimate from Weiss over the same captures (Gaussian sigma, fraction of the long
-    # side; 0: the percentile alone). See ``shadow_free_reference``.
-    reflectance_prior_lowpass: float = 0.0
-    # The window in days instead, where the data knows its capture times (``TrainingSet.capture_days``):
-    # reflectance changes over weeks whether the time-lapse spans a day or years, and a window in t (a
-    # fraction of the span) is hours on a one-day time-lapse, where the facades' morning sun then looks
-    # like reflectance. None: ``reflectance_prior_window`` in t.
-    reflectance_prior_days: float | None = None
-    # Both reflectance priors fall geometrically to this fraction of their weight by the last step: they set
-    # the R/S split early, then let the data term sharpen the fit.
-    prior_decay: float = 0.3
-    # The labels reflectance is a Gaussian over; "t" first (the priors act along it). Adding "cloud_cover"
-    # lets what the weather changes in colour (the sky's clouds over its blue) go to R, which the one-channel
-    # shading cannot carry; a label the data lacks is left out with a warning.
-    reflectance_labels: tuple[str, ...] = REFLECTANCE_LABELS
-    # 1: grey shading, as in the paper. 3 (beyond the paper): RGB shading, so the light's colour (and what
-    # the weather changes in colour) can follow all the shading labels; ``shading_chroma`` is an L1 on its
-    # colour (log S minus its channel mean) that keeps it grey unless the data asks for colour (no effect on
-    # grey shading). Its weight trades SSIM for LPIPS on the street's unpredictable clouds (benchmarks).
-    shading_channels: int = 1
-    shading_chroma: float = 0.5
 
 
 @dataclass
@@ -328,11 +241,11 @@ def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, 
 
 def prior_window(data: TrainingSet, options: TrainOptions) -> tuple[np.ndarray, float]:
     """(capture times, half-width) of the shadow-free estimate's window: days where
-    ``options.reflectance_prior_days`` is set and the data has capture days, else ``t``."""
-    days = data.capture_days
-    if options.reflectance_prior_days is not None and days is not None:
-        return days, float(options.reflectance_prior_days)
-    return data.reflectance_labels[:, 0], float(options.reflectance_prior_window)
+    ``options.priors.reflectance_prior_days`` is set and the data has capture days, else ``t``."""
+    days, priors = data.capture_days, options.priors
+    if priors.reflectance_prior_days is not None and days is not None:
+        return days, float(priors.reflectance_prior_days)
+    return data.reflectance_labels[:, 0], float(priors.reflectance_prior_window)
 
 
 def _sample_positions(prob: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -350,11 +263,12 @@ def _sample_positions(prob: np.ndarray, n: int, rng: np.random.Generator) -> tup
 def initialise(data: TrainingSet, options: TrainOptions, images: np.ndarray, masks: np.ndarray) -> SplatModel:
     """A model placed by change (see the module docstring); ``images``/``masks`` at training size."""
     rng = np.random.default_rng(options.seed)
+    mo = options.model
     m, h, w = masks.shape
     h0, w0 = data.canvas_size
     to_canvas = max(h0, w0) / max(h, w)
     r_spec, s_spec = label_spec(data.reflectance_names), label_spec(data.shading_names)
-    n_r = max(1, int(round(options.gaussians * options.reflectance_share)))
+    n_r = max(1, int(round(options.gaussians * mo.reflectance_share)))
     n_s = max(1, options.gaussians - n_r)
     cover = masks.sum(0)
     weights = masks[..., None].astype(np.float32)
@@ -367,19 +281,19 @@ def initialise(data: TrainingSet, options: TrainOptions, images: np.ndarray, mas
     config = ModelConfig(
         canvas_height=int(h0), canvas_width=int(w0),
         reflectance_labels=r_spec.to_dict(), shading_labels=s_spec.to_dict(),
-        n_reflectance=n_r, n_shading=n_s, n_images=m, shading_channels=options.shading_channels,
-        reflectance_options={"full_covariance": options.full_covariance, "moving_mean": options.moving_mean,
-                             "min_label_sigma": (options.reflectance_min_sigma_t,) * r_spec.dim,
+        n_reflectance=n_r, n_shading=n_s, n_images=m, shading_channels=mo.shading_channels,
+        reflectance_options={"full_covariance": mo.full_covariance, "moving_mean": mo.moving_mean,
+                             "min_label_sigma": (mo.reflectance_min_sigma_t,) * r_spec.dim,
                              "max_scale": 0.08 * max(h0, w0)},
-        shading_options={"full_covariance": options.full_covariance, "moving_mean": options.moving_mean,
-                         "min_label_sigma": (options.shading_min_sigma,) * s_spec.dim,
+        shading_options={"full_covariance": mo.full_covariance, "moving_mean": mo.moving_mean,
+                         "min_label_sigma": (mo.shading_min_sigma,) * s_spec.dim,
                          "max_scale": 0.08 * max(h0, w0)},
     )
     model = SplatModel(config)
     r_labels, s_labels = data.reflectance_labels, data.shading_labels
     with torch.no_grad():
-        for gset, n, share, labels in ((model.reflectance, n_r, options.reflectance_uniform_share, r_labels),
-                                       (model.shading, n_s, options.shading_uniform_share, s_labels)):
+        for gset, n, share, labels in ((model.reflectance, n_r, mo.reflectance_uniform_share, r_labels),
+                                       (model.shading, n_s, mo.shading_uniform_share, s_labels)):
             prob = covered * (share + (1 - share) * change)
             pos, density = _sample_positions(prob, n, rng)
             sigma = 0.7 / np.sqrt(density)  # training pixels
@@ -389,15 +303,15 @@ def initialise(data: TrainingSet, options: TrainOptions, images: np.ndarray, mas
             gset.angles.copy_(torch.from_numpy(rng.uniform(0, np.pi, n).astype(np.float32)))
             gset.label_mean.copy_(torch.from_numpy(labels[src]))
             floor2 = gset.min_sigma2
-            gset.label_log_d.copy_(torch.log((options.initial_label_sigma ** 2 - floor2).clamp(min=1e-6))
+            gset.label_log_d.copy_(torch.log((mo.initial_label_sigma ** 2 - floor2).clamp(min=1e-6))
                                    .expand(n, -1))
             if gset is model.reflectance:
                 xi = np.clip(np.round(pos[:, 0]).astype(int), 0, w - 1)
                 yi = np.clip(np.round(pos[:, 1]).astype(int), 0, h - 1)
-                if options.reflectance_init_percentile > 0:
+                if mo.reflectance_init_percentile > 0:
                     when, window = prior_window(data, options)
-                    ref = shadow_free_reference(images, masks, when, options.reflectance_init_percentile, window,
-                                                lowpass=options.reflectance_prior_lowpass)
+                    ref = shadow_free_reference(images, masks, when, mo.reflectance_init_percentile, window,
+                                                lowpass=options.priors.reflectance_prior_lowpass)
                     colour = ref[src, yi, xi]
                 else:
                     colour = np.where(masks[src, yi, xi][:, None], images[src, yi, xi], mean[yi, xi])
@@ -410,7 +324,7 @@ def initialise(data: TrainingSet, options: TrainOptions, images: np.ndarray, mas
 
 
 def _param_groups(model: SplatModel, options: TrainOptions) -> list[dict]:
-    s = options.lr_scale
+    s = options.optim.lr_scale
     px = max(model.canvas_size) / 256.0  # learning rates of pixel quantities scale with the canvas
     groups = []
     for gset, amp_lr in ((model.reflectance, 0.01), (model.shading, 0.02)):
@@ -432,62 +346,91 @@ def _param_groups(model: SplatModel, options: TrainOptions) -> list[dict]:
     return groups
 
 
-def _densify(model: SplatModel, grad_acc: dict, options: TrainOptions, r_labels, s_labels, cap: int,
-             gen: torch.Generator) -> None:
-    """Prune negligible Gaussians, split the highest-gradient ones (see the module docstring)."""
-    for gset, labels in ((model.reflectance, r_labels), (model.shading, s_labels)):
-        with torch.no_grad():
-            w, _ = gset.label_terms_all(labels)
-            contrib = (gset.amps.abs().amax(1)[:, None] * w).amax(1)
-            keep = contrib >= options.min_weight
-            acc, cnt = grad_acc[id(gset)]
-            score = torch.where(keep, acc / cnt.clamp(min=1), torch.zeros_like(acc))
-            room = cap // 2 - int(keep.sum())
-            n_split = max(0, min(room, int(options.densify_fraction * gset.count)))
-            split = torch.zeros_like(keep)
-            if n_split > 0:
-                split[torch.topk(score, n_split).indices] = True
-                split &= score > 0
-            keep_idx = torch.nonzero(keep).squeeze(1)
-            split_idx = torch.nonzero(split).squeeze(1)
-            gset.select(torch.cat([keep_idx, split_idx]))
-            if split_idx.numel():
-                n_keep = keep_idx.numel()
-                new = torch.arange(n_keep, n_keep + split_idx.numel())
-                old = torch.searchsorted(keep_idx, split_idx)  # the kept copy of each split Gaussian
-                scales = gset.scales()[old]
-                jitter = torch.randn(new.numel(), 2, generator=gen).to(scales.device) * scales * 0.5
-                gset.means[new] += jitter
-                gset.means[old] -= jitter
-                gset.log_scales[new] += math.log(0.8)
-                gset.log_scales[old] += math.log(0.8)
-                gset.amps[new] *= 0.5 / 0.64  # half each, compensating the smaller footprint
-                gset.amps[old] *= 0.5 / 0.64
-        dev = gset.means.device
-        grad_acc[id(gset)] = (torch.zeros(gset.count, device=dev), torch.zeros(gset.count, device=dev))
-
-
 def _fingerprint(data: TrainingSet, options: TrainOptions) -> str:
     h = hashlib.sha1()
     h.update(np.ascontiguousarray(data.reflectance_labels).tobytes())
     h.update(np.ascontiguousarray(data.shading_labels).tobytes())
     h.update(str(data.images.shape).encode())
-    if options.reflectance_prior_days is not None and data.capture_days is not None:
+    if options.priors.reflectance_prior_days is not None and data.capture_days is not None:
         h.update(data.capture_days.tobytes())
-    opts = asdict(options)
+    opts = options.flat()  # the flat names: checkpoints from before the options were grouped still resume
     for k in ("device", "checkpoint_every", "threads", "iterations", "method"):
         opts.pop(k)  # these may change between a run and its resume (the rasterisers agree to float tolerance)
     h.update(repr(sorted(opts.items())).encode())
     return h.hexdigest()
 
 
-def _save_checkpoint(path: Path, model, opt, step, fingerprint, report, project_id, grad_acc) -> None:
-    stats = [[t.cpu() for t in grad_acc[id(g)]] for g in (model.reflectance, model.shading)]
+def _save_checkpoint(path: Path, model: SplatModel, opt: torch.optim.Optimizer, step: int, fingerprint: str,
+                     report: TrainReport, project_id: str | None, densify: DensifyStrategy) -> None:
     payload = model_payload(model, project_id, {
         "checkpoint": {"step": step, "fingerprint": fingerprint, "optimizer": opt.state_dict(),
-                       "report": asdict(report), "grad_stats": stats}})
+                       "report": asdict(report), "grad_stats": densify.state_dict()}})
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
+
+
+def _check_data(data: TrainingSet) -> None:
+    if len(data) < 2:
+        raise SplatDataError(f"time splatting needs at least 2 training images, got {len(data)}")
+    if not np.isfinite(data.images).all():
+        raise SplatDataError("training images contain NaN or infinite values")
+    for name, lab in (("reflectance", data.reflectance_labels), ("shading", data.shading_labels)):
+        if not np.isfinite(lab).all():
+            raise SplatDataError(f"{name} labels contain NaN; fill or drop them first (see ptl_core.splat.data)")
+
+
+def _targets(data: TrainingSet, options: TrainOptions, images: np.ndarray, masks: np.ndarray, model: SplatModel,
+             device: torch.device) -> tuple[tuple, tuple]:
+    """(full, coarse) training targets: images (M, 3, H, W), masks (M, 1, H, W) and, where the reflectance
+    prior is on, the shadow-free estimates (M, 3, H, W)."""
+    full = (torch.from_numpy(images).permute(0, 3, 1, 2).contiguous().to(device),
+            torch.from_numpy(masks).to(device)[:, None].float())
+    # Coarse targets at exactly the size the model renders for half the long side (odd sizes round there,
+    # where a 2x2 pooling would floor).
+    coarse_size = model.output_size(max(images.shape[1:3]) // 2)[:2]
+
+    def halve(x):
+        return F.interpolate(x, size=coarse_size, mode="area")
+
+    coarse = (halve(full[0]), (halve(full[1]) > 0.99).float())
+    priors = options.priors
+    if priors.reflectance_prior > 0:
+        when, window = prior_window(data, options)
+        ref = torch.from_numpy(shadow_free_reference(images, masks, when, priors.reflectance_prior_percentile,
+                                                     window, lowpass=priors.reflectance_prior_lowpass))
+        ref = ref.permute(0, 3, 1, 2).contiguous().to(device)
+        full, coarse = (*full, ref), (*coarse, halve(ref))
+    return full, coarse
+
+
+def _loss(model: SplatModel, out: dict, target: torch.Tensor, mask: torch.Tensor, reference: torch.Tensor | None,
+          j: int, options: TrainOptions, prior_scale: float) -> torch.Tensor:
+    """The training loss of one render (the module docstring's formula); ``prior_scale`` multiplies the
+    reflectance priors."""
+    optim, priors = options.optim, options.priors
+    pred = out["image"]
+    if optim.loss_space == "srgb":
+        pred, target = srgb_encode(pred), srgb_encode(target)
+    covered = mask.sum().clamp(min=1)
+    l1 = ((pred - target).abs() * mask).sum() / (covered * 3)
+    ssim = (ssim_map(pred * mask, target * mask) * mask[0]).sum() / covered
+    log_s = torch.log(out["shading"])
+    chroma = log_s - log_s.mean(0, keepdim=True)  # zero for grey shading
+    log_s = log_s.mean(0, keepdim=True)  # the gauge and the L1 act on the brightness part
+    reflectance_priors = 0.0
+    if priors.reflectance_tv > 0:
+        reflectance_priors = (prior_scale * priors.reflectance_tv * (out["reflectance_rate"].abs() * mask).sum()
+                              / (covered * 3))
+    if priors.reflectance_prior > 0:
+        d = torch.log(out["reflectance"].clamp(min=1e-4)) - torch.log(reference.clamp(min=1e-4))
+        d = d - d[:, mask[0] > 0].median().detach()  # up to scale
+        reflectance_priors = (reflectance_priors
+                              + prior_scale * priors.reflectance_prior * (d.abs() * mask).sum() / (covered * 3))
+    return ((1 - optim.ssim_weight) * l1 + optim.ssim_weight * (1 - ssim) + reflectance_priors
+            + priors.gauge_weight * ((log_s * mask).sum() / covered) ** 2
+            + priors.shading_l1 * (log_s.abs() * mask).sum() / covered
+            + priors.shading_chroma * (chroma.abs() * mask).sum() / (covered * chroma.shape[0])
+            + priors.exposure_weight * torch.log(model.exposure(j)) ** 2)
 
 
 def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str | Path | None = None,
@@ -506,20 +449,12 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         Recorded in checkpoints so a model from another project is refused later.
     """
     options = options or TrainOptions()
-    if len(data) < 2:
-        raise SplatDataError(f"time splatting needs at least 2 training images, got {len(data)}")
-    if not np.isfinite(data.images).all():
-        raise SplatDataError("training images contain NaN or infinite values")
-    for name, lab in (("reflectance", data.reflectance_labels), ("shading", data.shading_labels)):
-        if not np.isfinite(lab).all():
-            raise SplatDataError(f"{name} labels contain NaN; fill or drop them first (see ptl_core.splat.data)")
-    if options.shading_channels not in (1, 3):
-        raise SplatDataError(f"shading_channels must be 1 (grey) or 3 (RGB), got {options.shading_channels}")
+    _check_data(data)
     device = resolve_device(options.device)
-    if options.reflectance_prior_days is not None and data.capture_days is None:
+    if options.priors.reflectance_prior_days is not None and data.capture_days is None:
         log.warning("reflectance_prior_days is set but the training set has no capture times; the prior's "
-                    "window is reflectance_prior_window = %s in t", options.reflectance_prior_window)
-    r_names = reflectance_names_for(data, options.reflectance_labels)
+                    "window is reflectance_prior_window = %s in t", options.priors.reflectance_prior_window)
+    r_names = reflectance_names_for(data, options.model.reflectance_labels)
     if r_names != data.reflectance_names:
         data = replace(data, reflectance_names=r_names)
     if options.threads:
@@ -528,8 +463,7 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
     fingerprint = _fingerprint(data, options)
     report = TrainReport()
     start = 0
-    opt_state = None
-    grad_stats = None
+    info = {}
     checkpoint = Path(checkpoint) if checkpoint is not None else None
     if checkpoint is not None and checkpoint.exists():
         payload = torch.load(checkpoint, map_location="cpu", weights_only=True)
@@ -539,8 +473,6 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
                                 "start over, or run with the same options to resume")
         model = model_from_payload(payload, str(checkpoint), project_id)
         start = int(info["step"])
-        opt_state = info["optimizer"]
-        grad_stats = info.get("grad_stats")
         report = TrainReport(**info["report"])
         report.resumed_from = start
         log.info("resuming from %s at step %d", checkpoint, start)
@@ -550,38 +482,22 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
 
     r_labels = torch.from_numpy(data.reflectance_labels).to(device)
     s_labels = torch.from_numpy(data.shading_labels).to(device)
+    noise = options.optim.label_noise
     r_noise = torch.from_numpy(label_noise_std(data.reflectance_labels, np.array(model.reflectance.spec.periodic),
-                                               options.label_noise)).to(device)
+                                               noise)).to(device)
     s_noise = torch.from_numpy(label_noise_std(data.shading_labels, np.array(model.shading.spec.periodic),
-                                               options.label_noise)).to(device)
-    full = (torch.from_numpy(images).permute(0, 3, 1, 2).contiguous().to(device),
-            torch.from_numpy(masks).to(device)[:, None].float())
-    # Coarse targets at exactly the size the model renders for half the long side (odd sizes round there,
-    # where a 2x2 pooling would floor).
-    coarse_size = model.output_size(max(images.shape[1:3]) // 2)[:2]
-
-    def halve(x):
-        return F.interpolate(x, size=coarse_size, mode="area")
-
-    coarse = (halve(full[0]), (halve(full[1]) > 0.99).float())
-    if options.reflectance_prior > 0:
-        when, window = prior_window(data, options)
-        ref = torch.from_numpy(shadow_free_reference(images, masks, when, options.reflectance_prior_percentile,
-                                                     window, lowpass=options.reflectance_prior_lowpass))
-        ref = ref.permute(0, 3, 1, 2).contiguous().to(device)
-        full, coarse = (*full, ref), (*coarse, halve(ref))
-    cap = options.max_gaussians or int(1.25 * options.gaussians)
+                                               noise)).to(device)
+    full, coarse = _targets(data, options, images, masks, model, device)
     opt = torch.optim.Adam(_param_groups(model, options), eps=1e-15)
     base_lrs = [g["lr"] for g in opt.param_groups]  # before loading a checkpoint's (decayed) rates
-    if opt_state is not None:
-        opt.load_state_dict(opt_state)
-    grad_acc = {id(g): (torch.zeros(g.count, device=device), torch.zeros(g.count, device=device))
-                for g in (model.reflectance, model.shading)}
-    n_coarse = int(options.coarse_fraction * options.iterations)
-    densify_stop = int(options.densify_until * options.iterations)
-    if grad_stats is not None:
-        for gset, (acc, cnt) in zip((model.reflectance, model.shading), grad_stats, strict=True):
-            grad_acc[id(gset)] = (acc.to(device), cnt.to(device))
+    if "optimizer" in info:
+        opt.load_state_dict(info["optimizer"])
+    densify = DensifyStrategy(options.densify, options.iterations, options.gaussians, options.model.min_weight,
+                              options.seed, r_labels, s_labels)
+    densify.reset(model)
+    if info.get("grad_stats") is not None:
+        densify.load_state_dict(info["grad_stats"], device)
+    n_coarse = int(options.optim.coarse_fraction * options.iterations)
     m = len(data)
     bar = None
     if progress:
@@ -590,7 +506,6 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         bar = tqdm(total=options.iterations, initial=start, desc="splat train", unit="step")
     t0 = time.perf_counter()
     loss_value = float("nan")
-    step = start
     for step in range(start, options.iterations):
         # Order and noise depend only on (seed, step): a resumed run sees what the killed run would have.
         perm = np.random.default_rng(options.seed * 100003 + step // m).permutation(m)
@@ -602,34 +517,14 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         target, mask = target_set[0][j], target_set[1][j]
         h, w = target.shape[1:]
         frac = step / max(1, options.iterations - 1)
-        prior_scale = options.prior_decay ** frac
         for group, base in zip(opt.param_groups, base_lrs, strict=True):
             decay = 0.1 ** frac if group.get("name") == "means" else 1.0
             group["lr"] = base * decay
         out = model.render(r_labels[j] + lr_noise, s_labels[j] + ls_noise, long_side=max(h, w), image_index=j,
-                           min_weight=options.min_weight, method=options.method,
-                           reflectance_rate=options.reflectance_tv > 0)
-        pred = out["image"]
-        if options.loss_space == "srgb":
-            pred, target = srgb_encode(pred), srgb_encode(target)
-        covered = mask.sum().clamp(min=1)
-        l1 = ((pred - target).abs() * mask).sum() / (covered * 3)
-        ssim = (ssim_map(pred * mask, target * mask) * mask[0]).sum() / covered
-        log_s = torch.log(out["shading"])
-        chroma = log_s - log_s.mean(0, keepdim=True)  # zero for grey shading
-        log_s = log_s.mean(0, keepdim=True)  # the gauge and the L1 act on the brightness part
-        priors = 0.0  # the reflectance priors, both scaled by prior_scale
-        if options.reflectance_tv > 0:
-            priors = prior_scale * options.reflectance_tv * (out["reflectance_rate"].abs() * mask).sum() / (covered * 3)
-        if options.reflectance_prior > 0:
-            d = torch.log(out["reflectance"].clamp(min=1e-4)) - torch.log(target_set[2][j].clamp(min=1e-4))
-            d = d - d[:, mask[0] > 0].median().detach()  # up to scale
-            priors = priors + prior_scale * options.reflectance_prior * (d.abs() * mask).sum() / (covered * 3)
-        loss = ((1 - options.ssim_weight) * l1 + options.ssim_weight * (1 - ssim) + priors
-                + options.gauge_weight * ((log_s * mask).sum() / covered) ** 2
-                + options.shading_l1 * (log_s.abs() * mask).sum() / covered
-                + options.shading_chroma * (chroma.abs() * mask).sum() / (covered * chroma.shape[0])
-                + options.exposure_weight * torch.log(model.exposure(j)) ** 2)
+                           min_weight=options.model.min_weight, method=options.method,
+                           reflectance_rate=options.priors.reflectance_tv > 0)
+        loss = _loss(model, out, target, mask, target_set[2][j] if len(target_set) > 2 else None, j, options,
+                     options.priors.prior_decay ** frac)
         if not torch.isfinite(loss):
             raise TrainingError(f"training diverged at step {step}: the loss is {loss.item()} "
                                 f"(image index {j}); try a smaller --lr-scale")
@@ -637,20 +532,8 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         loss.backward()
         opt.step()
         loss_value = float(loss.detach())
-        with torch.no_grad():
-            for gset in (model.reflectance, model.shading):
-                gm = gset.means.grad
-                if gm is None:
-                    continue
-                if not torch.isfinite(gset.means).all() or not torch.isfinite(gset.amps).all():
-                    raise TrainingError(f"training diverged at step {step}: a parameter became NaN")
-                acc, cnt = grad_acc[id(gset)]
-                norm = gm.norm(dim=1)
-                acc += norm
-                cnt += (norm > 0).float()
-        if (options.densify_every and step > 0 and step % options.densify_every == 0 and step < densify_stop):
-            gen = torch.Generator().manual_seed(options.seed * 7919 + step)
-            _densify(model, grad_acc, options, r_labels, s_labels, cap, gen)
+        _check_parameters(model, step)
+        if densify.step_post_backward(model, step):  # the sets changed: a fresh optimiser for them
             opt = torch.optim.Adam(_param_groups(model, options), eps=1e-15)
             base_lrs = [g["lr"] for g in opt.param_groups]
         if step % 50 == 0:
@@ -662,7 +545,7 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         if (checkpoint is not None and options.checkpoint_every and (step + 1) % options.checkpoint_every == 0
                 and step + 1 < options.iterations):
             report.steps = step + 1
-            _save_checkpoint(checkpoint, model, opt, step + 1, fingerprint, report, project_id, grad_acc)
+            _save_checkpoint(checkpoint, model, opt, step + 1, fingerprint, report, project_id, densify)
     if bar is not None:
         bar.close()
     elapsed = time.perf_counter() - t0
@@ -673,57 +556,15 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
     report.final_loss = loss_value
     report.n_reflectance, report.n_shading = model.reflectance.count, model.shading.count
     model.report = report
-    model.train_options = asdict(options)
+    model.train_options = options.flat()
     return model
 
 
-def train_project(project, options: TrainOptions | None = None, holdout: list[int] | tuple = (),
-                  restart: bool = False, progress: bool = True, project_id: str | None = None) -> dict:
-    """Fit a model to a project's panoramas and write ``PROJECT/splat/`` (``model.pt``, ``export/``,
-    ``report.json``); what ``ptl splat train`` and the pipeline's splat step run.
-
-    Held-out sessions are never shown to training and are scored against the baselines. A checkpoint left by
-    a killed run is resumed (``restart`` starts over); a previous model is kept as ``model.prev.pt``.
-
-    Returns
-    -------
-    dict with ``report`` (as written to report.json), ``summary`` (one line), ``skipped`` (images left out of
-    the training set, with reasons), ``model_path``, ``export`` and ``report_path``.
-    """
-    import os
-
-    from ptl_core.project import as_project, atomic_write_json
-    from ptl_core.splat import data as sdata
-    from ptl_core.splat import evaluate, export
-    from ptl_core.splat.model import save_model
-
-    project = as_project(project)
-    options = options or TrainOptions()
-    full = sdata.load_project(project, long_side=options.long_side)
-    holdout = list(holdout)
-    tr, held = full.split(holdout) if holdout else (full, None)
-    resolve_device(options.device)  # fail before any work
-    ckpt = project.splat_dir / "checkpoint.pt"
-    if restart and ckpt.exists():
-        ckpt.unlink()
-    model = fit(tr, options, checkpoint=ckpt, progress=progress, project_id=project_id)
-    model_path = project.splat_dir / "model.pt"
-    if model_path.exists():  # keep the previous model rather than overwrite it silently
-        os.replace(model_path, project.splat_dir / "model.prev.pt")
-    save_model(model, model_path, project_id=project_id)
-    export_dir = project.splat_dir / "export"
-    export.write_export(model, export_dir, tr)
-    report = {"train": asdict(model.report), "options": asdict(options), "holdout": holdout,
-              "training_sessions": tr.sessions.tolist()}
-    if held is not None and len(held):
-        report["heldout_scores"] = evaluate.heldout_scores(model.cpu(), tr, held)
-    report_path = project.splat_dir / "report.json"
-    atomic_write_json(report_path, report)
-    if ckpt.exists():
-        ckpt.unlink()  # finished: the next train starts fresh (the model is saved)
-    r = model.report
-    summary = (f"trained {r.steps} steps in {r.seconds:.0f} s ({r.steps_per_second:.2f} steps/s), "
-               f"{r.n_reflectance} reflectance + {r.n_shading} shading Gaussians, final loss {r.final_loss:.4f}"
-               + (f" (resumed at step {r.resumed_from})" if r.resumed_from else ""))
-    return {"report": report, "summary": summary, "skipped": list(full.skipped), "model_path": model_path,
-            "export": export_dir, "report_path": report_path}
+def _check_parameters(model: SplatModel, step: int) -> None:
+    """``TrainingError`` naming the step when a Gaussian parameter became NaN/inf."""
+    with torch.no_grad():
+        for gset in (model.reflectance, model.shading):
+            if gset.means.grad is None:
+                continue
+            if not torch.isfinite(gset.means).all() or not torch.isfinite(gset.amps).all():
+                raise TrainingError(f"training diverged at step {step}: a parameter became NaN")

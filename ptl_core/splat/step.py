@@ -1,0 +1,108 @@
+"""Time splatting as a project step: fit a model to a project's panoramas and write ``PROJECT/splat/``.
+
+``train_project`` is what ``ptl splat train`` and the pipeline's splat step run: the training set from the
+project's stitched sessions (``ptl_core.splat.data.load_project``), ``fit`` (paper Sec. 6, time splatting)
+on all but the held-out sessions, the model, its browser export, and ``report.json`` with the held-out
+scores against the baselines (``ptl_core.splat.evaluate``).
+
+Files in ``PROJECT/splat/``: ``checkpoint.pt`` while training (a killed run resumes from it), ``model.pt``
+(the previous one kept as ``model.prev.pt``), ``export/`` (``splat.json`` + ``splat.bin``) and
+``report.json`` (``train``: the ``TrainReport``; ``options``: every option under its flat name;
+``holdout``; ``training_sessions``; ``heldout_scores`` where sessions were held out).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from ptl_core.project import Project, as_project, atomic_write_json
+from ptl_core.splat import data as sdata
+from ptl_core.splat import evaluate, export
+from ptl_core.splat.model import save_model
+from ptl_core.splat.train import TrainOptions, TrainReport, fit, resolve_device
+
+
+@dataclass
+class TrainResult:
+    """What ``train_project`` did and wrote.
+
+    Attributes
+    ----------
+    model_path, export_dir, report_path : Path
+        ``PROJECT/splat/model.pt``, ``export/`` and ``report.json``.
+    report : dict
+        What ``report.json`` holds.
+    train : TrainReport
+        Steps, time, final loss, Gaussian counts, the step a run resumed at.
+    skipped : list of str
+        Images left out of the training set, each with its reason.
+    """
+
+    model_path: Path
+    export_dir: Path
+    report_path: Path
+    report: dict
+    train: TrainReport
+    skipped: list[str] = field(default_factory=list)
+
+    @property
+    def heldout_scores(self) -> dict | None:
+        """Held-out scores of the model and the baselines (``evaluate.heldout_scores``), None without
+        held-out sessions."""
+        return self.report.get("heldout_scores")
+
+    def summary(self) -> str:
+        """One line: steps, time, Gaussians, final loss (and where a resumed run started)."""
+        r = self.train
+        return (f"trained {r.steps} steps in {r.seconds:.0f} s ({r.steps_per_second:.2f} steps/s), "
+                f"{r.n_reflectance} reflectance + {r.n_shading} shading Gaussians, final loss {r.final_loss:.4f}"
+                + (f" (resumed at step {r.resumed_from})" if r.resumed_from else ""))
+
+
+def train_project(project: Project | str | Path, options: TrainOptions | None = None,
+                  holdout: Sequence[int] = (), restart: bool = False, progress: bool = True,
+                  project_id: str | None = None) -> TrainResult:
+    """Fit a model to a project's panoramas and write ``PROJECT/splat/`` (see the module docstring).
+
+    Parameters
+    ----------
+    project : Project or path
+    options : TrainOptions
+    holdout : sessions
+        Never shown to training; scored against the baselines.
+    restart : bool
+        Ignore a checkpoint left by a killed run (by default it is resumed).
+    progress : bool
+        Show a progress bar.
+    project_id : str, optional
+        Recorded in the model so a model from another project is refused later.
+    """
+    project = as_project(project)
+    options = options or TrainOptions()
+    full = sdata.load_project(project, long_side=options.long_side)
+    holdout = list(holdout)
+    tr, held = full.split(holdout) if holdout else (full, None)
+    resolve_device(options.device)  # fail before any work
+    ckpt = project.splat_dir / "checkpoint.pt"
+    if restart and ckpt.exists():
+        ckpt.unlink()
+    model = fit(tr, options, checkpoint=ckpt, progress=progress, project_id=project_id)
+    model_path = project.splat_dir / "model.pt"
+    if model_path.exists():  # keep the previous model rather than overwrite it silently
+        os.replace(model_path, project.splat_dir / "model.prev.pt")
+    save_model(model, model_path, project_id=project_id)
+    export_dir = project.splat_dir / "export"
+    export.write_export(model, export_dir, tr)
+    report = {"train": asdict(model.report), "options": options.flat(), "holdout": holdout,
+              "training_sessions": tr.sessions.tolist()}
+    if held is not None and len(held):
+        report["heldout_scores"] = evaluate.heldout_scores(model.cpu(), tr, held)
+    report_path = project.splat_dir / "report.json"
+    atomic_write_json(report_path, report)
+    if ckpt.exists():
+        ckpt.unlink()  # finished: the next train starts fresh (the model is saved)
+    return TrainResult(model_path=model_path, export_dir=export_dir, report_path=report_path, report=report,
+                       train=model.report, skipped=list(full.skipped))
