@@ -51,7 +51,7 @@ def ssim_map(x: torch.Tensor, y: torch.Tensor, window: int = 11, sigma: float = 
     c = x.shape[0]
     taps = _gauss_taps(window, sigma, str(x.device), x.dtype)
     # Separable window, moments batched, the reference's moments without autograd: the loss's hot spot
-    # (about 2x faster than an 11x11 convolution of five separate images, forward and backward).
+    # (cheaper than an 11x11 convolution of five separate images, forward and backward).
     mx, exx, exy = _blur_separable(torch.cat([x, x * x, x * y.detach()]), taps).split(c)
     with torch.no_grad():
         my, eyy = _blur_separable(torch.cat([y, y * y]), taps).split(c)

@@ -1,4 +1,4 @@
-"""Time splatting (paper Sec. 6): reflectance x shading Gaussians over the canvas and over labels.
+"""Time splatting ("Pocket Time-Lapse", Sec. 6): reflectance x shading Gaussians over the canvas and labels.
 
 Modules: ``model`` (parameters, LDL^T label covariances, render formula, save/load), ``raster`` (binned
 additive rasterisers + dense reference; ``compiled``: the C++ one), ``data`` (training sets from a project or

@@ -4,8 +4,8 @@
 ``q`` and cut, see its header) with a hand-written forward and backward, but visits only the pixels near
 each Gaussian's 3-sigma ellipse rather than the whole square of its size bin, and without PyTorch's
 per-op overhead. It is a plain C ABI shared library (no torch or Python headers), built once with the
-system C++ compiler (``g++``; ``$PTL_CXX`` overrides it) in about a second and cached in
-``$PTL_CACHE_DIR`` or ``~/.cache/pocket-timelapse/``. The file name holds a hash of the source, the
+system C++ compiler (``g++``; ``$PTL_CXX`` overrides it) and cached in ``$PTL_CACHE_DIR`` or
+``~/.cache/pocket-timelapse/``. The file name holds a hash of the source, the
 compiler, its flags and the machine architecture, so an edited source or another machine never loads a
 stale library. The library is written to a temporary file and renamed into place, so processes building
 concurrently never load a half-written one.

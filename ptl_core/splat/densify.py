@@ -1,6 +1,6 @@
 """Adaptive density control of the two Gaussian sets during training: prune, then split.
 
-As in 3D Gaussian splatting (Kerbl et al. 2023, and the paper's Sec. 6 time splatting, which follows it),
+As in 3D Gaussian splatting (Kerbl et al. 2023), which "Pocket Time-Lapse" (Sec. 6, time splatting) follows,
 the image-space gradient of each Gaussian's mean is accumulated over the steps between two densifications
 (its norm, and how many steps it was non-zero). Every ``DensifyOptions.every`` steps, until
 ``DensifyOptions.until`` of the run:

@@ -1,9 +1,9 @@
 """The time-splatting model: reflectance and shading Gaussians over the image and over labels.
 
-Two sets of 2D Gaussians live on the panorama canvas (paper eq. 4-5). Each Gaussian is also a Gaussian over a
-label vector ``l``: reflectance Gaussians over ``(t,)`` (normalised capture time), shading Gaussians over
-``(t, sun_azimuth, sun_altitude, cloud_cover)`` (normalised, see ``ptl_core.splat.data.LABELS``). For a label
-vector ``l`` each Gaussian ``i`` has the weight::
+Two sets of 2D Gaussians live on the panorama canvas ("Pocket Time-Lapse", Sec. 6, eq. 4-5). Each Gaussian
+is also a Gaussian over a label vector ``l``: reflectance Gaussians over ``(t,)`` (normalised capture time),
+shading Gaussians over ``(t, sun_azimuth, sun_altitude, cloud_cover)`` (normalised, see
+``ptl_core.splat.data.LABEL_NORMALISATION``). For a label vector ``l`` each Gaussian ``i`` has the weight::
 
     w_i(l) = exp(-0.5 * dl^T Sigma_i^-1 dl),   dl = wrap(l - mu_i),   Sigma_i = L_i D_i L_i^T
 

@@ -124,9 +124,9 @@ def _window_geometry(means, centre, idx, r, height, width):
 class _WindowSplat(torch.autograd.Function):
     """Forward and hand-written backward of the binned-window renderer.
 
-    Autograd through the broadcast products is several times slower on CPU (its reductions are generic);
-    here the backward gathers the output gradient once per window and reduces along rows and columns
-    separately, using that dx depends only on the column and dy only on the row.
+    Autograd through the broadcast products reduces with generic kernels; here the backward gathers the
+    output gradient once per window and reduces along rows and columns separately, using that dx depends
+    only on the column and dy only on the row.
     """
 
     @staticmethod

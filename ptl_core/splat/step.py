@@ -1,7 +1,7 @@
 """Time splatting as a project step: fit a model to a project's panoramas and write ``PROJECT/splat/``.
 
 ``train_project`` is what ``ptl splat train`` and the pipeline's splat step run: the training set from the
-project's stitched sessions (``ptl_core.splat.data.load_project``), ``fit`` (paper Sec. 6, time splatting)
+project's stitched sessions (``ptl_core.splat.data.load_project``), ``fit`` ("Pocket Time-Lapse", Sec. 6)
 on all but the held-out sessions, the model, its browser export, and ``report.json`` with the held-out
 scores against the baselines (``ptl_core.splat.evaluate``).
 

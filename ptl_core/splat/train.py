@@ -1,5 +1,5 @@
-"""Fitting a ``SplatModel`` to a ``TrainingSet`` (paper Sec. 6, time splatting): initialisation, the loss,
-the training loop, checkpoints.
+"""Fitting a ``SplatModel`` to a ``TrainingSet`` ("Pocket Time-Lapse", Sec. 6 time splatting): initialisation,
+the loss, the training loop, checkpoints.
 
 The pipeline (``fit``; options in ``ptl_core.splat.options``):
 

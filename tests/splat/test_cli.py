@@ -9,36 +9,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ptl_core.cli import main
-from ptl_core.images import linear_to_srgb
+from ptl_core.cli import build_parser, main
+from ptl_core.commands.splat import train_options
 from ptl_core.project import Project
-from ptl_core.splat.data import moving_shadow_scene
 from ptl_core.splat.export import read_export
-
-
-@pytest.fixture(scope="module")
-def project(tmp_path_factory):
-    root = tmp_path_factory.mktemp("splat_cli")
-    (root / "images").mkdir()
-    proj = Project.create(root / "proj", root / "images")
-    data, _, _ = moving_shadow_scene(n_images=8, height=24, width=32, seed=3)
-    proj.panoramas_dir.mkdir(parents=True, exist_ok=True)
-    rows, labels = [], []
-    for i in range(len(data)):
-        rgb = (linear_to_srgb(np.clip(data.images[i], 0, 1)) * 255 + 0.5).astype(np.uint8)
-        cv2.imwrite(str(proj.panoramas_dir / f"session_{i:04d}.png"), rgb[..., ::-1])
-        cv2.imwrite(str(proj.panoramas_dir / f"session_{i:04d}_alpha.png"), data.masks[i].astype(np.uint8) * 255)
-        rows.append({"session": i, "file": f"panoramas/session_{i:04d}.png",
-                     "alpha_file": f"panoramas/session_{i:04d}_alpha.png",
-                     "time": pd.Timestamp("2026-01-01", tz="UTC") + pd.Timedelta(days=365 * data.labels["t"][i]),
-                     **{f"h{k}": float(v) for k, v in enumerate(np.eye(3).ravel())},
-                     "width": 32, "height": 24, "settings_hash": "x"})
-        lab = data.labels.iloc[i]
-        labels.append({"image_id": i, "session": i, "sun_azimuth": lab.sun_azimuth, "sun_altitude": lab.sun_altitude,
-                       "t": lab.t, "cloud_cover": lab.cloud_cover, "lat": 47.0, "lon": 8.0})
-    proj.write("panoramas", pd.DataFrame(rows))
-    proj.write("labels", pd.DataFrame(labels))
-    return proj
+from ptl_core.splat.options import TrainOptions
 
 
 def test_train_holds_out_sessions_then_render_and_export(project, tmp_path, capsys):
@@ -133,3 +108,47 @@ def test_prior_in_days_reads_capture_times_from_the_catalog(project, caplog):
               opts["prior_decay"])
     assert chosen == (30, 0.05, 0.2, 0.1)
     assert "no capture times" not in caplog.text
+
+
+def _train_args(*flags):
+    return build_parser().parse_args(["splat", "train", "PROJECT", *flags])
+
+
+def test_train_flags_map_onto_the_option_groups_and_keep_their_defaults():
+    # No flags: exactly the options' own defaults (the flags' defaults and the dataclasses' agree).
+    assert train_options(_train_args()) == TrainOptions()
+    opts = train_options(_train_args("--size", "64", "--gaussians", "500", "--iterations", "30", "--seed", "3",
+                                     "--threads", "2", "--diagonal", "--moving-mean", "--lr-scale", "0.5",
+                                     "--reflectance-labels", "t,cloud_cover", "--shading-channels", "3",
+                                     "--ssim-weight", "0.5", "--shading-chroma", "0.2", "--prior-days", "30",
+                                     "--prior-lowpass", "0.05", "--prior-decay", "0.1"))
+    assert (opts.long_side, opts.gaussians, opts.iterations, opts.seed, opts.threads) == (64, 500, 30, 3, 2)
+    assert not opts.model.full_covariance and opts.model.moving_mean
+    assert opts.model.reflectance_labels == ("t", "cloud_cover") and opts.model.shading_channels == 3
+    assert opts.optim.lr_scale == 0.5 and opts.optim.ssim_weight == 0.5
+    p = opts.priors
+    assert (p.shading_chroma, p.reflectance_prior_days, p.reflectance_prior_lowpass, p.prior_decay) == \
+        (0.2, 30.0, 0.05, 0.1)
+    assert opts.densify == TrainOptions().densify  # no flags for densification: its defaults
+
+
+def test_bad_option_values_are_one_line_errors_naming_the_option(project, capsys):
+    rc = main(["splat", "train", str(project.root), "--prior-decay", "0", "--iterations", "2"])
+    assert rc == 1
+    assert "prior_decay must be in (0, 1]" in capsys.readouterr().err
+
+
+def test_sweep_renders_a_year_at_noon_as_a_gif(project, tmp_path):
+    assert main(["splat", "train", str(project.root), "--size", "32", "--gaussians", "100", "--iterations", "5",
+                 "--restart"]) == 0
+    labels = project.read("labels")
+    times = [pd.Timestamp("2026-01-01", tz="UTC") + pd.Timedelta(days=365 * t) for t in labels["t"]]
+    project.write("catalog", pd.DataFrame({"image_id": labels["image_id"], "session": labels["session"],
+                                           "time": times, "utc_offset": 1.0}))
+    out = tmp_path / "year.gif"
+    assert main(["splat", "sweep", str(project.root), "--year", "2026", "--hour", "12", "--frames", "3",
+                 "--out", str(out)]) == 0
+    import imageio.v2 as imageio
+
+    frames = imageio.mimread(out)
+    assert len(frames) == 3 and frames[0].shape[:2] == (24, 32)

@@ -1,0 +1,46 @@
+"""Training a project folder: what ``train_project`` writes and the ``TrainResult`` it returns."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from ptl_core.splat.model import load_model
+from ptl_core.splat.options import TrainOptions
+from ptl_core.splat.step import TrainResult, train_project
+
+
+def test_train_project_returns_what_it_wrote(project):
+    opts = TrainOptions(gaussians=100, iterations=10, long_side=32, checkpoint_every=0)
+    result = train_project(project, opts, holdout=[2], progress=False, project_id=project.identity())
+    assert isinstance(result, TrainResult)
+    assert result.model_path == project.splat_dir / "model.pt"
+    assert load_model(result.model_path, project_id=project.identity()).shading.count == result.train.n_shading
+    assert (result.export_dir / "splat.json").exists() and (result.export_dir / "splat.bin").exists()
+    written = json.loads(result.report_path.read_text())
+    assert written == json.loads(json.dumps(result.report))  # the report object is what report.json holds
+    assert written["holdout"] == [2] and 2 not in written["training_sessions"]
+    assert written["options"] == json.loads(json.dumps(opts.flat()))  # flat, as report.json always had
+    assert np.isfinite(result.heldout_scores["splat"]["psnr"]) and result.heldout_scores["n_heldout"] == 1
+    assert result.skipped == []
+    assert result.train.steps == 10
+    assert result.summary().startswith("trained 10 steps in ") and "resumed" not in result.summary()
+    assert f"{result.train.n_reflectance} reflectance + {result.train.n_shading} shading" in result.summary()
+    again = train_project(project, opts, progress=False, project_id=project.identity())
+    assert (project.splat_dir / "model.prev.pt").exists()  # the previous model is kept
+    assert again.heldout_scores is None and "heldout_scores" not in again.report
+
+
+def test_unreadable_panoramas_are_skipped_and_named(project):
+    panoramas = project.read("panoramas")
+    broken = project.root / panoramas["file"].iloc[1]
+    good = broken.read_bytes()
+    try:
+        broken.write_bytes(b"not a png")
+        result = train_project(project, TrainOptions(gaussians=60, iterations=3, long_side=32, checkpoint_every=0),
+                               progress=False)
+    finally:
+        broken.write_bytes(good)
+    assert len(result.skipped) == 1 and broken.name in result.skipped[0]
+    assert 1 not in result.report["training_sessions"] and len(result.report["training_sessions"]) == 7
