@@ -29,7 +29,6 @@ import json
 import os
 import platform
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +38,7 @@ from ptl_core.splat import compiled, train
 from ptl_core.splat.data import moving_shadow_scene, synthetic_scene_set
 from ptl_core.splat.evaluate import choose_options, heldout_scores, intrinsic_scores
 from ptl_core.splat.model import GaussianOptions, GaussianSet, LabelSpec
+from ptl_core.splat.options import DensifyOptions, OptimOptions
 
 RESULTS = Path(__file__).resolve().parent / "results" / "splat.json"
 
@@ -64,7 +64,7 @@ def quality(name, n, h, w, held, options, seed=0, lpips=True, ablations=(), scen
     if only is not None:
         variants = [v for v in variants if v[0] in only]
     for label, change in variants:
-        opts = train.TrainOptions(**{**asdict(options), **change})
+        opts = options.replace(**change)
         t0 = time.perf_counter()
         model = train.fit(tr, opts)
         fit_s = time.perf_counter() - t0
@@ -217,8 +217,9 @@ def full_training_steps(methods, quick=False):
     iters = 20 if quick else 60
     out = {"images": 8, "size": [256, 192], "gaussians": 20000, "iterations": iters}
     for method in [m for m in methods if m in ("windows", "compiled")]:
-        opts = train.TrainOptions(gaussians=20000, iterations=iters, long_side=256, densify_every=0,
-                                  checkpoint_every=0, coarse_fraction=0.0, method=method, threads=1)
+        opts = train.TrainOptions(gaussians=20000, iterations=iters, long_side=256, checkpoint_every=0,
+                                  method=method, threads=1, optim=OptimOptions(coarse_fraction=0.0),
+                                  densify=DensifyOptions(every=0))
         model = train.fit(data, opts)
         out[f"{method}_steps_per_second"] = model.report.steps_per_second
         print(f"[speed] full training step ({method}, 1 thread): {model.report.steps_per_second:.2f} steps/s "
@@ -268,12 +269,12 @@ def main() -> None:
     if "demo" in parts:
         result["demo"] = quality("demo", 24, 48, 64, [5, 12, 19],
                                  train.TrainOptions(gaussians=4000, iterations=iters, long_side=64,
-                                                    densify_every=150, checkpoint_every=0),
+                                                    densify=DensifyOptions(every=150), checkpoint_every=0),
                                  ablations=ablations, lpips_runs=extra_lpips, only=only, choose=choose)
     if "mini" in parts:
         result["mini"] = quality("mini", 70, 96, 128, [3, 17, 29, 42, 51, 60, 66],
                                  train.TrainOptions(gaussians=10000, iterations=int(iters * 1.125), long_side=128,
-                                                    densify_every=250, checkpoint_every=0),
+                                                    densify=DensifyOptions(every=250), checkpoint_every=0),
                                  seed=1, ablations=ablations, lpips_runs=extra_lpips, only=only, choose=choose)
     for part, preset, overrides, n, held in (
             ("synthetic", "demo", {"n_sessions": 12}, 40, [3, 11, 19, 27, 35]),
@@ -283,7 +284,7 @@ def main() -> None:
         scene_dir = Path(args.synth) if (args.synth and part == "synthetic") else _synth_scene(preset, overrides)
         result[part] = quality(part, n, 81, 128, held,
                                train.TrainOptions(gaussians=15000, iterations=int(iters * 1.5), long_side=128,
-                                                  densify_every=250, checkpoint_every=0),
+                                                  densify=DensifyOptions(every=250), checkpoint_every=0),
                                scene_dir=scene_dir, ablations=[t_cloud, rgb, *chroma_sweep, *street],
                                lpips_runs=extra_lpips, only=only, choose=choose)
         result[part]["scene"] = {"preset": preset, "overrides": overrides} if not args.synth else str(scene_dir)

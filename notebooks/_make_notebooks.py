@@ -570,10 +570,10 @@ print(f"training on {len(train)} sessions, holding out sessions {holdout}")
 data.labels[["session", "t", "sun_azimuth", "sun_altitude", "cloud_cover"]].round(3)
 '''),
     code('''
-from ptl_core.splat.train import TrainingError, TrainOptions, fit
+from ptl_core.splat.train import DensifyOptions, TrainingError, TrainOptions, fit
 
-options = TrainOptions(gaussians=GAUSSIANS, iterations=ITERATIONS, long_side=LONG_SIDE, densify_every=25,
-                       checkpoint_every=50)
+options = TrainOptions(gaussians=GAUSSIANS, iterations=ITERATIONS, long_side=LONG_SIDE,
+                       densify=DensifyOptions(every=25), checkpoint_every=50)
 checkpoint = project.splat_dir / f"notebook_{LONG_SIDE}px_{GAUSSIANS}g_{ITERATIONS}it.ckpt"
 project.splat_dir.mkdir(exist_ok=True)
 t0 = time.perf_counter()
@@ -657,7 +657,7 @@ from ptl_core.splat.evaluate import intrinsic_scores
 
 scene_train, _scene, scene_truth = moving_shadow_scene(n_images=16)
 scene_model = fit(scene_train, TrainOptions(gaussians=600, iterations=ITERATIONS, long_side=64,
-                                            densify_every=50, checkpoint_every=10**9))
+                                            densify=DensifyOptions(every=50), checkpoint_every=10**9))
 intrinsic = intrinsic_scores(scene_model, scene_train, scene_truth)
 pd.DataFrame(intrinsic).T.round(5)
 '''),

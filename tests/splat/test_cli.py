@@ -144,7 +144,7 @@ def test_sweep_renders_a_year_at_noon_as_a_gif(project, tmp_path):
     labels = project.read("labels")
     times = [pd.Timestamp("2026-01-01", tz="UTC") + pd.Timedelta(days=365 * t) for t in labels["t"]]
     project.write("catalog", pd.DataFrame({"image_id": labels["image_id"], "session": labels["session"],
-                                           "time": times, "utc_offset": 1.0}))
+                                           "time": times, "utc_offset": 60.0}))
     out = tmp_path / "year.gif"
     assert main(["splat", "sweep", str(project.root), "--year", "2026", "--hour", "12", "--frames", "3",
                  "--out", str(out)]) == 0
