@@ -369,6 +369,17 @@ def _save_checkpoint(path: Path, model: SplatModel, opt: torch.optim.Optimizer, 
         torch.save(payload, tmp)
 
 
+def _load_checkpoint(path: Path, fingerprint: str, project_id: str | None) -> tuple[SplatModel, dict]:
+    """The model of a checkpoint and its ``checkpoint`` record (step, optimiser, report, densify state);
+    ``TrainingError`` when it was made with other data or options."""
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    info = payload.get("checkpoint", {}) if isinstance(payload, dict) else {}
+    if info.get("fingerprint") != fingerprint:
+        raise TrainingError(f"{path}: checkpoint was made with other data or options; delete it to "
+                            "start over, or run with the same options to resume")
+    return model_from_payload(payload, str(path), project_id), info
+
+
 def _check_data(data: TrainingSet) -> None:
     if len(data) < 2:
         raise SplatDataError(f"time splatting needs at least 2 training images, got {len(data)}")
@@ -461,23 +472,15 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         torch.set_num_threads(options.threads)
     images, masks = _resize_stack(data.images, data.masks, options.long_side)
     fingerprint = _fingerprint(data, options)
-    report = TrainReport()
-    start = 0
-    info = {}
     checkpoint = Path(checkpoint) if checkpoint is not None else None
     if checkpoint is not None and checkpoint.exists():
-        payload = torch.load(checkpoint, map_location="cpu", weights_only=True)
-        info = payload.get("checkpoint", {}) if isinstance(payload, dict) else {}
-        if info.get("fingerprint") != fingerprint:
-            raise TrainingError(f"{checkpoint}: checkpoint was made with other data or options; delete it to "
-                                "start over, or run with the same options to resume")
-        model = model_from_payload(payload, str(checkpoint), project_id)
-        start = int(info["step"])
-        report = TrainReport(**info["report"])
+        model, info = _load_checkpoint(checkpoint, fingerprint, project_id)
+        start, report = int(info["step"]), TrainReport(**info["report"])
         report.resumed_from = start
         log.info("resuming from %s at step %d", checkpoint, start)
     else:
-        model = initialise(data, options, images, masks)
+        model, info = initialise(data, options, images, masks), {}
+        start, report = 0, TrainReport()
     model.to(device)
 
     r_labels = torch.from_numpy(data.reflectance_labels).to(device)
