@@ -4,7 +4,7 @@
 // redraws the points.  The selection (image ids) is the synced `selected_ids` bytes trait.
 import type { AnyModel, RenderProps } from "@anywidget/types";
 import { Column, PackedColumn, decodeColumns, decodeIds, encodeIds, formatValue } from "./lib/buffers";
-import { FADED_RGB, MISSING_RGB, VIRIDIS, categoryRgb, css, pack, viridisCss } from "./lib/colors";
+import { FADED_RGB, MISSING_RGB, VIRIDIS, categoryRgb, css, pack, viridisGradient } from "./lib/colors";
 import { ensureStyle, h } from "./lib/dom";
 import {
   Rect, Scale, context2d, drawAxes, extent, inPolygon, makeCanvas, nearest, padded, rasterPoints,
@@ -441,9 +441,8 @@ function legend(st: State, name: string): HTMLElement {
     if (c.categories.length > 10) el.append(`+${c.categories.length - 10}`);
   } else {
     const [lo, hi] = extent(c.values);
-    const stops = [0, 0.25, 0.5, 0.75, 1].map((t) => `${viridisCss(t)} ${t * 100}%`).join(",");
     el.append(String(Number(lo.toPrecision(3))),
-      h("span", { class: "ptl-gradient", style: `background:linear-gradient(to right,${stops})` }),
+      h("span", { class: "ptl-gradient", style: `background:${viridisGradient()}` }),
       String(Number(hi.toPrecision(3))));
   }
   return el;

@@ -1,10 +1,12 @@
 // AlignmentGraphView: the alignment graph of a project drawn with WebGL2 (ptl_widgets/graphview.py).
 // Drag to pan, wheel to zoom, click a node to see its image and path to the reference, ctrl/cmd-click to
 // toggle it in the selection, shift-drag to add a box of nodes to the selection. The selection is the
-// synced `selected` trait (image ids), so Python can act on it.
+// synced `selected_ids` trait (int64 image ids, as in every widget), so Python can act on it.
 
 import type { RenderProps } from "@anywidget/types";
-import { typedFrom, viridisCss } from "./lib/graph_gl";
+import { decodeIds, encodeIds, typedFrom } from "./lib/buffers";
+import { viridisGradient } from "./lib/colors";
+import { ensureStyle, h, jpegUrl } from "./lib/dom";
 import { GraphRenderer, STATE_CLICKED, STATE_ON_PATH, STATE_SELECTED, type GraphData } from "./lib/graph_render";
 
 interface GraphModel {
@@ -26,7 +28,7 @@ interface GraphModel {
   node_size: number;
   height: number;
   clicked: number;
-  selected: number[];
+  selected_ids: DataView;
   info: Record<string, unknown>;
   image_jpeg: DataView;
   warp_jpeg: DataView;
@@ -34,70 +36,33 @@ interface GraphModel {
   frame_ms: number;
 }
 
-const CSS = `
-.ptl-graph { font: 12px/1.4 system-ui, sans-serif; display: flex; gap: 8px; }
-.ptl-graph .main { flex: 1 1 auto; min-width: 300px; position: relative; }
-.ptl-graph canvas { width: 100%; display: block; border: 1px solid #ccc; cursor: grab; touch-action: none; }
-.ptl-graph .bar { display: flex; gap: 6px; align-items: center; margin-bottom: 4px; flex-wrap: wrap; }
-.ptl-graph .legend { display: flex; align-items: center; gap: 4px; }
-.ptl-graph .ramp { width: 120px; height: 10px; border: 1px solid #999; }
-.ptl-graph .box { position: absolute; border: 1px dashed #d0c; background: rgba(220,0,200,.08); pointer-events: none; }
-.ptl-graph .side { width: 280px; flex: 0 0 280px; overflow: auto; }
-.ptl-graph .side img { max-width: 100%; display: block; margin: 4px 0; }
-.ptl-graph table { border-collapse: collapse; } .ptl-graph td { padding: 0 6px 0 0; }
-.ptl-graph .key span { display: inline-block; width: 10px; height: 10px; border-radius: 50%; vertical-align: middle; }
-`;
-
-/** A blob URL for JPEG bytes; the previous one is revoked later, once any <img> still using it has loaded. */
-function jpegUrl(view: DataView | null | undefined, old: string | null): string | null {
-  if (old) setTimeout(() => URL.revokeObjectURL(old), 30000);
-  if (!view || view.byteLength === 0) return null;
-  const bytes = new Uint8Array(view.buffer as ArrayBuffer, view.byteOffset, view.byteLength).slice();
-  return URL.createObjectURL(new Blob([bytes], { type: "image/jpeg" }));
-}
-
 function render({ model, el }: RenderProps<GraphModel>): () => void {
   const t0 = performance.now();
-  el.classList.add("ptl-graph");
-  const style = document.createElement("style");
-  style.textContent = CSS;
-  const main = document.createElement("div");
-  main.className = "main";
-  const bar = document.createElement("div");
-  bar.className = "bar";
-  const treeButton = document.createElement("button");
-  const fitButton = document.createElement("button");
-  fitButton.textContent = "fit";
-  const clearButton = document.createElement("button");
-  clearButton.textContent = "clear selection";
-  const colorSel = document.createElement("select");
-  colorSel.title = "colour nodes by";
-  const legend = document.createElement("div");
-  legend.className = "legend";
-  const summary = document.createElement("span");
-  bar.append(treeButton, fitButton, clearButton, colorSel, legend, summary);
-  const canvas = document.createElement("canvas");
-  const box = document.createElement("div");
-  box.className = "box";
-  box.style.display = "none";
-  main.append(bar, canvas, box);
-  const key = document.createElement("div");
-  key.className = "key";
-  key.innerHTML = `<span style="background:#444;width:16px;height:16px"></span> reference &nbsp;
-    <span style="border:2px solid #d11;background:#fff"></span> unregistered &nbsp;
-    <span style="border:2px solid #f50"></span> path &nbsp; <span style="border:2px solid #f0d"></span> selected<br>
-    edge width: images whose path uses the edge; components are laid out apart`;
-  main.append(key);
-  const side = document.createElement("div");
-  side.className = "side";
-  side.textContent = "Click a node.";
-  el.append(style, main, side);
+  ensureStyle();
+  const treeButton = h("button", { type: "button" });
+  const fitButton = h("button", { type: "button" }, "fit");
+  const clearButton = h("button", { type: "button" }, "clear selection");
+  const colorSel = h("select", { title: "colour nodes by" });
+  const legend = h("div", { class: "ptl-legend" });
+  const summary = h("span", {});
+  const bar = h("div", { class: "bar" }, treeButton, fitButton, clearButton, colorSel, legend, summary);
+  const canvas = h("canvas", {});
+  const box = h("div", { class: "box" });
+  const nbsp = "\u00a0\u00a0";
+  const key = h("div", { class: "key" },
+    h("span", { class: "ref" }), ` reference${nbsp}`, h("span", { class: "unreg" }), ` unregistered${nbsp}`,
+    h("span", { class: "path" }), ` path${nbsp}`, h("span", { class: "sel" }), " selected", h("br"),
+    "edge width: images whose path uses the edge; components are laid out apart");
+  const main = h("div", { class: "main" }, bar, canvas, box, key);
+  const side = h("div", { class: "side" }, "Click a node.");
+  const root = h("div", { class: "ptl-root ptl-graph", "data-selected": "0" }, main, side);
+  el.append(root);
 
   let renderer: GraphRenderer;
   try {
     renderer = new GraphRenderer(canvas);
   } catch (err) {
-    main.replaceChildren(document.createTextNode(`AlignmentGraphView needs WebGL2: ${err}`));
+    main.replaceChildren(h("div", { class: "ptl-error" }, `AlignmentGraphView needs WebGL2: ${err}`));
     return () => undefined;
   }
   (canvas as unknown as Record<string, unknown>).ptlGraph = renderer; // for tests: world <-> screen
@@ -113,11 +78,11 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
   const resize = (): void => {
     const dpr = window.devicePixelRatio || 1;
     const w = Math.max(300, main.clientWidth || 640);
-    const h = model.get("height") || 520;
-    canvas.style.height = `${h}px`;
-    if (canvas.width !== Math.round(w * dpr) || canvas.height !== Math.round(h * dpr)) {
+    const height = model.get("height") || 520;
+    canvas.style.height = `${height}px`;
+    if (canvas.width !== Math.round(w * dpr) || canvas.height !== Math.round(height * dpr)) {
       canvas.width = Math.round(w * dpr);
-      canvas.height = Math.round(h * dpr);
+      canvas.height = Math.round(height * dpr);
       dirty = true;
     }
   };
@@ -175,7 +140,9 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
       ids.forEach((id, i) => indexOf.set(id, i));
     }
     state.fill(0);
-    for (const id of model.get("selected") || []) {
+    const selected = decodeIds(model.get("selected_ids"));
+    root.dataset.selected = String(selected.length);
+    for (const id of selected) {
       const i = indexOf.get(id);
       if (i !== undefined) state[i] |= STATE_SELECTED;
     }
@@ -211,18 +178,8 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
     const r = model.get("value_range") || [0, 1];
     renderer.range = [r[0], r[1]];
     const labels = model.get("legend") || ["", ""];
-    const stops = Array.from({ length: 8 }, (_, i) => viridisCss(i / 7)).join(",");
-    legend.innerHTML = "";
-    const name = document.createElement("b");
-    name.textContent = model.get("value_label");
-    const lo = document.createElement("span");
-    lo.textContent = labels[0] ?? "";
-    const ramp = document.createElement("div");
-    ramp.className = "ramp";
-    ramp.style.background = `linear-gradient(to right, ${stops})`;
-    const hi = document.createElement("span");
-    hi.textContent = labels[1] ?? "";
-    legend.append(name, lo, ramp, hi);
+    legend.replaceChildren(h("b", {}, model.get("value_label")), h("span", {}, labels[0] ?? ""),
+      h("div", { class: "ramp", style: `background:${viridisGradient()}` }), h("span", {}, labels[1] ?? ""));
     summary.textContent = model.get("summary");
     dirty = true;
   };
@@ -249,55 +206,29 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
   };
   const updateInfo = (): void => {
     const info = model.get("info") || {};
-    side.innerHTML = "";
     if (!("image_id" in info)) {
-      side.textContent = "Click a node.";
+      side.replaceChildren("Click a node.");
       return;
     }
-    const title = document.createElement("div");
-    title.innerHTML = `<b></b><br>`;
-    (title.firstChild as HTMLElement).textContent = String(info.image);
-    const table = document.createElement("table");
     const rows: [string, unknown][] = [
       ["image id", info.image_id], ["session", info.session], ["time", info.time],
       ["registered", info.registered], ["component", info.component], ["hops to reference", info.hops],
     ];
-    for (const [k, v] of rows) {
-      const tr = table.insertRow();
-      tr.insertCell().textContent = k;
-      tr.insertCell().textContent = v === null || v === undefined ? "-" : String(v);
-    }
-    side.append(title, table);
-    if (imageUrl) {
-      const img = document.createElement("img");
-      img.src = imageUrl;
-      img.alt = "image";
-      side.append(img);
-    }
+    const table = h("table", {}, ...rows.map(([k, v]) =>
+      h("tr", {}, h("td", {}, k), h("td", {}, v === null || v === undefined ? "-" : String(v)))));
+    side.replaceChildren(h("div", {}, h("b", {}, String(info.image))), table);
+    if (imageUrl) side.append(h("img", { src: imageUrl, alt: "image" }));
     const path = (info.path as number[]) || [];
     const inl = (info.path_inliers as number[]) || [];
     if (path.length > 1) {
-      const p = document.createElement("div");
-      p.innerHTML = "<b>path to reference</b> (inliers per edge)";
-      const list = document.createElement("div");
-      list.className = "path";
-      list.textContent = path.map((id, k) => (k < inl.length ? `${id} -(${inl[k]})-> ` : `${id}`)).join("");
-      side.append(p, list);
+      side.append(h("div", {}, h("b", {}, "path to reference"), " (inliers per edge)"),
+        h("div", { class: "path" }, path.map((id, k) => (k < inl.length ? `${id} -(${inl[k]})-> ` : `${id}`)).join("")));
     }
     if (warpUrl) {
-      const cap = document.createElement("div");
-      cap.innerHTML = "<b>warped onto the reference</b> (50% blend)";
-      const img = document.createElement("img");
-      img.src = warpUrl;
-      img.alt = "warped";
-      side.append(cap, img);
+      side.append(h("div", {}, h("b", {}, "warped onto the reference"), " (50% blend)"),
+        h("img", { src: warpUrl, alt: "warped" }));
     }
-    if (info.error) {
-      const e = document.createElement("div");
-      e.style.color = "#b00";
-      e.textContent = String(info.error);
-      side.append(e);
-    }
+    if (info.error) side.append(h("div", { class: "ptl-error" }, String(info.error)));
   };
 
   // -- interaction ------------------------------------------------------------------------------------
@@ -350,12 +281,12 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
     if (d.box && d.moved) {
       const [ax, ay] = renderer.screenToWorld(Math.min(x, d.x), Math.min(y, d.y));
       const [bx, by] = renderer.screenToWorld(Math.max(x, d.x), Math.max(y, d.y));
-      const sel = new Set(model.get("selected") || []);
+      const sel = new Set(decodeIds(model.get("selected_ids")));
       for (let i = 0; i < ids.length; i++) {
         const wx = data.xy[2 * i], wy = data.xy[2 * i + 1];
         if (wx >= ax && wx <= bx && wy >= ay && wy <= by) sel.add(ids[i]);
       }
-      model.set("selected", [...sel].sort((a, b) => a - b));
+      model.set("selected_ids", encodeIds([...sel].sort((a, b) => a - b)));
       model.save_changes();
       updateState();
       return;
@@ -364,9 +295,9 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
     const i = pick(x, y);
     if (ev.ctrlKey || ev.metaKey) {
       if (i < 0) return;
-      const sel = new Set(model.get("selected") || []);
+      const sel = new Set(decodeIds(model.get("selected_ids")));
       if (sel.has(ids[i])) sel.delete(ids[i]); else sel.add(ids[i]);
-      model.set("selected", [...sel].sort((a, b) => a - b));
+      model.set("selected_ids", encodeIds([...sel].sort((a, b) => a - b)));
     } else {
       model.set("clicked", i < 0 ? -1 : ids[i]);
     }
@@ -389,7 +320,7 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
   });
   fitButton.addEventListener("click", () => { renderer.fit(data.xy); dirty = true; });
   clearButton.addEventListener("click", () => {
-    model.set("selected", []);
+    model.set("selected_ids", encodeIds([]));
     model.save_changes();
   });
 
@@ -405,7 +336,7 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
   model.on("change:color_by", onColorBy);
   model.on("change:color_options", onColorBy);
   for (const k of dataKeys) model.on(`change:${k}`, onData);
-  model.on("change:selected", onState);
+  model.on("change:selected_ids", onState);
   model.on("change:clicked", onState);
   model.on("change:legend", onLegend);
   model.on("change:value_range", onLegend);
@@ -433,7 +364,7 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
     model.off("change:node_value", onValues);
     model.off("change:color_by", onColorBy);
     model.off("change:color_options", onColorBy);
-    model.off("change:selected", onState);
+    model.off("change:selected_ids", onState);
     model.off("change:clicked", onState);
     model.off("change:legend", onLegend);
     model.off("change:value_range", onLegend);

@@ -5,7 +5,8 @@
 // reflectance from a second date. Where WebGL2 float rendering is missing, Python renders the frames.
 
 import type { RenderProps } from "@anywidget/types";
-import { typedFrom } from "./lib/graph_gl";
+import { typedFrom } from "./lib/buffers";
+import { ensureStyle, h, jpegUrl } from "./lib/dom";
 import { SplatRenderer, type SplatSet } from "./lib/splat_render";
 import { sunPosition } from "./lib/splat_solar";
 
@@ -46,26 +47,6 @@ interface ScrubModel {
 const DAY = 86400000;
 const VIEWS: Record<string, number[]> = { image: [0], reflectance: [1], shading: [2], "side by side": [0, 1, 2] };
 
-const CSS = `
-.ptl-scrub { font: 12px/1.4 system-ui, sans-serif; }
-.ptl-scrub .row { display: flex; gap: 10px; align-items: center; flex-wrap: wrap; margin: 2px 0; }
-.ptl-scrub label { display: inline-flex; gap: 4px; align-items: center; }
-.ptl-scrub input[type=range] { width: 170px; }
-.ptl-scrub .out { font-variant-numeric: tabular-nums; min-width: 9ch; display: inline-block; }
-.ptl-scrub .views { display: flex; gap: 8px; align-items: flex-start; margin-top: 4px; }
-.ptl-scrub canvas, .ptl-scrub img.frame { image-rendering: pixelated; border: 1px solid #ccc; }
-.ptl-scrub figure { margin: 0; } .ptl-scrub figcaption { color: #555; }
-.ptl-scrub .near img { border: 1px solid #ccc; }
-`;
-
-/** A blob URL for JPEG bytes; the previous one is revoked later, once any <img> still using it has loaded. */
-function jpegUrl(view: DataView | null | undefined, old: string | null): string | null {
-  if (old) setTimeout(() => URL.revokeObjectURL(old), 30000);
-  if (!view || view.byteLength === 0) return null;
-  const bytes = new Uint8Array(view.buffer as ArrayBuffer, view.byteOffset, view.byteLength).slice();
-  return URL.createObjectURL(new Blob([bytes], { type: "image/jpeg" }));
-}
-
 /** Normalised label vector for `names` from raw values (degrees, percent, t). */
 export function labelVector(names: string[], raw: Record<string, number>, norm: Record<string, [number, boolean]>): number[] {
   return names.map((n) => {
@@ -86,24 +67,20 @@ export function whiteBalance(spec: Spec, shade: number[]): [number, number, numb
 }
 
 function slider(label: string, min: number, max: number, step: number): { wrap: HTMLLabelElement; input: HTMLInputElement; out: HTMLSpanElement } {
-  const wrap = document.createElement("label");
-  const input = document.createElement("input");
-  input.type = "range";
-  input.min = String(min);
-  input.max = String(max);
-  input.step = String(step);
-  input.dataset.name = label;
-  const out = document.createElement("span");
-  out.className = "out";
-  wrap.append(document.createTextNode(label), input, out);
-  return { wrap, input, out };
+  const input = h("input", { type: "range", min: String(min), max: String(max), step: String(step), "data-name": label });
+  const out = h("span", { class: "out" });
+  return { wrap: h("label", {}, label, input, out), input, out };
+}
+
+function checkbox(label: string): { wrap: HTMLLabelElement; input: HTMLInputElement } {
+  const input = h("input", { type: "checkbox" });
+  return { wrap: h("label", {}, input, label), input };
 }
 
 function render({ model, el }: RenderProps<ScrubModel>): () => void {
-  el.classList.add("ptl-scrub");
-  const style = document.createElement("style");
-  style.textContent = CSS;
-  el.append(style);
+  ensureStyle();
+  const root = h("div", { class: "ptl-root ptl-scrub" });
+  el.append(root);
   const loc = () => model.get("location");
   const offsetMs = () => (loc().utc_offset_min || 0) * 60000;
   const range = () => model.get("time_range");
@@ -116,7 +93,6 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
     return t1 > t0 ? (utc - t0) / (t1 - t0) : 0;
   };
 
-  const rows = [0, 1, 2, 3].map(() => { const r = document.createElement("div"); r.className = "row"; return r; });
   const date = slider("date", 0, 1, 1);
   const doy = slider("day of year", 0, 365, 1);
   const tod = slider("time of day", 0, 24, 0.05);
@@ -124,43 +100,24 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
   const alt = slider("sun altitude", -20, 90, 0.5);
   const cloud = slider("cloud cover", 0, 100, 1);
   const relDate = slider("reflectance from", 0, 1, 1);
-  const direct = document.createElement("label");
-  const directBox = document.createElement("input");
-  directBox.type = "checkbox";
-  direct.append(directBox, document.createTextNode("set sun directly"));
-  const relight = document.createElement("label");
-  const relightBox = document.createElement("input");
-  relightBox.type = "checkbox";
-  relight.append(relightBox, document.createTextNode("relight"));
-  const viewSel = document.createElement("select");
-  for (const v of Object.keys(VIEWS)) viewSel.add(new Option(v, v));
-  const playDay = document.createElement("button");
-  playDay.textContent = "▶ day";
-  const playYear = document.createElement("button");
-  playYear.textContent = "▶ year";
-  rows[0].append(date.wrap, doy.wrap, tod.wrap, playDay, playYear);
-  rows[1].append(direct, az.wrap, alt.wrap, cloud.wrap);
-  rows[2].append(viewSel, relight, relDate.wrap);
-  const status = document.createElement("span");
-  rows[3].append(status);
-  el.append(...rows);
-  const views = document.createElement("div");
-  views.className = "views";
-  const recon = document.createElement("figure");
-  const canvas = document.createElement("canvas");
-  const fallbackImg = document.createElement("img");
-  fallbackImg.className = "frame";
-  fallbackImg.style.display = "none";
-  const reconCap = document.createElement("figcaption");
-  recon.append(canvas, fallbackImg, reconCap);
-  const near = document.createElement("figure");
-  near.className = "near";
-  const nearImg = document.createElement("img");
-  nearImg.alt = "nearest capture";
-  const nearCap = document.createElement("figcaption");
-  near.append(nearImg, nearCap);
-  views.append(recon, near);
-  el.append(views);
+  const { wrap: direct, input: directBox } = checkbox("set sun directly");
+  const { wrap: relight, input: relightBox } = checkbox("relight");
+  const viewSel = h("select", {}, ...Object.keys(VIEWS).map((v) => new Option(v, v)));
+  const playDay = h("button", { type: "button" }, "▶ day");
+  const playYear = h("button", { type: "button" }, "▶ year");
+  const status = h("span", {});
+  const canvas = h("canvas", {});
+  const fallbackImg = h("img", { class: "frame", style: "display:none" });
+  const reconCap = h("figcaption", {});
+  const nearImg = h("img", { alt: "nearest capture" });
+  const nearCap = h("figcaption", {});
+  root.append(
+    h("div", { class: "row" }, date.wrap, doy.wrap, tod.wrap, playDay, playYear),
+    h("div", { class: "row" }, direct, az.wrap, alt.wrap, cloud.wrap),
+    h("div", { class: "row" }, viewSel, relight, relDate.wrap),
+    h("div", { class: "row" }, status),
+    h("div", { class: "views" }, h("figure", {}, canvas, fallbackImg, reconCap),
+      h("figure", { class: "near" }, nearImg, nearCap)));
 
   let renderer: SplatRenderer | null = null;
   try {

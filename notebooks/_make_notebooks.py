@@ -371,7 +371,7 @@ fig.show()
 ### The graph visualizer
 
 The demo project's alignment graph (the `graph` strategy with joint refinement): click a node for its path
-to the reference; `graph_view.selection()` returns the rows of what is selected in the browser.
+to the reference; `graph_view.selected` returns the rows of what is selected in the browser.
 """),
     code('''
 from ptl_widgets import AlignmentGraphView

@@ -1,6 +1,6 @@
 """JupyterLab widgets of pocket-timelapse (anywidget; the JavaScript is built from js/ into static/).
 
-Widgets are imported on first use, so one widget's missing build never breaks another::
+Widgets are imported on first use, so using one never imports what only another needs::
 
     from ptl_widgets import SampleExplorer, LabelTool
 """

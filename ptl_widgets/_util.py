@@ -1,4 +1,5 @@
-"""Helpers shared by the widgets: loading samples, packing columns as binary buffers, id traits, thumbnails.
+"""Helpers shared by the widgets: the ES module loader, loading samples, packing columns as binary buffers,
+the selection (``IdArray`` trait and ``ImageSelection``), JPEG bytes and thumbnails.
 
 Large arrays never travel as JSON lists: each column goes to the browser as one little-endian typed-array
 buffer (``pack_columns``) and the selection as int64 bytes (``IdArray``). Thumbnails are made once per image
@@ -8,8 +9,10 @@ and size, cached in ``PROJECT/thumbnails/images_<size>/<image_id>.jpg`` and sent
 from __future__ import annotations
 
 import io
+import json
 import logging
 import os
+import warnings
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -18,23 +21,34 @@ import pandas as pd
 import traitlets
 
 from ptl_core.filters import sample_table
+from ptl_core.filters import select as select_where
 from ptl_core.images import ImageReadError, read_image
 from ptl_core.project import Project, ProjectError, as_project, atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
-REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def esm_file(name: str) -> Path:
-    """Path of the built ES module ``static/<name>.js``, with a clear error when the JS was not built."""
+def missing_bundle_message(path: Path) -> str:
+    return (f"{path} is missing: this widget's JavaScript was not built. Reinstall pocket-timelapse (its "
+            "wheels carry the bundles); from a clone, run `npm ci && npm run build`.")
+
+
+def esm_file(name: str) -> Path | str:
+    """The ``_esm`` of a widget: the built ES module ``static/<name>.js``.
+
+    A Path, so that anywidget reloads it on change under ``ANYWIDGET_HMR=1``. Where the bundle is missing
+    the Python side still works (traits, selection, rendering); the widget's output then says how to build
+    it, and a RuntimeWarning says so once at import.
+    """
     path = STATIC_DIR / f"{name}.js"
-    if not path.exists():
-        raise FileNotFoundError(
-            f"{path}: the widget JavaScript is not built. Run `npm ci && npm run build` in {REPO_ROOT} "
-            "(or install the package with `pip install .`, which runs the build).")
-    return path
+    if path.exists():
+        return path
+    msg = missing_bundle_message(path)
+    warnings.warn(msg, RuntimeWarning, stacklevel=2)
+    return ("export default { render({ el }) { const p = document.createElement('pre'); "
+            f"p.style.color = '#b00020'; p.textContent = {json.dumps(msg)}; el.append(p); }} }};")
 
 
 # -- samples ---------------------------------------------------------------------------------------------
@@ -156,7 +170,49 @@ class IdArray(traitlets.TraitType):
 id_serializers = {"to_json": ids_to_json, "from_json": ids_from_json}
 
 
-# -- thumbnails --------------------------------------------------------------------------------------
+class ImageSelection(traitlets.HasTraits):
+    """The selection API every image-selecting widget shares (mixed in before ``anywidget.AnyWidget``).
+
+    ``selected_ids`` is the synced ``IdArray`` (sorted unique int64; the browser sets it too) and
+    ``selected`` the widget's table rows of those images, in table order. The widget keeps its rows in
+    ``self._table`` (an ``image_id`` column).
+    """
+
+    selected_ids = IdArray().tag(sync=True, **id_serializers)
+    _table: pd.DataFrame
+
+    @property
+    def selected(self) -> pd.DataFrame:
+        """The selected rows of the widget's table (all columns)."""
+        return self._table[self._table["image_id"].isin(self.selected_ids)]
+
+    def select(self, what: str | object) -> np.ndarray:
+        """Set the selection: a filter expression (``ptl_core.filters.select``), image ids or a DataFrame.
+
+        Returns the selected ids. Ids that are not in the table are dropped.
+        """
+        if isinstance(what, str):
+            ids = as_id_array(select_where(self._table, what)["image_id"].to_numpy())
+        else:
+            ids = as_id_array(what)
+        self.selected_ids = ids[np.isin(ids, self._table["image_id"].to_numpy())]
+        return self.selected_ids
+
+    def clear(self) -> None:
+        """Select nothing."""
+        self.selected_ids = []
+
+
+# -- JPEG and thumbnails ----------------------------------------------------------------------------
+def jpeg_bytes(rgb: np.ndarray, quality: int = 85) -> bytes:
+    """JPEG bytes of a uint8 (H, W, 3) image (what the widgets' ``*_jpeg`` traits and thumbnails hold)."""
+    from PIL import Image  # local: importing a widget needs no PIL until an image is sent
+
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
 def thumbnail_path(project: Project, image_id: int, size: int) -> Path:
     """Where the thumbnail of ``image_id`` at ``size`` px (longer side) is cached."""
     return project.thumbnails_dir / f"images_{int(size)}" / f"{int(image_id)}.jpg"
@@ -170,12 +226,7 @@ def thumbnail_bytes(project: Project, image_id: int, image: str, size: int = 256
     path = thumbnail_path(project, image_id, size)
     if path.exists():
         return path.read_bytes()
-    from PIL import Image  # local: only the thumbnail path needs PIL here
-
-    pixels = read_image(project.image_path(image), max_size=size)
-    buf = io.BytesIO()
-    Image.fromarray(pixels).save(buf, format="JPEG", quality=82)
-    data = buf.getvalue()
+    data = jpeg_bytes(read_image(project.image_path(image), max_size=size), quality=82)
     atomic_write_bytes(path, data)
     return data
 

@@ -16,22 +16,10 @@ Examples
 from __future__ import annotations
 
 import anywidget
-import numpy as np
 import pandas as pd
 import traitlets
 
-from ptl_core.filters import select as select_where
-
-from ._util import (
-    IdArray,
-    SampleSource,
-    ThumbnailServer,
-    as_id_array,
-    esm_file,
-    id_serializers,
-    load_samples,
-    pack_columns,
-)
+from ._util import ImageSelection, SampleSource, ThumbnailServer, esm_file, load_samples, pack_columns
 
 DEFAULT_VIEWS = [("day_of_year", "time_of_day"), ("sun_azimuth", "sun_altitude"), ("time", "session")]
 DEFAULT_HISTOGRAMS = ["cloud_cover", "sun_altitude", "time_of_day", "registered", "is_primary"]
@@ -40,7 +28,7 @@ DEFAULT_HOVER = ["image", "time", "session", "cloud_cover", "sun_altitude", "tag
 _HIDDEN = {"sha1", "image", "note", "reference", "camera", "format", "time_source", "cloud_source"}
 
 
-class SampleExplorer(anywidget.AnyWidget):
+class SampleExplorer(ImageSelection, anywidget.AnyWidget):
     """Linked scatter plots and histograms of a project's samples with a shared selection.
 
     Parameters
@@ -66,7 +54,6 @@ class SampleExplorer(anywidget.AnyWidget):
     histograms = traitlets.List(traitlets.Unicode()).tag(sync=True)
     color_by = traitlets.Unicode("").tag(sync=True)
     hover_columns = traitlets.List(traitlets.Unicode()).tag(sync=True)
-    selected_ids = IdArray().tag(sync=True, **id_serializers)
     panel_width = traitlets.Int(340).tag(sync=True)
     panel_height = traitlets.Int(260).tag(sync=True)
     point_size = traitlets.Int(3).tag(sync=True)
@@ -95,24 +82,3 @@ class SampleExplorer(anywidget.AnyWidget):
     def table(self) -> pd.DataFrame:
         """Every sample shown (the sample table)."""
         return self._table
-
-    @property
-    def selected(self) -> pd.DataFrame:
-        """The selected rows of the sample table (all columns)."""
-        return self._table[self._table["image_id"].isin(self.selected_ids)]
-
-    def select(self, what: str | object) -> np.ndarray:
-        """Set the selection: a filter expression (``ptl_core.filters.select``), image ids or a DataFrame.
-
-        Returns the selected ids. Ids that are not in the table are dropped.
-        """
-        if isinstance(what, str):
-            ids = select_where(self._table, what)["image_id"].to_numpy()
-        else:
-            ids = as_id_array(what)
-        self.selected_ids = ids[np.isin(ids, self._table["image_id"].to_numpy())]
-        return self.selected_ids
-
-    def clear(self) -> None:
-        """Select nothing."""
-        self.selected_ids = []

@@ -7,19 +7,19 @@ in Python (``ptl_core.graph_export.ForceLayout``) and cached in ``PROJECT/graph/
 
 Clicking a node sets ``clicked`` (an image id); the widget answers with ``path`` (image ids to the
 reference), ``info`` (image, session, hops, inliers per path edge), a thumbnail and, with ``show_warp``, the
-image warped onto the reference. ``selected`` (image ids; ctrl-click or shift-drag in the browser) is synced
-both ways, so::
+image warped onto the reference. The selection (ctrl-click or shift-drag in the browser) is the synced
+``selected_ids`` trait, as in every widget of the package, so::
 
     view = AlignmentGraphView("my_project")
     view                                   # pick badly registered images in the browser
-    view.selection()                       # their rows of sample_table, to act on in Python
+    view.selected                          # their rows of sample_table, to act on in Python
+    view.select("hops > 5")                # or select from Python (ptl_core.filters.select)
 
 Every array goes to the browser as a binary buffer (bytes traits), never as JSON lists.
 """
 
 from __future__ import annotations
 
-import io
 import logging
 import os
 from pathlib import Path
@@ -32,22 +32,13 @@ import traitlets as t
 from ptl_core.graph_export import AlignmentGraph, ForceLayout, cached_layout, load_graph
 from ptl_core.project import Project, as_project
 
-log = logging.getLogger(__name__)
+from ._util import ImageSelection, esm_file, jpeg_bytes
 
-STATIC = Path(__file__).parent / "static"
+log = logging.getLogger(__name__)
 
 NODE_REGISTERED = 1
 NODE_ROOT = 2
 NODE_MINOR_COMPONENT = 4
-
-
-def static_esm(name: str) -> Path | str:
-    """The built ES module ``static/<name>.js``, or a module that says how to build it."""
-    path = STATIC / f"{name}.js"
-    if path.exists():
-        return path
-    msg = f"{path} is missing: build the widgets with `npm install && npm run build` in the repository root"
-    return ("export default { render({ el }) { el.textContent = " + repr(msg).replace("'", '"') + "; } };")
 
 
 def label_values(values: pd.Series) -> tuple[np.ndarray, list[str], list[float]]:
@@ -79,14 +70,6 @@ def label_values(values: pd.Series) -> tuple[np.ndarray, list[str], list[float]]
     return codes, [names[0] if names else "", names[-1] if names else ""], [0.0, max(len(names) - 1.0, 1e-6)]
 
 
-def _jpeg(rgb: np.ndarray, quality: int = 85) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="JPEG", quality=quality)
-    return buf.getvalue()
-
-
 def _scale_matrix(s: float) -> np.ndarray:
     """Pixel-centre-preserving scaling in the OpenCV convention: x' = s (x + 0.5) - 0.5."""
     return np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1.0]])
@@ -114,7 +97,7 @@ def warp_onto_reference(image: np.ndarray, full_size: tuple[int, int], h: np.nda
     return out
 
 
-class AlignmentGraphView(anywidget.AnyWidget):
+class AlignmentGraphView(ImageSelection, anywidget.AnyWidget):
     """Interactive view of a project's alignment graph.
 
     Parameters
@@ -130,7 +113,7 @@ class AlignmentGraphView(anywidget.AnyWidget):
         Longest side of the thumbnail and warped preview sent on click.
     """
 
-    _esm = static_esm("graphview")
+    _esm = esm_file("graphview")
 
     node_ids = t.Bytes(b"").tag(sync=True)  # float64: image ids (exact below 2**53)
     node_xy = t.Bytes(b"").tag(sync=True)  # float32 (N, 2)
@@ -150,7 +133,6 @@ class AlignmentGraphView(anywidget.AnyWidget):
     show_warp = t.Bool(True).tag(sync=True)
 
     clicked = t.Int(-1).tag(sync=True)
-    selected = t.List(t.Int()).tag(sync=True)
     path = t.List(t.Int()).tag(sync=True)
     info = t.Dict().tag(sync=True)
     image_jpeg = t.Bytes(b"").tag(sync=True)
@@ -227,12 +209,6 @@ class AlignmentGraphView(anywidget.AnyWidget):
         self.value_range = value_range
         self.value_label = col
 
-    def selection(self) -> pd.DataFrame:
-        """The selected images' rows (sample_table columns plus registration), in selection order."""
-        rows = self._table.set_index("image_id")
-        ids = [i for i in self.selected if i in rows.index]
-        return rows.loc[ids].reset_index()
-
     # -- click -----------------------------------------------------------------------------------------
     @t.observe("clicked")
     def _on_click(self, change) -> None:
@@ -281,7 +257,7 @@ class AlignmentGraphView(anywidget.AnyWidget):
             return b"", b""
         full_path = self.project.image_path(str(row["image"]))
         img = read_image(full_path, max_size=self.thumb_size)
-        thumb = _jpeg(img)
+        thumb = jpeg_bytes(img)
         if not (self.show_warp and self.graph.registered[i]):
             return thumb, b""
         h = np.array([row.get(f"h{k}", np.nan) for k in range(9)], dtype=np.float64).reshape(3, 3)
@@ -293,7 +269,7 @@ class AlignmentGraphView(anywidget.AnyWidget):
         ref_rows = self._table[self._table.get("image") == ref_name]
         ref_size = self._full_size(ref_rows.iloc[0] if len(ref_rows) else pd.Series(dtype=object),
                                    self.project.image_path(str(ref_name)))
-        return thumb, _jpeg(warp_onto_reference(img, size, h, ref, ref_size))
+        return thumb, jpeg_bytes(warp_onto_reference(img, size, h, ref, ref_size))
 
     @staticmethod
     def _full_size(row: pd.Series, path: Path) -> tuple[int, int]:

@@ -40,7 +40,16 @@ from ptl_core.user_labels import (
     undo_user_labels,
 )
 
-from ._util import IdArray, SampleSource, ThumbnailServer, as_id_array, esm_file, id_serializers, load_samples
+from ._util import (
+    IdArray,
+    ImageSelection,
+    SampleSource,
+    ThumbnailServer,
+    as_id_array,
+    esm_file,
+    id_serializers,
+    load_samples,
+)
 from ._util import pack_columns as _pack_columns
 
 log = logging.getLogger(__name__)
@@ -69,7 +78,7 @@ def pack_tags(image_ids: np.ndarray, labels: pd.DataFrame) -> tuple[dict, dict]:
     return packed, notes
 
 
-class LabelTool(anywidget.AnyWidget):
+class LabelTool(ImageSelection, anywidget.AnyWidget):
     """A paged thumbnail grid for tagging and annotating a project's images or sessions.
 
     Parameters
@@ -95,7 +104,6 @@ class LabelTool(anywidget.AnyWidget):
     group = traitlets.Unicode("image").tag(sync=True)
     filter_ids = IdArray().tag(sync=True, **id_serializers)
     use_filter = traitlets.Bool(False).tag(sync=True)
-    selected_ids = IdArray().tag(sync=True, **id_serializers)
     quick_tags = traitlets.List(traitlets.Unicode()).tag(sync=True)
     page_size = traitlets.Int(48).tag(sync=True)
     status = traitlets.Unicode("").tag(sync=True)
@@ -138,11 +146,6 @@ class LabelTool(anywidget.AnyWidget):
     def labels(self) -> pd.DataFrame:
         """The project's user-label table as saved on disk."""
         return read_user_labels(self.project)
-
-    @property
-    def selected(self) -> pd.DataFrame:
-        """The sample rows of the images selected in the grid."""
-        return self._table[self._table["image_id"].isin(self.selected_ids)]
 
     def link(self, explorer) -> None:
         """Show only ``explorer``'s selection (all images while it selects nothing)."""

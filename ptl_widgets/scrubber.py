@@ -25,7 +25,6 @@ with the export's arrays (canvas pixels; ``label_prec`` its packed upper triangl
 
 from __future__ import annotations
 
-import io
 import logging
 from functools import lru_cache
 
@@ -35,7 +34,8 @@ import pandas as pd
 import traitlets as t
 
 from ptl_core.project import Project, as_project
-from ptl_widgets.graphview import static_esm
+
+from ._util import esm_file, jpeg_bytes
 
 log = logging.getLogger(__name__)
 
@@ -174,7 +174,7 @@ class SplatScrubber(anywidget.AnyWidget):
         ``python`` sends frames rendered here even where the browser has WebGL2 (as it does without it).
     """
 
-    _esm = static_esm("scrubber")
+    _esm = esm_file("scrubber")
 
     reflectance = t.Bytes(b"").tag(sync=True)
     shading = t.Bytes(b"").tag(sync=True)
@@ -311,7 +311,7 @@ class SplatScrubber(anywidget.AnyWidget):
                "relight_time_ms", "webgl")
     def _on_state(self, change) -> None:
         if self.webgl.startswith("unavailable"):
-            self.frame_jpeg = _jpeg(self.render_srgb())
+            self.frame_jpeg = jpeg_bytes(self.render_srgb(), quality=90)
         if change["name"] in ("time_ms", "cloud_cover", "sun_azimuth", "sun_altitude", "sun_mode"):
             self._update_nearest()
 
@@ -351,14 +351,6 @@ class SplatScrubber(anywidget.AnyWidget):
             self.nearest_info = {"session": session, "caption": caption}
 
 
-def _jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="JPEG", quality=quality)
-    return buf.getvalue()
-
-
 @lru_cache(maxsize=64)
 def _session_jpeg(root: str, session: int, long_side: int) -> bytes:
     """The session's panorama (on the model's canvas), or its primary photo before stitching."""
@@ -369,12 +361,12 @@ def _session_jpeg(root: str, session: int, long_side: int) -> bytes:
         pano = proj.read("panoramas")
         hit = pano[pano["session"] == session]
         if len(hit):
-            return _jpeg(read_image(proj.root / str(hit["file"].iloc[0]), max_size=long_side))
+            return jpeg_bytes(read_image(proj.root / str(hit["file"].iloc[0]), max_size=long_side), quality=90)
     cat = proj.read("catalog")
     rows = cat[cat["session"] == session].sort_values("is_primary", ascending=False)
     if rows.empty:
         raise FileNotFoundError(f"{proj.root}: session {session} has no images in the catalog")
-    return _jpeg(read_image(proj.image_path(str(rows["image"].iloc[0])), max_size=long_side))
+    return jpeg_bytes(read_image(proj.image_path(str(rows["image"].iloc[0])), max_size=long_side), quality=90)
 
 
 __all__ = ["SplatScrubber", "export_of", "export_spec", "load_project_export", "pack_set", "render_views", "sun_at",

@@ -129,11 +129,17 @@ def test_thumbnails_made_once_and_cached(project, caplog):
 
 
 def test_missing_build_message(monkeypatch, tmp_path):
+    """Without a bundle the module still imports; the widget's output and a warning say how to build it."""
     from ptl_widgets import _util
 
+    assert _util.esm_file("explorer") == _util.STATIC_DIR / "explorer.js"  # a Path: anywidget's HMR watches it
     monkeypatch.setattr(_util, "STATIC_DIR", tmp_path)
-    with pytest.raises(FileNotFoundError, match="npm ci && npm run build"):
-        _util.esm_file("explorer")
+    with pytest.warns(RuntimeWarning, match="npm ci && npm run build") as warned:
+        esm = _util.esm_file("explorer")
+    message = str(warned[0].message)
+    assert str(tmp_path / "explorer.js") in message and "Reinstall pocket-timelapse" in message
+    assert "repository root" not in message
+    assert isinstance(esm, str) and esm.startswith("export default") and json.dumps(message) in esm
 
 
 def test_typescript_typechecks():

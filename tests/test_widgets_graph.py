@@ -262,14 +262,24 @@ def test_missing_photo_is_reported_not_raised(graph_project):
     assert "img14.png" in view.info["error"] and "not found" in view.info["error"]
 
 
-def test_selection_returns_rows(graph_project):
+def test_selection_is_the_shared_id_array_api(graph_project):
     from ptl_widgets.graphview import AlignmentGraphView
 
     view = AlignmentGraphView(graph_project)
-    view.selected = [13, 16]
-    sel = view.selection()
+    view.selected_ids = [16, 13, 13]
+    assert view.selected_ids.dtype == np.int64 and view.selected_ids.tolist() == [13, 16]
+    sel = view.selected
     assert sel["image_id"].tolist() == [13, 16]
     assert sel["registered"].tolist() == [True, False]
+    # int64 bytes on the wire both ways, as the explorer's and the label tool's
+    state = view.get_state(["selected_ids"])
+    assert np.frombuffer(state["selected_ids"], "<i8").tolist() == [13, 16]
+    view.set_state({"selected_ids": memoryview(np.array([17, 10], "<i8").tobytes())})
+    assert view.selected["image_id"].tolist() == [10, 17]
+    assert view.select("registered and session == 1").tolist() == [12, 13]
+    assert view.select([11, 999]).tolist() == [11]  # ids not in the graph are dropped
+    view.clear()
+    assert view.selected.empty
 
 
 def test_label_values_for_dates_and_categories():

@@ -1,6 +1,6 @@
-// Decoding the binary column buffers the Python side sends (ptl_widgets._util.pack_columns) and
-// encoding id selections back.  Columns arrive as DataViews inside a plain object (ipywidgets
-// buffer paths), never as JSON number lists.
+// Decoding the binary buffers the Python side sends (bytes traits, ptl_widgets._util.pack_columns) and
+// encoding id selections back (the `selected_ids` trait of every widget).  Columns arrive as DataViews
+// inside a plain object (ipywidgets buffer paths), never as JSON number lists.
 
 export type NumColumn = { kind: "num"; values: Float32Array | Float64Array; time?: boolean };
 export type CatColumn = { kind: "cat"; codes: Int32Array; categories: string[] };
@@ -10,21 +10,28 @@ export type PackedColumn =
   | { kind: "num"; dtype: "float32" | "float64"; data: DataView; time?: boolean }
   | { kind: "cat"; codes: DataView; categories: string[] };
 
-/** View the bytes of a DataView as a typed array without copying when aligned. */
-function typed<T>(view: DataView, ctor: { new (b: ArrayBuffer, o: number, n: number): T; BYTES_PER_ELEMENT: number }): T {
-  const size = ctor.BYTES_PER_ELEMENT;
-  const n = Math.floor(view.byteLength / size);
-  if (view.byteOffset % size === 0) return new ctor(view.buffer as ArrayBuffer, view.byteOffset, n);
-  const copy = view.buffer.slice(view.byteOffset, view.byteOffset + n * size) as ArrayBuffer;
-  return new ctor(copy, 0, n);
+type Typed = Float32Array | Float64Array | Int32Array | Uint32Array | Uint8Array;
+type TypedCtor<T extends Typed> = { new (buffer: ArrayBuffer, byteOffset: number, length: number): T; BYTES_PER_ELEMENT: number };
+
+/**
+ * View a bytes trait (a DataView in anywidget, or undefined when empty) as a typed array.
+ * Copies only when the bytes are not aligned for the element size.
+ */
+export function typedFrom<T extends Typed>(ctor: TypedCtor<T>, value: DataView | ArrayBuffer | null | undefined): T {
+  if (value == null) return new ctor(new ArrayBuffer(0), 0, 0);
+  const buf = (value instanceof DataView ? value.buffer : value) as ArrayBuffer;
+  const offset = value instanceof DataView ? value.byteOffset : 0;
+  const n = Math.floor(value.byteLength / ctor.BYTES_PER_ELEMENT);
+  if (offset % ctor.BYTES_PER_ELEMENT === 0) return new ctor(buf, offset, n);
+  return new ctor(buf.slice(offset, offset + n * ctor.BYTES_PER_ELEMENT), 0, n);
 }
 
 export function decodeColumn(p: PackedColumn): Column {
   if (p.kind === "num") {
-    const values = p.dtype === "float64" ? typed(p.data, Float64Array) : typed(p.data, Float32Array);
+    const values = p.dtype === "float64" ? typedFrom(Float64Array, p.data) : typedFrom(Float32Array, p.data);
     return { kind: "num", values, time: !!p.time };
   }
-  return { kind: "cat", codes: typed(p.codes, Int32Array), categories: p.categories };
+  return { kind: "cat", codes: typedFrom(Int32Array, p.codes), categories: p.categories };
 }
 
 export function decodeColumns(packed: Record<string, PackedColumn>): Map<string, Column> {
@@ -71,5 +78,5 @@ export type PackedTags = { vocab: string[]; offsets: DataView; codes: DataView }
 
 export function decodeTags(p: PackedTags | null | undefined): { vocab: string[]; offsets: Int32Array; codes: Int32Array } {
   if (!p) return { vocab: [], offsets: new Int32Array(1), codes: new Int32Array(0) };
-  return { vocab: p.vocab, offsets: typed(p.offsets, Int32Array), codes: typed(p.codes, Int32Array) };
+  return { vocab: p.vocab, offsets: typedFrom(Int32Array, p.offsets), codes: typedFrom(Int32Array, p.codes) };
 }

@@ -1,4 +1,6 @@
-// Tiny DOM helpers and the shared stylesheet of the widgets (injected once per page).
+// DOM helpers of every widget: `h` builds elements, `ensureStyle` injects the one stylesheet of the
+// package (once per page; every class is `ptl-`-prefixed or scoped under a widget's root class) and
+// `jpegUrl` shows JPEG bytes from a bytes trait or a custom message.
 
 export function h<K extends keyof HTMLElementTagNameMap>(
   tag: K, attrs: Record<string, string> = {}, ...children: (Node | string)[]
@@ -10,6 +12,17 @@ export function h<K extends keyof HTMLElementTagNameMap>(
   }
   for (const c of children) e.append(c);
   return e;
+}
+
+/**
+ * A blob URL for JPEG bytes (null for none). A previous URL passed as `old` is revoked later, once an
+ * <img> still showing it has loaded.
+ */
+export function jpegUrl(view: DataView | null | undefined, old: string | null = null): string | null {
+  if (old) setTimeout(() => URL.revokeObjectURL(old), 30000);
+  if (!view || view.byteLength === 0) return null;
+  const bytes = new Uint8Array(view.buffer as ArrayBuffer, view.byteOffset, view.byteLength);
+  return URL.createObjectURL(new Blob([bytes], { type: "image/jpeg" })); // Blob copies the bytes
 }
 
 const STYLE_ID = "ptl-widgets-style";
@@ -48,12 +61,39 @@ const CSS = `
 .ptl-layout { display: flex; gap: 10px; align-items: flex-start; }
 .ptl-main { flex: 1; min-width: 0; }
 .ptl-error { color: #b00020; }
+
+.ptl-graph { display: flex; gap: 8px; }
+.ptl-graph .main { flex: 1 1 auto; min-width: 300px; position: relative; }
+.ptl-graph canvas { width: 100%; display: block; border: 1px solid #ccc; cursor: grab; touch-action: none; }
+.ptl-graph .bar { display: flex; gap: 6px; align-items: center; margin-bottom: 4px; flex-wrap: wrap; }
+.ptl-graph .ramp { width: 120px; height: 10px; border: 1px solid #999; }
+.ptl-graph .box { position: absolute; border: 1px dashed #d0c; background: rgba(220,0,200,.08); pointer-events: none;
+  display: none; }
+.ptl-graph .side { width: 280px; flex: 0 0 280px; overflow: auto; }
+.ptl-graph .side img { max-width: 100%; display: block; margin: 4px 0; }
+.ptl-graph table { border-collapse: collapse; } .ptl-graph td { padding: 0 6px 0 0; }
+.ptl-graph .key span { display: inline-block; width: 10px; height: 10px; border-radius: 50%; vertical-align: middle; }
+.ptl-graph .key .ref { background: #444; width: 16px; height: 16px; }
+.ptl-graph .key .unreg { border: 2px solid #d11; background: #fff; }
+.ptl-graph .key .path { border: 2px solid #f50; }
+.ptl-graph .key .sel { border: 2px solid #f0d; }
+
+.ptl-scrub .row { display: flex; gap: 10px; align-items: center; flex-wrap: wrap; margin: 2px 0; }
+.ptl-scrub label { display: inline-flex; gap: 4px; align-items: center; }
+.ptl-scrub input[type=range] { width: 170px; }
+.ptl-scrub .out { font-variant-numeric: tabular-nums; min-width: 9ch; display: inline-block; }
+.ptl-scrub .views { display: flex; gap: 8px; align-items: flex-start; margin-top: 4px; }
+.ptl-scrub canvas, .ptl-scrub img.frame { image-rendering: pixelated; border: 1px solid #ccc; }
+.ptl-scrub figure { margin: 0; } .ptl-scrub figcaption { color: #555; }
+.ptl-scrub .near img { border: 1px solid #ccc; }
 `;
 
+/** Add the widgets' stylesheet to the page, or bring it up to date (a hot-reloaded bundle may change it). */
 export function ensureStyle(): void {
-  if (document.getElementById(STYLE_ID)) return;
-  const s = document.createElement("style");
-  s.id = STYLE_ID;
-  s.textContent = CSS;
-  document.head.append(s);
+  const old = document.getElementById(STYLE_ID);
+  if (old) {
+    if (old.textContent !== CSS) old.textContent = CSS;
+    return;
+  }
+  document.head.append(h("style", { id: STYLE_ID }, CSS));
 }

@@ -2,7 +2,8 @@
 // WebGL ignores lineWidth > 1) and point sprites for nodes. World -> screen is a uniform pan/zoom, so
 // panning never re-uploads buffers; only selection/path changes touch the small per-node state buffer.
 
-import { compileProgram, VIRIDIS_GLSL } from "./graph_gl";
+import { VIRIDIS_GLSL } from "./colors";
+import { compileProgram } from "./webgl";
 
 export const NODE_REGISTERED = 1;
 export const NODE_ROOT = 2;

@@ -8,7 +8,7 @@
 //   I = R * exp(clamp(log S, -8, 4)) * L_wb(l_S) * L_exp
 // and writes sRGB. Label changes only change uniforms: no buffer upload, no kernel round trip.
 
-import { compileProgram } from "./graph_gl";
+import { compileProgram } from "./webgl";
 
 export const MAX_LABELS = 6;
 const TEX_WIDTH = 2048;

@@ -1,6 +1,7 @@
 // Thumbnails on demand: ask the kernel for the JPEG bytes of some image ids (custom message), keep an
 // object URL per id.  The Python side caches the files in PROJECT/thumbnails/, so each is made once.
 import type { AnyModel } from "@anywidget/types";
+import { jpegUrl } from "./dom";
 
 type Pending = { resolve: (url: string | null) => void }[];
 
@@ -46,12 +47,7 @@ export class ThumbClient {
     const has: boolean[] = msg.has ?? [];
     let b = 0;
     ids.forEach((id, k) => {
-      let url: string | null = null;
-      if (has[k]) {
-        const view = buffers[b++];
-        const bytes = new Uint8Array(view.buffer as ArrayBuffer, view.byteOffset, view.byteLength);
-        url = URL.createObjectURL(new Blob([bytes], { type: "image/jpeg" }));
-      }
+      const url = has[k] ? jpegUrl(buffers[b++]) : null;
       this.urls.set(id, url);
       for (const p of this.pending.get(id) ?? []) p.resolve(url);
       this.pending.delete(id);

@@ -72,11 +72,13 @@ def test_graph_renders_click_reports_path_and_selection_syncs(lab, tmp_path):
         page.keyboard.down("Control")
         page.mouse.click(*node_page_xy(page, xy, ids.index(image_id)))
         page.keyboard.up("Control")
-    assert nb.wait_for("sorted(view.selected) == [13, 16]", timeout_s=20)
-    assert nb.eval("view.selection()['image_id'].tolist()") == [13, 16]
+    assert nb.wait_for("view.selected_ids.tolist() == [13, 16]", timeout_s=20)
+    assert nb.eval("view.selected['image_id'].tolist()") == [13, 16]
+    page.wait_for_selector(".ptl-graph[data-selected='2']", timeout=5000)
 
     # Python's selection reaches the page (magenta rings), the tree toggle too
-    nb.execute("view.selected = [10, 14, 15]")
+    nb.execute("view.selected_ids = [10, 14, 15]")
+    page.wait_for_selector(".ptl-graph[data-selected='3']", timeout=5000)
     page.wait_for_timeout(500)
     assert count_color(canvas_pixels(page), (255, 0, 217)) > 50
     page.click(".ptl-graph .bar button >> nth=0")
