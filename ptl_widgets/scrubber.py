@@ -92,38 +92,14 @@ def export_spec(export: dict, long_side: int | None) -> dict:
             "exposure": float(export["exposure"]), **sets}
 
 
-def white_balance_gain(export: dict, shading_labels: np.ndarray) -> np.ndarray:
-    """``wb * exposure`` (3,) of the export's white-balance network at normalised shading labels."""
-    ls = np.asarray(shading_labels, np.float64)
-    per = np.array(export["labels"]["shading"]["periodic"], bool)
-    ang = 2 * np.pi * ls
-    feat = np.concatenate([np.where(per, np.sin(ang), ls), np.cos(ang)[per]])
-    wb = export["white_balance"]
-    hidden = np.tanh(np.asarray(wb["w1"]) @ feat + np.asarray(wb["b1"]))
-    return np.exp(np.asarray(wb["w2"]) @ hidden + np.asarray(wb["b2"])) * export["exposure"]
-
-
 def render_views(export: dict, reflectance_labels: np.ndarray, shading_labels: np.ndarray,
                  long_side: int | None) -> dict[str, np.ndarray]:
-    """``image``, ``reflectance``, ``shading`` (H, W, 3) linear float32 of an export.
+    """``image``, ``reflectance``, ``shading`` (H, W, 3) linear float32 of an export
+    (``ptl_core.splat.export.render_export_layers``, channels last, grey shading repeated to three)."""
+    from ptl_core.splat.export import render_export_layers
 
-    The two Gaussian sets go through the export's own per-set renderer once each and are combined by its
-    formula (``ptl_core.splat.export``), so ``image`` equals ``render_export`` without rendering twice.
-    """
-    from ptl_core.splat.export import _set_image  # the per-set half of render_export
-
-    h0, w0 = export["canvas"]["height"], export["canvas"]["width"]
-    s = 1.0 if long_side is None else long_side / max(h0, w0)
-    h, w = max(1, round(h0 * s)), max(1, round(w0 * s))
-    labels = export["labels"]
-    refl = _set_image(export["arrays"]["reflectance"], labels["reflectance"]["periodic"],
-                      np.asarray(reflectance_labels, np.float64), h, w, s)
-    lo, hi = export["shading_log_clamp"]
-    shade = np.exp(np.clip(_set_image(export["arrays"]["shading"], labels["shading"]["periodic"],
-                                      np.asarray(shading_labels, np.float64), h, w, s), lo, hi))
-    image = refl * shade * white_balance_gain(export, shading_labels)[:, None, None]
-    as_hwc = lambda a: np.repeat(np.moveaxis(a, 0, 2), 3 // a.shape[0], axis=2).astype(np.float32)  # noqa: E731
-    return {"image": as_hwc(image), "reflectance": as_hwc(refl), "shading": as_hwc(shade)}
+    layers = render_export_layers(export, reflectance_labels, shading_labels, long_side)
+    return {k: np.repeat(np.moveaxis(a, 0, 2), 3 // a.shape[0], axis=2).astype(np.float32) for k, a in layers.items()}
 
 
 def sun_at(time_utc, lat: float, lon: float) -> tuple[float, float]:
@@ -369,5 +345,4 @@ def _session_jpeg(root: str, session: int, long_side: int) -> bytes:
     return jpeg_bytes(read_image(proj.image_path(str(rows["image"].iloc[0])), max_size=long_side), quality=90)
 
 
-__all__ = ["SplatScrubber", "export_of", "export_spec", "load_project_export", "pack_set", "render_views", "sun_at",
-           "white_balance_gain"]
+__all__ = ["SplatScrubber", "export_of", "export_spec", "load_project_export", "pack_set", "render_views", "sun_at"]

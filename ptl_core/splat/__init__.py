@@ -17,7 +17,7 @@ Typical use::
 """
 
 from ptl_core.splat.data import TrainingSet, load_project, moving_shadow_scene
-from ptl_core.splat.export import read_export, render_export, write_export
+from ptl_core.splat.export import read_export, render_export, render_export_layers, write_export
 from ptl_core.splat.model import SplatModel, load_model, save_model
 from ptl_core.splat.options import DensifyOptions, ModelOptions, OptimOptions, PriorOptions, TrainOptions
 from ptl_core.splat.relight import relight
@@ -26,4 +26,5 @@ from ptl_core.splat.train import fit
 
 __all__ = ["DensifyOptions", "ModelOptions", "OptimOptions", "PriorOptions", "SplatModel", "TrainOptions",
            "TrainResult", "TrainingSet", "fit", "load_model", "load_project", "moving_shadow_scene",
-           "read_export", "relight", "render_export", "save_model", "train_project", "write_export"]
+           "read_export", "relight", "render_export", "render_export_layers", "save_model", "train_project",
+           "write_export"]

@@ -185,9 +185,24 @@ def _set_image(arrays: dict, periodic: list[bool], labels: np.ndarray, h: int, w
     return img.numpy()
 
 
-def render_export(export: dict, reflectance_labels: np.ndarray, shading_labels: np.ndarray,
-                  long_side: int | None = None) -> np.ndarray:
-    """The exported model's image (3, H, W) at normalised label vectors: the formulas of the docstring."""
+def white_balance_gain(export: dict, shading_labels: np.ndarray) -> np.ndarray:
+    """``wb * exposure`` (3,) of the export's white-balance network at normalised shading labels."""
+    ls = np.asarray(shading_labels, np.float64)
+    per = np.array(export["labels"]["shading"]["periodic"], bool)
+    ang = 2 * np.pi * ls
+    feat = np.concatenate([np.where(per, np.sin(ang), ls), np.cos(ang)[per]])
+    wb = export["white_balance"]
+    hidden = np.tanh(np.asarray(wb["w1"]) @ feat + np.asarray(wb["b1"]))
+    return np.exp(np.asarray(wb["w2"]) @ hidden + np.asarray(wb["b2"])) * export["exposure"]
+
+
+def render_export_layers(export: dict, reflectance_labels: np.ndarray, shading_labels: np.ndarray,
+                         long_side: int | None = None) -> dict[str, np.ndarray]:
+    """The exported model's ``image``, ``reflectance`` and ``shading`` (C, H, W) at normalised label vectors.
+
+    ``image = reflectance * shading * white_balance_gain``: the formulas of the module docstring. Shading has
+    one channel (grey) or three.
+    """
     h0, w0 = export["canvas"]["height"], export["canvas"]["width"]
     s = 1.0 if long_side is None else long_side / max(h0, w0)
     h, w = max(1, round(h0 * s)), max(1, round(w0 * s))
@@ -196,10 +211,11 @@ def render_export(export: dict, reflectance_labels: np.ndarray, shading_labels: 
     refl = _set_image(export["arrays"]["reflectance"], r_per, lr, h, w, s)
     lo, hi = export["shading_log_clamp"]
     shading = np.exp(np.clip(_set_image(export["arrays"]["shading"], s_per, ls, h, w, s), lo, hi))
-    per = np.array(s_per, bool)
-    ang = 2 * np.pi * ls
-    feat = np.concatenate([np.where(per, np.sin(ang), ls), np.cos(ang)[per]])
-    wb = export["white_balance"]
-    hidden = np.tanh(np.asarray(wb["w1"]) @ feat + np.asarray(wb["b1"]))
-    gain = np.exp(np.asarray(wb["w2"]) @ hidden + np.asarray(wb["b2"])) * export["exposure"]
-    return refl * shading * gain[:, None, None]
+    image = refl * shading * white_balance_gain(export, ls)[:, None, None]
+    return {"image": image, "reflectance": refl, "shading": shading}
+
+
+def render_export(export: dict, reflectance_labels: np.ndarray, shading_labels: np.ndarray,
+                  long_side: int | None = None) -> np.ndarray:
+    """The exported model's image (3, H, W) at normalised label vectors (see :func:`render_export_layers`)."""
+    return render_export_layers(export, reflectance_labels, shading_labels, long_side)["image"]
