@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from ptl_core.graph_export import cached_layout, load_graph
 from ptl_core.project import Project
+from ptl_core.registration.graph_arrays import cached_layout, load_graph
 from ptl_core.stitch import panorama_table, read_panorama
 
 OUT = Path(__file__).resolve().parent / "img"

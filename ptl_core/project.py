@@ -12,8 +12,8 @@ Layout (names are contracts)::
       labels.parquet        computed labels, one row per image (ptl_core.labels)
       user_labels.parquet   tags and notes written by people (never recomputed)
       weather/              meteostat cache
-      colmap.db  pairs.txt  colmap_images/   features and matches (ptl_core.features)
-      registration.parquet  graph/           registration (ptl_core.register)
+      colmap.db  pairs.txt  colmap_images/   features and matches (ptl_core.registration.features)
+      registration.parquet  graph/           registration (ptl_core.registration)
       panoramas/  panoramas.parquet  thumbnails/
       splat/                time-splatting checkpoints, model and browser export
 """

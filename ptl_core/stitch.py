@@ -50,12 +50,20 @@ import numpy as np
 import pandas as pd
 
 from .calibrate import Calibration, CalibrationError, load_calibration
+from .homography import (
+    H_COLS,
+    MAX_PERSPECTIVE,
+    apply_homography,
+    from_table,
+    homography_is_plausible,
+    image_corners,
+    normalize,
+)
 from .images import ImageReadError, linear_to_srgb, read_image, srgb_to_linear
 from .project import Project, ProjectError, as_project, atomic_write_bytes, atomic_write_parquet
 
 log = logging.getLogger(__name__)
 
-H_COLS = [f"h{i}" for i in range(9)]
 PANORAMA_COLUMNS = ["session", "file", "alpha_file", "time", *H_COLS, "width", "height", "settings_hash",
                     "n_images", "n_used", "primary"]
 
@@ -71,64 +79,33 @@ class BadHomographyError(StitchError):
 # ---------------------------------------------------------------------------------------------
 # homographies
 
-def normalize_homography(H: np.ndarray) -> np.ndarray:
-    """``H`` as float64 with ``H[2, 2] == 1``."""
-    H = np.asarray(H, dtype=np.float64).reshape(3, 3)
-    return H / H[2, 2]
-
-
 def scale_matrix(sx: float, sy: float) -> np.ndarray:
     """Pixel-coordinate map of a resize by (sx, sy), OpenCV convention (pixel centres at integers)."""
     return np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
 
 
-def image_corners(width: int, height: int) -> np.ndarray:
-    """The four outer corners (pixel edges, not centres) of a ``width`` x ``height`` image, clockwise."""
-    return np.array([[-0.5, -0.5], [width - 0.5, -0.5], [width - 0.5, height - 0.5], [-0.5, height - 0.5]])
-
-
-def project_points(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Apply homography ``H`` to (N, 2) points."""
-    p = np.column_stack([pts, np.ones(len(pts))]) @ np.asarray(H, dtype=np.float64).T
-    return p[:, :2] / p[:, 2:3]
-
-
 def check_homography(H: np.ndarray, width: int, height: int, name: str = "image", max_scale: float = 20.0,
-                     max_perspective: float = 50.0) -> np.ndarray:
+                     max_perspective: float = MAX_PERSPECTIVE) -> np.ndarray:
     """Validate an image -> canvas homography and return it normalised.
 
-    Rejects, with a message naming ``name``: non-finite matrices; maps that send part of the image to infinity
-    (the image's corners on both sides of the vanishing line, or a foreshortening beyond ``max_perspective``);
-    mirror images and folded quadrilaterals; linear scales outside [1/max_scale, max_scale].
+    The project's one plausibility check (:func:`ptl_core.homography.plausible_homographies`) with a looser scale
+    limit than the alignment graph's: an image -> canvas map also holds the canvas scale and the stretch of images
+    far from the reference, so here it only catches broken registrations.
 
     Raises
     ------
     BadHomographyError
+        Naming ``name`` and what is wrong (not finite, part of the image at infinity, a mirror image, a fold,
+        a scale outside [1/max_scale, max_scale]).
     """
     H = np.asarray(H, dtype=np.float64)
-    if H.shape != (3, 3) or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
-        raise BadHomographyError(f"{name}: homography is not a finite 3x3 matrix with H[2,2] != 0")
-    H = H / H[2, 2]
-    corners = image_corners(width, height)
-    w = np.column_stack([corners, np.ones(4)]) @ H[2]
-    # w is affine in (x, y): positive at the four corners means positive over the whole (convex) image.
-    if np.any(w <= 0) or w.max() / w.min() > max_perspective:
-        raise BadHomographyError(f"{name}: homography sends part of the image to infinity "
-                                 f"(projective depth at the corners {np.round(w, 4).tolist()})")
-    q = project_points(H, corners)
-    edges = np.roll(q, -1, axis=0) - q
-    cross = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1, axis=0)[:, 0]
-    if np.all(cross < 0):
-        raise BadHomographyError(f"{name}: homography flips the image (mirror image)")
-    if not np.all(cross > 0):
-        raise BadHomographyError(f"{name}: homography folds the image (its corners do not form a convex quad)")
-    x, y = q[:, 0], q[:, 1]
-    area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
-    scale = np.sqrt(area / (width * height))
-    if not 1.0 / max_scale <= scale <= max_scale:
-        raise BadHomographyError(f"{name}: homography scales the image by {scale:.3g} (allowed 1/{max_scale:g} "
-                                 f"to {max_scale:g}); the registration is probably wrong")
-    return H
+    if H.shape != (3, 3):
+        raise BadHomographyError(f"{name}: homography is not a 3x3 matrix (shape {H.shape})")
+    ok, why = homography_is_plausible(H, width, height, max_scale, max_perspective)
+    if not ok:
+        hint = "; the registration is probably wrong" if why.startswith("scales") else ""
+        raise BadHomographyError(f"{name}: homography {why}{hint}")
+    return normalize(H)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -143,11 +120,11 @@ class Canvas:
     H_ref: np.ndarray
 
     def __post_init__(self):
-        object.__setattr__(self, "H_ref", normalize_homography(self.H_ref))
+        object.__setattr__(self, "H_ref", normalize(self.H_ref))
 
     def image_to_canvas(self, H_img_to_ref: np.ndarray) -> np.ndarray:
         """Compose an image -> reference homography with the canvas map."""
-        return normalize_homography(self.H_ref @ np.asarray(H_img_to_ref, dtype=np.float64))
+        return normalize(self.H_ref @ np.asarray(H_img_to_ref, dtype=np.float64))
 
     def to_dict(self) -> dict:
         return {"width": self.width, "height": self.height, "H_ref": np.round(self.H_ref, 12).tolist()}
@@ -318,7 +295,7 @@ def radial_alpha(height: int, width: int, centre: tuple[float, float] | None = N
     (height, width) float32
     """
     cx, cy = ((width - 1) / 2.0, (height - 1) / 2.0) if centre is None else centre
-    corners = image_corners(width, height)
+    corners = image_corners(width, height, outer=True)
     rmax = np.sqrt(((corners - [cx, cy]) ** 2).sum(axis=1)).max()
     xs = (np.arange(width, dtype=np.float32) - np.float32(cx)) ** 2
     ys = (np.arange(height, dtype=np.float32) - np.float32(cy)) ** 2
@@ -435,7 +412,7 @@ class Panorama:
 
 def canvas_roi(H: np.ndarray, width: int, height: int, canvas: Canvas) -> tuple[int, int, int, int] | None:
     """(x0, y0, x1, y1) of the canvas pixels a ``width`` x ``height`` image covers under ``H``; None if none."""
-    q = project_points(H, image_corners(width, height))
+    q = apply_homography(H, image_corners(width, height, outer=True))
     x0 = max(0, int(np.floor(q[:, 0].min())))
     y0 = max(0, int(np.floor(q[:, 1].min())))
     x1 = min(canvas.width, int(np.ceil(q[:, 0].max())) + 2)
@@ -763,13 +740,13 @@ class Stitcher:
             for _, rows in table[table["registered"]].groupby("session", sort=True):
                 qs = []
                 for r in rows.itertuples():
-                    H = normalize_homography(np.array([getattr(r, c) for c in H_COLS]))
+                    H = normalize(from_table(pd.Series(r._asdict())))
                     w, h = _image_size(project, r)
                     try:
                         check_homography(H, w, h, r.image, self.max_scale)
                     except BadHomographyError:
                         continue
-                    qs.append(project_points(H, image_corners(w, h)))
+                    qs.append(apply_homography(H, image_corners(w, h, outer=True)))
                 quads.append(qs)
         return self.canvas.make(reference_size, quads)
 
@@ -904,7 +881,7 @@ class Stitcher:
             except ImageReadError as exc:
                 report.skipped_images.append(str(exc))
                 continue
-            H = normalize_homography(np.array([getattr(r, c) for c in H_COLS], dtype=np.float64))
+            H = normalize(from_table(pd.Series(r._asdict())))
             w0, h0 = _image_size(project, r)
             h, w = img.shape[:2]
             if not self.undistorter.fits(w, h):

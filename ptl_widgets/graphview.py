@@ -3,7 +3,7 @@
 Nodes are coloured by capture date (or any column of ``ptl_core.filters.sample_table``), the reference is
 drawn large, unregistered images as red rings, and each tree edge's width is proportional to how many images'
 registration paths use it (paper Fig. 1). Separate components are laid out apart. The layout is computed once
-in Python (``ptl_core.graph_export.ForceLayout``) and cached in ``PROJECT/graph/layout.parquet``.
+in Python (``ptl_core.registration.ForceLayout``) and cached in ``PROJECT/graph/layout.parquet``.
 
 Clicking a node sets ``clicked`` (an image id); the widget answers with ``path`` (image ids to the
 reference), ``info`` (image, session, hops, inliers per path edge), a thumbnail and, with ``show_warp``, the
@@ -29,8 +29,8 @@ import numpy as np
 import pandas as pd
 import traitlets as t
 
-from ptl_core.graph_export import AlignmentGraph, ForceLayout, cached_layout, load_graph
 from ptl_core.project import Project, as_project
+from ptl_core.registration.graph_arrays import ForceLayout, GraphArrays, cached_layout, load_graph
 
 log = logging.getLogger(__name__)
 
@@ -166,7 +166,7 @@ class AlignmentGraphView(anywidget.AnyWidget):
         super().__init__(**kwargs)
         self.project = as_project(project)
         self.thumb_size = thumb_size
-        self.graph: AlignmentGraph = load_graph(self.project)
+        self.graph: GraphArrays = load_graph(self.project)
         xy = cached_layout(self.project, self.graph, layout)
         self._table = self._node_table()
         g = self.graph

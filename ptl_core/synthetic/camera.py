@@ -25,6 +25,7 @@ import pandas as pd
 from PIL import ExifTags, Image
 from PIL.TiffImagePlugin import IFDRational
 
+from ..homography import normalize
 from ..images import linear_to_srgb
 
 # the sensor of a phone main camera: 35 mm equivalent focal length / actual focal length
@@ -76,8 +77,7 @@ def session_rotations(n_secondaries: int, jitter_deg: float, rotation_deg: tuple
 
 def image_to_reference(K: np.ndarray, R: np.ndarray) -> np.ndarray:
     """Homography from a photo (camera rotation ``R``) to the reference image plane, normalised."""
-    H = K @ R.T @ np.linalg.inv(K)
-    return H / H[2, 2]
+    return normalize(K @ R.T @ np.linalg.inv(K))
 
 
 def border_points(width: int, height: int, n: int = 16) -> np.ndarray:
@@ -109,12 +109,6 @@ def distort_points(pts: np.ndarray, K: np.ndarray, k1: float) -> np.ndarray:
     y = (pts[..., 1] - cy) / f
     s = 1.0 + k1 * (x * x + y * y)
     return np.stack([x * s * f + cx, y * s * f + cy], axis=-1)
-
-
-def apply_homography(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Map Nx2 points by a 3x3 homography."""
-    p = np.c_[pts, np.ones(len(pts))] @ H.T
-    return p[:, :2] / p[:, 2:3]
 
 
 def canvas_frame(K: np.ndarray, rotations: list[np.ndarray], width: int, height: int, k1: float = 0.0,

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ..homography import H_COLS
 from ..project import atomic_write_bytes, atomic_write_json, atomic_write_parquet, read_parquet
 from . import camera
 from .config import SynthConfig, preset
@@ -124,7 +125,7 @@ def plan(cfg: SynthConfig) -> tuple[pd.DataFrame, Scene, pd.DataFrame]:
     Hs = np.stack([H_ref @ camera.image_to_reference(K, R) for R in rotations])
     Hs /= Hs[:, 2:3, 2:3]
     for k in range(9):
-        df[f"h{k}"] = Hs[:, k // 3, k % 3]
+        df[H_COLS[k]] = Hs[:, k // 3, k % 3]
     rvec = np.stack([camera.cv2.Rodrigues(R)[0].ravel() for R in rotations])
     df["rx"], df["ry"], df["rz"] = rvec[:, 0], rvec[:, 1], rvec[:, 2]
     df["sun_azimuth"] = sp["azimuth"].to_numpy(float)
@@ -240,7 +241,7 @@ def generate(out_dir: str | os.PathLike, config: SynthConfig | str | None = None
 
 def truth_homography(row: pd.Series | dict) -> np.ndarray:
     """The 3x3 homography (photo pixels -> canvas pixels) of a truth row (columns h0..h8)."""
-    return np.array([float(row[f"h{k}"]) for k in range(9)], dtype=np.float64).reshape(3, 3)
+    return np.array([float(row[c]) for c in H_COLS], dtype=np.float64).reshape(3, 3)
 
 
 def load_truth(out_dir: str | os.PathLike) -> pd.DataFrame:

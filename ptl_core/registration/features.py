@@ -10,18 +10,14 @@ Only images missing from the database are extracted and only pairs not yet tried
 sessions to a project later costs only the new work. Pairs that were tried and gave no matches are recorded
 with an empty match list, which makes COLMAP (and us) skip them next time too.
 
-This is the one module that sees COLMAP's pixel convention (top-left pixel *corner* at (0, 0)). Everything it
-returns is converted to OpenCV's (top-left pixel *centre* at (0, 0)): points shift by -0.5 and homographies
-become ``inv(T) @ H @ T`` with ``T = [[1, 0, .5], [0, 1, .5], [0, 0, 1]]``.
+What the database holds is read back by :mod:`.database`, which converts COLMAP's pixel convention to OpenCV's.
 """
 
 from __future__ import annotations
 
 import logging
-import os
-import sqlite3
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,29 +25,14 @@ import numpy as np
 import pandas as pd
 from PIL import Image
 
-from ptl_core.images import HEIF_SUFFIXES, ImageReadError, read_image
-from ptl_core.project import Project, atomic_path, atomic_write_text
+from ..images import HEIF_SUFFIXES, ImageReadError, read_image
+from ..options import require
+from ..project import Project, atomic_path, atomic_write_text
+from .database import database_images, load_pycolmap, tried_pairs
 
 log = logging.getLogger(__name__)
 
 UPRIGHT_SUFFIX = ".upright.jpg"
-HOMOGRAPHY_CONFIGS = ("PLANAR", "PANORAMIC", "PLANAR_OR_PANORAMIC")
-
-# OpenCV pixel coordinates -> COLMAP pixel coordinates.
-COLMAP_FROM_OPENCV = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
-OPENCV_FROM_COLMAP = np.linalg.inv(COLMAP_FROM_OPENCV)
-
-
-class DatabaseError(RuntimeError):
-    """The COLMAP database cannot be opened or read."""
-
-
-def _pycolmap():
-    import pycolmap  # imported lazily: loading COLMAP costs ~0.5 s and is only needed here
-
-    # COLMAP's INFO lines (one per image and pair) drown our own report; keep its warnings and errors
-    pycolmap.logging.minloglevel = 0 if log.isEnabledFor(logging.DEBUG) else 1
-    return pycolmap
 
 
 @dataclass
@@ -81,6 +62,15 @@ class FeatureOptions:
     num_threads: int = -1
     upright_quality: int = 95
 
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first option with a bad value."""
+        require(self.max_image_size > 0, self, "max_image_size", "a positive number of pixels")
+        require(self.max_features > 0, self, "max_features", "a positive count")
+        require(1 <= self.upright_quality <= 100, self, "upright_quality", "a JPEG quality 1..100")
+
 
 @dataclass
 class MatchOptions:
@@ -102,6 +92,15 @@ class MatchOptions:
     min_num_inliers: int = 15
     max_error: float = 4.0
     num_threads: int = -1
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first option with a bad value."""
+        require(self.max_num_matches > 0, self, "max_num_matches", "a positive count")
+        require(self.min_num_inliers > 0, self, "min_num_inliers", "a positive count")
+        require(self.max_error > 0, self, "max_error", "a positive number of pixels")
 
 
 @dataclass
@@ -140,63 +139,6 @@ def colmap_names(catalog: pd.DataFrame) -> pd.Series:
     return pd.Series(names, index=catalog["image_id"].to_numpy(), name="colmap_name")
 
 
-# -- database -------------------------------------------------------------------------------------------
-def check_database(db_path: str | os.PathLike) -> None:
-    """Raise DatabaseError naming the file when ``db_path`` exists but is not a readable SQLite database."""
-    db_path = Path(db_path)
-    if not db_path.exists():
-        return
-    try:
-        con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
-        try:
-            ok = con.execute("PRAGMA quick_check").fetchone()[0]
-            con.execute("SELECT count(*) FROM images").fetchone()
-        finally:
-            con.close()
-    except sqlite3.Error as exc:
-        raise DatabaseError(f"{db_path}: corrupt COLMAP database ({exc})") from exc
-    if ok != "ok":
-        raise DatabaseError(f"{db_path}: corrupt COLMAP database (sqlite quick_check: {ok})")
-
-
-def set_aside_corrupt_database(db_path: str | os.PathLike) -> Path | None:
-    """If the database is corrupt, rename it to ``colmap.db.corrupt-<time>`` (kept, never deleted).
-
-    Returns the new path, or None when the database is fine or absent.
-    """
-    db_path = Path(db_path)
-    try:
-        check_database(db_path)
-        return None
-    except DatabaseError as exc:
-        stamp = time.strftime("%Y%m%dT%H%M%S")
-        aside = db_path.with_name(f"{db_path.name}.corrupt-{stamp}")
-        os.replace(db_path, aside)
-        log.warning("%s; moved it to %s and starting a new database", exc, aside.name)
-        return aside
-
-
-def database_images(db_path: str | os.PathLike) -> dict[str, int]:
-    """Map of image name -> COLMAP image_id of every image in the database ({} when it does not exist)."""
-    db_path = Path(db_path)
-    if not db_path.exists():
-        return {}
-    pycolmap = _pycolmap()
-    try:
-        with pycolmap.Database.open(str(db_path)) as db:
-            return {im.name: int(im.image_id) for im in db.read_all_images()}
-    except RuntimeError as exc:
-        raise DatabaseError(f"{db_path}: cannot read the COLMAP database ({exc})") from exc
-
-
-def keypoint_counts(db_path: str | os.PathLike) -> dict[str, int]:
-    """Number of SIFT keypoints stored per image name."""
-    pycolmap = _pycolmap()
-    with pycolmap.Database.open(str(db_path)) as db:
-        return {im.name: int(db.num_keypoints_for_image(im.image_id)) if db.exists_keypoints(im.image_id) else 0
-                for im in db.read_all_images()}
-
-
 # -- extraction -----------------------------------------------------------------------------------------
 def _write_upright_copy(src: Path, dst: Path, quality: int) -> None:
     pixels = read_image(src)
@@ -212,7 +154,7 @@ def extract_features(project: Project, catalog: pd.DataFrame, options: FeatureOp
     fatal. Returns an :class:`ExtractionReport`.
     """
     options = options or FeatureOptions()
-    pycolmap = _pycolmap()
+    pycolmap = load_pycolmap()
     t0 = time.perf_counter()
     report = ExtractionReport()
     names = colmap_names(catalog)
@@ -269,22 +211,6 @@ def extract_features(project: Project, catalog: pd.DataFrame, options: FeatureOp
 
 
 # -- matching -------------------------------------------------------------------------------------------
-def tried_pairs(db_path: str | os.PathLike) -> set[tuple[int, int]]:
-    """COLMAP image_id pairs (i < j) that already have a match entry (possibly empty) in the database."""
-    if not Path(db_path).exists():
-        return set()
-    pycolmap = _pycolmap()
-    con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
-    try:
-        # read straight from SQLite: pycolmap's read_all_matches leaves out the empty entries
-        pair_ids = [r[0] for r in con.execute("SELECT pair_id FROM matches")]
-    except sqlite3.OperationalError:  # a fresh database without tables yet
-        pair_ids = []
-    finally:
-        con.close()
-    return {tuple(int(v) for v in pycolmap.pair_id_to_image_pair(int(p))) for p in pair_ids}
-
-
 def match_pairs(project: Project, name_pairs: Sequence[tuple[str, str]], options: MatchOptions | None = None,
                 ) -> MatchReport:
     """Match and verify ``name_pairs`` (COLMAP names) that the database has not tried yet.
@@ -293,7 +219,7 @@ def match_pairs(project: Project, name_pairs: Sequence[tuple[str, str]], options
     ``pycolmap.match_image_pairs``. Pairs with no matches get an empty entry so they are not retried.
     """
     options = options or MatchOptions()
-    pycolmap = _pycolmap()
+    pycolmap = load_pycolmap()
     t0 = time.perf_counter()
     ids = database_images(project.colmap_db)
     done = tried_pairs(project.colmap_db)
@@ -329,92 +255,3 @@ def match_pairs(project: Project, name_pairs: Sequence[tuple[str, str]], options
     return report
 
 
-def _to_opencv_h(h_colmap: np.ndarray) -> np.ndarray:
-    h = OPENCV_FROM_COLMAP @ np.asarray(h_colmap, dtype=np.float64) @ COLMAP_FROM_OPENCV
-    return h / h[2, 2]
-
-
-def read_pair_geometries(db_path: str | os.PathLike, id_of_name: dict[str, int]) -> pd.DataFrame:
-    """Verified two-view geometries of every matched pair between images in ``id_of_name``.
-
-    Parameters
-    ----------
-    db_path : path
-        The COLMAP database.
-    id_of_name : dict
-        COLMAP name -> catalog image_id; pairs with other images are ignored.
-
-    Returns
-    -------
-    DataFrame
-        One row per verified pair: ``image_id1 < image_id2``, ``config`` (COLMAP's configuration name),
-        ``inliers``, ``is_homography`` and ``h0..h8`` (image_id1 -> image_id2, OpenCV pixels; NaN when COLMAP
-        gave no homography).
-    """
-    pycolmap = _pycolmap()
-    rows = []
-    with pycolmap.Database.open(str(db_path)) as db:
-        cid_to_iid = {int(im.image_id): id_of_name[im.name] for im in db.read_all_images() if im.name in id_of_name}
-        pair_ids, geoms = db.read_two_view_geometries()
-        for pid, g in zip(pair_ids, geoms, strict=True):
-            c1, c2 = (int(v) for v in pycolmap.pair_id_to_image_pair(int(pid)))
-            if c1 not in cid_to_iid or c2 not in cid_to_iid:
-                continue
-            i1, i2 = cid_to_iid[c1], cid_to_iid[c2]
-            config = pycolmap.TwoViewGeometryConfiguration(int(g.config)).name
-            h = np.full((3, 3), np.nan)
-            if g.H is not None and config in HOMOGRAPHY_CONFIGS and abs(g.H[2, 2]) > 0:
-                h = _to_opencv_h(g.H)
-            if i1 > i2:
-                h = np.linalg.inv(h) if np.isfinite(h).all() else h
-                h = h / h[2, 2] if np.isfinite(h).all() else h
-                i1, i2 = i2, i1
-            rows.append((i1, i2, config, len(g.inlier_matches), config in HOMOGRAPHY_CONFIGS, *h.ravel()))
-    cols = ["image_id1", "image_id2", "config", "inliers", "is_homography"] + [f"h{k}" for k in range(9)]
-    df = pd.DataFrame(rows, columns=cols)
-    return df.astype({"image_id1": "int64", "image_id2": "int64", "inliers": "int64"})
-
-
-def read_inlier_points(db_path: str | os.PathLike, id_of_name: dict[str, int],
-                       pairs: Iterable[tuple[int, int]], max_per_pair: int = 100, seed: int = 0,
-                       max_error: float = 4.0) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
-    """Verified inlier correspondences of ``pairs`` (catalog image_ids), in OpenCV pixel coordinates.
-
-    Only matches within ``max_error`` pixels of the pair's own homography are kept. Returns
-    ``{(id1, id2): (points1, points2)}`` with (n, 2) float64 arrays, at most ``max_per_pair`` each
-    (a seeded uniform subsample, so runs are repeatable).
-    """
-    pycolmap = _pycolmap()
-    rng = np.random.default_rng(seed)
-    out: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
-    keypoints: dict[int, np.ndarray] = {}
-    with pycolmap.Database.open(str(db_path)) as db:
-        cid_of_iid = {id_of_name[im.name]: int(im.image_id) for im in db.read_all_images() if im.name in id_of_name}
-
-        def kp(cid: int) -> np.ndarray:
-            if cid not in keypoints:
-                keypoints[cid] = np.asarray(db.read_keypoints(cid))[:, :2].astype(np.float64) - 0.5
-            return keypoints[cid]
-
-        for a, b in pairs:
-            if a not in cid_of_iid or b not in cid_of_iid:
-                continue
-            ca, cb = cid_of_iid[a], cid_of_iid[b]
-            g = db.read_two_view_geometry(ca, cb)  # inlier_matches come back in the asked order
-            m = np.asarray(g.inlier_matches)
-            if len(m) == 0 or g.H is None:
-                continue
-            pa, pb = kp(ca)[m[:, 0]], kp(cb)[m[:, 1]]
-            # COLMAP's inlier list can hold matches that fit its F/E model but not the homography (measured:
-            # residuals of thousands of pixels on synthetic rotations); keep the homography's own inliers
-            h = _to_opencv_h(g.H)
-            t = np.c_[pa, np.ones(len(pa))] @ h.T
-            with np.errstate(divide="ignore", invalid="ignore"):
-                err = np.linalg.norm(t[:, :2] / t[:, 2:] - pb, axis=1)
-            keep = np.flatnonzero(np.isfinite(err) & (err <= max_error))
-            if len(keep) == 0:
-                continue
-            if len(keep) > max_per_pair:
-                keep = np.sort(rng.choice(keep, max_per_pair, replace=False))
-            out[(a, b)] = (pa[keep], pb[keep])
-    return out

@@ -24,30 +24,25 @@ worst) are left out and the rest solved again at the final loss scale. Left-out 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 
+from ..homography import apply_homography, normalize
+from ..options import require
+
+REFINE_MODELS = ("auto", "rotation", "homography")
+LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")  # scipy.optimize.least_squares's
+
 
 @dataclass
-class RefineOptions:
-    """Settings of the joint refinement.
+class RobustSolveOptions:
+    """What both joint refinements (free homographies here, rotations in :mod:`.bundle`) share.
 
     Parameters
     ----------
-    enabled : bool
-        Run it at all (``--no-refine`` turns it off).
-    model : str
-        ``rotation``: every image is the one camera turned, ``H_i = K R_i K^-1`` with a shared focal length
-        (``ptl_core.bundle``), the physical model of a hand-held panorama, with 4 unknowns per image instead of
-        8, which keeps corners outside small overlaps in place; ``homography``: a free 8-dof homography per
-        image (this module), for planar scenes seen from moving positions; ``auto`` (default): the rotation
-        model unless its median residual exceeds ``rotation_max_residual`` pixels, then whichever of the two
-        fits the correspondences better.
-    rotation_max_residual : float
-        See ``model``.
     max_points_per_edge, max_points_total, min_points_per_edge : int
         Inlier correspondences kept per edge: ``max_points_per_edge``, fewer (evenly strided, at least
         ``min_points_per_edge``) when the edges together would exceed ``max_points_total``.
@@ -56,21 +51,13 @@ class RefineOptions:
         scale near the start's error, then ``loss`` (redescending: matched inliers have a long tail, measured
         p95 2 px on synthetic data) at ``f_scale`` pixels.
     max_edge_error, final_edge_error : float
-        Median residual (pixels) above which an edge is dropped, before and after the first solve.
-    max_nfev : int
-        Most function evaluations per solve.
+        Median residual (pixels) above which an edge is dropped, at the start and after each solve.
     max_rounds : int
         Most solve / drop-inconsistent-edges rounds.
-    x_scale, tol : float
-        ``least_squares``'s parameter scale (parameters are normalised, so 1 suits) and its ftol/xtol/gtol.
-    lsmr_maxiter : int
-        Iterations of the inner LSMR solve per step (an inexact step is enough; unbounded, thousands of
-        images made each step take minutes).
+    tol : float
+        ``least_squares``'s ftol/xtol/gtol.
     """
 
-    enabled: bool = True
-    model: str = "auto"
-    rotation_max_residual: float = 1.0
     max_points_per_edge: int = 60
     max_points_total: int = 100_000
     min_points_per_edge: int = 8
@@ -79,11 +66,89 @@ class RefineOptions:
     f_scale: float = 1.0
     max_edge_error: float = 150.0
     final_edge_error: float = 6.0
-    max_nfev: int = 20
     max_rounds: int = 4
-    x_scale: str | float = 1.0
     tol: float = 1e-6
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first option with a bad value."""
+        for name in ("first_loss", "loss"):
+            require(getattr(self, name) in LOSSES, self, name, "one of " + ", ".join(LOSSES))
+        for name in ("max_points_per_edge", "max_points_total", "min_points_per_edge", "max_rounds"):
+            require(getattr(self, name) >= 1, self, name, "a count >= 1")
+        for name in ("f_scale", "max_edge_error", "final_edge_error", "tol"):
+            require(getattr(self, name) > 0, self, name, "a positive number")
+
+    def subsample(self, points: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]],
+                  ) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
+        """Every edge's correspondences evenly strided down to the point budget."""
+        # bound the problem size: thousands of images with tens of edges each would give millions of residuals
+        cap = max(self.min_points_per_edge, min(self.max_points_per_edge, self.max_points_total // max(len(points), 1)))
+        return {e: (p[:: max(1, -(-len(p) // cap))], q[:: max(1, -(-len(p) // cap))]) for e, (p, q) in points.items()}
+
+    def first_scale(self, start_residuals: list[np.ndarray]) -> float:
+        """The first solve's loss scale: near the start's own error, so drifted but right edges are not all
+        treated as outliers (the 75th percentile, between ``f_scale`` and 50 px)."""
+        r = np.concatenate(start_residuals) if start_residuals else np.zeros(1)
+        return float(np.clip(np.percentile(r, 75), self.f_scale, 50.0))
+
+    def inconsistent_edges(self, residuals: dict[tuple[int, int], np.ndarray], round_: int) -> list[tuple[int, int]]:
+        """After round ``round_``'s solve, the edges to leave out: those whose median residual exceeds
+        ``final_edge_error`` and half the worst's; none once every edge fits or the last round is done."""
+        med = {e: float(np.median(r)) for e, r in residuals.items()}
+        worst = max(med.values(), default=0.0)
+        if worst <= self.final_edge_error or round_ == self.max_rounds - 1:
+            return []
+        return [e for e, m in med.items() if m > max(self.final_edge_error, 0.5 * worst)]
+
+    def solver_options(self) -> dict:
+        """These settings by name (what the registration step hands from one model's options to the other's)."""
+        return {f.name: getattr(self, f.name) for f in fields(RobustSolveOptions)}
+
+
+@dataclass
+class RefineOptions(RobustSolveOptions):
+    """Settings of the joint refinement (and, through :class:`RobustSolveOptions`, of both its models).
+
+    Parameters
+    ----------
+    enabled : bool
+        Run it at all (``--no-refine`` turns it off).
+    model : str
+        ``rotation``: every image is the one camera turned, ``H_i = K R_i K^-1`` with a shared focal length
+        (:mod:`.bundle`), the physical model of a hand-held panorama, with 4 unknowns per image instead of
+        8, which keeps corners outside small overlaps in place; ``homography``: a free 8-dof homography per
+        image (this module), for planar scenes seen from moving positions; ``auto`` (default): the rotation
+        model unless its median residual exceeds ``rotation_max_residual`` pixels, then whichever of the two
+        fits the correspondences better.
+    rotation_max_residual : float
+        See ``model``.
+    max_nfev : int
+        Most function evaluations per solve of the homography model (the rotation model keeps its own
+        ``RotationRefineOptions.max_nfev``: its focal length converges more slowly).
+    x_scale : float
+        ``least_squares``'s parameter scale (parameters are normalised, so 1 suits).
+    lsmr_maxiter : int
+        Iterations of the inner LSMR solve per step (an inexact step is enough; unbounded, thousands of
+        images made each step take minutes).
+    """
+
+    enabled: bool = True
+    model: str = "auto"
+    rotation_max_residual: float = 1.0
+    max_nfev: int = 20
+    x_scale: str | float = 1.0
     lsmr_maxiter: int = 100
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first option with a bad value."""
+        super().validate()
+        require(self.model in REFINE_MODELS, self, "model", "one of " + ", ".join(REFINE_MODELS))
+        require(self.rotation_max_residual > 0, self, "rotation_max_residual", "a positive number of pixels")
+        require(self.max_nfev >= 1, self, "max_nfev", "a count >= 1")
+        require(self.lsmr_maxiter >= 1, self, "lsmr_maxiter", "a count >= 1")
 
 
 @dataclass
@@ -101,6 +166,15 @@ class RefineReport:
     seconds: float = 0.0
     status: str = ""
     model: str = "homography"
+
+    def finish(self, edges: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], dropped: list, t0: float,
+               status: str = "ok") -> None:
+        """Record the edges and points used, the edges left out, the time since ``t0`` and the status."""
+        self.dropped_edges = [tuple(int(v) for v in e) for e in dropped]
+        self.n_edges = len(edges)
+        self.n_points = int(sum(len(p) for p, _ in edges.values()))
+        self.seconds = time.perf_counter() - t0
+        self.status = status
 
 
 def _norm_matrix(width: float, height: float) -> np.ndarray:
@@ -134,13 +208,8 @@ def residual_norms(h: dict[int, np.ndarray], points: dict[tuple[int, int], tuple
     out = {}
     for (a, b), (p, q) in points.items():
         if a in h and b in h:
-            out[(a, b)] = np.linalg.norm(_apply(np.linalg.inv(h[b]) @ h[a], p) - q, axis=1)
+            out[(a, b)] = np.linalg.norm(apply_homography(np.linalg.inv(h[b]) @ h[a], p) - q, axis=1)
     return out
-
-
-def _apply(h: np.ndarray, p: np.ndarray) -> np.ndarray:
-    q = np.c_[p, np.ones(len(p))] @ h.T
-    return q[:, :2] / q[:, 2:]
 
 
 def refine_homographies(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[float, float]],
@@ -168,15 +237,12 @@ def refine_homographies(h: dict[int, np.ndarray], reference: int, sizes: dict[in
     options = options or RefineOptions()
     t0 = time.perf_counter()
     rep = RefineReport()
-    h = {k: np.asarray(v, float) / v[2, 2] for k, v in h.items()}
+    h = {k: normalize(v) for k, v in h.items()}
     h[reference] = np.eye(3)
     edges = {e: pq for e, pq in points.items() if e[0] in h and e[1] in h and len(pq[0])}
-    # bound the problem size: thousands of images with tens of edges each would give millions of residuals
-    cap = max(options.min_points_per_edge, min(options.max_points_per_edge,
-                                               options.max_points_total // max(len(edges), 1)))
-    edges = {e: (p[:: max(1, -(-len(p) // cap))], q[:: max(1, -(-len(p) // cap))]) for e, (p, q) in edges.items()}
+    edges = options.subsample(edges)
     norms = residual_norms(h, edges)
-    rep.before_median, rep.before_p95 = _stats(np.concatenate(list(norms.values())) if norms else np.zeros(0))
+    rep.before_median, rep.before_p95 = residual_stats(norms)
     # gross outliers first (a chain can be off by tens of pixels, a wrong edge by hundreds)
     dropped = [e for e, r in norms.items() if np.median(r) > options.max_edge_error]
     for e in dropped:
@@ -184,31 +250,25 @@ def refine_homographies(h: dict[int, np.ndarray], reference: int, sizes: dict[in
     # Each round solves from the chained start: first with a loss scale near the start's own error, so the
     # drifted but right edges are not all treated as outliers, then at the final scale. While some edge
     # disagrees with the solution, the worst edges go and the round is repeated without them.
-    start_r = np.concatenate([norms[e] for e in edges]) if edges else np.zeros(1)
-    f_first = float(np.clip(np.percentile(start_r, 75), options.f_scale, 50.0))
+    f_first = options.first_scale([norms[e] for e in edges])
     for round_ in range(options.max_rounds):
         result = _solve(h, reference, sizes, edges, options, f_scale=f_first, loss=options.first_loss)
         result = _solve(result, reference, sizes, edges, options, f_scale=options.f_scale, loss=options.loss)
-        med = {e: float(np.median(r)) for e, r in residual_norms(result, edges).items()}
-        worst = max(med.values(), default=0.0)
-        if worst <= options.final_edge_error or round_ == options.max_rounds - 1:
+        bad = options.inconsistent_edges(residual_norms(result, edges), round_)
+        if not bad:
             break
-        bad = [e for e, m in med.items() if m > max(options.final_edge_error, 0.5 * worst)]
         dropped += bad
         for e in bad:
             edges.pop(e)
-    rep.dropped_edges = [tuple(int(v) for v in e) for e in dropped]
-    used = residual_norms(result, edges)
-    rep.after_median, rep.after_p95 = _stats(np.concatenate(list(used.values())) if used else np.zeros(0))
-    rep.n_edges = len(edges)
-    rep.n_points = int(sum(len(p) for p, _ in edges.values()))
+    rep.after_median, rep.after_p95 = residual_stats(residual_norms(result, edges))
     rep.n_images = len(h)
-    rep.seconds = time.perf_counter() - t0
-    rep.status = "ok"
+    rep.finish(edges, dropped, t0)
     return result, rep
 
 
-def _stats(r: np.ndarray) -> tuple[float, float]:
+def residual_stats(residuals: dict[tuple[int, int], np.ndarray]) -> tuple[float, float]:
+    """Median and 95th percentile over every edge's residuals (NaN, NaN when there are none)."""
+    r = np.concatenate(list(residuals.values())) if residuals else np.zeros(0)
     if len(r) == 0:
         return float("nan"), float("nan")
     return float(np.median(r)), float(np.percentile(r, 95))
@@ -227,13 +287,13 @@ def _solve(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[floa
     m0 = np.empty((len(free), 9))
     for k in free:
         m = n_ref @ h[k] @ np.linalg.inv(norm[k])
-        m0[col[k]] = (m / m[2, 2]).ravel()
+        m0[col[k]] = normalize(m).ravel()
     x0 = m0[:, :8].ravel()
 
     # both directions of every correspondence: p (image a) -> image b and q (image b) -> image a
     src, dst, pts, obs, scale = [], [], [], [], []
     for (a, b), (p, q) in edges.items():
-        pa, pb = _apply(norm[a], p), _apply(norm[b], q)
+        pa, pb = apply_homography(norm[a], p), apply_homography(norm[b], q)
         for i, j, x, y in ((a, b, pa, pb), (b, a, pb, pa)):
             src.append(np.full(len(x), col.get(i, -1)))
             dst.append(np.full(len(x), col.get(j, -1)))
@@ -283,6 +343,5 @@ def _solve(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[floa
     full = np.c_[sol.x.reshape(-1, 8), np.ones(len(free))].reshape(-1, 3, 3)
     inv_ref = np.linalg.inv(n_ref)
     for k in free:
-        hk = inv_ref @ full[col[k]] @ norm[k]
-        out[k] = hk / hk[2, 2]
+        out[k] = normalize(inv_ref @ full[col[k]] @ norm[k])
     return out

@@ -1,4 +1,4 @@
-"""Registration: every image of a project into the reference image's pixel frame.
+"""The registration step: every image of a project into the reference image's pixel frame.
 
 The pipeline, each step a small object with explicit options::
 
@@ -6,8 +6,9 @@ The pipeline, each step a small object with explicit options::
     pairs     PairOptions     session-aware pair list, only pairs not tried yet             (pairs.py)
     matching  MatchOptions    pycolmap imported-pairs matcher + two-view verification       (features.py)
     graph     GraphOptions    homography edges, reference by closeness, shortest-path tree  (graph.py)
-    strategy  graph | all-to-one | sequential                                               (baselines.py)
-    refine    RefineOptions   joint sparse least squares over all edges' inliers            (refine.py)
+    strategy  graph | all-to-one | sequential                                               (strategies.py)
+    refine    RefineOptions   joint least squares: rotations of one camera or free homographies
+                                                                                  (bundle.py, refine.py)
 
 Writes ``registration.parquet`` (one row per catalog image: image_id, image, session, is_primary, registered,
 h0..h8 image pixels -> reference pixels in OpenCV convention, reference, hops, component, note) and
@@ -28,20 +29,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ptl_core.baselines import STRATEGIES, register_all_to_one, register_sequential
-from ptl_core.features import (
-    FeatureOptions,
-    MatchOptions,
-    colmap_names,
-    extract_features,
-    keypoint_counts,
-    match_pairs,
-    read_inlier_points,
-    read_pair_geometries,
-    set_aside_corrupt_database,
-)
-from ptl_core.graph import (
-    H_COLS,
+from ..homography import H_COLS
+from ..options import require
+from ..project import Project, as_project, atomic_path, atomic_write_parquet, atomic_write_text
+from .bundle import RotationRefineOptions, RotationRefineReport, refine_rotations
+from .database import keypoint_counts, read_inlier_points, read_pair_geometries, set_aside_corrupt_database
+from .features import FeatureOptions, MatchOptions, colmap_names, extract_features, match_pairs
+from .graph import (
     AlignmentGraph,
     GraphOptions,
     TreeResult,
@@ -51,9 +45,9 @@ from ptl_core.graph import (
     shortest_path_tree,
     tree_edge_mask,
 )
-from ptl_core.pairs import PairOptions, pair_fraction, pairs_for_baseline, pairs_for_sessions, sessions_from_time_gaps
-from ptl_core.project import Project, as_project, atomic_path, atomic_write_parquet, atomic_write_text
-from ptl_core.refine import RefineOptions, RefineReport, refine_homographies
+from .pairs import PairOptions, pair_fraction, pairs_for_baseline, pairs_for_sessions, sessions_from_time_gaps
+from .refine import RefineOptions, RefineReport, refine_homographies
+from .strategies import STRATEGIES, register_all_to_one, register_sequential
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +84,17 @@ class RegistrationOptions:
     min_keypoints: int = 20
     out: str | os.PathLike | None = None
 
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first option with a bad value, here or in a step's own options."""
+        require(self.strategy in STRATEGIES, self, "strategy", "one of " + ", ".join(STRATEGIES))
+        require(self.session_gap_s > 0, self, "session_gap_s", "a positive number of seconds")
+        require(self.min_keypoints >= 0, self, "min_keypoints", "a count >= 0")
+        for step in (self.features, self.matching, self.pairs, self.graph, self.refine):
+            step.validate()
+
 
 @dataclass
 class RegistrationResult:
@@ -120,7 +125,7 @@ class RegistrationResult:
         ]
         if self.refinement is not None and self.refinement.status == "ok":
             r = self.refinement
-            lines.append(f"refinement ({getattr(r, 'model', 'homography')} model): residual median "
+            lines.append(f"refinement ({r.model} model): residual median "
                          f"{r.before_median:.3f} -> {r.after_median:.3f} px, "
                          f"p95 {r.before_p95:.3f} -> {r.after_p95:.3f} px over {r.n_points} points on "
                          f"{r.n_edges} edges ({len(r.dropped_edges)} edges dropped as inconsistent)")
@@ -175,8 +180,7 @@ def register(project: Project | str | os.PathLike, options: RegistrationOptions 
     RegistrationResult
     """
     options = options or RegistrationOptions()
-    if options.strategy not in STRATEGIES:
-        raise ValueError(f"unknown strategy {options.strategy!r} (choose from {', '.join(STRATEGIES)})")
+    options.validate()  # fields may have been set since the options were made: check before any work
     project = as_project(project)
     problems: list[str] = []
     timings: dict[str, float] = {}
@@ -275,8 +279,6 @@ def register(project: Project | str | os.PathLike, options: RegistrationOptions 
                                                                   strict=True)}
         start = {int(i): tree.H[graph.index.get_loc(i)] for i in reg_ids}
         model = options.refine.model
-        if model not in ("auto", "rotation", "homography"):
-            raise ValueError(f"unknown refinement model {model!r} (auto, rotation or homography)")
         refined = refinement = None
         if model in ("auto", "rotation"):
             refined, refinement = _refine_rotations(start, tree.reference, sizes, pts, cat, options.refine)
@@ -287,12 +289,12 @@ def register(project: Project | str | os.PathLike, options: RegistrationOptions 
                 if alt_report.status == "ok" and not (refinement.status == "ok"
                                                       and refinement.after_median <= alt_report.after_median):
                     refined, refinement = alt, alt_report
-            elif getattr(refinement, "weak_images", None):
+            elif isinstance(refinement, RotationRefineReport) and refinement.weak_images:
                 problems.append(f"refinement kept the chained result of {len(refinement.weak_images)} weakly "
                                 "connected images: " + ", ".join(str(i) for i in refinement.weak_images[:10]))
         else:
             refined, refinement = refine_homographies(start, tree.reference, sizes, pts, options.refine)
-        refinement.model = "rotation" if hasattr(refinement, "weak_images") else "homography"
+        refinement.model = "rotation" if isinstance(refinement, RotationRefineReport) else "homography"
         for i, h in refined.items():
             tree.H[graph.index.get_loc(i)] = h
         if refinement.dropped_edges:
@@ -323,8 +325,6 @@ def register(project: Project | str | os.PathLike, options: RegistrationOptions 
 def _refine_rotations(start: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[float, float]],
                       pts: dict, cat: pd.DataFrame, options: RefineOptions):
     """The rotation-model bundle adjustment with the catalog's EXIF focal lengths as the start."""
-    from ptl_core.bundle import RotationRefineOptions, refine_rotations
-
     guess = {}
     by_id = cat.set_index("image_id")
     for i in start:
@@ -334,9 +334,8 @@ def _refine_rotations(start: dict[int, np.ndarray], reference: int, sizes: dict[
             guess[i] = f35 / 36.0 * max(w, h)  # 35 mm film is 36 mm along its long side
     # one focal for all only when every image has the same size (one phone, one zoom, one orientation)
     shared = len({sizes[i] for i in start}) == 1
-    opts = RotationRefineOptions(shared_focal=shared, max_points_per_edge=options.max_points_per_edge,
-                                 max_points_total=options.max_points_total, f_scale=options.f_scale,
-                                 final_edge_error=options.final_edge_error, max_edge_error=options.max_edge_error)
+    # every setting the two models share (point budget, losses, edge dropping, rounds, tolerance)
+    opts = RotationRefineOptions(shared_focal=shared, **options.solver_options())
     return refine_rotations(start, reference, sizes, pts, opts, focal_guess=guess or None)
 
 
@@ -359,8 +358,8 @@ def _table(cat: pd.DataFrame, graph: AlignmentGraph, tree: TreeResult, ref_image
         "is_primary": cat["is_primary"].astype(bool).to_numpy(),
         "registered": registered.astype(bool),
     })
-    for c in range(9):
-        table[f"h{c}"] = np.where(registered, h[:, c], np.nan)
+    for c, name in enumerate(H_COLS):
+        table[name] = np.where(registered, h[:, c], np.nan)
     table["reference"] = ref_image
     table["hops"] = np.where(registered, tree.hops[k], -1).astype("int64")
     table["component"] = graph.component[k].astype("int64")

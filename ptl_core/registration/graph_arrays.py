@@ -33,10 +33,10 @@ import numpy as np
 import pandas as pd
 from scipy.spatial import cKDTree
 
-from ptl_core.project import Project, as_project, atomic_write_parquet, read_parquet
+from ..project import Project, as_project, atomic_write_parquet, read_parquet
 
 __all__ = [
-    "AlignmentGraph",
+    "GraphArrays",
     "ForceLayout",
     "cached_layout",
     "graph_from_tables",
@@ -48,8 +48,11 @@ __all__ = [
 
 
 @dataclass
-class AlignmentGraph:
-    """The alignment graph in index form (node ``i`` is ``image_id[i]``; edges are undirected).
+class GraphArrays:
+    """The alignment graph as read back from the project's tables, in index form for drawing.
+
+    Node ``i`` is ``image_id[i]``; edges are undirected. (The registration's own graph, with homographies and
+    a sparse matrix for the shortest paths, is :class:`.graph.AlignmentGraph`.)
 
     Attributes
     ----------
@@ -205,7 +208,7 @@ def path_to_root(parent: np.ndarray, i: int) -> list[int]:
     return out
 
 
-def graph_from_tables(registration: pd.DataFrame, edges: pd.DataFrame) -> AlignmentGraph:
+def graph_from_tables(registration: pd.DataFrame, edges: pd.DataFrame) -> GraphArrays:
     """Build the index form from ``registration.parquet`` and ``graph/edges.parquet`` tables.
 
     Parameters
@@ -253,7 +256,7 @@ def graph_from_tables(registration: pd.DataFrame, edges: pd.DataFrame) -> Alignm
         registered = is_root.copy()
         reach, _, _ = tree_parents(n, src, dst, in_tree, np.flatnonzero(is_root))
         registered |= reach >= 0
-    return AlignmentGraph(image_id=image_id, registered=registered, component=component, is_root=is_root,
+    return GraphArrays(image_id=image_id, registered=registered, component=component, is_root=is_root,
                           edge_src=src, edge_dst=dst, inliers=inliers, in_tree=in_tree)
 
 
@@ -290,7 +293,7 @@ def _fewest_hops_tree(n: int, src: np.ndarray, dst: np.ndarray, inliers: np.ndar
     return in_tree
 
 
-def load_graph(project: Project | str | os.PathLike) -> AlignmentGraph:
+def load_graph(project: Project | str | os.PathLike) -> GraphArrays:
     """Read a project's alignment graph (``registration.parquet`` + ``graph/edges.parquet``).
 
     Without ``graph/edges.parquet`` every image is drawn as an isolated node; without
@@ -347,7 +350,7 @@ class ForceLayout:
     seed: int = 0
     spectral_min_nodes: int = 200
 
-    def run(self, graph: AlignmentGraph) -> np.ndarray:
+    def run(self, graph: GraphArrays) -> np.ndarray:
         """Positions, (N, 2) float64, roughly unit spacing between neighbours."""
         rng = np.random.default_rng(self.seed)
         n = graph.n_nodes
@@ -390,7 +393,7 @@ class ForceLayout:
             xy[iso, 1] = top + (k // side) * 1.5
         return xy
 
-    def _relax_together(self, parts, local: np.ndarray, graph: AlignmentGraph, rng: np.random.Generator):
+    def _relax_together(self, parts, local: np.ndarray, graph: GraphArrays, rng: np.random.Generator):
         """Relax many small components in one run (per-component runs cost milliseconds each): their starts
         sit in grid cells far beyond the repulsion range, so they do not interact; then split them again."""
         if not parts:
@@ -456,7 +459,7 @@ def _spectral_start(n: int, src: np.ndarray, dst: np.ndarray) -> np.ndarray | No
     return xy / length
 
 
-def _radial_start(graph: AlignmentGraph, nodes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def _radial_start(graph: GraphArrays, nodes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Radial tree layout of one component: hop count as radius, angle shares proportional to subtree size."""
     n = len(nodes)
     local = {int(v): i for i, v in enumerate(nodes)}
@@ -507,11 +510,11 @@ def _pack(boxes: list[tuple[np.ndarray, np.ndarray]], xy: np.ndarray) -> np.ndar
     return xy
 
 
-def cached_layout(project: Project | str | os.PathLike, graph: AlignmentGraph | None = None,
+def cached_layout(project: Project | str | os.PathLike, graph: GraphArrays | None = None,
                   layout: ForceLayout | None = None, recompute: bool = False) -> np.ndarray:
     """The layout of the project's graph from ``graph/layout.parquet``, computed and written when stale.
 
-    Returns positions (N, 2) in the node order of ``graph``. The cache is keyed by ``AlignmentGraph.key()``
+    Returns positions (N, 2) in the node order of ``graph``. The cache is keyed by ``GraphArrays.key()``
     so adding images or edges triggers a new layout; the write is atomic.
     """
     proj = as_project(project)

@@ -2,7 +2,8 @@
 
 An edge joins two images whose two-view geometry is a homography (COLMAP's PLANAR, PANORAMIC or
 PLANAR_OR_PANORAMIC) and whose homography is plausible for a hand-held phone revisiting one spot: not
-near-singular, not orientation-flipping, not an extreme scale change (:func:`homography_is_plausible`).
+near-singular, not orientation-flipping, not an extreme scale change
+(:func:`ptl_core.homography.plausible_homographies`, in both directions).
 Its ``score`` is ``inliers / max inliers`` over all edges and its ``length`` is ``1 / score``, so shortest
 paths prefer few, strong links.
 
@@ -25,7 +26,8 @@ import pandas as pd
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 
-H_COLS = [f"h{k}" for k in range(9)]
+from ..homography import H_COLS, MAX_SCALE, from_table, normalize, plausible_homographies
+from ..options import require
 
 
 @dataclass
@@ -47,10 +49,20 @@ class GraphOptions:
     """
 
     min_inliers: int = 15
-    max_scale: float = 4.0
+    max_scale: float = MAX_SCALE
     reference: int | str | None = None
     exact_closeness_limit: int = 1000
     max_reference_candidates: int = 200
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first option with a bad value."""
+        require(self.min_inliers >= 0, self, "min_inliers", "a count >= 0")
+        require(self.max_scale > 1, self, "max_scale", "a scale factor > 1")
+        require(self.exact_closeness_limit >= 1, self, "exact_closeness_limit", "a count >= 1")
+        require(self.max_reference_candidates >= 1, self, "max_reference_candidates", "a count >= 1")
 
 
 @dataclass
@@ -91,15 +103,14 @@ class AlignmentGraph:
         h = self._h[k]
         if a < b:
             return h.copy()
-        h = np.linalg.inv(h)
-        return h / h[2, 2]
+        return normalize(np.linalg.inv(h))
 
     def _edge_index(self, a: int, b: int) -> int | None:
         if not hasattr(self, "_lookup"):
             e1 = self.edges["image_id1"].to_numpy(np.int64)
             e2 = self.edges["image_id2"].to_numpy(np.int64)
             self._lookup = {(int(x), int(y)): k for k, (x, y) in enumerate(zip(e1, e2, strict=True))}
-            self._h = self.edges[H_COLS].to_numpy(np.float64).reshape(-1, 3, 3)
+            self._h = from_table(self.edges)
         return self._lookup.get((min(a, b), max(a, b)))
 
     def has_edge(self, a: int, b: int) -> bool:
@@ -109,70 +120,12 @@ class AlignmentGraph:
         """The graph as networkx (nodes keyed by image_id; edges carry inliers, score, length, H)."""
         g = nx.Graph()
         g.add_nodes_from(self.node_ids.tolist())
-        hs = self.edges[H_COLS].to_numpy(np.float64).reshape(-1, 3, 3)
+        hs = from_table(self.edges)
         g.add_edges_from((int(a), int(b), {"inliers": int(n), "score": float(s), "length": float(ln), "H": h})
                          for a, b, n, s, ln, h in zip(self.edges["image_id1"], self.edges["image_id2"],
                                                       self.edges["inliers"], self.edges["score"],
                                                       self.edges["length"], hs, strict=True))
         return g
-
-
-def normalize_h(h: np.ndarray) -> np.ndarray:
-    """Scale a homography so that H[2, 2] == 1."""
-    h = np.asarray(h, dtype=np.float64)
-    return h / h[..., 2:3, 2:3]
-
-
-def homography_is_plausible(h: np.ndarray, width: float, height: float, max_scale: float = 4.0,
-                            ) -> tuple[bool, str]:
-    """Whether ``h`` (image pixels -> other image pixels) is a sane view-to-view homography.
-
-    Rejects non-finite matrices, image corners sent to or past infinity, mirrored or folded images
-    (orientation-flipping or non-convex corner quadrilaterals, which near-singular matrices give) and
-    area changes beyond ``max_scale**2``. Returns ``(ok, reason)``.
-    """
-    ok, why = plausible_homographies(np.asarray(h, dtype=np.float64)[None], np.array([width]), np.array([height]),
-                                     max_scale)
-    return bool(ok[0]), str(why[0])
-
-
-def plausible_homographies(hs: np.ndarray, width: np.ndarray, height: np.ndarray, max_scale: float = 4.0,
-                           ) -> tuple[np.ndarray, np.ndarray]:
-    """Vectorised :func:`homography_is_plausible` over (n, 3, 3) matrices: (ok bool array, reasons)."""
-    hs = np.asarray(hs, dtype=np.float64).reshape(-1, 3, 3)
-    n = len(hs)
-    ok = np.ones(n, bool)
-    why = np.full(n, "", dtype=object)
-
-    def reject(mask: np.ndarray, reason) -> None:
-        new = mask & ok
-        why[new] = reason if isinstance(reason, str) else reason[new]
-        ok[new] = False
-
-    finite = np.isfinite(hs).all(axis=(1, 2)) & (np.abs(hs[:, 2, 2]) > 1e-12)
-    reject(~finite, "not a finite homography")
-    hs = np.where(finite[:, None, None], hs, np.eye(3))
-    hs = hs / hs[:, 2:3, 2:3]
-    w1, h1 = np.asarray(width, float) - 1.0, np.asarray(height, float) - 1.0
-    z = np.zeros(n)
-    corners = np.stack([np.stack([z, z], 1), np.stack([w1, z], 1), np.stack([w1, h1], 1), np.stack([z, h1], 1)], 1)
-    m = np.einsum("nij,nkj->nki", hs, np.concatenate([corners, np.ones((n, 4, 1))], axis=2))
-    scale = np.abs(m[:, :, :2]).max(axis=(1, 2))
-    reject((m[:, :, 2] <= 1e-8 * np.maximum(scale, 1.0)[:, None]).any(axis=1),
-           "maps image corners to infinity (near-singular)")
-    wz = np.where(np.abs(m[:, :, 2:]) > 1e-300, m[:, :, 2:], 1.0)
-    q = m[:, :, :2] / wz
-    e = np.roll(q, -1, axis=1) - q
-    e_next = np.roll(e, -1, axis=1)
-    cross = e[:, :, 0] * e_next[:, :, 1] - e[:, :, 1] * e_next[:, :, 0]
-    # corners are clockwise on screen (y down): every turn must keep that sign
-    reject((cross <= 0).any(axis=1), "flips or folds the image (orientation change)")
-    area = 0.5 * np.abs((q[:, :, 0] * np.roll(q[:, :, 1], -1, axis=1)).sum(1)
-                        - (q[:, :, 1] * np.roll(q[:, :, 0], -1, axis=1)).sum(1))
-    ratio = area / np.maximum(w1 * h1, 1e-9)
-    bad = ~((1.0 / max_scale**2 <= ratio) & (ratio <= max_scale**2))
-    reject(bad, np.array([f"extreme scale change (area x{r:.3g})" for r in ratio], dtype=object))
-    return ok, why
 
 
 def build_graph(nodes: pd.DataFrame, pairs: pd.DataFrame, options: GraphOptions | None = None,
@@ -184,7 +137,7 @@ def build_graph(nodes: pd.DataFrame, pairs: pd.DataFrame, options: GraphOptions 
     nodes : DataFrame
         One row per image: ``image_id``, ``image``, ``session``, ``is_primary``, ``width``, ``height``.
     pairs : DataFrame
-        From :func:`ptl_core.features.read_pair_geometries`: ``image_id1``, ``image_id2``, ``inliers``,
+        From :func:`ptl_core.registration.database.read_pair_geometries`: ``image_id1``, ``image_id2``, ``inliers``,
         ``is_homography`` (optional, default True), ``h0..h8`` (image_id1 -> image_id2).
     options : GraphOptions
     """
@@ -198,11 +151,11 @@ def build_graph(nodes: pd.DataFrame, pairs: pd.DataFrame, options: GraphOptions 
     hom = p[p["is_homography"].astype(bool) & (p["inliers"] >= options.min_inliers)].copy()
     swap = (hom["image_id1"] > hom["image_id2"]).to_numpy()
     if swap.any():  # store every edge as image_id1 < image_id2, with the homography inverted to match
-        hs_sw = np.linalg.inv(hom.loc[swap, H_COLS].to_numpy(np.float64).reshape(-1, 3, 3))
-        hom.loc[swap, H_COLS] = normalize_h(hs_sw).reshape(-1, 9)
+        hs_sw = np.linalg.inv(from_table(hom.loc[swap]))
+        hom.loc[swap, H_COLS] = normalize(hs_sw).reshape(-1, 9)
         hom.loc[swap, ["image_id1", "image_id2"]] = hom.loc[swap, ["image_id2", "image_id1"]].to_numpy()
     hom = hom.drop_duplicates(["image_id1", "image_id2"])
-    hs = hom[H_COLS].to_numpy(np.float64).reshape(-1, 3, 3)
+    hs = from_table(hom)
     w1 = size.loc[hom["image_id1"], "width"].to_numpy(float)
     h1 = size.loc[hom["image_id1"], "height"].to_numpy(float)
     w2 = size.loc[hom["image_id2"], "width"].to_numpy(float)
@@ -218,7 +171,7 @@ def build_graph(nodes: pd.DataFrame, pairs: pd.DataFrame, options: GraphOptions 
     rejected = hom.loc[~keep, ["image_id1", "image_id2", "inliers"]].copy()
     rejected["reason"] = [str(r) or "singular" for r in reasons[~keep]]
     edges = hom.loc[keep, ["image_id1", "image_id2", "inliers", *H_COLS]].copy()
-    edges[H_COLS] = normalize_h(edges[H_COLS].to_numpy(np.float64).reshape(-1, 3, 3)).reshape(-1, 9)
+    edges[H_COLS] = normalize(from_table(edges)).reshape(-1, 9)
     max_inl = edges["inliers"].max() if len(edges) else 1
     edges.insert(3, "score", edges["inliers"] / max_inl)
     edges.insert(4, "length", 1.0 / edges["score"])
@@ -299,7 +252,7 @@ def shortest_path_tree(graph: AlignmentGraph, reference: int) -> TreeResult:
             continue
         p = pred[k]
         child, par = int(graph.node_ids[k]), int(graph.node_ids[p])
-        h[k] = normalize_h(h[p] @ graph.homography(child, par))
+        h[k] = normalize(h[p] @ graph.homography(child, par))
         hops[k] = hops[p] + 1
         parent[k] = par
     return TreeResult(reference=int(reference), H=h, registered=np.isfinite(dist), hops=hops, parent=parent,

@@ -22,15 +22,25 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from ..options import require
+
 
 @dataclass
 class PairOptions:
-    """Pair-selection settings (counts are in sessions / images)."""
+    """Pair-selection settings (counts are in sessions / images; see the module docstring)."""
 
     session_window: int = 20
     secondary_window: int = 4
     global_primaries: int = 25
     exhaustive: bool = False
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first option with a bad value."""
+        for name in ("session_window", "secondary_window", "global_primaries"):
+            require(getattr(self, name) >= 0, self, name, "a count >= 0")
 
 
 def sessions_from_time_gaps(times: pd.Series, gap_s: float = 3600.0) -> np.ndarray:
@@ -62,8 +72,9 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack(np.meshgrid(a, b, indexing="ij"), axis=-1).reshape(-1, 2)
 
 
-def pairs_for_sessions(catalog: pd.DataFrame, session_window: int = 20, secondary_window: int = 4,
-                       global_primaries: int = 25, exhaustive: bool = False) -> np.ndarray:
+def pairs_for_sessions(catalog: pd.DataFrame, session_window: int = PairOptions.session_window,
+                       secondary_window: int = PairOptions.secondary_window,
+                       global_primaries: int = PairOptions.global_primaries, exhaustive: bool = False) -> np.ndarray:
     """The session-aware pair list of a catalog (a pure function of its rows).
 
     Parameters

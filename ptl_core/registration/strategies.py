@@ -9,7 +9,7 @@
     registered, chaining homographies; secondaries go to their own primary. Errors accumulate along the
     chain (drift).
 
-Both return the same :class:`ptl_core.graph.TreeResult` as the graph strategy so the rest of the pipeline
+Both return the same :class:`.graph.TreeResult` as the graph strategy so the rest of the pipeline
 (refinement, output) does not care which strategy ran.
 """
 
@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ptl_core.graph import AlignmentGraph, TreeResult, normalize_h
+from ..homography import normalize
+from .graph import AlignmentGraph, TreeResult
 
 STRATEGIES = ("graph", "all-to-one", "sequential")
 
@@ -48,7 +49,7 @@ def _link(graph: AlignmentGraph, res: TreeResult, child: int, par: int) -> bool:
     if not np.isfinite(res.H[p]).all() or not graph.has_edge(child, par):
         return False
     k = graph.index.get_loc(child)
-    res.H[k] = normalize_h(res.H[p] @ graph.homography(child, par))
+    res.H[k] = normalize(res.H[p] @ graph.homography(child, par))
     res.hops[k] = res.hops[p] + 1
     res.parent[k] = par
     return True

@@ -18,7 +18,7 @@ Start: the focal from ``focal_guess`` (e.g. EXIF) or, without one, the candidate
 Shum & Szeliski's closed form (``focals_from_homography``) on the start's pairwise homographies and a
 logarithmic grid; rotations are ``K_ref^-1 H_i K_i`` projected to the nearest rotation (SVD).
 
-Robustness follows ``ptl_core.refine``: edges off by more than ``max_edge_error`` at the start are left out, a
+Robustness follows :mod:`.refine`: edges off by more than ``max_edge_error`` at the start are left out, a
 convex-loss solve at a scale near the start's error is followed by a redescending one at ``f_scale`` pixels,
 and, in rounds, edges whose median residual stays above ``final_edge_error`` (and at least half the worst) are
 left out. An image left with fewer than ``min_points_per_image`` correspondences (a single weak edge, or none
@@ -35,12 +35,14 @@ from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 from scipy.spatial.transform import Rotation
 
-from ptl_core.refine import RefineReport
+from ..homography import apply_homography, normalize
+from ..options import require
+from .refine import RefineReport, RobustSolveOptions, residual_stats
 
 
 @dataclass
-class RotationRefineOptions:
-    """Settings of the rotation-model bundle adjustment.
+class RotationRefineOptions(RobustSolveOptions):
+    """Settings of the rotation-model bundle adjustment (the shared ones: :class:`.refine.RobustSolveOptions`).
 
     Parameters
     ----------
@@ -51,22 +53,13 @@ class RotationRefineOptions:
     principal_point : str
         Only ``"centre"``: ``((w-1)/2, (h-1)/2)`` of each image, fixed (phones do not report it and it is poorly
         constrained by rotations alone).
-    first_loss, loss, f_scale : str, str, float
-        Robust losses of ``least_squares``: ``first_loss`` at a scale near the start's error, then ``loss`` at
-        ``f_scale`` pixels.
-    max_points_per_edge, max_points_total, min_points_per_edge, min_points_per_image : int
-        Correspondences kept per edge (evenly strided): ``max_points_per_edge``, fewer (at least
-        ``min_points_per_edge``) when the edges together would exceed ``max_points_total``. Images with
-        fewer than ``min_points_per_image`` in all their edges together are left at their start.
-    max_edge_error, final_edge_error : float
-        Median residual (pixels) above which an edge is dropped, at the start and after each solve.
-    max_nfev, max_rounds : int
-        Most function evaluations per solve; most solve / drop rounds.
+    min_points_per_image : int
+        Images with fewer correspondences in all their edges together are left at their start.
+    max_nfev : int
+        Most function evaluations per solve.
     focal_prior_sigma : float or None
         With ``focal_guess`` given: a prior on the log focal length with this standard deviation (e.g. 0.05 for
         5 %), weighted like one pixel residual per sigma. None: the guess is only the start.
-    tol : float
-        ``least_squares``'s ftol/xtol/gtol.
     lsmr_tol : float
         Tolerance of the inner LSMR solves. The focal length and the rotations are strongly correlated (a
         longer focal looks much like larger turns); with LSMR's default 1e-6 the steps along that direction
@@ -77,20 +70,20 @@ class RotationRefineOptions:
     enabled: bool = True
     shared_focal: bool = True
     principal_point: str = "centre"
-    first_loss: str = "soft_l1"
-    loss: str = "cauchy"
-    f_scale: float = 1.0
-    max_points_per_edge: int = 60
-    max_points_total: int = 100_000
-    min_points_per_edge: int = 8
     min_points_per_image: int = 6
-    max_edge_error: float = 150.0
-    final_edge_error: float = 6.0
     max_nfev: int = 100
-    max_rounds: int = 4
     focal_prior_sigma: float | None = None
-    tol: float = 1e-6
     lsmr_tol: float = 1e-12
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first option with a bad value."""
+        super().validate()
+        require(self.principal_point == "centre", self, "principal_point", "'centre' (the only one supported)")
+        require(self.min_points_per_image >= 1, self, "min_points_per_image", "a count >= 1")
+        require(self.max_nfev >= 1, self, "max_nfev", "a count >= 1")
+        require(self.focal_prior_sigma is None or self.focal_prior_sigma > 0, self, "focal_prior_sigma",
+                "None or a positive standard deviation")
+        require(self.lsmr_tol > 0, self, "lsmr_tol", "a positive tolerance")
 
 
 @dataclass
@@ -121,8 +114,7 @@ def nearest_rotation(m: np.ndarray) -> np.ndarray:
 
 def rotation_homography(k_ref: np.ndarray, r: np.ndarray, k_img: np.ndarray) -> np.ndarray:
     """``K_ref R K_img^-1`` normalised so ``H[2, 2] == 1`` (image pixels -> reference pixels)."""
-    h = k_ref @ r @ np.linalg.inv(k_img)
-    return h / h[2, 2]
+    return normalize(k_ref @ r @ np.linalg.inv(k_img))
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -144,11 +136,6 @@ def _left_jacobian(w: np.ndarray) -> np.ndarray:
     return np.eye(3)[None] + a * k + b * (k @ k)
 
 
-def _apply(h: np.ndarray, p: np.ndarray) -> np.ndarray:
-    q = np.c_[p, np.ones(len(p))] @ h.T
-    return q[:, :2] / q[:, 2:]
-
-
 def transfer_errors(h: dict[int, np.ndarray], points: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]],
                     ) -> dict[tuple[int, int], np.ndarray]:
     """Per edge, the symmetric transfer errors (pixels): ``|pi(H_b^-1 H_a p) - q|`` then ``|pi(H_a^-1 H_b q) - p|``."""
@@ -157,17 +144,10 @@ def transfer_errors(h: dict[int, np.ndarray], points: dict[tuple[int, int], tupl
         if a in h and b in h:
             h_ab = np.linalg.inv(h[b]) @ h[a]
             with np.errstate(divide="ignore", invalid="ignore"):
-                e = np.r_[np.linalg.norm(_apply(h_ab, p) - q, axis=1),
-                          np.linalg.norm(_apply(np.linalg.inv(h_ab), q) - p, axis=1)]
+                e = np.r_[np.linalg.norm(apply_homography(h_ab, p) - q, axis=1),
+                          np.linalg.norm(apply_homography(np.linalg.inv(h_ab), q) - p, axis=1)]
             out[(a, b)] = np.where(np.isfinite(e), e, 1e9)
     return out
-
-
-def _stats(r: list[np.ndarray]) -> tuple[float, float]:
-    r = np.concatenate(r) if r else np.zeros(0)
-    if len(r) == 0:
-        return float("nan"), float("nan")
-    return float(np.median(r)), float(np.percentile(r, 95))
 
 
 def _rotation_start(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[float, float]],
@@ -227,7 +207,7 @@ def estimate_focal(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tu
     for a, b in keys:
         ta, tb = camera_matrix(1.0, *sizes[a]), camera_matrix(1.0, *sizes[b])
         h_ab = np.linalg.inv(tb) @ np.linalg.inv(h[b]) @ h[a] @ ta
-        f0, f1 = focals_from_homography(h_ab / h_ab[2, 2])
+        f0, f1 = focals_from_homography(normalize(h_ab))
         if np.isfinite(f0) and np.isfinite(f1):
             closed.append(float(np.sqrt(f0 * f1)))
     if closed:  # their median and spread, not each of them
@@ -274,8 +254,7 @@ def refine_rotations(h: dict[int, np.ndarray], reference: int, sizes: dict[int, 
         Refined homographies for every image of ``h`` and the before/after symmetric transfer errors (pixels).
     """
     options = options or RotationRefineOptions()
-    if options.principal_point != "centre":
-        raise ValueError(f"principal_point={options.principal_point!r}: only 'centre' is supported")
+    options.validate()
     if reference not in h:
         raise ValueError(f"the reference {reference} has no start homography")
     missing = [i for i in h if i not in sizes]
@@ -283,24 +262,20 @@ def refine_rotations(h: dict[int, np.ndarray], reference: int, sizes: dict[int, 
         raise ValueError(f"no image size for images {missing[:10]}")
     t0 = time.perf_counter()
     rep = RotationRefineReport()
-    h = {int(k): np.asarray(v, float) / v[2, 2] for k, v in h.items()}
+    h = {int(k): normalize(v) for k, v in h.items()}
     h[reference] = np.eye(3)
     edges = {(int(a), int(b)): (np.asarray(p, float), np.asarray(q, float)) for (a, b), (p, q) in points.items()
              if a in h and b in h and a != b and len(p)}
-    # bound the problem size as refine.py does: thousands of images with tens of edges each
-    cap = max(options.min_points_per_edge, min(options.max_points_per_edge,
-                                               options.max_points_total // max(len(edges), 1)))
-    edges = {e: (p[:: max(1, -(-len(p) // cap))], q[:: max(1, -(-len(p) // cap))]) for e, (p, q) in edges.items()}
+    edges = options.subsample(edges)
     start_err = transfer_errors(h, edges)
-    rep.before_median, rep.before_p95 = _stats(list(start_err.values()))
+    rep.before_median, rep.before_p95 = residual_stats(start_err)
     rep.n_images = len(h)
     dropped = [e for e, r in start_err.items() if np.median(r) > options.max_edge_error]
     for e in dropped:
         edges.pop(e)
     if not options.enabled or not edges:
         rep.after_median, rep.after_p95 = rep.before_median, rep.before_p95
-        rep.dropped_edges, rep.n_edges = dropped, len(edges)
-        rep.seconds, rep.status = time.perf_counter() - t0, "ok" if options.enabled else "disabled"
+        rep.finish(edges, dropped, t0, "ok" if options.enabled else "disabled")
         return h, rep
 
     if focal_guess:
@@ -313,19 +288,16 @@ def refine_rotations(h: dict[int, np.ndarray], reference: int, sizes: dict[int, 
     rep.focal_start = f_start
     k, r = _rotation_start(h, reference, sizes, focal)
 
-    start_r = np.concatenate([start_err[e] for e in edges])
-    f_first = float(np.clip(np.percentile(start_r, 75), options.f_scale, 50.0))
+    f_first = options.first_scale([start_err[e] for e in edges])
     weak: list[int] = []
     for round_ in range(options.max_rounds):
         edges, weak = _strong_part(edges, h, reference, options.min_points_per_image)
         r, focal = _solve(r, focal, reference, sizes, edges, options, f_first, options.first_loss, guess)
         r, focal = _solve(r, focal, reference, sizes, edges, options, options.f_scale, options.loss, guess)
         k = {i: camera_matrix(focal[i], *sizes[i]) for i in h}
-        med = {e: float(np.median(v)) for e, v in transfer_errors(_homographies(k, r, reference), edges).items()}
-        worst = max(med.values(), default=0.0)
-        if worst <= options.final_edge_error or round_ == options.max_rounds - 1:
+        bad = options.inconsistent_edges(transfer_errors(_homographies(k, r, reference), edges), round_)
+        if not bad:
             break
-        bad = [e for e, m in med.items() if m > max(options.final_edge_error, 0.5 * worst)]
         dropped += bad
         for e in bad:
             edges.pop(e)
@@ -334,13 +306,9 @@ def refine_rotations(h: dict[int, np.ndarray], reference: int, sizes: dict[int, 
     for i in weak:
         out[i] = h[i]
     rep.weak_images = sorted(weak)
-    rep.dropped_edges = [tuple(int(v) for v in e) for e in dropped]
-    rep.after_median, rep.after_p95 = _stats(list(transfer_errors(out, edges).values()))
-    rep.n_edges = len(edges)
-    rep.n_points = int(sum(len(p) for p, _ in edges.values()))
+    rep.after_median, rep.after_p95 = residual_stats(transfer_errors(out, edges))
     rep.focal = {i: float(focal[i]) for i in h}
-    rep.seconds = time.perf_counter() - t0
-    rep.status = "ok"
+    rep.finish(edges, dropped, t0)
     return out, rep
 
 

@@ -1,0 +1,195 @@
+"""Reading the COLMAP database (``PROJECT/colmap.db``): images, keypoint counts, tried pairs, verified geometries.
+
+The one reader of the database that :mod:`.features` writes through pycolmap. It also checks the file (a
+corrupt one is set aside, never deleted) and is the one place besides extraction that sees COLMAP's pixel
+convention (top-left pixel *corner* at (0, 0)): everything it returns is in OpenCV's (top-left pixel *centre*
+at (0, 0)): points shift by -0.5 and homographies become ``inv(T) @ H @ T`` with
+``T = [[1, 0, .5], [0, 1, .5], [0, 0, 1]]`` (:func:`ptl_core.homography.opencv_from_colmap`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sqlite3
+import time
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..homography import H_COLS, apply_homography, normalize, opencv_from_colmap
+
+log = logging.getLogger(__name__)
+
+HOMOGRAPHY_CONFIGS = ("PLANAR", "PANORAMIC", "PLANAR_OR_PANORAMIC")
+
+
+class DatabaseError(RuntimeError):
+    """The COLMAP database cannot be opened or read."""
+
+
+def load_pycolmap():
+    """pycolmap, with COLMAP's own logging cut to warnings and errors."""
+    import pycolmap  # imported lazily: loading COLMAP costs ~0.5 s and is only needed here
+
+    # COLMAP's INFO lines (one per image and pair) drown our own report; keep its warnings and errors
+    pycolmap.logging.minloglevel = 0 if log.isEnabledFor(logging.DEBUG) else 1
+    return pycolmap
+
+
+def check_database(db_path: str | os.PathLike) -> None:
+    """Raise DatabaseError naming the file when ``db_path`` exists but is not a readable SQLite database."""
+    db_path = Path(db_path)
+    if not db_path.exists():
+        return
+    try:
+        con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+        try:
+            ok = con.execute("PRAGMA quick_check").fetchone()[0]
+            con.execute("SELECT count(*) FROM images").fetchone()
+        finally:
+            con.close()
+    except sqlite3.Error as exc:
+        raise DatabaseError(f"{db_path}: corrupt COLMAP database ({exc})") from exc
+    if ok != "ok":
+        raise DatabaseError(f"{db_path}: corrupt COLMAP database (sqlite quick_check: {ok})")
+
+
+def set_aside_corrupt_database(db_path: str | os.PathLike) -> Path | None:
+    """If the database is corrupt, rename it to ``colmap.db.corrupt-<time>`` (kept, never deleted).
+
+    Returns the new path, or None when the database is fine or absent.
+    """
+    db_path = Path(db_path)
+    try:
+        check_database(db_path)
+        return None
+    except DatabaseError as exc:
+        stamp = time.strftime("%Y%m%dT%H%M%S")
+        aside = db_path.with_name(f"{db_path.name}.corrupt-{stamp}")
+        os.replace(db_path, aside)
+        log.warning("%s; moved it to %s and starting a new database", exc, aside.name)
+        return aside
+
+
+def database_images(db_path: str | os.PathLike) -> dict[str, int]:
+    """Map of image name -> COLMAP image_id of every image in the database ({} when it does not exist)."""
+    db_path = Path(db_path)
+    if not db_path.exists():
+        return {}
+    pycolmap = load_pycolmap()
+    try:
+        with pycolmap.Database.open(str(db_path)) as db:
+            return {im.name: int(im.image_id) for im in db.read_all_images()}
+    except RuntimeError as exc:
+        raise DatabaseError(f"{db_path}: cannot read the COLMAP database ({exc})") from exc
+
+
+def keypoint_counts(db_path: str | os.PathLike) -> dict[str, int]:
+    """Number of SIFT keypoints stored per image name."""
+    pycolmap = load_pycolmap()
+    with pycolmap.Database.open(str(db_path)) as db:
+        return {im.name: int(db.num_keypoints_for_image(im.image_id)) if db.exists_keypoints(im.image_id) else 0
+                for im in db.read_all_images()}
+
+
+def tried_pairs(db_path: str | os.PathLike) -> set[tuple[int, int]]:
+    """COLMAP image_id pairs (i < j) that already have a match entry (possibly empty) in the database."""
+    if not Path(db_path).exists():
+        return set()
+    pycolmap = load_pycolmap()
+    con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+    try:
+        # read straight from SQLite: pycolmap's read_all_matches leaves out the empty entries
+        pair_ids = [r[0] for r in con.execute("SELECT pair_id FROM matches")]
+    except sqlite3.OperationalError:  # a fresh database without tables yet
+        pair_ids = []
+    finally:
+        con.close()
+    return {tuple(int(v) for v in pycolmap.pair_id_to_image_pair(int(p))) for p in pair_ids}
+
+
+def read_pair_geometries(db_path: str | os.PathLike, id_of_name: dict[str, int]) -> pd.DataFrame:
+    """Verified two-view geometries of every matched pair between images in ``id_of_name``.
+
+    Parameters
+    ----------
+    db_path : path
+        The COLMAP database.
+    id_of_name : dict
+        COLMAP name -> catalog image_id; pairs with other images are ignored.
+
+    Returns
+    -------
+    DataFrame
+        One row per verified pair: ``image_id1 < image_id2``, ``config`` (COLMAP's configuration name),
+        ``inliers``, ``is_homography`` and ``h0..h8`` (image_id1 -> image_id2, OpenCV pixels; NaN when COLMAP
+        gave no homography).
+    """
+    pycolmap = load_pycolmap()
+    rows = []
+    with pycolmap.Database.open(str(db_path)) as db:
+        cid_to_iid = {int(im.image_id): id_of_name[im.name] for im in db.read_all_images() if im.name in id_of_name}
+        pair_ids, geoms = db.read_two_view_geometries()
+        for pid, g in zip(pair_ids, geoms, strict=True):
+            c1, c2 = (int(v) for v in pycolmap.pair_id_to_image_pair(int(pid)))
+            if c1 not in cid_to_iid or c2 not in cid_to_iid:
+                continue
+            i1, i2 = cid_to_iid[c1], cid_to_iid[c2]
+            config = pycolmap.TwoViewGeometryConfiguration(int(g.config)).name
+            h = np.full((3, 3), np.nan)
+            if g.H is not None and config in HOMOGRAPHY_CONFIGS and abs(g.H[2, 2]) > 0:
+                h = opencv_from_colmap(g.H)
+            if i1 > i2:
+                h = normalize(np.linalg.inv(h)) if np.isfinite(h).all() else h
+                i1, i2 = i2, i1
+            rows.append((i1, i2, config, len(g.inlier_matches), config in HOMOGRAPHY_CONFIGS, *h.ravel()))
+    cols = ["image_id1", "image_id2", "config", "inliers", "is_homography", *H_COLS]
+    df = pd.DataFrame(rows, columns=cols)
+    return df.astype({"image_id1": "int64", "image_id2": "int64", "inliers": "int64"})
+
+
+def read_inlier_points(db_path: str | os.PathLike, id_of_name: dict[str, int],
+                       pairs: Iterable[tuple[int, int]], max_per_pair: int = 100, seed: int = 0,
+                       max_error: float = 4.0) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
+    """Verified inlier correspondences of ``pairs`` (catalog image_ids), in OpenCV pixel coordinates.
+
+    Only matches within ``max_error`` pixels of the pair's own homography are kept. Returns
+    ``{(id1, id2): (points1, points2)}`` with (n, 2) float64 arrays, at most ``max_per_pair`` each
+    (a seeded uniform subsample, so runs are repeatable).
+    """
+    pycolmap = load_pycolmap()
+    rng = np.random.default_rng(seed)
+    out: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+    keypoints: dict[int, np.ndarray] = {}
+    with pycolmap.Database.open(str(db_path)) as db:
+        cid_of_iid = {id_of_name[im.name]: int(im.image_id) for im in db.read_all_images() if im.name in id_of_name}
+
+        def kp(cid: int) -> np.ndarray:
+            if cid not in keypoints:
+                keypoints[cid] = np.asarray(db.read_keypoints(cid))[:, :2].astype(np.float64) - 0.5
+            return keypoints[cid]
+
+        for a, b in pairs:
+            if a not in cid_of_iid or b not in cid_of_iid:
+                continue
+            ca, cb = cid_of_iid[a], cid_of_iid[b]
+            g = db.read_two_view_geometry(ca, cb)  # inlier_matches come back in the asked order
+            m = np.asarray(g.inlier_matches)
+            if len(m) == 0 or g.H is None:
+                continue
+            pa, pb = kp(ca)[m[:, 0]], kp(cb)[m[:, 1]]
+            # COLMAP's inlier list can hold matches that fit its F/E model but not the homography (measured:
+            # residuals of thousands of pixels on synthetic rotations); keep the homography's own inliers
+            h = opencv_from_colmap(g.H)
+            with np.errstate(invalid="ignore"):
+                err = np.linalg.norm(apply_homography(h, pa) - pb, axis=1)
+            keep = np.flatnonzero(np.isfinite(err) & (err <= max_error))
+            if len(keep) == 0:
+                continue
+            if len(keep) > max_per_pair:
+                keep = np.sort(rng.choice(keep, max_per_pair, replace=False))
+            out[(a, b)] = (pa[keep], pb[keep])
+    return out
