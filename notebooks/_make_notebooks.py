@@ -42,33 +42,11 @@ BUILD = '''\
 # Build the demo project once (synthetic photos -> ingest -> labels -> register -> stitch -> time-lapse);
 # every later run, and every other notebook, finds it complete and reuses it. Each step is resumable, so an
 # interrupted build continues where it stopped. No time splatting here: notebook 04 trains its own model.
-import time
+from ptl_core.pipeline import demo_project
 
-from ptl_core.pipeline import Pipeline, run_demo
-from ptl_core.project import Project
-
-DEMO_RESULTS = ("catalog.parquet", "labels.parquet", "registration.parquet", "panoramas.parquet", "timelapse.mp4")
-
-
-def demo_complete(project_dir: Path) -> bool:
-    return all((project_dir / name).is_file() for name in DEMO_RESULTS)
-
-
-if demo_complete(PROJECT_DIR):
-    print(f"using the finished demo project in {PROJECT_DIR}")
-elif os.environ.get("PTL_PROJECT") and not (DEMO_DIR / "photos" / "scene.json").is_file():
-    raise FileNotFoundError(f"PTL_PROJECT={PROJECT_DIR}: not a finished demo project (missing "
-                            f"{[n for n in DEMO_RESULTS if not (PROJECT_DIR / n).is_file()]}); "
-                            "run `ptl run --demo DIR` first or unset PTL_PROJECT")
-else:
-    t0 = time.perf_counter()
-    report = run_demo(DEMO_DIR, sessions=SESSIONS, pipeline=Pipeline(splat=None), progress=False, echo=None)
-    print(report.summary())
-    if report.failed:
-        raise RuntimeError(f"the demo build stopped at {report.failed}")
-    print(f"demo built in {time.perf_counter() - t0:.0f} s")
-
-project = Project(PROJECT_DIR)
+# with PTL_PROJECT set (`ptl run ... --lab`) the project is there already unless it is a demo to resume
+project = demo_project(DEMO_DIR, sessions=SESSIONS, build=not os.environ.get("PTL_PROJECT"),
+                       project_dir=PROJECT_DIR)
 PHOTOS_DIR = project.images_dir.parent  # the synthetic data set: images/, truth.parquet, scene.json'''
 
 HELPERS = '''\
@@ -259,10 +237,13 @@ corners land with the estimated and with the true homography.
 # is left off so the strategies are compared as they are; the demo project's own registration (graph with
 # refinement) is scored too.
 import shutil
+import time
 
 import pandas as pd
 
-from ptl_core.register import register
+from ptl_core.pipeline import Pipeline
+from ptl_core.project import Project
+from ptl_core.registration import register
 
 compare_dir = DEMO_DIR / "strategies"
 tables, summaries = {}, {}
@@ -284,32 +265,16 @@ for name, text in summaries.items():
     print(f"{name:>11}  {text}")
 '''),
     code('''
-def corner_errors(table: pd.DataFrame, truth: pd.DataFrame, catalog: pd.DataFrame) -> pd.Series:
-    """Largest corner error (reference pixels) of each registered image, NaN where unregistered."""
-    h_cols = [f"h{k}" for k in range(9)]
-    true_h = {r[0]: np.asarray(r[1:], float).reshape(3, 3)
-              for r in truth[["image", *h_cols]].itertuples(index=False)}
-    size = catalog.set_index("image")[["width", "height"]]
-    to_ref_canvas = np.linalg.inv(true_h[table["reference"].iloc[0]])
-    errors = np.full(len(table), np.nan)
-    for i, row in enumerate(table.itertuples(index=False)):
-        if not row.registered:
-            continue
-        w, h = size.loc[row.image]
-        corners = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float)
-        est = corners @ np.array([getattr(row, c) for c in h_cols]).reshape(3, 3).T
-        true = corners @ (to_ref_canvas @ true_h[row.image]).T
-        errors[i] = np.linalg.norm(est[:, :2] / est[:, 2:] - true[:, :2] / true[:, 2:], axis=1).max()
-    return pd.Series(errors, index=table["image_id"].to_numpy())
-
+# Each image's error against the truth (ptl_core.synthetic.truth: the largest distance between where its
+# corners land with the estimated and with the true homography), NaN where unregistered.
+from ptl_core.synthetic.truth import registration_errors
 
 truth = pd.read_parquet(PHOTOS_DIR / "truth.parquet")
 catalog = project.read("catalog")
 sessions = catalog.groupby("session")["time"].min()
 rows = []
 for name, table in tables.items():
-    err = corner_errors(table, truth, catalog)
-    per_image = table.assign(error=err.to_numpy())
+    per_image = table.assign(error=registration_errors(table, truth, sizes=catalog)["error"].to_numpy())
     rows.append(per_image.assign(strategy=name))
 results = pd.concat(rows, ignore_index=True)
 summary = results.groupby("strategy", sort=False).agg(
@@ -381,7 +346,7 @@ graph_view
 '''),
     code('''
 # The same graph as arrays, in Python: how far images are from the reference and the busiest edges.
-from ptl_core.graph_export import load_graph
+from ptl_core.registration.graph_arrays import load_graph
 
 graph = load_graph(project)
 print(f"{graph.n_nodes} nodes, {graph.n_edges} verified edges, {int(graph.in_tree.sum())} on the tree")
@@ -570,6 +535,8 @@ print(f"training on {len(train)} sessions, holding out sessions {holdout}")
 data.labels[["session", "t", "sun_azimuth", "sun_altitude", "cloud_cover"]].round(3)
 '''),
     code('''
+import time
+
 from ptl_core.splat.train import TrainingError, TrainOptions, fit
 
 options = TrainOptions(gaussians=GAUSSIANS, iterations=ITERATIONS, long_side=LONG_SIDE, densify_every=25,
@@ -793,7 +760,7 @@ print(f"photos:  {PHOTOS}\\nproject: {OWN_PROJECT}")
 from ptl_core.catalog import IngestOptions
 from ptl_core.labels import LabelOptions, WeatherOptions
 from ptl_core.pipeline import Pipeline
-from ptl_core.register import RegistrationOptions
+from ptl_core.registration import RegistrationOptions
 from ptl_core.stitch import CanvasOptions, Stitcher
 from ptl_core.timelapse import TimelapseOptions
 

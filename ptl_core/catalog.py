@@ -85,12 +85,17 @@ class IngestReport:
     skipped: list[Skipped] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
-    def summary(self) -> str:
+    def summary(self, max_warnings: int | None = 20) -> str:
+        """Warnings (the first ``max_warnings``; None: all), skipped files, then counts and time sources."""
         cat = self.catalog
         n_sessions = cat["session"].nunique() if len(cat) else 0
-        lines = [
-            f"catalog: {len(cat)} images in {n_sessions} sessions ({self.added} new, {self.kept} already known)",
-        ]
+        shown = self.warnings if max_warnings is None else self.warnings[:max_warnings]
+        lines = [f"warning: {w}" for w in shown]
+        if len(shown) < len(self.warnings):
+            lines.append(f"... and {len(self.warnings) - len(shown)} more warnings")
+        lines += [f"skipped: {s}" for s in self.skipped]
+        lines.append(
+            f"catalog: {len(cat)} images in {n_sessions} sessions ({self.added} new, {self.kept} already known)")
         if self.missing:
             lines.append(f"{len(self.missing)} catalogued images are no longer on disk (kept in the catalog)")
         if self.skipped:

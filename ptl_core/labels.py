@@ -357,11 +357,25 @@ def compute_labels(catalog: pd.DataFrame, cache_dir: str | os.PathLike, options:
     return labels[LABEL_COLUMNS], notes
 
 
-def label_project(project: Project | str | os.PathLike, options: LabelOptions | None = None
-                  ) -> tuple[pd.DataFrame, list[str]]:
+@dataclass
+class LabelReport:
+    """What :func:`label_project` computed and wrote: the labels table and notes on what was missing."""
+
+    labels: pd.DataFrame
+    notes: list[str] = field(default_factory=list)
+
+    def summary(self) -> str:
+        """The notes, then how many images got sun angles and cloud cover."""
+        n_sun = int(self.labels["sun_altitude"].notna().sum())
+        n_cloud = int(self.labels["cloud_cover"].notna().sum())
+        return "\n".join([*self.notes, f"labels: {len(self.labels)} images; sun angles for {n_sun}, "
+                                       f"cloud cover for {n_cloud}"])
+
+
+def label_project(project: Project | str | os.PathLike, options: LabelOptions | None = None) -> LabelReport:
     """Compute and write ``labels.parquet`` for a project (user labels are a separate table, untouched)."""
     project = project if isinstance(project, Project) else Project(project)
     catalog = load_catalog(project)
     labels, notes = compute_labels(catalog, project.weather_dir, options)
     project.write("labels", labels)
-    return labels, notes
+    return LabelReport(labels, notes)

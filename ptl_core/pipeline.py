@@ -2,8 +2,10 @@
 
 Each step is the same swappable options object its own command uses; ``Pipeline.run`` calls them in order on a
 project folder. Every step is resumable (features, matches, panoramas and splat checkpoints already in the
-project are reused), so re-running after adding photos only does the new work. ``run_demo`` first generates the
-synthetic pocket time-lapse (the bundled demo data) and then runs the pipeline on it.
+project are reused), so re-running after adding photos only does the new work. Every step returns a report
+with a ``summary()``, which the pipeline collects. ``run_demo`` first generates the synthetic pocket time-lapse
+(the bundled demo data) and then runs the pipeline on it (``ptl run --demo``); ``demo_project`` returns the
+finished demo project, building it first when it is not (the notebooks and tests start from it).
 
 Examples
 --------
@@ -19,11 +21,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 from .catalog import IngestOptions, ingest
 from .labels import LabelOptions, WeatherOptions, label_project
 from .project import Project
-from .register import RegistrationOptions, register
+from .registration import RegistrationOptions, register
 from .stitch import Stitcher
 from .timelapse import TimelapseOptions, make_timelapse
 
@@ -34,17 +37,32 @@ class SplatStep:
 
     size: int = 192
     gaussians: int = 6000
-    iterations: int = 400
+    iterations: int = 300
     device: str = "cpu"
 
-    def __call__(self, project: Project, progress: bool = True) -> str:
+    def __call__(self, project: Project, progress: bool = True) -> SplatStepReport:
         from .splat.train import TrainOptions, train_project
 
         opts = TrainOptions(gaussians=self.gaussians, iterations=self.iterations, long_side=self.size,
                             device=self.device)
-        result = train_project(project, opts, progress=progress, project_id=project.identity())
-        lines = [f"skipped: {s}" for s in result["skipped"]] + [result["summary"], f"wrote {result['model_path']}"]
-        return "\n".join(lines)
+        return SplatStepReport(train_project(project, opts, progress=progress, project_id=project.identity()))
+
+
+@dataclass
+class SplatStepReport:
+    """What ``train_project`` returned (skipped sessions, its summary, the model path), with a ``summary()``."""
+
+    result: dict
+
+    def summary(self) -> str:
+        r = self.result
+        return "\n".join([f"skipped: {s}" for s in r["skipped"]] + [r["summary"], f"wrote {r['model_path']}"])
+
+
+class StepReport(Protocol):
+    """What every step returns: something that says what it did."""
+
+    def summary(self) -> str: ...
 
 
 @dataclass
@@ -97,11 +115,11 @@ class Pipeline:
         say = echo or (lambda _msg: None)
         report = PipelineReport(project=Project(project_dir))
 
-        def step(name: str, fn: Callable[[], str]) -> bool:
+        def step(name: str, fn: Callable[[], StepReport]) -> bool:
             say(f"== {name}")
             t0 = time.perf_counter()
             try:
-                text = fn() or ""
+                text = fn().summary()
             except Exception as exc:
                 report.steps.append((name, time.perf_counter() - t0, f"error: {exc}"))
                 report.failed = f"{name}: {exc}"
@@ -112,30 +130,16 @@ class Pipeline:
                 say(text)
             return True
 
-        def do_ingest() -> str:
-            rep = ingest(images_dir, project_dir, self.ingest, progress=progress)
-            lines = [f"warning: {w}" for w in rep.warnings[:20]] + [f"skipped: {s}" for s in rep.skipped]
-            if len(rep.warnings) > 20:
-                lines.append(f"... and {len(rep.warnings) - 20} more warnings")
-            return "\n".join(lines + [rep.summary()])
-
-        def do_labels() -> str:
-            labels, notes = label_project(report.project, self.labels)
-            return "\n".join(notes + [f"labels for {len(labels)} images; cloud cover for "
-                                      f"{int(labels['cloud_cover'].notna().sum())}"])
-
-        def do_register() -> str:
-            return register(report.project, self.registration).summary()
-
-        def do_stitch() -> str:
-            rep = self.stitcher.run(report.project, progress=progress)
-            return rep.summary() if hasattr(rep, "summary") else str(rep)
-
-        def do_timelapse() -> str:
-            out = report.project.root / self.timelapse_file
-            rep = make_timelapse(report.project, out, self.timelapse, progress=progress)
-            return rep.summary()
-
+        steps: list[tuple[str, Callable[[], StepReport]]] = [
+            ("ingest", lambda: ingest(images_dir, project_dir, self.ingest, progress=progress)),
+            ("labels", lambda: label_project(report.project, self.labels)),
+            ("register", lambda: register(report.project, self.registration)),
+            ("stitch", lambda: self.stitcher.run(report.project, progress=progress)),
+            ("timelapse", lambda: make_timelapse(report.project, report.project.root / self.timelapse_file,
+                                                 self.timelapse, progress=progress)),
+        ]
+        if self.splat is not None:
+            steps.append(("splat", lambda: self.splat(report.project, progress=progress)))
         report.outputs = {
             "catalog": report.project.path("catalog"),
             "labels": report.project.path("labels"),
@@ -146,36 +150,82 @@ class Pipeline:
             "time-lapse": report.project.root / self.timelapse_file,
             "splat model": report.project.splat_dir,
         }
-        ok = step("ingest", do_ingest) and step("labels", do_labels) and step("register", do_register) \
-            and step("stitch", do_stitch) and step("timelapse", do_timelapse)
-        if ok and self.splat is not None:
-            step("splat", lambda: self.splat(report.project, progress=progress))
+        for name, fn in steps:
+            if not step(name, fn):
+                break
         return report
 
 
-def run_demo(demo_dir: str | os.PathLike = "demo", sessions: int | None = None, pipeline: Pipeline | None = None,
-             progress: bool = True, echo: Callable[[str], None] | None = print) -> PipelineReport:
-    """Generate the synthetic demo photos into ``demo_dir/photos`` (reused when present) and run the pipeline
-    into ``demo_dir/project``, with the demo's own weather file standing in for meteostat."""
+DEMO_RESULTS = ("catalog.parquet", "labels.parquet", "registration.parquet", "panoramas.parquet", "timelapse.mp4")
+
+
+def demo_photos(demo_dir: str | os.PathLike = "demo", sessions: int | None = None,
+                echo: Callable[[str], None] | None = print) -> Path:
+    """The synthetic demo photos in ``demo_dir/photos``: generated, or reused when a finished set is there.
+
+    ``sessions=None`` reuses whatever demo is there (else the preset's size); a different number than the one
+    there is an error rather than a silent rebuild.
+    """
     from . import synthetic
 
-    demo_dir = Path(demo_dir).expanduser()
-    photos = demo_dir / "photos"
+    photos = Path(demo_dir).expanduser() / "photos"
     existing = _demo_sessions(photos)
     if sessions is None and existing is not None:
         sessions = existing  # reuse whatever demo is there (e.g. the notebooks' small one)
     elif sessions is not None and existing is not None and existing != sessions:
         raise ValueError(f"{photos} holds a {existing}-session demo, not {sessions}: pass --sessions {existing}, "
                          "or use another folder")
-    overrides = {"n_sessions": sessions} if sessions else {}
     if echo:
         echo(f"== synthetic demo data -> {photos}")
-    synthetic.generate(photos, "demo", **overrides)
+    synthetic.generate(photos, "demo", **({"n_sessions": sessions} if sessions else {}))
+    return photos
+
+
+def run_demo(demo_dir: str | os.PathLike = "demo", sessions: int | None = None, pipeline: Pipeline | None = None,
+             progress: bool = True, echo: Callable[[str], None] | None = print) -> PipelineReport:
+    """Generate the synthetic demo photos into ``demo_dir/photos`` (reused when present) and run the pipeline
+    into ``demo_dir/project``, with the demo's own weather file standing in for meteostat."""
+    demo_dir = Path(demo_dir).expanduser()
+    photos = demo_photos(demo_dir, sessions, echo)
     pipeline = pipeline or Pipeline()
-    weather = demo_dir / "photos" / "weather_hourly.csv.gz"
+    weather = photos / "weather_hourly.csv.gz"
     if pipeline.labels.weather.weather_file is None and weather.exists():
         pipeline.labels.weather = WeatherOptions(weather_file=weather)
     return pipeline.run(photos / "images", demo_dir / "project", progress=progress, echo=echo)
+
+
+def demo_project(demo_dir: str | os.PathLike = "demo", sessions: int | None = None, build: bool = True,
+                 project_dir: str | os.PathLike | None = None, echo: Callable[[str], None] | None = print,
+                 ) -> Project:
+    """The finished demo project ``demo_dir/project``, built first when any of :data:`DEMO_RESULTS` is missing.
+
+    The build is :func:`run_demo` without time splatting (each step resumes, so an interrupted build goes on
+    where it stopped). ``project_dir`` names a finished project elsewhere (what ``PTL_PROJECT`` points at);
+    ``build=False`` raises FileNotFoundError instead of building, unless ``demo_dir/photos`` holds a demo to
+    build from.
+
+    Raises
+    ------
+    RuntimeError
+        When the build stops at a step (the message names it).
+    """
+    demo_dir = Path(demo_dir).expanduser()
+    project_dir = Path(project_dir).expanduser() if project_dir else demo_dir / "project"
+    say = echo or (lambda _msg: None)
+    missing = [name for name in DEMO_RESULTS if not (project_dir / name).is_file()]
+    if not missing:
+        say(f"using the finished demo project in {project_dir}")
+        return Project(project_dir)
+    if not build and not (demo_dir / "photos" / "scene.json").is_file():
+        raise FileNotFoundError(f"{project_dir}: not a finished demo project (missing {missing}); "
+                                "run `ptl run --demo DIR` first")
+    t0 = time.perf_counter()
+    report = run_demo(demo_dir, sessions=sessions, pipeline=Pipeline(splat=None), progress=False, echo=None)
+    say(report.summary())
+    if report.failed:
+        raise RuntimeError(f"the demo build stopped at {report.failed}")
+    say(f"demo built in {time.perf_counter() - t0:.0f} s")
+    return report.project
 
 
 def _demo_sessions(photos: Path) -> int | None:

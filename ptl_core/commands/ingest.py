@@ -17,13 +17,13 @@ from ..catalog import IngestOptions, ingest
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("images_dir", metavar="IMAGES_DIR", help="folder of photos (searched recursively)")
     p.add_argument("project_dir", metavar="PROJECT_DIR", help="project folder to create or update")
-    p.add_argument("--session-gap", type=float, default=60.0, metavar="SECONDS",
-                   help="a gap longer than this starts a new session (default 60)")
+    p.add_argument("--session-gap", type=float, default=IngestOptions.session_gap, metavar="SECONDS",
+                   help="a gap longer than this starts a new session (default %(default)g)")
     p.add_argument("--tz", default=None, metavar="ZONE",
                    help="IANA time zone (e.g. Europe/Paris) for photos whose EXIF has no UTC offset")
     p.add_argument("--no-mtime", action="store_true",
                    help="skip photos without EXIF or file-name time instead of using the modification time")
-    p.add_argument("--workers", type=int, default=2, help="reader threads (default 2)")
+    p.add_argument("--workers", type=int, default=IngestOptions.workers, help="reader threads (default %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -31,9 +31,5 @@ def run(args: argparse.Namespace) -> int:
     opts = IngestOptions(session_gap=args.session_gap, tz=args.tz, allow_mtime=not args.no_mtime,
                          workers=args.workers)
     report = ingest(args.images_dir, args.project_dir, opts, progress=not args.quiet)
-    for w in report.warnings:
-        print(f"warning: {w}")
-    for s in report.skipped:
-        print(f"skipped: {s}")
-    print(report.summary())
+    print(report.summary(max_warnings=None))
     return 3 if report.skipped else 0

@@ -20,7 +20,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weather-file", default=None, metavar="FILE",
                    help="local meteostat-format hourly CSV (year,month,day,hour,...,cldc) instead of the network")
     p.add_argument("--offline", action="store_true", help="do not try the network for weather")
-    p.add_argument("--stations", type=int, default=3, help="nearest stations to try (default 3)")
+    p.add_argument("--stations", type=int, default=WeatherOptions.stations,
+                   help="nearest stations to try (default %(default)s)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -29,10 +30,5 @@ def run(args: argparse.Namespace) -> int:
     opts = LabelOptions(lat=args.lat, lon=args.lon,
                         weather=WeatherOptions(weather_file=args.weather_file, offline=args.offline,
                                                stations=args.stations))
-    labels, notes = label_project(args.project_dir, opts)
-    for n in notes:
-        print(n)
-    n_sun = int(labels["sun_altitude"].notna().sum())
-    n_cloud = int(labels["cloud_cover"].notna().sum())
-    print(f"labels: {len(labels)} images; sun angles for {n_sun}, cloud cover for {n_cloud}")
+    print(label_project(args.project_dir, opts).summary())
     return 0

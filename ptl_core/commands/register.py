@@ -11,37 +11,47 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ptl_core.baselines import STRATEGIES
-from ptl_core.features import FeatureOptions, MatchOptions
-from ptl_core.graph import GraphOptions
-from ptl_core.pairs import PairOptions
-from ptl_core.refine import RefineOptions
-from ptl_core.register import RegistrationOptions, register
+from ..registration import (
+    REFINE_MODELS,
+    STRATEGIES,
+    FeatureOptions,
+    GraphOptions,
+    MatchOptions,
+    PairOptions,
+    RefineOptions,
+    RegistrationOptions,
+    register,
+)
 
 log = logging.getLogger(__name__)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    # defaults (and the numbers in the help) come from the options dataclasses, so they are written once
     parser.add_argument("project", metavar="PROJECT_DIR", help="project folder (made by `ptl ingest`)")
-    parser.add_argument("--strategy", choices=STRATEGIES, default="graph",
+    parser.add_argument("--strategy", choices=STRATEGIES, default=RegistrationOptions.strategy,
                         help="graph (default) or the paper's baselines all-to-one / sequential")
-    parser.add_argument("--max-image-size", type=int, default=1024, help="longer side for SIFT (default 1024)")
-    parser.add_argument("--max-features", type=int, default=4096, help="SIFT features per image (default 4096)")
+    parser.add_argument("--max-image-size", type=int, default=FeatureOptions.max_image_size,
+                        help="longer side for SIFT (default %(default)s)")
+    parser.add_argument("--max-features", type=int, default=FeatureOptions.max_features,
+                        help="SIFT features per image (default %(default)s)")
     parser.add_argument("--exhaustive", action="store_true", help="match all pairs (small sets only)")
-    parser.add_argument("--reference", metavar="IMAGE", default=None,
+    parser.add_argument("--reference", metavar="IMAGE", default=GraphOptions.reference,
                         help="reference image (catalog `image` or image_id); default: most central")
     parser.add_argument("--no-refine", action="store_true", help="skip the joint refinement")
-    parser.add_argument("--refine-model", choices=("auto", "rotation", "homography"), default="auto",
+    parser.add_argument("--refine-model", choices=REFINE_MODELS, default=RefineOptions.model,
                         help="joint refinement as rotations of one camera, free homographies, or auto (default): "
                              "rotations unless they do not fit, then the better of the two")
     parser.add_argument("--out", metavar="FILE", default=None,
                         help="output table (.parquet or .csv; default PROJECT/registration.parquet)")
-    parser.add_argument("--session-window", type=int, default=20,
-                        help="primaries matched with the primaries of this many sessions before/after")
-    parser.add_argument("--secondary-window", type=int, default=4,
-                        help="secondaries matched with every image of this many sessions before/after")
-    parser.add_argument("--global-primaries", type=int, default=25,
-                        help="primaries spread over time that are matched with every primary")
+    parser.add_argument("--session-window", type=int, default=PairOptions.session_window,
+                        help="primaries matched with the primaries of this many sessions before/after "
+                             "(default %(default)s)")
+    parser.add_argument("--secondary-window", type=int, default=PairOptions.secondary_window,
+                        help="secondaries matched with every image of this many sessions before/after "
+                             "(default %(default)s)")
+    parser.add_argument("--global-primaries", type=int, default=PairOptions.global_primaries,
+                        help="primaries spread over time that are matched with every primary (default %(default)s)")
     parser.add_argument("--primary-by-centrality", action="store_true",
                         help="pick each session's primary as its most central image (unlabelled folders)")
 

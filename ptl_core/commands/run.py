@@ -18,7 +18,7 @@ from pathlib import Path
 from ..catalog import IngestOptions
 from ..labels import LabelOptions, WeatherOptions
 from ..pipeline import Pipeline, SplatStep, run_demo
-from ..register import RegistrationOptions
+from ..registration import FeatureOptions, RegistrationOptions
 
 NOTEBOOKS = Path(__file__).resolve().parents[2] / "notebooks"
 
@@ -28,13 +28,16 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--demo", action="store_true", help="generate and use the synthetic demo data")
     p.add_argument("--sessions", type=int, default=None, help="demo: number of sessions (default: the preset's)")
     p.add_argument("--tz", default=None, help="time zone for photos without a UTC offset (ingest)")
-    p.add_argument("--session-gap", type=float, default=60.0, help="seconds that start a new session")
+    p.add_argument("--session-gap", type=float, default=IngestOptions.session_gap,
+                   help="seconds that start a new session (default %(default)g)")
     p.add_argument("--lat", type=float, default=None)
     p.add_argument("--lon", type=float, default=None)
     p.add_argument("--weather-file", default=None, help="local meteostat-format hourly CSV")
-    p.add_argument("--max-image-size", type=int, default=1024, help="registration: longest side for SIFT")
+    p.add_argument("--max-image-size", type=int, default=FeatureOptions.max_image_size,
+                   help="registration: longest side for SIFT (default %(default)s)")
     p.add_argument("--no-splat", action="store_true", help="skip time splatting")
-    p.add_argument("--splat-iterations", type=int, default=300)
+    p.add_argument("--splat-iterations", type=int, default=SplatStep.iterations,
+                   help="time splatting: training steps (default %(default)s)")
     p.add_argument("--lab", dest="lab", action="store_true", default=False,
                    help="open JupyterLab on the notebooks at the end")
     p.add_argument("--no-lab", dest="lab", action="store_false", help="stop after printing the results (default)")
@@ -42,8 +45,7 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    reg = RegistrationOptions()
-    reg.features.max_image_size = args.max_image_size
+    reg = RegistrationOptions(features=FeatureOptions(max_image_size=args.max_image_size))
     pipe = Pipeline(
         ingest=IngestOptions(session_gap=args.session_gap, tz=args.tz),
         labels=LabelOptions(lat=args.lat, lon=args.lon, weather=WeatherOptions(weather_file=args.weather_file)),

@@ -31,27 +31,31 @@ def _sessions(text: str) -> list[int]:
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("project_dir", metavar="PROJECT_DIR", help="project folder (after `ptl register`)")
     g = p.add_argument_group("canvas")
-    g.add_argument("--extent", choices=["reference", "sessions"], default="reference",
+    g.add_argument("--extent", choices=["reference", "sessions"], default=CanvasOptions.extent,
                    help="reference: the reference view plus a margin (default); sessions: what most sessions "
                         "cover")
-    g.add_argument("--margin", type=float, default=0.25,
-                   help="padding on every side as a fraction of the reference size (default 0.25)")
-    g.add_argument("--min-session-fraction", type=float, default=0.5,
-                   help="with --extent sessions: fraction of sessions that must cover a pixel (default 0.5)")
-    g.add_argument("--scale", type=float, default=1.0, help="canvas pixels per reference pixel (default 1)")
-    g.add_argument("--max-size", type=int, default=4096, help="longest canvas side in pixels (default 4096)")
+    g.add_argument("--margin", type=float, default=CanvasOptions.margin,
+                   help="padding on every side as a fraction of the reference size (default %(default)g)")
+    g.add_argument("--min-session-fraction", type=float, default=CanvasOptions.min_session_fraction,
+                   help="with --extent sessions: fraction of sessions that must cover a pixel (default %(default)g)")
+    g.add_argument("--scale", type=float, default=CanvasOptions.scale,
+                   help="canvas pixels per reference pixel (default %(default)g)")
+    g.add_argument("--max-size", type=int, default=CanvasOptions.max_size,
+                   help="longest canvas side in pixels (default %(default)s)")
     g = p.add_argument_group("blending")
     g.add_argument("--no-gains", action="store_true", help="no exposure/white-balance gains (plain averaging)")
     g.add_argument("--no-primary-over", action="store_true",
                    help="do not splat the primary over the blend")
-    g.add_argument("--alpha-power", type=float, default=1.0, help="radial weight falloff (default 1)")
+    g.add_argument("--alpha-power", type=float, default=BlendOptions.alpha_power,
+                   help="radial weight falloff (default %(default)g)")
     g = p.add_argument_group("input and output")
     g.add_argument("--calibration", type=Path, default=None, metavar="FILE",
                    help="intrinsics JSON from `ptl calibrate` (default PROJECT_DIR/calibration.json if present)")
-    g.add_argument("--max-image-size", type=int, default=None, metavar="PIXELS",
+    g.add_argument("--max-image-size", type=int, default=Stitcher.max_image_size, metavar="PIXELS",
                    help="downscale photos so the longer side is at most this before warping")
-    g.add_argument("--format", choices=["jpg", "png"], default="jpg", help="panorama format (default jpg)")
-    g.add_argument("--jpeg-quality", type=int, default=95)
+    g.add_argument("--format", choices=["jpg", "png"], default=OutputOptions.format,
+                   help="panorama format (default %(default)s)")
+    g.add_argument("--jpeg-quality", type=int, default=OutputOptions.jpeg_quality)
     g.add_argument("--sessions", type=_sessions, default=None, metavar="LIST",
                    help="only these sessions, e.g. 0,3,10-20")
     g.add_argument("--force", action="store_true", help="re-stitch sessions that are up to date")

@@ -33,16 +33,16 @@ def _smooth(text: str) -> float | str:
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("project_dir", metavar="PROJECT_DIR", help="project folder (after `ptl stitch`)")
     p.add_argument("--out", type=Path, required=True, metavar="FILE", help=".mp4, .webm, .gif or .webp")
-    p.add_argument("--fps", type=float, default=10.0, help="frames per second (default 10)")
+    p.add_argument("--fps", type=float, default=TimelapseOptions.fps, help="frames per second (default %(default)g)")
     p.add_argument("--width", type=int, default=None, help="frame width in pixels (default: the canvas width)")
     p.add_argument("--even", type=int, default=None, metavar="N",
                    help="N frames evenly spaced in time instead of one per session")
-    p.add_argument("--smooth", type=_smooth, default=0.0, metavar="WIDTH",
-                   help="Gaussian width: sessions (a number) or a duration (3D, 12h); default 0")
+    p.add_argument("--smooth", type=_smooth, default=TimelapseOptions.smooth, metavar="WIDTH",
+                   help="Gaussian width: sessions (a number) or a duration (3D, 12h); default %(default)g")
     p.add_argument("--caption", nargs="?", const="%Y-%m-%d %H:%M", default=None, metavar="FORMAT",
                    help="draw the date/time (strftime FORMAT, default %%Y-%%m-%%d %%H:%%M)")
     p.add_argument("--utc", action="store_true", help="caption in UTC instead of local time")
-    p.add_argument("--quality", type=int, default=8, help="0..10 (default 8)")
+    p.add_argument("--quality", type=int, default=TimelapseOptions.quality, help="0..10 (default %(default)s)")
     g = p.add_argument_group("selection")
     g.add_argument("--where", default=None, metavar="EXPR", help="filter expression (ptl_core.filters)")
     g.add_argument("--sunny", action="store_true", help="sun up and cloud cover <= 25%%")
