@@ -1,4 +1,4 @@
-"""Rotation-model bundle adjustment (ptl_core.bundle) on large synthetic problems: seconds and accuracy.
+"""Rotation-model bundle adjustment (registration.bundle) on large synthetic problems: seconds and accuracy.
 
 Many hand-held views of one place (the time-lapse case): random rotations within +-20 deg yaw, +-12 deg pitch,
 +-3 deg roll of a phone camera (640x480, f = 460 px), each image linked to its 6 nearest views that overlap,
@@ -12,15 +12,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
+from _common import RESULTS_DIR, machine_info, write_results
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from ptl_core.bundle import RotationRefineOptions, camera_matrix, refine_rotations, rotation_homography
+from ptl_core.registration.bundle import RotationRefineOptions, camera_matrix, refine_rotations, rotation_homography
+from ptl_core.synthetic.truth import corner_errors
 
 
 def problem(n: int, seed: int = 0, focal: float = 460.0, size: tuple[int, int] = (640, 480), k: int = 6,
@@ -56,20 +57,10 @@ def problem(n: int, seed: int = 0, focal: float = 460.0, size: tuple[int, int] =
     return h_true, h_start, sizes, points
 
 
-def corner_errors(h_est, h_true, sizes) -> np.ndarray:
-    out = []
-    for i, ht in h_true.items():
-        w, h = sizes[i]
-        c = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float)
-        a, b = c @ h_est[i].T, c @ ht.T
-        out.append(np.linalg.norm(a[:, :2] / a[:, 2:] - b[:, :2] / b[:, 2:], axis=1).max())
-    return np.array(out)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[200, 2000])
-    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "bundle.json"))
+    ap.add_argument("--out", default=str(RESULTS_DIR / "bundle.json"))
     args = ap.parse_args()
     rows = []
     for n in args.sizes:
@@ -77,7 +68,8 @@ def main() -> None:
         h_true, h_start, sizes, points = problem(n)
         t_gen = time.perf_counter() - t
         refined, rep = refine_rotations(h_start, 0, sizes, points, RotationRefineOptions())
-        before, after = corner_errors(h_start, h_true, sizes), corner_errors(refined, h_true, sizes)
+        before = corner_errors(h_start, h_true, sizes).to_numpy()
+        after = corner_errors(refined, h_true, sizes).to_numpy()
         row = {"images": n, "edges": rep.n_edges, "points": rep.n_points, "seconds": round(rep.seconds, 3),
                "generate_seconds": round(t_gen, 3),
                "corner_error_start_median_px": round(float(np.median(before)), 3),
@@ -90,12 +82,7 @@ def main() -> None:
                "weak_images": len(rep.weak_images)}
         print(json.dumps(row))
         rows.append(row)
-    result = {"benchmark": "bundle", "machine": f"{platform.processor() or platform.machine()}, "
-              f"{platform.python_version()}", "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-              "rows": rows}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(Path(args.out), {"benchmark": "bundle", "machine": machine_info(), "rows": rows})
 
 
 if __name__ == "__main__":

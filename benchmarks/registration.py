@@ -28,10 +28,8 @@ graph
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
-import platform
 import re
 import shutil
 import time
@@ -39,59 +37,25 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from PIL import Image
+from _common import REPO as ROOT
+from _common import RESULTS_DIR, machine_info, write_results
 
-from ptl_core.features import FeatureOptions
-from ptl_core.graph import H_COLS, build_graph, choose_reference, shortest_path_tree
-from ptl_core.pairs import pair_fraction, pairs_for_sessions
+from ptl_core.homography import H_COLS, apply_homography, from_table
 from ptl_core.project import Project
-from ptl_core.refine import RefineOptions, refine_homographies
-from ptl_core.register import RegistrationOptions, register
+from ptl_core.registration import FeatureOptions, RefineOptions, RegistrationOptions, refine_homographies, register
+from ptl_core.registration.graph import build_graph, choose_reference, shortest_path_tree
+from ptl_core.registration.pairs import pair_fraction, pairs_for_sessions
+from ptl_core.synthetic.truth import corner_errors, registration_errors, session_errors
+from tests.registration.test_registration_adobe import adobe_catalog
 
-ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "results" / "registration.json"
+RESULTS = RESULTS_DIR / "registration.json"
 SHARED = Path(os.environ.get("PTL_SHARED_DATA", ROOT.parent / "shared" / "data"))
 WORK = Path(os.environ.get("PTL_BENCH_DIR", "/tmp/ptl_bench_registration"))
 
 
-def _h(row) -> np.ndarray:
-    return np.array([float(row[c]) for c in H_COLS]).reshape(3, 3)
-
-
-def _corners(w: float, h: float) -> np.ndarray:
-    return np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float)
-
-
-def _map(h: np.ndarray, p: np.ndarray) -> np.ndarray:
-    q = p @ h.T
-    return q[:, :2] / q[:, 2:]
-
-
-# -- synthetic --------------------------------------------------------------------------------------------
-def synthetic_errors(table: pd.DataFrame, truth: pd.DataFrame, catalog: pd.DataFrame) -> pd.DataFrame:
-    """Per image: truth session, registered, largest corner error in reference pixels (inf unregistered)."""
-    table = table.merge(catalog[["image", "width", "height"]], on="image", how="left")
-    t = table.merge(truth[["image", "session", *H_COLS]].rename(columns={"session": "truth_session",
-                                                                         **{c: "t" + c for c in H_COLS}}),
-                    on="image", how="left")
-    ref = t[t["image"] == t["reference"].iloc[0]].iloc[0]
-    h_ref = np.array([ref["t" + c] for c in H_COLS]).reshape(3, 3)
-    errs = []
-    for _, r in t.iterrows():
-        if not r["registered"]:
-            errs.append(np.inf)
-            continue
-        h_true = np.linalg.inv(h_ref) @ np.array([r["t" + c] for c in H_COLS]).reshape(3, 3)
-        c = _corners(r["width"], r["height"])
-        errs.append(float(np.linalg.norm(_map(h_true, c) - _map(_h(r), c), axis=1).max()))
-    t["error"] = errs
-    t["ref_session"] = int(ref["truth_session"])
-    return t
-
-
 def summarise(t: pd.DataFrame) -> dict:
-    ok = t["error"] < 2.0
-    per_session = t.assign(ok=ok).groupby("truth_session")["ok"].all()
+    """Sessions within 2 px, images registered, error median / p95 and drift, from :func:`registration_errors`."""
+    per_session = session_errors(t)["within"]
     reg = t[np.isfinite(t["error"])]
     dist = (t["truth_session"] - t["ref_session"]).abs()
     drift = reg.assign(d=dist[reg.index]).groupby("d")["error"].median()
@@ -155,7 +119,7 @@ def run_synthetic(preset: str, n_sessions: int, max_image_size: int, max_feature
             r = register(project, options(strategy, refine))
             if strategy == "graph" and not refine and preset != "demo":  # the run that extracts and matches
                 log["stage_runs"].append({"set": f"synthetic-{preset}", "images": len(catalog), **r.timings})
-            s = summarise(synthetic_errors(r.table, truth, catalog))
+            s = summarise(registration_errors(r.table, truth, sizes=catalog))
             s["seconds_total"] = round(r.timings["total"], 2)
             s["seconds_solve"] = round(r.timings["solve"], 2)
             if r.refinement is not None:
@@ -171,18 +135,9 @@ def run_synthetic(preset: str, n_sessions: int, max_image_size: int, max_feature
 
 
 # -- Adobe ------------------------------------------------------------------------------------------------
-def adobe_catalog(folder: Path) -> pd.DataFrame:
-    rows = []
-    for i, path in enumerate(sorted(folder.glob("*.png"))):
-        with Image.open(path) as im:
-            w, h = im.size
-        rows.append({"image_id": i, "image": path.name, "session": 0, "is_primary": i == 0, "width": w,
-                     "height": h, "orientation": 1, "format": "PNG", "sha1": path.name})
-    return pd.DataFrame(rows)
-
-
 def adobe_errors(folder: Path, table: pd.DataFrame, cat: pd.DataFrame) -> dict:
-    hs = {int(r["image_id"]): _h(r) for _, r in table.iterrows() if r["registered"]}
+    ok = table[table["registered"]]
+    hs = dict(zip(ok["image_id"].astype(int), from_table(ok), strict=True))
     size = cat.set_index("image_id")[["width", "height"]]
     truth = {}
     for f in sorted(folder.glob("H*to*.txt")):
@@ -194,11 +149,11 @@ def adobe_errors(folder: Path, table: pd.DataFrame, cat: pd.DataFrame) -> dict:
             continue
         w, h = size.loc[a]
         gx, gy = np.meshgrid(np.linspace(0, w - 1, 33), np.linspace(0, h - 1, 25))
-        pts = np.c_[gx.ravel(), gy.ravel(), np.ones(gx.size)]
-        q = _map(h_true, pts)
+        pts = np.c_[gx.ravel(), gy.ravel()]
+        q = apply_homography(h_true, pts)
         wb, hb = size.loc[b]
         inside = (q[:, 0] >= 0) & (q[:, 0] <= wb - 1) & (q[:, 1] >= 0) & (q[:, 1] <= hb - 1)
-        e = _map(np.linalg.inv(hs[b]) @ hs[a], pts)
+        e = apply_homography(np.linalg.inv(hs[b]) @ hs[a], pts)
         pair_err.append(float(np.median(np.linalg.norm(e - q, axis=1)[inside])))
     # chained truth along consecutive files towards the reference, compared over the image's own grid
     ref = int(table.loc[table["hops"] == 0, "image_id"].iloc[0])
@@ -221,9 +176,9 @@ def adobe_errors(folder: Path, table: pd.DataFrame, cat: pd.DataFrame) -> dict:
             continue
         w, h = size.loc[a]
         gx, gy = np.meshgrid(np.linspace(0, w - 1, 9), np.linspace(0, h - 1, 7))
-        pts = np.c_[gx.ravel(), gy.ravel(), np.ones(gx.size)]
+        pts = np.c_[gx.ravel(), gy.ravel()]
         # round trip into the reference and back with the estimate: error in image a's own pixels
-        chain_err.append(float(np.median(np.linalg.norm(_map(np.linalg.inv(hs[a]) @ h_chain, pts) - pts[:, :2],
+        chain_err.append(float(np.median(np.linalg.norm(apply_homography(np.linalg.inv(hs[a]) @ h_chain, pts) - pts,
                                                         axis=1))))
     return {"pair_median_px": round(float(np.median(pair_err)), 3) if pair_err else None,
             "pair_p90_px": round(float(np.percentile(pair_err, 90)), 3) if pair_err else None,
@@ -344,7 +299,7 @@ def run_graph(sizes: list[int], refine_sizes: list[int]) -> dict:
             pts = {}
             for a, b in zip(g.edges["image_id1"], g.edges["image_id2"], strict=True):
                 p = rng.uniform([0, 0], [639, 479], (30, 2))
-                q = _map(np.linalg.inv(truth[b]) @ truth[a], np.c_[p, np.ones(30)]) + rng.normal(0, 0.5, (30, 2))
+                q = apply_homography(np.linalg.inv(truth[b]) @ truth[a], p) + rng.normal(0, 0.5, (30, 2))
                 pts[(int(a), int(b))] = (p, q)
             start = {int(i): tree.H[k] for k, i in enumerate(g.node_ids)}
             t4 = time.perf_counter()
@@ -353,10 +308,8 @@ def run_graph(sizes: list[int], refine_sizes: list[int]) -> dict:
             h_ref = truth[ref]
 
             def err(hs: dict, h_ref: np.ndarray = h_ref, truth: dict = truth) -> float:
-                c = _corners(640, 480)
-                e = [np.linalg.norm(_map(hs[i], c) - _map(np.linalg.inv(h_ref) @ truth[i], c), axis=1).max()
-                     for i in hs]
-                return float(np.median(e))
+                h_true = {i: np.linalg.inv(h_ref) @ truth[i] for i in hs}
+                return float(corner_errors(hs, h_true, dict.fromkeys(hs, (640.0, 480.0))).median())
 
             res.update({"refine_s": round(t5 - t4, 2), "refine_points": rep.n_points,
                         "chain_corner_median_px": round(err(start), 3),
@@ -384,19 +337,15 @@ def main() -> None:
     parts = args.parts.split(",")
     WORK.mkdir(parents=True, exist_ok=True)
     log = {"stage_runs": []}
-    result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
-                          "load_avg_at_start": os.getloadavg()[0]},
+    result = {"machine": machine_info(),
               "max_image_size": args.max_image_size, "max_features": args.max_features,
               "synthetic_sessions": args.sessions}
     t0 = time.perf_counter()
 
     def save() -> None:  # after every part, so an interrupted run keeps what it measured
         result["seconds"] = round(time.perf_counter() - t0, 1)
-        result["machine"]["load_avg_at_end"] = os.getloadavg()[0]
-        RESULTS.parent.mkdir(parents=True, exist_ok=True)
-        old = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
-        old.update(result)
-        RESULTS.write_text(json.dumps(old, indent=2, default=str) + "\n")
+        result["machine"]["load_average_at_end"] = os.getloadavg()[0]
+        write_results(RESULTS, result, merge=True)
 
     if "synthetic" in parts:
         result["synthetic"] = {p: run_synthetic(p, args.sessions, args.max_image_size, args.max_features, log)
@@ -415,7 +364,6 @@ def main() -> None:
         refine = [int(v) for v in args.refine_sizes.split(",")]
         result["graph"] = run_graph(sorted(set(sizes + refine)), refine)
         save()
-    print(f"wrote {RESULTS}")
 
 
 if __name__ == "__main__":

@@ -25,22 +25,21 @@ also counts surfaces the sun never reaches.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import time
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import torch
+from _common import RESULTS_DIR, machine_info, read_results, write_results
 
 from ptl_core.splat import compiled, train
 from ptl_core.splat.data import moving_shadow_scene, synthetic_scene_set
 from ptl_core.splat.evaluate import choose_options, heldout_scores, intrinsic_scores
 from ptl_core.splat.model import GaussianOptions, GaussianSet, LabelSpec
 
-RESULTS = Path(__file__).resolve().parent / "results" / "splat.json"
+RESULTS = RESULTS_DIR / "splat.json"
 
 
 def _scene_split(n, h, w, held, seed):
@@ -238,8 +237,7 @@ def main() -> None:
                     "demo preset's scene with 12 sessions, generated under benchmarks/.cache/)")
     args = ap.parse_args()
     parts = args.parts.split(",")
-    result = {"machine": {"cpu_count": os.cpu_count(), "load_average": os.getloadavg()[0], "torch": torch.__version__,
-                          "python": platform.python_version()}, "quick": args.quick}
+    result = {"machine": machine_info(torch=torch.__version__), "quick": args.quick}
     iters = 400 if args.quick else 1600
     # Beyond the paper: reflectance also over cloud cover (the sky's clouds are colour the one-channel
     # shading cannot carry), with more SSIM in the loss.
@@ -287,22 +285,15 @@ def main() -> None:
                                scene_dir=scene_dir, ablations=[t_cloud, rgb, *chroma_sweep, *street],
                                lpips_runs=extra_lpips, only=only, choose=choose)
         result[part]["scene"] = {"preset": preset, "overrides": overrides} if not args.synth else str(scene_dir)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
     # Keep the parts this run does not redo, read at the end: two runs (one per core) may share the file.
-    if RESULTS.exists():
-        try:
-            latest = json.loads(RESULTS.read_text())
-            if args.variants:  # merge the runs made now into each part's earlier runs
-                for part in parts:
-                    if part in latest and part in result:
-                        merged = {**latest[part], **{k: v for k, v in result[part].items() if k != "runs"}}
-                        merged["runs"] = {**latest[part].get("runs", {}), **result[part]["runs"]}
-                        result[part] = merged
-            result = {**{k: v for k, v in latest.items() if k not in parts}, **result}
-        except json.JSONDecodeError:
-            pass
-    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {RESULTS}")
+    latest = read_results(RESULTS)
+    if args.variants:  # merge the runs made now into each part's earlier runs
+        for part in parts:
+            if part in latest and part in result:
+                merged = {**latest[part], **{k: v for k, v in result[part].items() if k != "runs"}}
+                merged["runs"] = {**latest[part].get("runs", {}), **result[part]["runs"]}
+                result[part] = merged
+    write_results(RESULTS, {**{k: v for k, v in latest.items() if k not in parts}, **result})
 
 
 if __name__ == "__main__":

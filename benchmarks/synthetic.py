@@ -17,7 +17,6 @@ Usage: ``python benchmarks/synthetic.py [--presets demo mini hard] [--pairs 40]`
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -26,13 +25,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from _common import RESULTS_DIR, machine_info, write_results
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from ptl_core import synthetic
+from ptl_core.homography import apply_homography
 
-from ptl_core import synthetic  # noqa: E402
-from ptl_core.synthetic import camera  # noqa: E402
-
-RESULTS = Path(__file__).resolve().parent / "results" / "synthetic.json"
+RESULTS = RESULTS_DIR / "synthetic.json"
 
 
 def _match_error(sift, matcher, out: Path, a, b) -> tuple[np.ndarray, np.ndarray] | None:
@@ -49,7 +47,7 @@ def _match_error(sift, matcher, out: Path, a, b) -> tuple[np.ndarray, np.ndarray
     src = np.float64([kp_a[m.queryIdx].pt for m in good])
     dst = np.float64([kp_b[m.trainIdx].pt for m in good])
     H = np.linalg.inv(synthetic.truth_homography(b)) @ synthetic.truth_homography(a)  # a -> canvas -> b
-    err = np.linalg.norm(camera.apply_homography(H, src) - dst, axis=1)
+    err = np.linalg.norm(apply_homography(H, src) - dst, axis=1)
     _, inl = cv2.findHomography(src.astype(np.float32), dst.astype(np.float32), cv2.RANSAC, 3.0)
     inliers = np.zeros(len(err), bool) if inl is None else inl.ravel().astype(bool)
     return err, inliers
@@ -131,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pairs", type=int, default=40, help="secondary/primary pairs checked with SIFT")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
-    results = {"cpu_count": os.cpu_count(), "presets": []}
+    results = {"machine": machine_info(), "presets": []}
     for name in args.presets:
         r = bench_preset(name, args.pairs)
         results["presets"].append(r)
@@ -141,9 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         for kind, fit in r["truth_fit"].items():
             print(f"  {kind}: SIFT inlier transfer error median {fit['inlier_transfer_error_median_px']} px, "
                   f"{fit['fraction_within_2px']} of ratio-test matches within 2 px, {fit['pairs']} pairs")
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(results, indent=2) + "\n")
-    print(f"wrote {RESULTS}")
+    write_results(RESULTS, results)
     return 0
 
 

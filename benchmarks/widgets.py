@@ -26,22 +26,21 @@ is merged into the JSON under its own keys. Results go to ``benchmarks/results/w
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import json
-import os
-import platform
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests" / "browser"))
-sys.path.insert(0, str(REPO))
+from _common import REPO, RESULTS_DIR, machine_info, write_results
 
+sys.path.insert(0, str(REPO / "tests" / "browser"))
 from harness import CHROMIUM, CHROMIUM_ARGS, LabSession, real_errors, start_lab, stop_lab  # noqa: E402
 
 ROOT = ".ptl-explorer[data-rendered='1']"
@@ -56,6 +55,27 @@ class BenchContext:
     sizes: list[int]
     repeats: int
     out_dir: Path
+
+
+@contextlib.contextmanager
+def bench_context(sizes: list[int], repeats: int, keep: Path | None, prefix: str) -> Iterator[BenchContext]:
+    """A JupyterLab server and a headless Chromium on it for one benchmark run, closed after."""
+    from playwright.sync_api import sync_playwright
+
+    with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
+        tmp = Path(tmp)
+        server = start_lab(tmp / "lab")
+        try:
+            with sync_playwright() as p:
+                browser = p.chromium.launch_persistent_context(
+                    str(tmp / "profile"), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
+                    viewport={"width": 1400, "height": 1000})
+                out_dir = keep or tmp / "out"
+                out_dir.mkdir(parents=True, exist_ok=True)
+                yield BenchContext(LabSession(server, browser, out_dir), sizes, repeats, out_dir)
+                browser.close()
+        finally:
+            stop_lab(server)
 
 
 def _point(page, x: float, y: float) -> tuple[float, float]:
@@ -161,62 +181,42 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10_000, 50_000])
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "widgets.json")
+    ap.add_argument("--out", type=Path, default=RESULTS_DIR / "widgets.json")
     ap.add_argument("--keep", type=Path, default=None, help="folder to keep screenshots in")
     args = ap.parse_args(argv)
-    from playwright.sync_api import sync_playwright
-
-    from ptl_core.project import atomic_write_json
-
     results: dict = {
-        "benchmark": "widgets", "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                    "browser": chromium_version(), "gpu": "none (Chromium with SwiftShader; explorer draws with "
-                                                          "canvas 2D ImageData)"},
+        "benchmark": "widgets",
+        "machine": machine_info(browser=chromium_version(), gpu="none (Chromium with SwiftShader; explorer draws "
+                                                                 "with canvas 2D ImageData)"),
         "explorer": [], "labeltool": [],
     }
-    with tempfile.TemporaryDirectory(prefix="ptl-bench-widgets-") as tmp:
-        tmp = Path(tmp)
-        server = start_lab(tmp / "lab")
-        try:
-            with sync_playwright() as p:
-                browser = p.chromium.launch_persistent_context(
-                    str(tmp / "profile"), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
-                    viewport={"width": 1400, "height": 1000})
-                out_dir = args.keep or tmp / "out"
-                out_dir.mkdir(parents=True, exist_ok=True)
-                lab = LabSession(server, browser, out_dir)
-                ctx = BenchContext(lab, args.sizes, args.repeats, out_dir)
-                for n in args.sizes:
-                    r = measure_explorer(ctx, n)
-                    print(f"explorer n={n:>6}: first render {r['first_render_ms']:8.1f} ms (js {r['js_build_ms']:.1f}),"
-                          f" brush->python {r['brush_to_python_ms']:7.1f} ms, redraw {r['redraw_all_views_ms']:.1f} ms,"
-                          f" python->page {r['python_to_page_ms']:7.1f} ms, drawn {r['points_drawn']},"
-                          f" ok={r['brush_selected_ok']}", flush=True)
-                    results["explorer"].append(r)
-                    lab.close()
-                for n in (1000, 10_000):
-                    r = measure_labeltool(ctx, n)
-                    print(f"labeltool n={n:>6}: first render {r['first_render_ms']:8.1f} ms, click->python "
-                          f"{r['click_to_python_ms']:.1f} ms, tag saved+shown {r['tag_saved_shown_ms']:.1f} ms",
-                          flush=True)
-                    results["labeltool"].append(r)
-                    lab.close()
-                extra = REPO / "benchmarks" / "widgets_ii.py"
-                if extra.exists():
-                    spec = importlib.util.spec_from_file_location("widgets_ii", extra)
-                    module = importlib.util.module_from_spec(spec)
-                    spec.loader.exec_module(module)
-                    more = module.measure(ctx)
-                    lab.close()
-                    print("widgets_ii:", json.dumps(more, default=str)[:2000], flush=True)
-                    results.update(more)
-                browser.close()
-        finally:
-            stop_lab(server)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(args.out, results)
-    print(f"wrote {args.out}")
+    with bench_context(args.sizes, args.repeats, args.keep, "ptl-bench-widgets-") as ctx:
+        lab = ctx.lab
+        for n in args.sizes:
+            r = measure_explorer(ctx, n)
+            print(f"explorer n={n:>6}: first render {r['first_render_ms']:8.1f} ms (js {r['js_build_ms']:.1f}),"
+                  f" brush->python {r['brush_to_python_ms']:7.1f} ms, redraw {r['redraw_all_views_ms']:.1f} ms,"
+                  f" python->page {r['python_to_page_ms']:7.1f} ms, drawn {r['points_drawn']},"
+                  f" ok={r['brush_selected_ok']}", flush=True)
+            results["explorer"].append(r)
+            lab.close()
+        for n in (1000, 10_000):
+            r = measure_labeltool(ctx, n)
+            print(f"labeltool n={n:>6}: first render {r['first_render_ms']:8.1f} ms, click->python "
+                  f"{r['click_to_python_ms']:.1f} ms, tag saved+shown {r['tag_saved_shown_ms']:.1f} ms",
+                  flush=True)
+            results["labeltool"].append(r)
+            lab.close()
+        extra = REPO / "benchmarks" / "widgets_ii.py"
+        if extra.exists():
+            spec = importlib.util.spec_from_file_location("widgets_ii", extra)
+            module = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(module)
+            more = module.measure(ctx)
+            lab.close()
+            print("widgets_ii:", json.dumps(more, default=str)[:2000], flush=True)
+            results.update(more)
+    write_results(args.out, results)
     return 0
 
 

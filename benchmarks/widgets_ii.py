@@ -25,20 +25,16 @@ at 512x384: ``frame_ms`` median (and all) of frames across a day, each finished 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from _common import REPO, RESULTS_DIR, machine_info, write_results
 
-REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "browser"))
-sys.path.insert(0, str(REPO))
 
 GRAPH_CANVAS = ".ptl-graph canvas[data-frames]"
 SCRUB_CANVAS = ".ptl-scrub canvas[data-frames]"
@@ -48,8 +44,8 @@ def knn_graph_project(root: Path, n: int, k: int = 18, seed: int = 0):
     """A project folder holding a k-NN alignment graph of ``n`` images (registration + graph/edges)."""
     from scipy.spatial import cKDTree
 
-    from ptl_core.graph_export import graph_from_tables
     from ptl_core.project import Project, atomic_write_parquet
+    from ptl_core.registration.graph_arrays import graph_from_tables
 
     rng = np.random.default_rng(seed)
     pts = rng.uniform(size=(n, 2))
@@ -73,7 +69,7 @@ def knn_graph_project(root: Path, n: int, k: int = 18, seed: int = 0):
 
 
 def measure_graph(ctx, n: int) -> dict:
-    from ptl_core.graph_export import cached_layout
+    from ptl_core.registration.graph_arrays import cached_layout
 
     proj, n_edges = knn_graph_project(ctx.out_dir / f"graph_{n}", n)
     t0 = time.perf_counter()
@@ -153,36 +149,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--graph-sizes", type=int, nargs="+", default=[1000, 10_000])
     ap.add_argument("--splat-sizes", type=int, nargs="+", default=[20_000, 100_000])
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "widgets_ii.json")
+    ap.add_argument("--out", type=Path, default=RESULTS_DIR / "widgets_ii.json")
     ap.add_argument("--keep", type=Path, default=None, help="folder to keep screenshots in")
     args = ap.parse_args(argv)
-    from harness import CHROMIUM, CHROMIUM_ARGS, LabSession, start_lab, stop_lab
-    from playwright.sync_api import sync_playwright
-    from widgets import BenchContext, chromium_version
+    from widgets import bench_context, chromium_version
 
-    from ptl_core.project import atomic_write_json
-
-    results = {"benchmark": "widgets_ii", "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
-                           "python": platform.python_version(), "browser": chromium_version(),
-                           "gpu": "none (Chromium WebGL2 on SwiftShader, software)"}}
-    with tempfile.TemporaryDirectory(prefix="ptl-bench-widgets-ii-") as tmp:
-        tmp = Path(tmp)
-        server = start_lab(tmp / "lab")
-        try:
-            with sync_playwright() as p:
-                browser = p.chromium.launch_persistent_context(
-                    str(tmp / "profile"), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
-                    viewport={"width": 1400, "height": 1000})
-                out_dir = args.keep or tmp / "out"
-                out_dir.mkdir(parents=True, exist_ok=True)
-                ctx = BenchContext(LabSession(server, browser, out_dir), [], args.repeats, out_dir)
-                results.update(measure(ctx, args.graph_sizes, args.splat_sizes))
-                browser.close()
-        finally:
-            stop_lab(server)
-    atomic_write_json(args.out, results)
-    print(f"wrote {args.out}")
+    results = {"benchmark": "widgets_ii",
+               "machine": machine_info(browser=chromium_version(),
+                                       gpu="none (Chromium WebGL2 on SwiftShader, software)")}
+    with bench_context([], args.repeats, args.keep, "ptl-bench-widgets-ii-") as ctx:
+        results.update(measure(ctx, args.graph_sizes, args.splat_sizes))
+    write_results(args.out, results)
     return 0
 
 

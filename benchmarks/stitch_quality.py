@@ -1,6 +1,6 @@
 """Stitching benchmark: quality against synthetic truth, speed, and memory as sessions grow.
 
-Writes ``benchmarks/results/stitching.json`` and prints a summary. Three parts:
+Writes ``benchmarks/results/stitch_quality.json`` and prints a summary. Three parts:
 
 quality
     ``ptl_core.synthetic`` sessions (photos with auto exposure, white balance, vignetting, noise, JPEG) stitched
@@ -18,7 +18,7 @@ speed
 memory
     peak RSS of ``ptl stitch`` + ``ptl timelapse`` child processes on 100 and 400 small sessions.
 
-Run: ``PYTHONPATH=. python3 benchmarks/stitching.py [--quick]``.
+Run: ``python3 benchmarks/stitch_quality.py [--quick]``.
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -36,18 +35,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pandas as pd
+from _common import REPO, RESULTS_DIR, machine_info, read_results, write_results
 
-REPO = Path(__file__).resolve().parents[1]
-# This file is called stitching.py: drop its folder from the path so `import stitching` finds OpenStitching.
-sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-sys.path.insert(0, str(REPO))
+from ptl_core import stitch as st
+from ptl_core.homography import H_COLS, from_table, normalize
+from ptl_core.images import linear_to_srgb, srgb_to_linear
+from ptl_core.project import Project
+from tests.test_stitch_helpers import write_project
 
-from ptl_core import stitch as st  # noqa: E402
-from ptl_core.images import linear_to_srgb, srgb_to_linear  # noqa: E402
-from ptl_core.project import Project  # noqa: E402
-
-RESULTS = REPO / "benchmarks" / "results" / "stitching.json"
-H_COLS = st.H_COLS
+RESULTS = RESULTS_DIR / "stitch_quality.json"
 
 
 # ------------------------------------------------------------------------------------------------
@@ -174,7 +170,7 @@ def quality(n_sessions: int, width: int, height: int, workdir: Path, with_full: 
         shot_gains = [np.ones(3)] + [2.0 ** rng.uniform(-exposure_jitter_ev, exposure_jitter_ev)
                                      * rng.uniform(1 - wb_jitter, 1 + wb_jitter, 3) for _ in images8[1:]]
         images8 = [images8[0]] + [reexpose(i, g) for i, g in zip(images8[1:], shot_gains[1:], strict=True)]
-        homs = [st.normalize_homography(np.array([getattr(r, c) for c in H_COLS])) for r in rows.itertuples()]
+        homs = list(normalize(from_table(rows)))
         prim = rows.iloc[0]
         render = scene.render(prim.time, prim.sun_azimuth, prim.sun_altitude, prim.cloud_cover)["image"]
         wb = np.array([prim.wb_r, prim.wb_g, prim.wb_b], np.float32)
@@ -283,13 +279,7 @@ def texture_project(root: Path, n_sessions: int, per_session: int, size: tuple[i
                          "time": t0 + pd.Timedelta(hours=6 * s, seconds=j), "utc_offset": 0.0, "width": w,
                          "height": h, "registered": True, "reference": "s00000_0." + ("jpg" if jpeg else "png"),
                          "hops": 1, "component": 0, **dict(zip(H_COLS, (Hr / Hr[2, 2]).ravel(), strict=True))})
-    project = Project.create(root / "project", photos)
-    df = pd.DataFrame(rows)
-    project.write("catalog", df[["image_id", "image", "session", "is_primary", "time", "utc_offset", "width",
-                                 "height"]])
-    project.write("registration", df[["image_id", "image", "session", "is_primary", "registered", *H_COLS,
-                                      "reference", "hops", "component"]])
-    return project
+    return write_project(root, photos, pd.DataFrame(rows))
 
 
 def speed(workdir: Path, n_sessions: int = 3, per_session: int = 5, size=(1024, 768)) -> dict:
@@ -386,9 +376,8 @@ def main(argv=None) -> int:
         memory_child(args.memory_child)
         return 0
     parts = set(args.parts.split(","))
-    result = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
-    result["machine"] = {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
-                         "opencv": cv2.__version__, "date": pd.Timestamp.now(tz="UTC").isoformat()}
+    result = read_results(RESULTS)
+    result["machine"] = machine_info(opencv=cv2.__version__)
     with tempfile.TemporaryDirectory(prefix="ptl_bench_stitch_") as tmp:
         tmp = Path(tmp)
         if "quality" in parts:
@@ -417,9 +406,7 @@ def main(argv=None) -> int:
                 print(f"memory {n} sessions: peak RSS stitch {m['peak_rss_stitch_mib']:.0f} MiB, time-lapse "
                       f"{m['peak_rss_timelapse_mib']:.0f} MiB (after imports {m['rss_after_imports_mib']:.0f}); "
                       f"stitch {m['stitch_seconds']:.1f} s, time-lapse {m['timelapse_seconds']:.1f} s")
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(result, indent=2, default=float) + "\n")
-    print(f"wrote {RESULTS}")
+    write_results(RESULTS, result)
     return 0
 
 
