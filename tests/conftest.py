@@ -23,3 +23,14 @@ def shared_data() -> Path:
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     return REPO
+
+
+@pytest.fixture(scope="session")
+def tiny_synth(tmp_path_factory) -> Path:
+    """A tiny synthetic pocket time-lapse (4 sessions of 320x240 photos, no night): read it, do not write to it."""
+    from ptl_core import synthetic
+
+    out = tmp_path_factory.mktemp("synth") / "photos"
+    synthetic.generate(out, "demo", n_sessions=4, width=320, height=240, night_fraction=0.0, seed=3,
+                       secondaries=(1, 2))
+    return out

@@ -146,7 +146,7 @@ def test_label_project_with_weather_file_keeps_user_labels(tmp_path):
     proj.write("user_labels", user)
     before = proj.path("user_labels").read_bytes()
     wf = _weather_fixture(tmp_path / "wx")
-    labels, notes = label_project(proj, LabelOptions(weather=WeatherOptions(weather_file=wf)))
+    labels = label_project(proj, LabelOptions(weather=WeatherOptions(weather_file=wf))).labels
     assert proj.path("user_labels").read_bytes() == before
     assert labels["time_of_day"].tolist() == pytest.approx([7.0, 13.0, 19.0])
     # local 13:00 CEST = 11:00 UTC -> 3 oktas

@@ -9,21 +9,7 @@ import pytest
 from ptl_core import synthetic
 from ptl_core.cli import main as cli_main
 from ptl_core.project import Project
-
-
-@pytest.fixture(scope="module")
-def tiny_synth(tmp_path_factory):
-    out = tmp_path_factory.mktemp("synth") / "photos"
-    synthetic.generate(out, "demo", n_sessions=4, width=320, height=240, night_fraction=0.0, seed=3,
-                       secondaries=(1, 2))
-    return out
-
-
-def _corner_error(H_est: np.ndarray, H_true: np.ndarray, w: int, h: int) -> float:
-    corners = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float).T
-    a = H_est @ corners
-    b = H_true @ corners
-    return float(np.linalg.norm(a[:2] / a[2] - b[:2] / b[2], axis=0).max())
+from ptl_core.synthetic.truth import registration_errors
 
 
 def test_ptl_run_end_to_end(tiny_synth, tmp_path, capsys):
@@ -45,14 +31,7 @@ def test_ptl_run_end_to_end(tiny_synth, tmp_path, capsys):
     reg = proj.read("registration")
     assert reg["registered"].all()
     # registration against the synthetic truth: image -> reference = inv(H_ref_true) @ H_img_true
-    ref = reg["reference"].iloc[0]
-    t = truth.set_index("image")
-    Ht = {name: synthetic.truth_homography(t.loc[name]) for name in t.index}
-    errors = []
-    for r in reg.itertuples():
-        H = np.array([getattr(r, f"h{k}") for k in range(9)]).reshape(3, 3)
-        H_true = np.linalg.inv(Ht[ref]) @ Ht[r.image]
-        errors.append(_corner_error(H, H_true / H_true[2, 2], 320, 240))
+    errors = registration_errors(reg, truth, sizes=cat)["error"].to_numpy()
     # every session within 2 px of the truth (the bar), sub-pixel typically
     assert np.median(errors) < 0.5 and max(errors) < 2.0, errors
     panos = proj.read("panoramas")
@@ -80,3 +59,24 @@ def test_ptl_run_end_to_end(tiny_synth, tmp_path, capsys):
 def test_ptl_run_needs_two_paths(capsys):
     assert cli_main(["run", "only_one"]) == 1
     assert "IMAGES_DIR PROJECT_DIR" in capsys.readouterr().err
+
+
+def test_demo_project_reuses_a_finished_demo_and_names_what_is_missing(tmp_path):
+    from ptl_core.pipeline import DEMO_RESULTS, demo_photos, demo_project
+
+    said = []
+    with pytest.raises(FileNotFoundError, match="timelapse.mp4"):
+        demo_project(tmp_path / "none", build=False, echo=said.append)
+    project_dir = tmp_path / "demo" / "project"
+    project_dir.mkdir(parents=True)
+    for name in DEMO_RESULTS:
+        (project_dir / name).write_bytes(b"")
+    project = demo_project(tmp_path / "demo", sessions=6, echo=said.append)  # finished: nothing is built
+    assert project.root == project_dir and not (tmp_path / "demo" / "photos").exists()
+    assert said == [f"using the finished demo project in {project_dir}"]
+    # a demo of another size is not silently rebuilt over
+    photos = tmp_path / "demo" / "photos"
+    photos.mkdir()
+    (photos / "scene.json").write_text('{"complete": true, "config": {"n_sessions": 3}}')
+    with pytest.raises(ValueError, match="3-session demo"):
+        demo_photos(tmp_path / "demo", sessions=6, echo=None)

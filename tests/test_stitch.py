@@ -11,6 +11,7 @@ import pytest
 
 from ptl_core import stitch as st
 from ptl_core.calibrate import calibration_from_values, save_calibration
+from ptl_core.homography import H_COLS, apply_homography, image_corners
 from ptl_core.project import ProjectError
 from tests.test_stitch_helpers import (
     make_project,
@@ -92,18 +93,18 @@ def test_canvas_reference_extent_and_scale():
     c = st.CanvasOptions(margin=0.25).make((200, 100))
     assert (c.width, c.height) == (300, 150)
     # the reference's top-left pixel centre lands 50 px (a quarter of 200) right, 25 px down
-    np.testing.assert_allclose(st.project_points(c.H_ref, np.array([[0.0, 0.0], [199, 99]])), [[50, 25], [249, 124]])
+    np.testing.assert_allclose(apply_homography(c.H_ref, np.array([[0.0, 0.0], [199, 99]])), [[50, 25], [249, 124]])
     half = st.CanvasOptions(margin=0.0, scale=0.5).make((200, 100))
     assert (half.width, half.height) == (100, 50)
     # pixel edges map to pixel edges: (-0.5, -0.5) -> (-0.5, -0.5)
-    np.testing.assert_allclose(st.project_points(half.H_ref, np.array([[-0.5, -0.5]])), [[-0.5, -0.5]])
+    np.testing.assert_allclose(apply_homography(half.H_ref, np.array([[-0.5, -0.5]])), [[-0.5, -0.5]])
     capped = st.CanvasOptions(margin=0.0, max_size=50).make((200, 100))
     assert (capped.width, capped.height) == (50, 25)
 
 
 def test_canvas_sessions_extent_follows_what_most_sessions_cover():
     ref = (100, 100)
-    corners = st.image_corners(100, 100)
+    corners = image_corners(100, 100, outer=True)
     shifted = corners + [60, 0]
     far = corners + [150, 0]
     quads = [[corners, shifted], [corners, shifted], [corners, far]]  # 2 of 3 sessions reach x = 160
@@ -234,10 +235,10 @@ def test_stitch_project_writes_aligned_panoramas_against_truth(tmp_path):
     assert "did not register" in report.summary() and "not undistorted" in report.summary()
     df = st.panorama_table(sp.project)
     assert list(df["session"]) == [0, 1]
-    for c in ["session", "file", "alpha_file", "time", *st.H_COLS, "width", "height", "settings_hash"]:
+    for c in ["session", "file", "alpha_file", "time", *H_COLS, "width", "height", "settings_hash"]:
         assert c in df.columns
     assert str(df["time"].dt.tz) == "UTC"
-    assert df[st.H_COLS].nunique().max() == 1  # the same canvas on every row
+    assert df[H_COLS].nunique().max() == 1  # the same canvas on every row
     canvas = report.canvas
     w, h = sp.image_size
     assert (canvas.width, canvas.height) == (round(1.5 * w), round(1.5 * h))
@@ -300,8 +301,8 @@ def test_bad_input_is_reported_and_the_run_goes_on(tmp_path):
     reg = sp.project.read("registration")
     # session 1: its second image is mirrored; session 2: one image only; session 3: its photo is corrupt
     i = reg.index[(reg["session"] == 1) & ~reg["is_primary"]][0]
-    H = np.diag([-1.0, 1, 1]) @ reg.loc[i, st.H_COLS].to_numpy(float).reshape(3, 3)
-    reg.loc[i, st.H_COLS] = (H / H[2, 2]).ravel()
+    H = np.diag([-1.0, 1, 1]) @ reg.loc[i, H_COLS].to_numpy(float).reshape(3, 3)
+    reg.loc[i, H_COLS] = (H / H[2, 2]).ravel()
     reg = reg.drop(reg.index[(reg["session"] == 2) & ~reg["is_primary"]])
     sp.project.write("registration", reg)
     for name in reg.loc[reg["session"] == 3, "image"]:

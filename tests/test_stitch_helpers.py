@@ -14,10 +14,9 @@ import cv2
 import numpy as np
 import pandas as pd
 
+from ptl_core.homography import H_COLS
 from ptl_core.images import linear_to_srgb, srgb_to_linear
 from ptl_core.project import Project
-
-H_COLS = [f"h{i}" for i in range(9)]
 
 
 def texture(height: int, width: int, seed: int = 0) -> np.ndarray:
@@ -102,21 +101,30 @@ def make_project(root: Path, n_sessions: int = 3, per_session: int = 3, image_si
                          "time": t0 + pd.Timedelta(days=days_apart * s, seconds=2 * j), "utc_offset": 120.0,
                          "width": w, "height": h, "H": H, "H_reg": H_reg, "gain": g})
             image_id += 1
-    project = Project.create(root / "project", photos)
     df = pd.DataFrame(rows)
-    cat = df[["image_id", "image", "session", "is_primary", "time", "utc_offset", "width", "height"]].copy()
-    project.write("catalog", cat)
-    reg = df[["image_id", "image", "session", "is_primary"]].copy()
-    reg["registered"] = ~reg["session"].isin(unregistered_sessions)
+    df["registered"] = ~df["session"].isin(unregistered_sessions)
     hs = np.stack([r.ravel() for r in df["H_reg"]])
     for i, c in enumerate(H_COLS):
-        reg[c] = np.where(reg["registered"], hs[:, i], np.nan)
-    reg["reference"] = df["image"].iloc[0]
-    reg["hops"] = 1
-    reg["component"] = 0
-    project.write("registration", reg)
+        df[c] = np.where(df["registered"], hs[:, i], np.nan)
+    df["reference"] = df["image"].iloc[0]
+    df["hops"] = 1
+    df["component"] = 0
+    project = write_project(root, photos, df)
     truth = df[["image", "session", "H", "gain"]]
     return SynthProject(project, scene, tints, H_ref, truth, image_size)
+
+
+CATALOG_COLUMNS = ["image_id", "image", "session", "is_primary", "time", "utc_offset", "width", "height"]
+REGISTRATION_COLUMNS = ["image_id", "image", "session", "is_primary", "registered", *H_COLS, "reference", "hops",
+                        "component"]
+
+
+def write_project(root: Path, photos: Path, table: pd.DataFrame) -> Project:
+    """A project ``root/project`` over ``photos`` whose catalog and registration are columns of ``table``."""
+    project = Project.create(root / "project", photos)
+    project.write("catalog", table[CATALOG_COLUMNS])
+    project.write("registration", table[REGISTRATION_COLUMNS])
+    return project
 
 
 def truth_on_canvas(sp: SynthProject, session: int, canvas_h_ref: np.ndarray, size: tuple[int, int]) -> np.ndarray:

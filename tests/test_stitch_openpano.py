@@ -14,10 +14,10 @@ import pandas as pd
 import pytest
 
 from ptl_core import stitch as st
+from ptl_core.homography import H_COLS
 from ptl_core.images import read_image
-from ptl_core.project import Project
+from tests.test_stitch_helpers import write_project
 
-H_COLS = st.H_COLS
 SETS = {"flower": slice(0, 4), "apartment": slice(4, 9), "myself": slice(3, 7)}
 
 
@@ -47,7 +47,6 @@ def _register(files):
 
 
 def _project(tmp_path, folder, files, H, ref, imgs):
-    project = Project.create(tmp_path / "project", folder)
     t0 = pd.Timestamp("2024-06-01 12:00", tz="UTC")
     rows = []
     for i, (f, h, im) in enumerate(zip(files, H, imgs, strict=True)):
@@ -56,12 +55,7 @@ def _project(tmp_path, folder, files, H, ref, imgs):
                      "width": im.shape[1], "height": im.shape[0], "registered": True,
                      "reference": files[ref].name, "hops": abs(i - ref), "component": 0,
                      **dict(zip(H_COLS, h.ravel(), strict=True))})
-    df = pd.DataFrame(rows)
-    project.write("catalog", df[["image_id", "image", "session", "is_primary", "time", "utc_offset", "width",
-                                 "height"]])
-    project.write("registration", df[["image_id", "image", "session", "is_primary", "registered", *H_COLS,
-                                      "reference", "hops", "component"]])
-    return project
+    return write_project(tmp_path, folder, pd.DataFrame(rows))
 
 
 def _consistency(pano_lin, coverage, img, H, gain, canvas):

@@ -13,6 +13,7 @@ import pytest
 from PIL import ExifTags, Image
 
 from ptl_core import synthetic
+from ptl_core.homography import apply_homography
 from ptl_core.synthetic import camera
 
 SMALL = dict(n_sessions=8, width=320, height=240, seed=3, night_fraction=0.3, snow_prob=1.0, start="2025-01-10",
@@ -113,7 +114,7 @@ def test_homography_is_rotation_about_the_camera_centre(truth, scene):
         rays = np.linalg.inv(K) @ np.c_[pts, np.ones(len(pts))].T       # camera rays of the photo pixels
         ref = K @ (R.T @ rays)                                              # the same rays in the reference camera
         expect = (scene.H_ref @ ref)[:2] / (scene.H_ref @ ref)[2]
-        got = camera.apply_homography(H, pts)
+        got = apply_homography(H, pts)
         assert np.allclose(got, expect.T, atol=1e-6)
         W, Hc = scene.canvas_size
         assert (got[:, 0] >= 0).all() and (got[:, 0] <= W - 1).all()
@@ -170,7 +171,7 @@ def test_render_contract(scene, truth):
     # the primary of the first session sees (up to hand jitter) the reference window of the canvas
     rows, cols = scene.reference_window
     assert out["image"][rows, cols].shape == (scene.config.height, scene.config.width, 3)
-    centre = camera.apply_homography(synthetic.truth_homography(row), np.array([[159.5, 119.5]]))[0]
+    centre = apply_homography(synthetic.truth_homography(row), np.array([[159.5, 119.5]]))[0]
     assert abs(centre[0] - (cols.start + 159.5)) < 40 and abs(centre[1] - (rows.start + 119.5)) < 40
 
 

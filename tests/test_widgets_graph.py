@@ -9,8 +9,8 @@ import pandas as pd
 import pytest
 from PIL import Image
 
-from ptl_core.graph_export import ForceLayout, cached_layout, graph_from_tables, load_graph, subtree_sizes
 from ptl_core.project import Project
+from ptl_core.registration.graph_arrays import ForceLayout, cached_layout, graph_from_tables, load_graph, subtree_sizes
 
 # A hand-made alignment graph. Reference 10; tree 10-11, 11-12, 11-13, 10-14; a verified non-tree edge
 # 12-13; image 15 matched nothing; 16-17 is a separate component without the reference.

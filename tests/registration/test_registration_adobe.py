@@ -15,9 +15,8 @@ import numpy as np
 import pandas as pd
 from PIL import Image
 
-from ptl_core.features import FeatureOptions
 from ptl_core.project import Project
-from ptl_core.register import RegistrationOptions, register
+from ptl_core.registration import FeatureOptions, RegistrationOptions, register
 
 
 def adobe_catalog(folder: Path) -> pd.DataFrame:

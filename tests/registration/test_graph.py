@@ -6,19 +6,18 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ptl_core.baselines import register_all_to_one, register_sequential
-from ptl_core.graph import (
-    H_COLS,
+from ptl_core.homography import H_COLS, corner_distance, homography_is_plausible
+from ptl_core.registration.graph import (
     GraphOptions,
     build_graph,
     centrality_primaries,
     choose_reference,
     closeness,
-    homography_is_plausible,
     shortest_path_tree,
     tree_edge_mask,
 )
-from ptl_core.refine import RefineOptions, refine_homographies, residual_norms
+from ptl_core.registration.refine import RefineOptions, refine_homographies, residual_norms
+from ptl_core.registration.strategies import register_all_to_one, register_sequential
 
 W, H = 640, 480
 
@@ -59,10 +58,7 @@ def pair_rows(truth: dict[int, np.ndarray], edges: list[tuple[int, int]], inlier
 
 
 def corner_error(h_est: np.ndarray, h_true: np.ndarray) -> float:
-    c = np.array([[0, 0, 1], [W - 1, 0, 1], [W - 1, H - 1, 1], [0, H - 1, 1]], float)
-    a = c @ h_est.T
-    b = c @ h_true.T
-    return float(np.linalg.norm(a[:, :2] / a[:, 2:] - b[:, :2] / b[:, 2:], axis=1).max())
+    return corner_distance(h_est, h_true, W, H)
 
 
 def test_plausibility_rejects_flips_singular_and_extreme_scale():

@@ -16,9 +16,10 @@ import pandas as pd
 import pytest
 
 from ptl_core.cli import main as cli_main
-from ptl_core.features import FeatureOptions
+from ptl_core.homography import H_COLS
 from ptl_core.project import Project
-from ptl_core.register import RegistrationOptions, register
+from ptl_core.registration import FeatureOptions, RegistrationOptions, register
+from ptl_core.synthetic.truth import registration_errors
 
 VIEW_W, VIEW_H = 480, 360
 CANVAS_W, CANVAS_H = 900, 700
@@ -85,15 +86,11 @@ def make_timelapse(folder: Path, n_sessions: int = 5, per_session: int = 3, seed
 
 def corner_errors(table: pd.DataFrame, truth: dict[int, np.ndarray]) -> pd.Series:
     """Largest corner error (reference pixels) per registered image, indexed by image_id."""
-    ref_id = int(table.loc[table["image"] == table["reference"].iloc[0], "image_id"].iloc[0])
-    c = np.array([[0, 0, 1], [VIEW_W - 1, 0, 1], [VIEW_W - 1, VIEW_H - 1, 1], [0, VIEW_H - 1, 1]], float)
-    out = {}
-    for row in table[table["registered"]].itertuples():
-        h_true = np.linalg.inv(truth[ref_id]) @ truth[row.image_id]
-        h_est = np.array([getattr(row, f"h{k}") for k in range(9)]).reshape(3, 3)
-        a, b = c @ h_true.T, c @ h_est.T
-        out[row.image_id] = float(np.linalg.norm(a[:, :2] / a[:, 2:] - b[:, :2] / b[:, 2:], axis=1).max())
-    return pd.Series(out)
+    rows = table[table["image_id"].isin(list(truth))]
+    truth_table = pd.DataFrame(np.stack([truth[int(i)] for i in rows["image_id"]]).reshape(-1, 9), columns=H_COLS)
+    truth_table = truth_table.assign(image=rows["image"].to_numpy(), session=rows["session"].to_numpy())
+    errors = registration_errors(table, truth_table, truth_table[["image"]].assign(width=VIEW_W, height=VIEW_H))
+    return errors.loc[errors["registered"]].set_index("image_id")["error"]
 
 
 def small_options(**kw) -> RegistrationOptions:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from ptl_core.pairs import (
+from ptl_core.registration.pairs import (
     pair_fraction,
     pairs_for_baseline,
     pairs_for_sessions,

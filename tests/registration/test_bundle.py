@@ -1,4 +1,4 @@
-"""Rotation-model bundle adjustment (ptl_core.bundle) against exact rotations and the synthetic time-lapse."""
+"""Rotation-model bundle adjustment (registration.bundle) against exact rotations and the synthetic time-lapse."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ptl_core.bundle import (
+from ptl_core.registration.bundle import (
     RotationRefineOptions,
     camera_matrix,
     estimate_focal,
@@ -17,6 +17,7 @@ from ptl_core.bundle import (
     refine_rotations,
     rotation_homography,
 )
+from ptl_core.synthetic.truth import corner_errors
 
 
 def rotation_problem(n_images: int, focal: float = 460.0, size: tuple[int, int] = (640, 480), noise: float = 0.3,
@@ -67,18 +68,6 @@ def rotation_problem(n_images: int, focal: float = 460.0, size: tuple[int, int] 
         dr = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
         h_start[i] = rotation_homography(k, dr @ r, k)
     return h_true, h_start, sizes, points
-
-
-def corner_errors(h_est: dict[int, np.ndarray], h_true: dict[int, np.ndarray],
-                  sizes: dict[int, tuple[float, float]]) -> pd.Series:
-    """Per image, the largest distance (pixels) between estimated and true corners in the reference frame."""
-    out = {}
-    for i, ht in h_true.items():
-        w, h = sizes[i]
-        c = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], float)
-        a, b = c @ h_est[i].T, c @ ht.T
-        out[i] = float(np.linalg.norm(a[:, :2] / a[:, 2:] - b[:, :2] / b[:, 2:], axis=1).max())
-    return pd.Series(out)
 
 
 def test_nearest_rotation_recovers_a_scaled_rotation():
@@ -149,7 +138,7 @@ def test_wrong_edge_dropped_and_weak_image_kept_at_start():
 
 
 def test_jacobian_matches_finite_differences(monkeypatch):
-    import ptl_core.bundle as bundle
+    import ptl_core.registration.bundle as bundle
 
     h_true, h_start, sizes, points = rotation_problem(6, points_per_edge=10, seed=5)
     seen = {}
@@ -180,7 +169,7 @@ def test_bad_input_named():
 
 
 def test_focals_from_homography_closed_form():
-    from ptl_core.bundle import focals_from_homography
+    from ptl_core.registration.bundle import focals_from_homography
 
     k = np.diag([350.0, 350.0, 1.0])
     r = Rotation.from_euler("yx", [20, 5], degrees=True).as_matrix()
@@ -188,16 +177,16 @@ def test_focals_from_homography_closed_form():
     assert f0 == pytest.approx(350.0, rel=1e-6) and f1 == pytest.approx(350.0, rel=1e-6)
 
 
-def test_synthetic_timelapse_registration_refined(tmp_path):
+def test_synthetic_timelapse_registration_refined(tiny_synth, tmp_path):
     """Chained COLMAP homographies of the synthetic time-lapse, refined as rotations, against the truth."""
     from ptl_core import synthetic
     from ptl_core.catalog import ingest
-    from ptl_core.features import colmap_names, read_inlier_points
     from ptl_core.project import Project
-    from ptl_core.register import RegistrationOptions, register
+    from ptl_core.registration import RegistrationOptions, register
+    from ptl_core.registration.database import read_inlier_points
+    from ptl_core.registration.features import colmap_names
 
-    out = synthetic.generate(tmp_path / "s", "demo", n_sessions=4, width=320, height=240, night_fraction=0.0,
-                             seed=3, secondaries=(1, 2))
+    out = tiny_synth
     ingest(out / "images", tmp_path / "p")
     project = Project(tmp_path / "p")
     opts = RegistrationOptions()

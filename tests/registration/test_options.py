@@ -1,0 +1,64 @@
+"""Registration options: checked when made and again before any work; settings both refinements share pass on."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from ptl_core.project import Project
+from ptl_core.registration import (
+    FeatureOptions,
+    GraphOptions,
+    PairOptions,
+    RefineOptions,
+    RegistrationOptions,
+    RotationRefineOptions,
+    register,
+    step,
+)
+
+
+@pytest.mark.parametrize(("make", "option"), [
+    (lambda: RefineOptions(model="bogus"), "RefineOptions.model='bogus'"),
+    (lambda: RefineOptions(loss="l3"), "RefineOptions.loss='l3'"),
+    (lambda: RotationRefineOptions(max_rounds=0), "RotationRefineOptions.max_rounds=0"),
+    (lambda: RotationRefineOptions(principal_point="free"), "RotationRefineOptions.principal_point"),
+    (lambda: PairOptions(session_window=-1), "PairOptions.session_window=-1"),
+    (lambda: GraphOptions(max_scale=1.0), "GraphOptions.max_scale"),
+    (lambda: FeatureOptions(max_image_size=0), "FeatureOptions.max_image_size=0"),
+    (lambda: RegistrationOptions(strategy="star"), "RegistrationOptions.strategy='star'"),
+])
+def test_a_bad_value_fails_when_the_options_are_made(make, option):
+    with pytest.raises(ValueError, match=option.replace("(", r"\(")):
+        make()
+
+
+def test_register_checks_options_set_later_before_any_work(tmp_path):
+    images = tmp_path / "images"
+    images.mkdir()
+    project = Project.create(tmp_path / "project", images)
+    project.write("catalog", pd.DataFrame({"image_id": [0, 1], "image": ["a.jpg", "b.jpg"], "session": [0, 0],
+                                           "width": [64, 64], "height": [48, 48]}))
+    options = RegistrationOptions()
+    options.refine.model = "bogus"  # after construction: __post_init__ did not see it
+    with pytest.raises(ValueError, match="RefineOptions.model='bogus'"):
+        register(project, options)
+    assert not project.colmap_db.exists()  # nothing was extracted
+
+
+def test_rotation_model_gets_the_shared_refinement_settings(monkeypatch):
+    seen = {}
+
+    def spy(h, reference, sizes, points, options, focal_guess=None):
+        seen["options"] = options
+        return h, None
+
+    monkeypatch.setattr(step, "refine_rotations", spy)
+    opts = RefineOptions(first_loss="huber", loss="arctan", max_rounds=2, tol=1e-8, f_scale=0.5, max_nfev=7)
+    cat = pd.DataFrame({"image_id": [0, 1], "width": [64, 64], "height": [48, 48]})
+    step._refine_rotations({0: np.eye(3), 1: np.eye(3)}, 0, {0: (64.0, 48.0), 1: (64.0, 48.0)}, {}, cat, opts)
+    got = seen["options"]
+    assert (got.first_loss, got.loss, got.max_rounds, got.tol, got.f_scale) == ("huber", "arctan", 2, 1e-8, 0.5)
+    assert got.shared_focal  # one image size: one focal length
+    assert got.max_nfev == RotationRefineOptions.max_nfev  # each model keeps its own evaluation budget
