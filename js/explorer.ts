@@ -4,8 +4,8 @@
 // redraws the points.  The selection (image ids) is the synced `selected_ids` bytes trait.
 import type { AnyModel, RenderProps } from "@anywidget/types";
 import { Column, PackedColumn, decodeColumns, decodeIds, encodeIds, formatValue } from "./lib/buffers";
-import { FADED_RGB, MISSING_RGB, VIRIDIS, categoryRgb, css, pack, viridisGradient } from "./lib/colors";
-import { ensureStyle, h } from "./lib/dom";
+import { MISSING_RGB, VIRIDIS, categoryRgb, css, pack, viridisGradient } from "./lib/colors";
+import { type Theme, cssRgb, h, readTheme, watchTheme } from "./lib/dom";
 import {
   Rect, Scale, context2d, drawAxes, extent, inPolygon, makeCanvas, nearest, padded, rasterPoints,
 } from "./lib/plot";
@@ -17,6 +17,7 @@ interface ExplorerModel {
   views: [string, string][];
   histograms: string[];
   color_by: string;
+  histogram_notes: Record<string, string>;
   selected_ids: DataView;
   hover_columns: string[];
   panel_width: number;
@@ -27,7 +28,6 @@ interface ExplorerModel {
 type Model = AnyModel<ExplorerModel>;
 
 const MARGIN = { left: 48, right: 10, top: 16, bottom: 36 };
-const FADED = pack(...FADED_RGB);
 
 /** Everything the panels share: the data, the selection mask and the per-point colours. */
 class State {
@@ -40,6 +40,7 @@ class State {
   colors = new Uint32Array(0); // colour of each point by `color_by`
   effective = new Uint32Array(0); // colours with the selection applied (unselected faded)
   order = new Uint32Array(0); // drawing order: unselected first, selected on top
+  faded = pack(222, 222, 222); // unselected points, from the theme
 
   load(model: Model): void {
     this.cols = decodeColumns(model.get("columns"));
@@ -85,7 +86,7 @@ class State {
         if (count === 0) this.order[lo++] = i;
         else this.order[hi++] = i;
       } else {
-        this.effective[i] = FADED;
+        this.effective[i] = this.faded;
         this.order[lo++] = i;
       }
     }
@@ -129,6 +130,8 @@ interface Host {
   select: (hit: Uint8Array, how: Combine) => void;
   hover: (i: number, clientX: number, clientY: number) => void;
   pointSize: number;
+  theme: Theme;
+  notes: () => Record<string, string>;
 }
 
 function modifiers(e: PointerEvent | MouseEvent): Combine {
@@ -186,11 +189,11 @@ class ScatterPanel implements Panel {
     const ctx = context2d(this.base);
     const dpr = this.base.width / parseFloat(this.base.style.width);
     const img = ctx.createImageData(this.base.width, this.base.height);
-    new Uint32Array(img.data.buffer).fill(0xffffffff);
+    new Uint32Array(img.data.buffer).fill(pack(...this.host.theme.bg));
     const drawn = rasterPoints(img, dpr, this.px, this.py, st.effective, st.order,
       Math.max(1, Math.round(this.host.pointSize * dpr)), this.plot);
     ctx.putImageData(img, 0, 0);
-    drawAxes(ctx, this.plot, this.xs, this.ys, this.xName, this.yName, this.xTime, this.yTime);
+    drawAxes(ctx, this.plot, this.xs, this.ys, this.xName, this.yName, this.xTime, this.yTime, this.host.theme);
     this.el.dataset.drawn = String(drawn);
   }
 
@@ -354,25 +357,27 @@ class HistPanel implements Panel {
       total[b]++;
       if (st.mask[i]) sel[b]++;
     }
-    const max = Math.max(1, ...total);
+    let max = 1;
+    for (const v of total) if (v > max) max = v;
+    const theme = this.host.theme;
     const ctx = context2d(this.base);
     ctx.clearRect(0, 0, this.base.width, this.base.height);
-    ctx.fillStyle = "#fff";
+    ctx.fillStyle = cssRgb(theme.bg);
     ctx.fillRect(0, 0, this.base.width, this.base.height);
     const bw = this.plot.w / this.nbins;
     for (let k = 0; k < this.nbins; k++) {
       const x = this.barX(k);
       const hT = (total[k] / max) * this.plot.h, hS = (sel[k] / max) * this.plot.h;
-      ctx.fillStyle = st.count ? css(FADED_RGB) : this.edges ? "#7aa6c8" : css(categoryRgb(k));
+      ctx.fillStyle = st.count ? cssRgb(theme.faded) : this.edges ? "#7aa6c8" : css(categoryRgb(k));
       ctx.fillRect(x + 0.5, this.plot.y + this.plot.h - hT, Math.max(1, bw - 1), hT);
       if (st.count) {
         ctx.fillStyle = this.edges ? "#1f77b4" : css(categoryRgb(k));
         ctx.fillRect(x + 0.5, this.plot.y + this.plot.h - hS, Math.max(1, bw - 1), hS);
       }
     }
-    ctx.strokeStyle = "#999";
+    ctx.strokeStyle = cssRgb(theme.border);
     ctx.strokeRect(this.plot.x - 0.5, this.plot.y - 0.5, this.plot.w + 1, this.plot.h + 1);
-    ctx.fillStyle = "#444";
+    ctx.fillStyle = cssRgb(theme.fg2);
     ctx.font = "10px sans-serif";
     ctx.textAlign = "right";
     ctx.textBaseline = "middle";
@@ -391,7 +396,18 @@ class HistPanel implements Panel {
         ctx.fillText(this.labels[k].slice(0, 8), this.barX(k) + bw / 2, this.plot.y + this.plot.h + 4);
       }
     }
-    this.el.dataset.drawn = String(total.reduce((a, b) => a + b, 0));
+    const drawn = total.reduce((a, b) => a + b, 0);
+    this.el.dataset.drawn = String(drawn);
+    const note = this.host.notes()[this.name] ?? (drawn === 0 ? `no ${this.name} known` : "");
+    this.el.dataset.note = note;
+    if (drawn === 0 && note) {
+      // nothing to draw: say why (e.g. no cloud cover because the labels were computed offline)
+      ctx.fillStyle = cssRgb(theme.fg2);
+      ctx.font = "11px sans-serif";
+      ctx.textAlign = "center";
+      ctx.textBaseline = "middle";
+      ctx.fillText(note, this.plot.x + this.plot.w / 2, this.plot.y + this.plot.h / 2);
+    }
   }
 
   private binAt(x: number): number {
@@ -450,7 +466,6 @@ function legend(st: State, name: string): HTMLElement {
 
 function render({ model, el }: RenderProps<ExplorerModel>) {
   const t0 = performance.now();
-  ensureStyle();
   const st = new State();
   const thumbs = new ThumbClient(model);
   let mode: "brush" | "lasso" = "brush";
@@ -485,6 +500,8 @@ function render({ model, el }: RenderProps<ExplorerModel>) {
     state: st,
     mode: () => mode,
     pointSize: model.get("point_size") || 3,
+    theme: readTheme(root),
+    notes: () => model.get("histogram_notes") ?? {},
     select: (hit, how) => {
       st.mask = combine(st.mask, hit, how);
       st.applySelection();
@@ -533,8 +550,16 @@ function render({ model, el }: RenderProps<ExplorerModel>) {
     tip.style.top = `${cy - r.top + 14}px`;
   };
 
+  const applyTheme = (t: Theme) => {
+    host.theme = t;
+    st.faded = pack(...t.faded);
+    st.applySelection();
+  };
+  const stopTheme = watchTheme(root, (t) => { applyTheme(t); drawAll(); });
+
   const build = () => {
     st.load(model);
+    st.faded = pack(...host.theme.faded);
     st.mask = st.maskFromIds(decodeIds(model.get("selected_ids")));
     colorSelect.replaceChildren(h("option", { value: "" }, "(none)"),
       ...[...st.cols.keys()].filter((k) => k !== "image_id").map((k) => h("option", { value: k }, k)));
@@ -582,15 +607,25 @@ function render({ model, el }: RenderProps<ExplorerModel>) {
   root.dataset.rendered = "1";
   model.on("change:selected_ids", onSelection);
   model.on("change:color_by", onColor);
-  model.on("change:columns", build);
-  model.on("change:views", build);
-  model.on("change:histograms", build);
+  // new tags change the columns and the histograms in one message: rebuild once
+  let buildQueued = false;
+  const scheduleBuild = () => {
+    if (buildQueued) return;
+    buildQueued = true;
+    queueMicrotask(() => { buildQueued = false; build(); });
+  };
+  model.on("change:columns", scheduleBuild);
+  model.on("change:views", scheduleBuild);
+  model.on("change:histograms", scheduleBuild);
+  model.on("change:histogram_notes", drawAll);
   return () => {
+    stopTheme();
+    model.off("change:histogram_notes", drawAll);
     model.off("change:selected_ids", onSelection);
     model.off("change:color_by", onColor);
-    model.off("change:columns", build);
-    model.off("change:views", build);
-    model.off("change:histograms", build);
+    model.off("change:columns", scheduleBuild);
+    model.off("change:views", scheduleBuild);
+    model.off("change:histograms", scheduleBuild);
     thumbs.dispose();
   };
 }

@@ -6,7 +6,7 @@
 import type { RenderProps } from "@anywidget/types";
 import { decodeIds, encodeIds, typedFrom } from "./lib/buffers";
 import { viridisGradient } from "./lib/colors";
-import { ensureStyle, h, jpegUrl } from "./lib/dom";
+import { type Theme, h, jpegUrl, readTheme, watchTheme } from "./lib/dom";
 import { GraphRenderer, STATE_CLICKED, STATE_ON_PATH, STATE_SELECTED, type GraphData } from "./lib/graph_render";
 
 interface GraphModel {
@@ -38,7 +38,6 @@ interface GraphModel {
 
 function render({ model, el }: RenderProps<GraphModel>): () => void {
   const t0 = performance.now();
-  ensureStyle();
   const treeButton = h("button", { type: "button" });
   const fitButton = h("button", { type: "button" }, "fit");
   const clearButton = h("button", { type: "button" }, "clear selection");
@@ -66,6 +65,13 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
     return () => undefined;
   }
   (canvas as unknown as Record<string, unknown>).ptlGraph = renderer; // for tests: world <-> screen
+  const applyTheme = (t: Theme): void => {
+    renderer.bg = t.bg.map((v) => v / 255) as [number, number, number];
+    renderer.fg = t.fg.map((v) => v / 255) as [number, number, number];
+    renderer.dark = t.dark;
+  };
+  applyTheme(readTheme(root));
+  const stopTheme = watchTheme(root, (t) => { applyTheme(t); dirty = true; });
 
   let data: GraphData;
   let ids = new Float64Array(0);
@@ -158,6 +164,11 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
     }
     renderer.setPath(data, path);
     renderer.setState(state);
+    // the highlighted nodes' ids, for tests and the App (left out for big selections: the count says enough)
+    const lit: number[] = [];
+    if (selected.length <= 500) state.forEach((s, i) => { if (s & STATE_SELECTED) lit.push(ids[i]); });
+    root.dataset.highlighted = String(state.reduce((n, s) => n + (s & STATE_SELECTED), 0));
+    root.dataset.selectedIds = lit.sort((a, b) => a - b).join(",");
     dirty = true;
   };
 
@@ -359,6 +370,7 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
 
   return () => {
     cancelAnimationFrame(rafId);
+    stopTheme();
     observer.disconnect();
     for (const k of dataKeys) model.off(`change:${k}`, onData);
     model.off("change:node_value", onValues);

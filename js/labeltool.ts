@@ -1,9 +1,10 @@
-// LabelTool: a paged thumbnail grid of images or sessions for tagging and notes.  Selection and
-// filters live here; every edit is a message to the kernel, which saves it at once and sends the new
-// tags back (so what the grid shows is always what is on disk).
+// LabelTool: a thumbnail grid of images or sessions for tagging and notes, virtualised (only the rows in view
+// are in the DOM, so 10k photos scroll like 100).  Selection and filters live here; every edit is a message to
+// the kernel, which saves it at once and sends the new tags back (so what the grid shows is what is on disk).
+// In follow mode (`follow_selection`, as in the App) the grid shows the photos selected in the other views.
 import type { AnyModel, RenderProps } from "@anywidget/types";
 import { Column, PackedColumn, PackedTags, decodeColumns, decodeIds, decodeTags, encodeIds, formatValue } from "./lib/buffers";
-import { ensureStyle, h } from "./lib/dom";
+import { h } from "./lib/dom";
 import { ThumbClient } from "./lib/thumbs";
 
 interface LabelModel {
@@ -17,6 +18,8 @@ interface LabelModel {
   selected_ids: DataView;
   quick_tags: string[];
   page_size: number;
+  height: number;
+  follow_selection: boolean;
   status: string;
   undo_depth: number;
 }
@@ -102,16 +105,21 @@ class Data {
   }
 }
 
+const GAP = 6;
+const MIN_TILE = 132; // px: the narrowest tile; the grid fits as many columns as its width allows
+const OVERSCAN = 2; // rows kept in the DOM above and below the view
+
 function render({ model, el }: RenderProps<LabelModel>) {
-  ensureStyle();
+  const t0 = performance.now();
   const data = new Data();
   const thumbs = new ThumbClient(model);
   let tiles: Tile[] = [];
   let visible: Tile[] = [];
-  let page = 0;
   let focus = 0; // index into visible
   let anchor = 0;
   let selected = new Set<number>(); // image ids
+  let follow: Set<number> | null = null; // follow mode: the images of the last selection made elsewhere
+  let lastPushed = ""; // the selection this grid sent last, to tell it from selections made elsewhere
 
   // -- DOM --------------------------------------------------------------------------------------
   const groupSel = h("select", { class: "ptl-group" }, h("option", { value: "image" }, "images"),
@@ -120,14 +128,16 @@ function render({ model, el }: RenderProps<LabelModel>) {
   const dateFrom = h("input", { type: "date", class: "ptl-date-from" });
   const dateTo = h("input", { type: "date", class: "ptl-date-to" });
   const linked = h("input", { type: "checkbox", class: "ptl-linked" });
-  const prev = h("button", { type: "button", class: "ptl-prev" }, "‹ prev");
-  const next = h("button", { type: "button", class: "ptl-next" }, "next ›");
+  const followBox = h("input", { type: "checkbox", class: "ptl-follow" });
   const pageInfo = h("span", { class: "ptl-status ptl-page" });
   const toolbar = h("div", { class: "ptl-toolbar" },
     h("label", {}, "show", groupSel), h("label", {}, "tag", tagFilter),
     h("label", {}, "from", dateFrom), h("label", {}, "to", dateTo),
-    h("label", {}, linked, "explorer selection only"), prev, pageInfo, next);
-  const grid = h("div", { class: "ptl-tiles", tabindex: "0" });
+    h("label", { class: "ptl-linked-label" }, linked, "explorer selection only"),
+    h("label", { class: "ptl-follow-label", title: "show the photos selected in the other views" }, followBox,
+      "selection only"), pageInfo);
+  const grid = h("div", { class: "ptl-tiles" });
+  const scroller = h("div", { class: "ptl-scroller", tabindex: "0" }, grid);
 
   const selInfo = h("div", { class: "ptl-sel-info" });
   const tagInput = h("input", { type: "text", class: "ptl-tag-input", placeholder: "tag, e.g. snow" });
@@ -143,20 +153,22 @@ function render({ model, el }: RenderProps<LabelModel>) {
     h("div", { class: "ptl-status" }, "quick tags (keys 1–9):"), quick, h("div", { class: "ptl-status" }, "tags on selection:"),
     selTags, note, h("div", {}, saveNote, " ", undoBtn), status);
   const root = h("div", { class: "ptl-root ptl-labeltool" },
-    toolbar, h("div", { class: "ptl-layout" }, h("div", { class: "ptl-main" }, grid), side));
+    toolbar, h("div", { class: "ptl-layout" }, h("div", { class: "ptl-main" }, scroller), side));
   el.append(root);
 
-  // -- filtering and paging ----------------------------------------------------------------------
+  // -- filtering ----------------------------------------------------------------------------------
   const filterSet = () => {
     if (!model.get("use_filter")) return null;
     return new Set(decodeIds(model.get("filter_ids")));
   };
 
-  const refilter = (keepPage = false) => {
+  const refilter = () => {
     const allowed = filterSet();
+    const only = model.get("follow_selection") ? follow : null;
     const tf = tagFilter.value, from = dateFrom.value, to = dateTo.value;
     visible = tiles.filter((t) => t.rows.some((i) => {
       if (allowed && !allowed.has(data.ids[i])) return false;
+      if (only && !only.has(data.ids[i])) return false;
       const d = data.value("date", i);
       if (from && d < from) return false;
       if (to && d > to) return false;
@@ -164,13 +176,10 @@ function render({ model, el }: RenderProps<LabelModel>) {
       if (tf) return data.rowTags[i].includes(tf);
       return true;
     }));
-    const pages = Math.max(1, Math.ceil(visible.length / pageSize()));
-    if (!keepPage) page = 0;
-    page = Math.min(page, pages - 1);
-    focus = Math.min(Math.max(focus, page * pageSize()), Math.max(0, visible.length - 1));
+    focus = Math.min(focus, Math.max(0, visible.length - 1));
     root.dataset.total = String(visible.length);
+    root.dataset.following = only ? String(only.size) : "";
   };
-  const pageSize = () => Math.max(1, model.get("page_size") || 48);
 
   const tileSelected = (t: Tile) => t.ids.every((id) => selected.has(id));
   const selectedRows = () => {
@@ -179,35 +188,90 @@ function render({ model, el }: RenderProps<LabelModel>) {
     return rows;
   };
 
-  // -- rendering ----------------------------------------------------------------------------------
-  const drawGrid = () => {
-    const start = page * pageSize();
-    const onPage = visible.slice(start, start + pageSize());
-    const pages = Math.max(1, Math.ceil(visible.length / pageSize()));
-    pageInfo.textContent = `page ${page + 1} of ${pages} · ${visible.length} ${model.get("group") === "session" ? "sessions" : "images"}`;
-    prev.disabled = page === 0;
-    next.disabled = page >= pages - 1;
-    const nodes = onPage.map((t, k) => {
-      const img = h("img", { class: "ptl-thumb", alt: t.caption });
-      thumbs.get(t.thumbId).then((url) => {
-        if (url) {
-          img.onload = () => { img.dataset.loaded = "1"; };
-          img.src = url;
-        } else img.dataset.missing = "1";
-      });
-      const tags = [...data.tagCounts(t.rows)].sort().map(([tag, c]) =>
-        h("span", { class: "ptl-tag" }, c === t.rows.length ? tag : `${tag} (${c})`));
-      const tile = h("div", { class: "ptl-tile", "data-key": t.key, "data-id": String(t.thumbId) },
-        img, h("div", { class: "ptl-cap" }, t.caption), h("div", { class: "ptl-tile-tags" }, ...tags));
-      if (tileSelected(t)) tile.classList.add("ptl-selected");
-      if (start + k === focus) tile.classList.add("ptl-focus");
-      tile.addEventListener("click", (e) => clickTile(start + k, e));
-      if (data.notes[String(t.thumbId)]) tile.title = data.notes[String(t.thumbId)];
-      return tile;
+  // -- the virtualised grid: only the rows in view (and a few around) are in the DOM --------------
+  let cols = 1, tileW = MIN_TILE, rowH = MIN_TILE;
+  const layout = () => {
+    const width = Math.max(MIN_TILE, scroller.clientWidth - 2 || 600);
+    cols = Math.max(1, Math.floor((width + GAP) / (MIN_TILE + GAP)));
+    tileW = (width - GAP * (cols - 1)) / cols;
+    rowH = Math.round(tileW * 0.75 + 46) + GAP; // 4:3 thumbnail, caption and one line of tags
+    scroller.style.height = `${Math.max(rowH + 4, model.get("height") || 460)}px`;
+    grid.style.height = `${Math.ceil(visible.length / cols) * rowH}px`;
+  };
+  const nodes = new Map<string, HTMLElement>(); // tile key -> its element while in view
+
+  const makeTile = (t: Tile): HTMLElement => {
+    const img = h("img", { class: "ptl-thumb", alt: t.caption });
+    thumbs.get(t.thumbId).then((url) => {
+      if (url) {
+        img.onload = () => { img.dataset.loaded = "1"; };
+        img.src = url;
+      } else img.dataset.missing = "1";
     });
-    grid.replaceChildren(...nodes);
-    root.dataset.tiles = String(nodes.length);
-    root.dataset.page = String(page);
+    const tile = h("div", { class: "ptl-tile", "data-key": t.key, "data-id": String(t.thumbId) },
+      img, h("div", { class: "ptl-cap" }, t.caption), h("div", { class: "ptl-tile-tags" }));
+    tile.addEventListener("click", (e) => clickTile(Number(tile.dataset.index), e));
+    return tile;
+  };
+  const fillTile = (tile: HTMLElement, t: Tile, index: number) => {
+    tile.dataset.index = String(index);
+    tile.style.left = `${(index % cols) * (tileW + GAP)}px`;
+    tile.style.top = `${Math.floor(index / cols) * rowH}px`;
+    tile.style.width = `${tileW}px`;
+    tile.style.height = `${rowH - GAP}px`;
+    const tags = [...data.tagCounts(t.rows)].sort().map(([tag, c]) =>
+      h("span", { class: "ptl-tag" }, c === t.rows.length ? tag : `${tag} (${c})`));
+    (tile.lastElementChild as HTMLElement).replaceChildren(...tags);
+    tile.classList.toggle("ptl-selected", tileSelected(t));
+    tile.classList.toggle("ptl-focus", index === focus);
+    const noteText = data.notes[String(t.thumbId)];
+    if (noteText) tile.title = noteText;
+    else tile.removeAttribute("title");
+  };
+
+  const drawGrid = () => {
+    layout();
+    const first = Math.max(0, Math.floor(scroller.scrollTop / rowH) - OVERSCAN);
+    const last = Math.min(Math.ceil(visible.length / cols),
+      Math.ceil((scroller.scrollTop + scroller.clientHeight) / rowH) + OVERSCAN);
+    const keep = new Set<string>();
+    for (let index = first * cols; index < Math.min(visible.length, last * cols); index++) {
+      const t = visible[index];
+      keep.add(t.key);
+      let tile = nodes.get(t.key);
+      if (!tile) {
+        tile = makeTile(t);
+        nodes.set(t.key, tile);
+        grid.append(tile);
+      }
+      fillTile(tile, t, index);
+    }
+    for (const [key, tile] of nodes) {
+      if (!keep.has(key)) {
+        tile.remove();
+        nodes.delete(key);
+      }
+    }
+    const what = model.get("group") === "session" ? "sessions" : "images";
+    pageInfo.textContent = `${visible.length} ${what}` + (root.dataset.following ? " (the selection)" : "");
+    root.dataset.tiles = String(nodes.size);
+  };
+  let scrollQueued = false;
+  scroller.addEventListener("scroll", () => {
+    if (scrollQueued) return;
+    scrollQueued = true;
+    requestAnimationFrame(() => { scrollQueued = false; drawGrid(); });
+  });
+  const resizer = new ResizeObserver(() => drawGrid());
+  resizer.observe(scroller);
+
+  /** Scroll so that tile `index` is in view. */
+  const reveal = (index: number) => {
+    if (index < 0 || index >= visible.length) return;
+    layout();
+    const top = Math.floor(index / cols) * rowH;
+    if (top < scroller.scrollTop) scroller.scrollTop = top;
+    else if (top + rowH > scroller.scrollTop + scroller.clientHeight) scroller.scrollTop = top + rowH - scroller.clientHeight;
   };
 
   const drawSide = () => {
@@ -254,8 +318,11 @@ function render({ model, el }: RenderProps<LabelModel>) {
   };
 
   // -- selection ------------------------------------------------------------------------------
+  const idsKey = (ids: ArrayLike<number>) => Array.from(ids).join(",");
   const pushSelection = () => {
-    model.set("selected_ids", encodeIds([...selected].sort((a, b) => a - b)));
+    const ids = [...selected].sort((a, b) => a - b);
+    lastPushed = idsKey(ids);
+    model.set("selected_ids", encodeIds(ids));
     model.save_changes();
     drawAll();
   };
@@ -264,7 +331,8 @@ function render({ model, el }: RenderProps<LabelModel>) {
     for (let k = Math.min(a, b); k <= Math.max(a, b); k++) for (const id of visible[k].ids) selected.add(id);
   };
   const clickTile = (index: number, e: MouseEvent) => {
-    grid.focus({ preventScroll: true });
+    if (!visible[index]) return;
+    scroller.focus({ preventScroll: true });
     if (e.shiftKey) selectRange(anchor, index, e.ctrlKey || e.metaKey);
     else if (e.ctrlKey || e.metaKey) {
       const t = visible[index];
@@ -286,15 +354,8 @@ function render({ model, el }: RenderProps<LabelModel>) {
       selected = new Set(visible[focus].ids);
       anchor = focus;
     }
-    page = Math.floor(focus / pageSize());
+    reveal(focus);
     pushSelection();
-  };
-  const columns = () => {
-    const kids = [...grid.children] as HTMLElement[];
-    if (kids.length === 0) return 1;
-    const top = kids[0].offsetTop;
-    const n = kids.findIndex((k) => k.offsetTop !== top);
-    return n <= 0 ? kids.length : n;
   };
 
   // -- edits (saved by the kernel) -----------------------------------------------------------------
@@ -333,8 +394,6 @@ function render({ model, el }: RenderProps<LabelModel>) {
     }
   });
   undoBtn.addEventListener("click", () => model.send({ type: "undo" }));
-  prev.addEventListener("click", () => { page = Math.max(0, page - 1); focus = page * pageSize(); drawGrid(); });
-  next.addEventListener("click", () => { page += 1; refilter(true); focus = page * pageSize(); drawGrid(); });
   for (const input of [tagFilter, dateFrom, dateTo]) input.addEventListener("change", () => { refilter(); drawGrid(); });
   linked.addEventListener("change", () => {
     model.set("use_filter", linked.checked);
@@ -342,21 +401,29 @@ function render({ model, el }: RenderProps<LabelModel>) {
     refilter();
     drawGrid();
   });
+  followBox.addEventListener("change", () => {
+    model.set("follow_selection", followBox.checked);
+    model.save_changes();
+    onFollow();
+  });
   groupSel.addEventListener("change", () => {
     model.set("group", groupSel.value as "image" | "session");
     model.save_changes();
     rebuildTiles();
   });
-  grid.addEventListener("keydown", (e) => {
-    const cols = columns();
+  scroller.addEventListener("keydown", (e) => {
+    if (e.target !== scroller) return; // typing in the side panel is not navigation
     const ctrl = e.ctrlKey || e.metaKey;
+    const screen = model.get("page_size") || Math.max(cols, Math.floor(scroller.clientHeight / rowH) * cols);
     let handled = true;
     if (e.key === "ArrowRight") moveFocus(focus + 1, e);
     else if (e.key === "ArrowLeft") moveFocus(focus - 1, e);
     else if (e.key === "ArrowDown") moveFocus(focus + cols, e);
     else if (e.key === "ArrowUp") moveFocus(focus - cols, e);
-    else if (e.key === "PageDown") moveFocus(focus + pageSize(), e);
-    else if (e.key === "PageUp") moveFocus(focus - pageSize(), e);
+    else if (e.key === "PageDown") moveFocus(focus + screen, e);
+    else if (e.key === "PageUp") moveFocus(focus - screen, e);
+    else if (e.key === "Home") moveFocus(0, e);
+    else if (e.key === "End") moveFocus(visible.length - 1, e);
     else if (e.key === " " && visible[focus]) {
       const t = visible[focus];
       if (tileSelected(t)) for (const id of t.ids) selected.delete(id);
@@ -387,7 +454,7 @@ function render({ model, el }: RenderProps<LabelModel>) {
   const onTags = () => {
     data.loadTags(model);
     drawTagFilter();
-    refilter(true);
+    refilter();
     drawAll();
   };
   const onFilter = () => {
@@ -396,8 +463,29 @@ function render({ model, el }: RenderProps<LabelModel>) {
     refilter();
     drawGrid();
   };
+  const onFollow = () => {
+    followBox.checked = model.get("follow_selection");
+    refilter();
+    scroller.scrollTop = 0;
+    drawAll();
+  };
   const onSelected = () => {
-    selected = new Set(decodeIds(model.get("selected_ids")));
+    const ids = decodeIds(model.get("selected_ids"));
+    selected = new Set(ids);
+    if (idsKey(ids) !== lastPushed) {
+      // selected elsewhere (another view, a filter, Python): follow it, and bring its first tile into view
+      lastPushed = idsKey(ids);
+      follow = ids.length ? new Set(ids) : null;
+      if (model.get("follow_selection")) {
+        refilter();
+        scroller.scrollTop = 0;
+      }
+      const first = visible.findIndex((t) => t.ids.some((id) => selected.has(id)));
+      if (first >= 0) {
+        focus = anchor = first;
+        reveal(first);
+      }
+    }
     drawAll();
   };
   const onStatus = () => {
@@ -415,14 +503,17 @@ function render({ model, el }: RenderProps<LabelModel>) {
 
   onItems();
   onFilter();
+  followBox.checked = model.get("follow_selection");
   onSelected();
   onStatus();
   root.dataset.rendered = "1";
+  root.dataset.renderMs = (performance.now() - t0).toFixed(1);
   const handlers: [string, () => void][] = [
     ["change:items", onItems], ["change:tags", onTags], ["change:notes", onTags], ["change:group", rebuildTiles],
     ["change:filter_ids", onFilter], ["change:use_filter", onFilter], ["change:selected_ids", onSelected],
+    ["change:follow_selection", onFollow],
     ["change:status", onStatus], ["change:undo_depth", onStatus], ["change:quick_tags", drawSide],
-    ["change:page_size", () => { refilter(); drawGrid(); }],
+    ["change:height", drawGrid],
   ];
   for (const [ev, fn] of handlers) model.on(ev, fn);
   // ask the kernel now and then whether the label file changed elsewhere (another notebook or process);
@@ -432,6 +523,7 @@ function render({ model, el }: RenderProps<LabelModel>) {
   }, 3000);
   return () => {
     window.clearInterval(poll);
+    resizer.disconnect();
     for (const [ev, fn] of handlers) model.off(ev as `change:${keyof LabelModel & string}`, fn);
     thumbs.dispose();
   };

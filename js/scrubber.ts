@@ -3,10 +3,13 @@
 // sun directly) and the cloud cover; every change re-renders on the GPU from the exported Gaussians without
 // asking the kernel. Views: image, reflectance, shading, or all three side by side; relight takes the
 // reflectance from a second date. Where WebGL2 float rendering is missing, Python renders the frames.
+// The player steps through the selection's sessions (`selected_ids` -> the step list, computed here from the
+// image -> session table, so a selection made in another view needs no round trip); the step under its cursor
+// moves the model to that session's moment, next to the session's real panorama (frames from the kernel).
 
 import type { RenderProps } from "@anywidget/types";
-import { typedFrom } from "./lib/buffers";
-import { ensureStyle, h, jpegUrl } from "./lib/dom";
+import { type PackedColumn, decodeColumns, decodeIds, encodeIds, typedFrom } from "./lib/buffers";
+import { h, jpegUrl } from "./lib/dom";
 import { SplatRenderer, type SplatSet } from "./lib/splat_render";
 import { sunPosition } from "./lib/splat_solar";
 
@@ -42,6 +45,54 @@ interface ScrubModel {
   nearest_info: Record<string, unknown>;
   zoom: number;
   renderer: string;
+  selected_ids: DataView;
+  images: Record<string, PackedColumn>;
+  sessions: Record<string, PackedColumn>;
+  frame_size: number;
+  smooth: number;
+  fps: number;
+  cursor_session: number;
+  model_status: string;
+}
+
+interface Step { session: number; time: number; cloud: number; hasPanorama: boolean; ids: number[] }
+
+/** Frames of the player from the kernel (JPEG buffers), cached as object URLs. */
+class FrameClient {
+  private urls = new Map<string, string | null>();
+  private waiting = new Map<string, ((url: string | null) => void)[]>();
+  error = "";
+  constructor(private model: { send: (c: unknown) => void; on: (e: "msg:custom", cb: (m: any, b: DataView[]) => void) => void }) {
+    model.on("msg:custom", (msg: any, buffers: DataView[]) => {
+      if (!msg || msg.type !== "frames") return;
+      this.error = msg.error || "";
+      let b = 0;
+      (msg.indices as number[]).forEach((i, k) => {
+        const key = `${msg.key}#${i}`;
+        const url = msg.has[k] ? jpegUrl(buffers[b++]) : null;
+        this.urls.set(key, url);
+        for (const resolve of this.waiting.get(key) ?? []) resolve(url);
+        this.waiting.delete(key);
+      });
+    });
+  }
+  /** Frame `index` of the time-lapse over `sessions` with smoothing `smooth` (a promise of its URL). */
+  get(sessions: number[], smooth: number, index: number): Promise<string | null> {
+    // unsmoothed frames are one session's panorama whatever the list: cache them by session
+    const key = smooth > 0 ? `${smooth}|${sessions.join(",")}` : `s${sessions[index]}`;
+    const full = smooth > 0 ? `${key}#${index}` : `${key}#0`;
+    if (this.urls.has(full)) return Promise.resolve(this.urls.get(full) ?? null);
+    return new Promise((resolve) => {
+      const list = this.waiting.get(full);
+      if (list) { list.push(resolve); return; }
+      this.waiting.set(full, [resolve]);
+      if (smooth > 0) this.model.send({ type: "frames", key, sessions, smooth, indices: [index] });
+      else this.model.send({ type: "frames", key, sessions: [sessions[index]], smooth: 0, indices: [0] });
+    });
+  }
+  dispose(): void {
+    for (const url of this.urls.values()) if (url) URL.revokeObjectURL(url);
+  }
 }
 
 const DAY = 86400000;
@@ -78,7 +129,6 @@ function checkbox(label: string): { wrap: HTMLLabelElement; input: HTMLInputElem
 }
 
 function render({ model, el }: RenderProps<ScrubModel>): () => void {
-  ensureStyle();
   const root = h("div", { class: "ptl-root ptl-scrub" });
   el.append(root);
   const loc = () => model.get("location");
@@ -111,16 +161,37 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
   const reconCap = h("figcaption", {});
   const nearImg = h("img", { alt: "nearest capture" });
   const nearCap = h("figcaption", {});
-  root.append(
+  // the player over the selection's sessions
+  const selInfo = h("span", { class: "ptl-status ptl-sel-info" });
+  const prevStep = h("button", { type: "button", class: "ptl-prev-step", title: "previous step" }, "◀");
+  const playSel = h("button", { type: "button", class: "ptl-play" }, "▶ play selection");
+  const nextStep = h("button", { type: "button", class: "ptl-next-step", title: "next step" }, "▶");
+  const cursor = h("input", { type: "range", class: "ptl-cursor", min: "0", max: "0", step: "1", value: "0" });
+  const smoothSel = h("select", { class: "ptl-smooth", title: "Gaussian temporal smoothing (ptl_core.timelapse)" },
+    ...[[0, "no smoothing"], [0.5, "smooth 0.5 step"], [1, "smooth 1 step"], [2, "smooth 2 steps"], [4, "smooth 4 steps"]]
+      .map(([v, label]) => new Option(String(label), String(v))));
+  const stepsEl = h("div", { class: "ptl-steps" });
+  const playerImg = h("img", { class: "ptl-player-frame", alt: "real panorama" });
+  const playerCap = h("figcaption", {});
+  const playerFig = h("figure", { class: "player" }, playerImg, playerCap);
+  const modelStatus = h("div", { class: "ptl-status ptl-model-status" });
+  const hasModel = !!(model.get("spec") && model.get("spec").out_size);
+  const modelRows = [
     h("div", { class: "row" }, date.wrap, doy.wrap, tod.wrap, playDay, playYear),
     h("div", { class: "row" }, direct, az.wrap, alt.wrap, cloud.wrap),
     h("div", { class: "row" }, viewSel, relight, relDate.wrap),
     h("div", { class: "row" }, status),
-    h("div", { class: "views" }, h("figure", {}, canvas, fallbackImg, reconCap),
-      h("figure", { class: "near" }, nearImg, nearCap)));
+  ];
+  const reconFig = h("figure", {}, canvas, fallbackImg, reconCap);
+  const nearFig = h("figure", { class: "near" }, nearImg, nearCap);
+  root.append(
+    h("div", { class: "row" }, selInfo, prevStep, playSel, nextStep, cursor, smoothSel),
+    stepsEl, modelStatus, ...(hasModel ? modelRows : []),
+    h("div", { class: "views" }, ...(hasModel ? [reconFig] : []), playerFig, nearFig));
 
   let renderer: SplatRenderer | null = null;
   try {
+    if (!hasModel) throw new Error("no model");
     if (model.get("renderer") === "python") throw new Error("Python renderer requested");
     renderer = new SplatRenderer(canvas);
     model.set("webgl", renderer.precision);
@@ -330,6 +401,167 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
   model.on("change:nearest_jpeg", onNearest);
   model.on("change:nearest_info", onNearest);
 
+  // -- the selection's step list and the player ---------------------------------------------------------
+  const frames = new FrameClient(model as never);
+  let steps: Step[] = [];
+  let current = -1; // index into steps
+  const sessionOf = new Map<number, number>();
+  const sessionInfo = new Map<number, Step>();
+  const loadTables = (): void => {
+    const im = decodeColumns(model.get("images") ?? {});
+    const ids = im.get("image_id"), ses = im.get("session");
+    sessionOf.clear();
+    if (ids?.kind === "num" && ses?.kind === "num") ids.values.forEach((id, i) => sessionOf.set(id, ses.values[i]));
+    const st = decodeColumns(model.get("sessions") ?? {});
+    const s = st.get("session"), t = st.get("time"), c = st.get("cloud_cover"), p = st.get("has_panorama");
+    sessionInfo.clear();
+    if (s?.kind === "num") {
+      s.values.forEach((session, i) => sessionInfo.set(session, {
+        session, time: t?.kind === "num" ? t.values[i] : NaN, cloud: c?.kind === "num" ? c.values[i] : NaN,
+        hasPanorama: p?.kind === "cat" ? p.categories[p.codes[i]] === "True" : false, ids: [] }));
+    }
+  };
+  const stepSessions = (): number[] => steps.map((st) => st.session);
+  const computeSteps = (): void => {
+    const sel = decodeIds(model.get("selected_ids"));
+    const by = new Map<number, number[]>();
+    for (const id of sel) {
+      const session = sessionOf.get(id);
+      if (session === undefined) continue;
+      const list = by.get(session);
+      if (list) list.push(id); else by.set(session, [id]);
+    }
+    const before = current >= 0 ? steps[current]?.session : undefined;
+    steps = [...by.entries()].map(([session, ids]) => ({ ...(sessionInfo.get(session) ?? {
+      session, time: NaN, cloud: NaN, hasPanorama: false }), ids: ids.sort((a, b) => a - b) }))
+      .sort((a, b) => a.time - b.time || a.session - b.session);
+    const keep = steps.findIndex((st) => st.session === before);
+    current = steps.length ? Math.max(0, keep) : -1;
+    const shown = sel.length - steps.reduce((n, st) => n + st.ids.length, 0);
+    selInfo.textContent = sel.length
+      ? `selection: ${sel.length} photo${sel.length === 1 ? "" : "s"} in ${steps.length} session${steps.length === 1 ? "" : "s"}` +
+        (shown > 0 ? ` (${shown} unknown here)` : "")
+      : "selection: none (select photos in another view to play them)";
+    root.dataset.selected = String(sel.length);
+    root.dataset.steps = String(steps.length);
+    stepsEl.dataset.ids = steps.flatMap((st) => st.ids).sort((a, b) => a - b).join(",");
+    drawSteps();
+    cursor.max = String(Math.max(0, steps.length - 1));
+    playSel.disabled = prevStep.disabled = nextStep.disabled = cursor.disabled = steps.length === 0;
+    nearFig.style.display = steps.length ? "none" : "";
+    playerFig.style.display = steps.length ? "" : "none";
+    if (!steps.length) playSelection(null, true);
+    showStep(false);
+  };
+  const drawSteps = (): void => {
+    const day = (ms: number) => (Number.isFinite(ms) ? new Date(ms + offsetMs()).toISOString().slice(0, 16).replace("T", " ") : "?");
+    stepsEl.replaceChildren(...steps.map((st, k) => {
+      const x = h("button", { type: "button", class: "ptl-step-remove", title: `drop session ${st.session} from the selection` }, "×");
+      x.addEventListener("click", (e) => {
+        e.stopPropagation();
+        const gone = new Set(st.ids);
+        const keep = [...decodeIds(model.get("selected_ids"))].filter((id) => !gone.has(id));
+                model.set("selected_ids", encodeIds(keep));
+        model.save_changes();
+        computeSteps();
+      });
+      const chip = h("span", { class: `ptl-step${k === current ? " ptl-current" : ""}`, "data-session": String(st.session),
+        "data-ids": st.ids.join(","), title: `session ${st.session}: images ${st.ids.join(", ")}` },
+        `${day(st.time)} · ${st.ids.length}`, x);
+      chip.addEventListener("click", () => { current = k; showStep(true); });
+      return chip;
+    }));
+  };
+  let shownKey = "";
+  const showStep = (moveModel: boolean): void => {
+    [...stepsEl.children].forEach((c, k) => c.classList.toggle("ptl-current", k === current));
+    const st = steps[current];
+    if (!st) {
+      playerImg.removeAttribute("src");
+      playerCap.textContent = "";
+      return;
+    }
+    cursor.value = String(current);
+    root.dataset.cursor = String(st.session);
+    if (moveModel || model.get("cursor_session") !== st.session) {
+      model.set("cursor_session", st.session);
+      if (hasModel && Number.isFinite(st.time)) {
+        model.set("time_ms", st.time);
+        if (Number.isFinite(st.cloud)) model.set("cloud_cover", st.cloud);
+      }
+      saveSoon();
+    }
+    const smooth = Number(smoothSel.value);
+    const key = `${smooth}|${st.session}|${current}`;
+    if (key === shownKey) return;
+    const sessions = stepSessions(), index = current;
+    frames.get(sessions, smooth, index).then((url) => {
+      if (steps[current]?.session !== st.session || Number(smoothSel.value) !== smooth) return;
+      shownKey = key;
+      if (url) {
+        playerImg.onload = () => { playerImg.dataset.loaded = String(st.session); };
+        playerImg.src = url;
+        playerImg.style.display = "";
+      } else playerImg.style.display = "none";
+      playerImg.dataset.session = String(st.session);
+      const when = Number.isFinite(st.time) ? new Date(st.time + offsetMs()).toISOString().slice(0, 16).replace("T", " ") : "";
+      playerCap.textContent = url
+        ? `real panorama: session ${st.session}, ${when}${smooth > 0 ? ` (smoothed over ${smooth} step${smooth === 1 ? "" : "s"})` : ""}`
+        : `session ${st.session}: ${frames.error || "no panorama yet (run ptl stitch)"}`;
+      // fetch the next frames while this one shows
+      for (let k = 1; k <= 2 && index + k < sessions.length; k++) void frames.get(sessions, smooth, index + k);
+    });
+  };
+  let playTimer = 0;
+  const playSelection = (on: boolean | null, stop = false): void => {
+    const play = stop ? false : on ?? !playTimer;
+    if (playTimer) window.clearInterval(playTimer);
+    playTimer = 0;
+    if (play && steps.length) {
+      playTimer = window.setInterval(() => {
+        current = (current + 1) % steps.length;
+        showStep(true);
+      }, 1000 / Math.max(0.5, model.get("fps") || 4));
+    }
+    playSel.textContent = playTimer ? "❚❚ pause" : "▶ play selection";
+    root.dataset.playing = playTimer ? "1" : "0";
+  };
+  playSel.addEventListener("click", () => playSelection(null));
+  prevStep.addEventListener("click", () => { if (steps.length) { current = (current - 1 + steps.length) % steps.length; showStep(true); } });
+  nextStep.addEventListener("click", () => { if (steps.length) { current = (current + 1) % steps.length; showStep(true); } });
+  cursor.addEventListener("input", () => { current = Number(cursor.value); showStep(true); });
+  smoothSel.addEventListener("change", () => {
+    model.set("smooth", Number(smoothSel.value));
+    model.save_changes();
+    shownKey = "";
+    showStep(false);
+  });
+  const onSmooth = (): void => {
+    smoothSel.value = String(model.get("smooth") || 0);
+    shownKey = "";
+    showStep(false);
+  };
+  const onSelection = (): void => computeSteps();
+  const onTables = (): void => { loadTables(); computeSteps(); };
+  const onCursor = (): void => {
+    const k = steps.findIndex((st) => st.session === model.get("cursor_session"));
+    if (k >= 0 && k !== current) { current = k; showStep(false); }
+  };
+  const onModelStatus = (): void => {
+    modelStatus.textContent = model.get("model_status") || "";
+    modelStatus.style.display = model.get("model_status") ? "" : "none";
+  };
+  model.on("change:selected_ids", onSelection);
+  model.on("change:images", onTables);
+  model.on("change:sessions", onTables);
+  model.on("change:cursor_session", onCursor);
+  model.on("change:smooth", onSmooth);
+  model.on("change:model_status", onModelStatus);
+  onModelStatus();
+  smoothSel.value = String(model.get("smooth") || 0);
+  loadTables();
+  computeSteps();
+
   // Hooks for tests and benchmarks: read pixels, render n frames across a day and time them.
   (canvas as unknown as Record<string, unknown>).ptlScrubber = {
     renderer,
@@ -352,8 +584,17 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
   onFrame();
   onNearest();
   rafId = requestAnimationFrame(frame);
+  root.dataset.rendered = "1";
   return () => {
     cancelAnimationFrame(rafId);
+    playSelection(null, true);
+    frames.dispose();
+    model.off("change:selected_ids", onSelection);
+    model.off("change:images", onTables);
+    model.off("change:sessions", onTables);
+    model.off("change:cursor_session", onCursor);
+    model.off("change:smooth", onSmooth);
+    model.off("change:model_status", onModelStatus);
     for (const k of stateKeys) model.off(`change:${k}`, onState);
     model.off("change:view", onView);
     model.off("change:zoom", onView);

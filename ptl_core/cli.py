@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "timelapse": ("ptl_core.commands.timelapse", "write the time-lapse video/GIF of the panoramas"),
     "splat": ("ptl_core.commands.splat", "time splatting: train, render, relight, export"),
     "run": ("ptl_core.commands.run", "the whole pipeline on a photo folder (or the demo data)"),
+    "app": ("ptl_core.commands.app", "serve the exploration app (the four widgets, linked) as a web page"),
 }
 
 

@@ -3,6 +3,7 @@
 Widgets are imported on first use, so using one never imports what only another needs::
 
     from ptl_widgets import SampleExplorer, LabelTool
+    from ptl_widgets import App        # all four, linked by one selection (ptl_widgets.app)
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ _WIDGETS = {
     "LabelTool": "ptl_widgets.labeltool",
     "AlignmentGraphView": "ptl_widgets.graphview",
     "SplatScrubber": "ptl_widgets.scrubber",
+    "App": "ptl_widgets.app",
 }
 
 __all__ = list(_WIDGETS)

@@ -13,6 +13,7 @@ import json
 import logging
 import os
 import warnings
+import weakref
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -49,6 +50,16 @@ def esm_file(name: str) -> Path | str:
     warnings.warn(msg, RuntimeWarning, stacklevel=2)
     return ("export default { render({ el }) { const p = document.createElement('pre'); "
             f"p.style.color = '#b00020'; p.textContent = {json.dumps(msg)}; el.append(p); }} }};")
+
+
+def css_file() -> Path | str:
+    """The ``_css`` of every widget: ``static/widgets.css`` (built from js/lib/widgets.css), '' when missing.
+
+    Its rules are scoped under ``.ptl-root`` and take their colours from JupyterLab's ``--jp-*`` theme
+    variables (VS Code's, then light defaults, where those are absent), so the widgets follow the theme.
+    """
+    path = STATIC_DIR / "widgets.css"
+    return path if path.exists() else ""
 
 
 # -- samples ---------------------------------------------------------------------------------------------
@@ -201,6 +212,24 @@ class ImageSelection(traitlets.HasTraits):
     def clear(self) -> None:
         """Select nothing."""
         self.selected_ids = []
+
+
+# -- user labels changed: every widget showing them re-reads ------------------------------------------
+_LABEL_WATCHERS: dict[Path, weakref.WeakSet] = {}
+
+
+def watch_user_labels(project: Project, widget) -> None:
+    """Call ``widget._user_labels_changed()`` whenever a widget of this kernel saves the project's user labels."""
+    _LABEL_WATCHERS.setdefault(project.root, weakref.WeakSet()).add(widget)
+
+
+def user_labels_changed(project: Project) -> None:
+    """Tell every watching widget of ``project`` that ``user_labels.parquet`` changed (the LabelTool calls this)."""
+    for widget in list(_LABEL_WATCHERS.get(project.root, ())):
+        try:
+            widget._user_labels_changed()
+        except Exception as exc:  # one broken view must not stop the others (or the save) from going on
+            log.error("%s could not re-read the user labels: %s", type(widget).__name__, exc)
 
 
 # -- JPEG and thumbnails ----------------------------------------------------------------------------

@@ -32,7 +32,7 @@ import traitlets as t
 from ptl_core.project import Project, as_project
 from ptl_core.registration.graph_arrays import ForceLayout, GraphArrays, cached_layout, load_graph
 
-from ._util import ImageSelection, esm_file, jpeg_bytes
+from ._util import ImageSelection, css_file, esm_file, jpeg_bytes
 
 log = logging.getLogger(__name__)
 
@@ -114,6 +114,7 @@ class AlignmentGraphView(ImageSelection, anywidget.AnyWidget):
     """
 
     _esm = esm_file("graphview")
+    _css = css_file()
 
     node_ids = t.Bytes(b"").tag(sync=True)  # float64: image ids (exact below 2**53)
     node_xy = t.Bytes(b"").tag(sync=True)  # float32 (N, 2)

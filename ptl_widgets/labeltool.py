@@ -1,14 +1,17 @@
 """LabelTool: tag and annotate images or whole sessions in a thumbnail grid; every change is saved at once.
 
-The grid is paged (only the visible page's thumbnails are fetched) and can be filtered by the linked
-explorer's selection, by tag and by date. Click, shift-click (range), ctrl-click (toggle) and the keyboard
-(arrows, shift+arrows, space, ctrl+a, 1-9 for the quick tags, ctrl+z) select and tag; notes are free text.
+The grid is virtualised: only the rows in view are in the page and only their thumbnails are fetched, so 10k
+photos scroll as smoothly as 100. It can be filtered by the linked explorer's selection, by tag and by date; in
+follow mode (``follow_selection``, as in the App) it shows the photos selected in the other views. Click,
+shift-click (range), ctrl-click (toggle) and the keyboard (arrows, shift+arrows, PageUp/PageDown, Home/End,
+space, ctrl+a, 1-9 for the quick tags, ctrl+z) select and tag; notes are free text.
 
 Every change goes straight to ``PROJECT/user_labels.parquet`` through ``ptl_core.user_labels`` (atomic,
 locked read-modify-write), so a kernel crash or a closed tab loses nothing and reopening restores all.
-Every LabelTool open on the same project in this kernel is refreshed after each change; undo takes back the
-tags and note an edit changed, leaving later changes by others alone. The tags become ``tag_<name>`` columns
-of ``ptl_core.filters.sample_table``, i.e. the same ``--where`` expressions as ``ptl timelapse``.
+Every LabelTool (and SampleExplorer) open on the same project in this kernel is refreshed after each change;
+undo takes back the tags and note an edit changed, leaving later changes by others alone. The tags become
+``tag_<name>`` columns of ``ptl_core.filters.sample_table``, i.e. the same ``--where`` expressions as
+``ptl timelapse``.
 
 Examples
 --------
@@ -46,16 +49,19 @@ from ._util import (
     SampleSource,
     ThumbnailServer,
     as_id_array,
+    css_file,
     esm_file,
     id_serializers,
     load_samples,
+    user_labels_changed,
+    watch_user_labels,
 )
 from ._util import pack_columns as _pack_columns
 
 log = logging.getLogger(__name__)
 
 # every open tool per project folder, so one tool's change refreshes the others
-_OPEN: dict[Path, weakref.WeakSet] = {}
+_OPEN: dict[Path, weakref.WeakSet] = {}  # (kept for code that looks the open tools up)
 
 
 def pack_tags(image_ids: np.ndarray, labels: pd.DataFrame) -> tuple[dict, dict]:
@@ -92,10 +98,16 @@ class LabelTool(ImageSelection, anywidget.AnyWidget):
     quick_tags : list of str, optional
         Tags offered as buttons and on keys 1-9 (default: the tags already used, most used first).
     page_size : int
-        Tiles per page.
+        Tiles that PageUp/PageDown move by (0: one screen).
+    height : int
+        Height of the scrolling grid in pixels.
+    follow_selection : bool
+        Show only the photos selected elsewhere (another view, a filter, Python) while there is such a
+        selection; selecting in the grid refines it without changing what is shown.
     """
 
     _esm = esm_file("labeltool")
+    _css = css_file()
 
     items = traitlets.Dict().tag(sync=True)
     n = traitlets.Int(0).tag(sync=True)
@@ -105,12 +117,14 @@ class LabelTool(ImageSelection, anywidget.AnyWidget):
     filter_ids = IdArray().tag(sync=True, **id_serializers)
     use_filter = traitlets.Bool(False).tag(sync=True)
     quick_tags = traitlets.List(traitlets.Unicode()).tag(sync=True)
-    page_size = traitlets.Int(48).tag(sync=True)
+    page_size = traitlets.Int(0).tag(sync=True)
+    height = traitlets.Int(460).tag(sync=True)
+    follow_selection = traitlets.Bool(False).tag(sync=True)
     status = traitlets.Unicode("").tag(sync=True)
     undo_depth = traitlets.Int(0).tag(sync=True)
 
     def __init__(self, project: SampleSource, group: str = "image", explorer=None,
-                 quick_tags: list[str] | None = None, page_size: int = 48, thumbnail_size: int = 256, **kwargs):
+                 quick_tags: list[str] | None = None, page_size: int = 0, thumbnail_size: int = 256, **kwargs):
         if isinstance(project, pd.DataFrame):
             raise TypeError("LabelTool needs a project folder (it saves into PROJECT/user_labels.parquet), "
                             "not a DataFrame")
@@ -138,6 +152,7 @@ class LabelTool(ImageSelection, anywidget.AnyWidget):
         self._thumbs.attach(self)
         self.on_msg(self._on_message)
         _OPEN.setdefault(proj.root, weakref.WeakSet()).add(self)
+        watch_user_labels(proj, self)
         if explorer is not None:
             self.link(explorer)
 
@@ -199,12 +214,16 @@ class LabelTool(ImageSelection, anywidget.AnyWidget):
     def sync(self) -> bool:
         """Refresh if the label file changed since this tool last read it (another kernel or process).
 
-        The page calls this every few seconds; returns whether it refreshed.
+        The page calls this every few seconds; returns whether it refreshed. Every widget of this kernel that
+        shows the labels (other tools, the explorer's tag histograms) re-reads them too.
         """
         if self._file_stamp() == self._seen:
             return False
-        self.refresh()
+        user_labels_changed(self.project)
         return True
+
+    def _user_labels_changed(self) -> None:
+        self.refresh()
 
     def _file_stamp(self) -> tuple[int, int] | None:
         return self._file_stamp_of(self.project)
@@ -240,8 +259,7 @@ class LabelTool(ImageSelection, anywidget.AnyWidget):
         log.error("%s", exc)
 
     def _broadcast(self) -> None:
-        for tool in list(_OPEN.get(self.project.root, ())):
-            tool.refresh()
+        user_labels_changed(self.project)
 
     def _on_message(self, _widget, content, buffers) -> None:
         if not isinstance(content, dict):

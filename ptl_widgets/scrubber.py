@@ -14,6 +14,14 @@ reference renderer (``ptl_core.splat.export``).
 Next to the reconstruction is the nearest real capture (the session whose labels are closest to the
 current ones, by the model's normalised label distance), so the user can tell data from what is filled in.
 
+The scrubber also plays the selection: ``selected_ids`` (the synced selection every widget has) gives the
+*step list*, the selected sessions in time order, and a time-lapse player steps through their panoramas at
+thumbnail size (``frame_size``), optionally blended over neighbouring steps with the Gaussian temporal
+smoothing of ``ptl_core.timelapse`` (``smooth``, in steps). The step under the player's cursor
+(``cursor_session``) moves the model to that session's moment and cloud cover, so its render stands next to the
+real panorama. Removing a step in the list drops its images from the selection. A project without a trained
+model still has the step list and the player.
+
 Record layout of one Gaussian (float32, padded to whole RGBA texels)::
 
     mean_x, mean_y, conic_a, conic_b | conic_c, radius, amp_0, amp_1 | amp_2, 0, 0, 0 |
@@ -26,6 +34,7 @@ with the export's arrays (canvas pixels; ``label_prec`` its packed upper triangl
 from __future__ import annotations
 
 import logging
+import os
 from functools import lru_cache
 
 import anywidget
@@ -35,7 +44,7 @@ import traitlets as t
 
 from ptl_core.project import Project, as_project
 
-from ._util import esm_file, jpeg_bytes
+from ._util import ImageSelection, as_id_array, css_file, esm_file, jpeg_bytes, pack_columns
 
 log = logging.getLogger(__name__)
 
@@ -117,10 +126,10 @@ MODEL_PLACES = ("splat/model.pt",)
 def load_project_export(project: Project) -> dict:
     """A project's browser export (``splat/export/splat.json`` or ``splat/splat.json``), else its saved model
     (``splat/model.pt``) exported on the fly."""
-    from ptl_core.splat.export import read_export
-
     for place in EXPORT_PLACES:
         if (project.root / place / "splat.json").exists():
+            from ptl_core.splat.export import read_export
+
             return read_export(project.root / place)
     for place in MODEL_PLACES:
         if (project.root / place).exists():
@@ -132,8 +141,58 @@ def load_project_export(project: Project) -> dict:
                             "run `ptl splat train` and `ptl splat export`")
 
 
-class SplatScrubber(anywidget.AnyWidget):
-    """Scrub a time-splatting model in the browser.
+def panorama_thumbnail(project: Project, row: pd.Series, size: int) -> bytes:
+    """JPEG bytes of a panorama at ``size`` px (longer side), cached atomically in
+    ``PROJECT/thumbnails/panoramas_<size>/session_<N>.jpg``."""
+    from ptl_core.images import read_image
+    from ptl_core.project import atomic_write_bytes
+
+    path = project.thumbnails_dir / f"panoramas_{int(size)}" / f"session_{int(row['session']):06d}.jpg"
+    if path.exists():
+        return path.read_bytes()
+    data = jpeg_bytes(read_image(project.root / str(row["file"]), max_size=size), quality=85)
+    atomic_write_bytes(path, data)
+    return data
+
+
+def player_frames(project: Project, sessions: list[int], smooth: float, indices: list[int],
+                  size: int) -> list[bytes | None]:
+    """JPEG frames ``indices`` of the time-lapse over ``sessions`` (their panoramas, in the order given).
+
+    ``smooth`` 0 gives each session's panorama thumbnail; above 0 each frame is the Gaussian-weighted blend
+    over ``smooth`` steps of ``ptl_core.timelapse`` (linear light, weighted by coverage). None where a session
+    has no panorama.
+    """
+    from ptl_core.stitch import panorama_table
+    from ptl_core.timelapse import FramePlan, output_size, plan_frames, render_frames
+
+    panos = panorama_table(project).set_index("session", drop=False)
+    have = [s for s in sessions if s in panos.index]
+    rows = panos.loc[have].reset_index(drop=True)
+    position = {int(s): k for k, s in enumerate(have)}
+    out: list[bytes | None] = [None] * len(indices)
+    wanted = [(j, position.get(int(sessions[i]))) for j, i in enumerate(indices) if 0 <= i < len(sessions)]
+    wanted = [(j, k) for j, k in wanted if k is not None]
+    if not wanted:
+        return out
+    if smooth <= 0:
+        for j, k in wanted:
+            out[j] = panorama_thumbnail(project, rows.iloc[k], size)
+        return out
+    # the frame of step k is step k's time with the Gaussian over the step index (plan_frames counts steps)
+    plan = plan_frames(rows["time"], spacing="session", smooth=float(smooth))
+    sub = FramePlan(plan.times[[k for _, k in wanted]], [plan.members[k] for _, k in wanted],
+                    [plan.weights[k] for _, k in wanted])
+    width, height = int(rows["width"].iloc[0]), int(rows["height"].iloc[0])
+    scale = size / max(width, height)
+    frame_size = output_size(width, height, max(2, round(width * scale)), even=False)
+    for (j, _), frame in zip(wanted, render_frames(project, rows, sub, frame_size), strict=True):
+        out[j] = jpeg_bytes(frame, quality=85)
+    return out
+
+
+class SplatScrubber(ImageSelection, anywidget.AnyWidget):
+    """Scrub a time-splatting model in the browser, and play the selection as a time-lapse.
 
     Parameters
     ----------
@@ -148,9 +207,15 @@ class SplatScrubber(anywidget.AnyWidget):
         The capture-time span that ``t`` in [0, 1] covers, where the project does not give it.
     renderer : {"webgl", "python"}
         ``python`` sends frames rendered here even where the browser has WebGL2 (as it does without it).
+    frame_size : int
+        Longer side of the player's frames (panorama thumbnails) in pixels.
+    require_model : bool
+        For a project folder without a trained model: raise (True) or keep the step list and the player and
+        say in ``model_status`` how to train one (False, as the App does).
     """
 
     _esm = esm_file("scrubber")
+    _css = css_file()
 
     reflectance = t.Bytes(b"").tag(sync=True)
     shading = t.Bytes(b"").tag(sync=True)
@@ -176,31 +241,47 @@ class SplatScrubber(anywidget.AnyWidget):
     nearest_jpeg = t.Bytes(b"").tag(sync=True)
     nearest_info = t.Dict().tag(sync=True)
 
+    model_status = t.Unicode("").tag(sync=True)  # '' with a model, else why there is none
+    images = t.Dict().tag(sync=True)  # packed image_id, session of every image (steps from selected_ids)
+    sessions = t.Dict().tag(sync=True)  # packed session, time, cloud_cover, has_panorama per session
+    frame_size = t.Int(320).tag(sync=True)
+    smooth = t.Float(0.0).tag(sync=True)  # player smoothing: Gaussian width in steps (0: none)
+    fps = t.Float(4.0).tag(sync=True)
+    cursor_session = t.Int(-1).tag(sync=True)  # the step under the player's cursor (-1: none)
+
     def __init__(self, project, long_side: int | None = 512, lat: float | None = None,
                  lon: float | None = None, utc_offset_min: float | None = None,
-                 time_range: tuple | None = None, **kwargs):
+                 time_range: tuple | None = None, require_model: bool = True, **kwargs):
         super().__init__(**kwargs)
-        from ptl_core.splat.model import SplatModel
-
-        if isinstance(project, SplatModel):
-            self.project, self.export = None, export_of(project)
-        elif isinstance(project, dict):
+        if isinstance(project, dict):
             self.project, self.export = None, project
-        else:
+        elif isinstance(project, (str, os.PathLike, Project)):
             self.project = as_project(project)
-            self.export = load_project_export(self.project)
+            try:
+                self.export = load_project_export(self.project)
+            except FileNotFoundError as exc:
+                if require_model:
+                    raise
+                self.export = None
+                self.model_status = f"no time-splatting model yet ({exc})"
+        else:  # a SplatModel (only this path needs torch)
+            self.project, self.export = None, export_of(project)
         self.long_side = long_side
         self._samples = self._sample_labels()
+        self._table = self._image_table()
         lat, lon, offset, t0, t1 = self._scene(lat, lon, utc_offset_min, time_range)
-        refl, refl_texels = pack_set(self.export["arrays"]["reflectance"])
-        shade, shade_texels = pack_set(self.export["arrays"]["shading"])
-        spec = export_spec(self.export, long_side)
-        spec["reflectance"]["texels"] = refl_texels
-        spec["shading"]["texels"] = shade_texels
         with self.hold_sync():
-            self.reflectance = refl.tobytes()
-            self.shading = shade.tobytes()
-            self.spec = spec
+            self.images = pack_columns(self._table, ["image_id", "session"])
+            self.sessions = self._session_table()
+            if self.export is not None:
+                refl, refl_texels = pack_set(self.export["arrays"]["reflectance"])
+                shade, shade_texels = pack_set(self.export["arrays"]["shading"])
+                spec = export_spec(self.export, long_side)
+                spec["reflectance"]["texels"] = refl_texels
+                spec["shading"]["texels"] = shade_texels
+                self.reflectance = refl.tobytes()
+                self.shading = shade.tobytes()
+                self.spec = spec
             self.location = {"lat": lat, "lon": lon, "utc_offset_min": offset}
             self.time_range = [t0, t1]
             # Start at local noon of the middle of the time range.
@@ -208,7 +289,90 @@ class SplatScrubber(anywidget.AnyWidget):
             noon = mid.normalize() + pd.Timedelta(hours=12) - pd.Timedelta(minutes=offset)
             self.time_ms = noon.value / 1e6
             self.relight_time_ms = self.time_ms
+        self.on_msg(self._on_message)
         self._update_nearest()
+
+    # -- the selection as steps, and the player ---------------------------------------------------------
+    def _image_table(self) -> pd.DataFrame:
+        """image_id, session, time of every image (what the selection and the step list are made of)."""
+        if self.project is None or not self.project.has("catalog"):
+            return pd.DataFrame({"image_id": np.zeros(0, np.int64), "session": np.zeros(0, np.int64)})
+        cat = self.project.read("catalog")
+        return cat[["image_id", "session", "time"]].sort_values(["time", "image_id"]).reset_index(drop=True)
+
+    def _session_table(self) -> dict:
+        """Per session (time order): its time, cloud cover and whether it has a panorama, packed."""
+        if self._table.empty:
+            return pack_columns(pd.DataFrame({"session": [], "time": [], "cloud_cover": [], "has_panorama": []}))
+        per = self._table.groupby("session", sort=False)["time"].min().reset_index().sort_values("time")
+        cloud = (self._samples.set_index("session")["cloud_cover"] if self._samples is not None
+                 and "cloud_cover" in self._samples else pd.Series(dtype=float))
+        per["cloud_cover"] = per["session"].map(cloud).astype(float)
+        panos = set()
+        if self.project is not None and self.project.has("panoramas"):
+            panos = set(self.project.read("panoramas")["session"].astype(int))
+        per["has_panorama"] = per["session"].isin(panos)
+        self._sessions = per.reset_index(drop=True)
+        return pack_columns(self._sessions, ["session", "time", "cloud_cover", "has_panorama"])
+
+    @property
+    def steps(self) -> pd.DataFrame:
+        """The step list: one row per session with a selected image, in time order (``session``, ``time``,
+        ``cloud_cover``, ``has_panorama``, ``image_ids``: the selected images of the session)."""
+        sel = self._table[self._table["image_id"].isin(self.selected_ids)]
+        ids = sel.groupby("session")["image_id"].apply(lambda v: sorted(int(i) for i in v))
+        per = getattr(self, "_sessions", pd.DataFrame(columns=["session"]))
+        out = per[per["session"].isin(ids.index)].copy()
+        out["image_ids"] = out["session"].map(ids)
+        return out.reset_index(drop=True)
+
+    def step_to(self, session: int) -> None:
+        """Put the player's cursor on ``session`` (the model moves to its moment and cloud cover)."""
+        self.cursor_session = int(session)
+
+    def remove_step(self, session: int) -> None:
+        """Drop the images of ``session`` from the selection (what the × on a step does)."""
+        gone = self._table.loc[self._table["session"] == int(session), "image_id"].to_numpy()
+        self.selected_ids = as_id_array(self.selected_ids)[~np.isin(self.selected_ids, gone)]
+
+    @t.observe("cursor_session")
+    def _on_cursor(self, change) -> None:
+        session = int(change["new"])
+        per = getattr(self, "_sessions", None)
+        if session < 0 or per is None or self.export is None:
+            return
+        row = per[per["session"] == session]
+        if row.empty:
+            return
+        with self.hold_sync():
+            self.time_ms = pd.Timestamp(row["time"].iloc[0]).value / 1e6
+            if np.isfinite(row["cloud_cover"].iloc[0]):
+                self.cloud_cover = float(row["cloud_cover"].iloc[0])
+
+    def player_jpegs(self, sessions: list[int], smooth: float | None = None, indices: list[int] | None = None,
+                     ) -> list[bytes | None]:
+        """The player's JPEG frames over ``sessions`` (all of them unless ``indices``), as the browser gets them."""
+        if self.project is None:
+            return [None] * len(indices if indices is not None else sessions)
+        idx = list(range(len(sessions))) if indices is None else list(indices)
+        return player_frames(self.project, [int(s) for s in sessions], self.smooth if smooth is None else smooth,
+                             idx, self.frame_size)
+
+    def _on_message(self, _widget, content, _buffers) -> None:
+        if not (isinstance(content, dict) and content.get("type") == "frames"):
+            return
+        sessions = [int(s) for s in content.get("sessions", [])]
+        indices = [int(i) for i in content.get("indices", [])]
+        smooth = float(content.get("smooth", 0.0))
+        try:
+            frames = self.player_jpegs(sessions, smooth, indices)
+        except Exception as exc:  # a damaged panorama: say so in the page, keep the widget alive
+            log.warning("SplatScrubber: %s", exc)
+            frames, error = [None] * len(indices), str(exc)
+        else:
+            error = ""
+        self.send({"type": "frames", "key": content.get("key", ""), "indices": indices,
+                   "has": [f is not None for f in frames], "error": error}, [f for f in frames if f is not None])
 
     # -- scene -------------------------------------------------------------------------------------------
     def _scene(self, lat, lon, offset, time_range):
@@ -218,11 +382,15 @@ class SplatScrubber(anywidget.AnyWidget):
             src = labels if labels is not None and "lat" in labels else cat
             if src is not None and "lat" in src and src["lat"].notna().any():
                 lat, lon = float(src["lat"].median()), float(src["lon"].median())
+            elif self.export is None:
+                lat, lon = 0.0, 0.0  # without a model nothing depends on the sun
             else:
                 raise ValueError("SplatScrubber: the scene's location is unknown (no GPS in the project); "
                                  "pass lat= and lon=")
         if offset is None:
             offset = float(cat["utc_offset"].median()) if cat is not None and cat["utc_offset"].notna().any() else 0.0
+        if time_range is None and cat is None and self.export is None:
+            time_range = (pd.Timestamp("1970-01-01", tz="UTC"), pd.Timestamp("1970-01-02", tz="UTC"))
         if time_range is None:
             if cat is None:
                 raise ValueError("SplatScrubber: the time range t in [0, 1] covers is unknown for a model "
@@ -237,9 +405,11 @@ class SplatScrubber(anywidget.AnyWidget):
         """One label row per session (what the model was trained on), for the nearest capture."""
         if self.project is None or not self.project.has("labels"):
             return None
+        labels = self.project.read("labels")
+        if self.export is None:  # only the player's cloud cover per step is needed (and no torch import)
+            return labels.groupby("session", as_index=False)[["cloud_cover"]].median()
         from ptl_core.splat.data import session_labels
 
-        labels = self.project.read("labels")
         return session_labels(labels)
 
     # -- labels -------------------------------------------------------------------------------------------
@@ -286,6 +456,8 @@ class SplatScrubber(anywidget.AnyWidget):
     @t.observe("time_ms", "sun_mode", "sun_azimuth", "sun_altitude", "cloud_cover", "view", "relight",
                "relight_time_ms", "webgl")
     def _on_state(self, change) -> None:
+        if getattr(self, "export", None) is None:  # no model (or still in __init__: traits come first)
+            return
         if self.webgl.startswith("unavailable"):
             self.frame_jpeg = jpeg_bytes(self.render_srgb(), quality=90)
         if change["name"] in ("time_ms", "cloud_cover", "sun_azimuth", "sun_altitude", "sun_mode"):
@@ -293,7 +465,7 @@ class SplatScrubber(anywidget.AnyWidget):
 
     def nearest_session(self) -> pd.Series | None:
         """The session whose labels are closest to the current ones (normalised shading-label distance)."""
-        if self._samples is None or self._samples.empty:
+        if self._samples is None or self._samples.empty or self.export is None:
             return None
         from ptl_core.splat.data import LABEL_NORMALISATION, normalise_labels
 
@@ -311,7 +483,8 @@ class SplatScrubber(anywidget.AnyWidget):
     def _update_nearest(self) -> None:
         row = self.nearest_session()
         if row is None:
-            self.nearest_info = {"caption": "no captures to compare with (model object without a project)"}
+            self.nearest_info = {"caption": "" if self.export is None else
+                                 "no captures to compare with (model object without a project)"}
             return
         session = int(row["session"])
         try:
@@ -345,4 +518,5 @@ def _session_jpeg(root: str, session: int, long_side: int) -> bytes:
     return jpeg_bytes(read_image(proj.image_path(str(rows["image"].iloc[0])), max_size=long_side), quality=90)
 
 
-__all__ = ["SplatScrubber", "export_of", "export_spec", "load_project_export", "pack_set", "render_views", "sun_at"]
+__all__ = ["SplatScrubber", "export_of", "export_spec", "load_project_export", "pack_set", "panorama_thumbnail",
+           "player_frames", "render_views", "sun_at"]

@@ -49,6 +49,7 @@ uniform float u_scale;
 uniform vec2 u_view;
 uniform float u_size;
 uniform vec2 u_range;
+uniform vec3 u_fg;
 out vec3 v_fill;
 out float v_ring;
 out vec3 v_ringColor;
@@ -67,8 +68,8 @@ void main() {
   v_fill = known ? viridis(t) : vec3(0.62);
   v_hollow = registered ? 0.0 : 1.0;
   v_ring = root ? 0.28 : (registered ? 0.16 : 0.34);  // unregistered: a thick red ring, clearly apart
-  v_ringColor = registered ? vec3(0.1) : vec3(0.85, 0.1, 0.1);
-  if (root) v_ringColor = vec3(0.0);
+  v_ringColor = registered ? mix(u_fg, vec3(0.5), 0.2) : vec3(0.85, 0.1, 0.1);
+  if (root) v_ringColor = u_fg;
   if ((state & 2) != 0) { v_ringColor = vec3(1.0, 0.35, 0.05); v_ring = 0.3; size *= 1.3; }
   if ((state & 1) != 0) { v_ringColor = vec3(1.0, 0.0, 0.85); v_ring = 0.34; size *= 1.45; }
   if ((state & 4) != 0) { v_ringColor = vec3(1.0, 0.85, 0.0); v_ring = 0.4; size *= 1.9; }
@@ -81,13 +82,14 @@ in vec3 v_fill;
 in float v_ring;
 in vec3 v_ringColor;
 in float v_hollow;
+uniform vec3 u_bg;
 out vec4 color;
 void main() {
   vec2 q = gl_PointCoord * 2.0 - 1.0;
   float r = length(q);
   if (r > 1.0) discard;
   float edge = clamp((1.0 - r) / max(fwidth(r), 1e-4), 0.0, 1.0);  // one-pixel soft rim
-  vec3 c = r > 1.0 - v_ring ? v_ringColor : (v_hollow > 0.5 ? vec3(1.0) : v_fill);
+  vec3 c = r > 1.0 - v_ring ? v_ringColor : (v_hollow > 0.5 ? u_bg : v_fill);
   color = vec4(c, edge);
 }`;
 
@@ -125,6 +127,10 @@ export class GraphRenderer {
   treeOnly = false;
   /** While panning/zooming a big graph, skip the (many) non-tree edges; the next still frame draws all. */
   interacting = false;
+  /** Background and foreground (0-1 RGB) of the theme in force; `dark` lightens the edges. */
+  bg: [number, number, number] = [1, 1, 1];
+  fg: [number, number, number] = [0, 0, 0];
+  dark = false;
   static readonly LOD_EDGES = 20000;
 
   constructor(readonly canvas: HTMLCanvasElement) {
@@ -253,7 +259,7 @@ export class GraphRenderer {
   draw(): void {
     const gl = this.gl;
     gl.viewport(0, 0, this.canvas.width, this.canvas.height);
-    gl.clearColor(1, 1, 1, 1);
+    gl.clearColor(this.bg[0], this.bg[1], this.bg[2], 1);
     gl.clear(gl.COLOR_BUFFER_BIT);
     gl.enable(gl.BLEND);
     gl.blendFunc(gl.SRC_ALPHA, gl.ONE_MINUS_SRC_ALPHA);
@@ -272,12 +278,14 @@ export class GraphRenderer {
       gl.drawArraysInstanced(gl.TRIANGLES, 0, 6, set.count);
     };
     const skipOther = this.interacting && (this.otherEdges?.count ?? 0) > GraphRenderer.LOD_EDGES;
-    if (!this.treeOnly && !skipOther) drawEdges(this.otherEdges, [0.4, 0.4, 0.45, 0.7]);
-    drawEdges(this.treeEdges, [0.2, 0.33, 0.55, 0.8]);
+    if (!this.treeOnly && !skipOther) drawEdges(this.otherEdges, this.dark ? [0.55, 0.55, 0.6, 0.6] : [0.4, 0.4, 0.45, 0.7]);
+    drawEdges(this.treeEdges, this.dark ? [0.45, 0.62, 0.9, 0.85] : [0.2, 0.33, 0.55, 0.8]);
     drawEdges(this.pathEdges, [1.0, 0.35, 0.05, 1.0]);
     common(this.nodeProg);
     gl.uniform1f(gl.getUniformLocation(this.nodeProg, "u_size"), this.nodeSize * (window.devicePixelRatio || 1));
     gl.uniform2f(gl.getUniformLocation(this.nodeProg, "u_range"), this.range[0], this.range[1]);
+    gl.uniform3fv(gl.getUniformLocation(this.nodeProg, "u_fg"), this.fg);
+    gl.uniform3fv(gl.getUniformLocation(this.nodeProg, "u_bg"), this.bg);
     gl.bindVertexArray(this.nodeVao);
     gl.drawArrays(gl.POINTS, 0, this.nNodes);
     gl.bindVertexArray(null);

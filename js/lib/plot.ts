@@ -1,6 +1,10 @@
 // Canvas helpers shared by the widgets: linear scales, axes, fast point rasterising into ImageData
 // (one typed-array write per pixel, so 50k points cost a few milliseconds even without a GPU),
-// and hit tests for brushing and lassoing.
+// and hit tests for brushing and lassoing. Colours come from the widget's theme (dom.ts readTheme).
+import { type Theme, cssRgb } from "./dom";
+
+const LIGHT: Theme = { bg: [255, 255, 255], fg: [34, 34, 34], fg2: [68, 68, 68], border: [153, 153, 153],
+  faded: [222, 222, 222], dark: false };
 
 export type Rect = { x: number; y: number; w: number; h: number };
 
@@ -97,11 +101,11 @@ export function context2d(c: HTMLCanvasElement): CanvasRenderingContext2D {
 
 export function drawAxes(
   ctx: CanvasRenderingContext2D, plot: Rect, xs: Scale, ys: Scale,
-  xLabel: string, yLabel: string, xTime = false, yTime = false,
+  xLabel: string, yLabel: string, xTime = false, yTime = false, theme: Theme = LIGHT,
 ): void {
   ctx.save();
-  ctx.strokeStyle = "#999";
-  ctx.fillStyle = "#444";
+  ctx.strokeStyle = cssRgb(theme.border);
+  ctx.fillStyle = cssRgb(theme.fg2);
   ctx.lineWidth = 1;
   ctx.font = "10px sans-serif";
   ctx.strokeRect(plot.x - 0.5, plot.y - 0.5, plot.w + 1, plot.h + 1);
@@ -129,7 +133,7 @@ export function drawAxes(
     ctx.stroke();
     ctx.fillText(formatTick(t, yTime, ys.d1 - ys.d0), plot.x - 6, py);
   }
-  ctx.fillStyle = "#222";
+  ctx.fillStyle = cssRgb(theme.fg);
   ctx.font = "11px sans-serif";
   ctx.textAlign = "center";
   ctx.textBaseline = "bottom";

@@ -3,7 +3,7 @@
 `ptl run IMAGES_DIR PROJECT_DIR` works on your own photos; `ptl run --demo DIR` first generates the synthetic
 pocket time-lapse into DIR/photos and runs on it into DIR/project. Every step is resumable: re-running after
 adding photos only does the new work. At the end it prints where every result is, then (with --lab) opens
-JupyterLab on the notebooks.
+JupyterLab on the notebooks, or (with --app) serves the exploration app on the project (`ptl app`).
 """
 
 from __future__ import annotations
@@ -41,6 +41,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lab", dest="lab", action="store_true", default=False,
                    help="open JupyterLab on the notebooks at the end")
     p.add_argument("--no-lab", dest="lab", action="store_false", help="stop after printing the results (default)")
+    p.add_argument("--app", action="store_true",
+                   help="serve the exploration app on the project at the end (`ptl app`, on 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="--app: port to serve on (default: ptl app's)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -65,6 +68,10 @@ def run(args: argparse.Namespace) -> int:
     print(report.summary())
     if report.failed:
         return 1
+    if getattr(args, "app", False):
+        from .app import DEFAULT_PORT, serve
+
+        return serve(report.project.root, port=args.port or DEFAULT_PORT)
     if args.lab:
         jupyter = shutil.which("jupyter")
         if not jupyter:

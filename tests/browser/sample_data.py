@@ -79,3 +79,53 @@ def make_project(root: Path, n: int = 60, n_images: int | None = None, seed: int
     project.write("catalog", catalog)
     project.write("labels", labels)
     return project
+
+
+def make_app_project(root: Path, n: int = 48, n_images: int | None = None, seed: int = 0,
+                     model: bool = False) -> Project:
+    """A project with every table the App shows: catalog + labels, a registration and its graph (a chain of
+    tree edges through the images in time order, the first image the reference), one panorama per session
+    (each session's primary photo on a 96x72 canvas), and with ``model`` a small random time-splatting export.
+
+    ``n_images`` limits the photo files written (thumbnails of the others are reported missing; the 10k
+    benchmark writes none).
+    """
+    project = make_project(root, n=n, n_images=n_images, seed=seed)
+    catalog = project.read("catalog").sort_values(["time", "image_id"]).reset_index(drop=True)
+    first = str(catalog["image"].iloc[0])
+    reg = pd.DataFrame({"image_id": catalog["image_id"], "image": catalog["image"], "session": catalog["session"],
+                        "is_primary": catalog["is_primary"], "registered": True, "reference": first,
+                        "hops": np.arange(len(catalog), dtype=np.int64), "component": 0})
+    for k, v in enumerate(np.eye(3).ravel()):
+        reg[f"h{k}"] = v
+    project.write("registration", reg)
+    ids = catalog["image_id"].to_numpy()
+    edges = pd.DataFrame({"image_id1": ids[:-1], "image_id2": ids[1:], "inliers": np.full(len(ids) - 1, 100),
+                          "in_tree": True})
+    project.graph_dir.mkdir(parents=True, exist_ok=True)
+    edges.to_parquet(project.graph_dir / "edges.parquet")
+    # one panorama per session: its primary's colours (the same recipe as write_images), fully covered
+    pano_dir = project.root / "panoramas"
+    pano_dir.mkdir(exist_ok=True)
+    rows = []
+    for session, g in catalog.groupby("session", sort=True):
+        k = int(g.index[0])
+        rgb = np.zeros((72, 96, 3), np.uint8)
+        rgb[..., 0] = (37 * k) % 256
+        rgb[..., 1] = np.linspace(0, 255, 96, dtype=np.uint8)[None, :]
+        rgb[..., 2] = 255 - (53 * k) % 256
+        name = f"panoramas/session_{int(session):06d}.jpg"
+        Image.fromarray(rgb).save(project.root / name, quality=92)
+        Image.fromarray(np.full((72, 96), 255, np.uint8)).save(project.root / name.replace(".jpg", "_alpha.png"))
+        rows.append({"session": int(session), "file": name, "alpha_file": name.replace(".jpg", "_alpha.png"),
+                     "time": g["time"].iloc[0], **{f"h{j}": v for j, v in enumerate(np.eye(3).ravel())},
+                     "width": 96, "height": 72, "settings_hash": "test", "n_images": len(g), "n_used": len(g),
+                     "primary": str(g["image"].iloc[0])})
+    project.write("panoramas", pd.DataFrame(rows))
+    if model:
+        from ptl_core.splat.export import write_export
+        from tests.test_widgets_scrubber import random_model
+
+        write_export(random_model(n_refl=300, n_shade=150, height=72, width=96, seed=seed),
+                     project.root / "splat" / "export")
+    return project
