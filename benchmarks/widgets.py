@@ -149,7 +149,7 @@ def measure_labeltool(ctx: BenchContext, n: int) -> dict:
 
     project = make_project(ctx.out_dir / f"lt_{n}", n=n, n_images=0)
     nb = ctx.lab.open_notebook(["from ptl_widgets import LabelTool",
-                                f"tool = LabelTool({str(project.root)!r}, page_size=48)\ntool"],
+                                f"tool = LabelTool({str(project.root)!r})\ntool"],
                                name=f"bench_labeltool_{n}.ipynb")
     nb.run_cell(0)
     ms = nb.run_cell(1, wait_for=".ptl-labeltool[data-rendered='1']", timeout_s=300)

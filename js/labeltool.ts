@@ -235,6 +235,7 @@ function render({ model, el }: RenderProps<LabelModel>) {
     const last = Math.min(Math.ceil(visible.length / cols),
       Math.ceil((scroller.scrollTop + scroller.clientHeight) / rowH) + OVERSCAN);
     const keep = new Set<string>();
+    const ordered: HTMLElement[] = [];
     for (let index = first * cols; index < Math.min(visible.length, last * cols); index++) {
       const t = visible[index];
       keep.add(t.key);
@@ -242,16 +243,14 @@ function render({ model, el }: RenderProps<LabelModel>) {
       if (!tile) {
         tile = makeTile(t);
         nodes.set(t.key, tile);
-        grid.append(tile);
       }
       fillTile(tile, t, index);
+      ordered.push(tile);
     }
-    for (const [key, tile] of nodes) {
-      if (!keep.has(key)) {
-        tile.remove();
-        nodes.delete(key);
-      }
-    }
+    for (const key of [...nodes.keys()]) if (!keep.has(key)) nodes.delete(key);
+    // the DOM in grid order (keyboard users and tests read it in that order); nodes kept are moved, not rebuilt
+    const kids = grid.children;
+    if (kids.length !== ordered.length || ordered.some((t, k) => kids[k] !== t)) grid.replaceChildren(...ordered);
     const what = model.get("group") === "session" ? "sessions" : "images";
     pageInfo.textContent = `${visible.length} ${what}` + (root.dataset.following ? " (the selection)" : "");
     root.dataset.tiles = String(nodes.size);

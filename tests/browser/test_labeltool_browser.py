@@ -37,7 +37,7 @@ def test_labeltool_tags_notes_undo_and_links(lab, tmp_path):
     ids = project.read("catalog").sort_values(["time", "image_id"])["image_id"].tolist()
     nb = lab.open_notebook([
         "from ptl_widgets import LabelTool, SampleExplorer",
-        f"root = {str(project.root)!r}\ntool = LabelTool(root, page_size=12)\ntool",
+        f"root = {str(project.root)!r}\ntool = LabelTool(root, height=300)\ntool",
         "tool2 = LabelTool(root, group='session')\ntool2",
     ])
     nb.run_all()
@@ -46,11 +46,20 @@ def test_labeltool_tags_notes_undo_and_links(lab, tmp_path):
     assert nb.cell_errors() == []
     first = page.locator(".ptl-labeltool").nth(0)
     second = page.locator(".ptl-labeltool").nth(1)
-    assert first.get_attribute("data-tiles") == "12" and first.get_attribute("data-total") == "24"
+    assert first.get_attribute("data-total") == "24"
     assert second.get_attribute("data-total") == "6"  # 24 images, 4 per session
+    # virtualised: only the rows in view (and two around) are in the page, each with its thumbnail
+    in_dom = int(first.get_attribute("data-tiles"))
+    assert 0 < in_dom < 24
     page.wait_for_function(
-        "() => document.querySelectorAll('.ptl-labeltool')[0].querySelectorAll('img[data-loaded]').length == 12",
+        f"() => document.querySelectorAll('.ptl-labeltool')[0].querySelectorAll('img[data-loaded]').length == {in_dom}",
         timeout=30_000)
+    # scrolling to the end brings the last tiles in (and their thumbnails), the first ones out
+    first.locator(".ptl-scroller").evaluate("el => { el.scrollTop = el.scrollHeight; }")
+    first.locator(f".ptl-tile[data-id='{ids[-1]}'] img[data-loaded]").wait_for(timeout=20_000)
+    assert first.locator(f".ptl-tile[data-id='{ids[0]}']").count() == 0
+    first.locator(".ptl-scroller").evaluate("el => { el.scrollTop = 0; }")
+    first.locator(f".ptl-tile[data-id='{ids[0]}']").wait_for(timeout=10_000)
 
     # click, shift-click: three tiles; the kernel sees exactly them
     tiles = first.locator(".ptl-tile")
@@ -65,16 +74,16 @@ def test_labeltool_tags_notes_undo_and_links(lab, tmp_path):
     page.wait_for_selector(".ptl-labeltool >> .ptl-tile.ptl-selected >> text=snow", timeout=10_000)
 
     # keyboard: right arrow moves to the 4th tile and selects it, "1" toggles quick tag 1 (snow) on it
-    first.locator(".ptl-tiles").press("ArrowRight")
+    first.locator(".ptl-scroller").press("ArrowRight")
     assert nb.wait_for("len(tool.selected_ids) == 1 and tool.selected_ids.tolist()") == [ids[3]]
-    first.locator(".ptl-tiles").press("1")
+    first.locator(".ptl-scroller").press("1")
     wait_disk(page, project, lambda d: sorted(d) == ids[:4])
 
     # a note, then undo it with ctrl+z
     first.locator(".ptl-note").fill("foggy morning")
     first.locator(".ptl-save-note").click()
     wait_disk(page, project, lambda d: d.get(ids[3]) == ("snow", "foggy morning"))
-    first.locator(".ptl-tiles").press("Control+z")
+    first.locator(".ptl-scroller").press("Control+z")
     wait_disk(page, project, lambda d: d.get(ids[3]) == ("snow", ""))
 
     # the second tool (sessions) follows: all 4 images of session 0 are tagged, none of session 1
