@@ -126,7 +126,8 @@ QUICKSTART = [
 Casual hand-held phone photos of one place, taken over months, become a registered panoramic time-lapse
 (paper *Pocket Time-Lapse*). This notebook runs the whole pipeline on the bundled demo data -- a synthetic
 street scene photographed in a few sessions over a year, with exact ground truth -- and shows each result:
-the samples in the **explorer**, the **alignment graph**, the **panoramas** and the **time-lapse** video.
+the samples in the **explorer**, the **alignment graph**, the **panoramas** and the **time-lapse** video,
+starting with the **App**, which puts them together.
 
 The same pipeline from a terminal: `ptl run --demo demo` (or `./demo.sh`). The next notebooks go deeper:
 `02_registration` (the alignment graph against the baselines), `03_explore_label_filter`,
@@ -134,6 +135,29 @@ The same pipeline from a terminal: `ptl run --demo demo` (or `./demo.sh`). The n
 """),
     *common(),
     code(ENV),
+    md("""
+## The app
+
+`App(project)` is the whole loop in one view: the **sample explorer** and the **label tool** side by side, the
+**alignment graph** and the **time-lapse player** (with the time-splatting scrubber where a model is trained)
+below. They share **one selection**: brush a pattern in the explorer and the same photos are selected in the
+grid, highlighted in the graph and listed as the player's steps; select in the grid or the graph and the others
+follow. Type a filter (`cloud_cover < 30 and 12 <= time_of_day <= 17`) in the box at the top, tag what you see
+(saved at once to `user_labels.parquet`, and shown in the explorer's histograms), press play.
+The same page outside JupyterLab: `ptl app PROJECT` (served by Voila on 127.0.0.1).
+"""),
+    code('''
+from ptl_widgets import App
+
+app = App(project)
+app
+'''),
+    code('''
+# The selection is one set of image ids, the same in every part, from Python as from the page.
+app.select("sun_altitude > 10 and cloud_cover < 50")
+print(f"{len(app.selected_ids)} photos selected; the player steps through "
+      f"{len(app.scrubber.steps)} sessions; the graph highlights {len(app.graph.selected_ids)} nodes")
+'''),
     md("""
 ## The samples
 
