@@ -43,9 +43,14 @@ DAY_TOD = ".ptl-app .ptl-scatter[data-x='day_of_year'][data-y='time_of_day']"
 READY = ".ptl-app[data-rendered='1'] .ptl-graph canvas[data-frames]"
 BOXES = [(45, 14.5, 185, 5.5), (95, 20.5, 305, 2.5), (5, 23.5, 355, 0.5), (125, 18.5, 245, 8.5)]
 
+MARK = """() => {
+  window.__ptlBrushT0 = performance.now();
+  window.__ptlFrames0 = Number(document.querySelector('.ptl-app .ptl-graph canvas').dataset.frames || 0);
+}"""
+
 WAIT_VIEWS = """([n]) => new Promise((resolve) => {
   const q = (s) => document.querySelector(s);
-  const frames0 = Number(q('.ptl-app .ptl-graph canvas').dataset.frames || 0);
+  const frames0 = window.__ptlFrames0;
   let views = null;
   const check = () => {
     const now = performance.now() - window.__ptlBrushT0;
@@ -75,6 +80,9 @@ def measure(lab, out_dir: Path, n: int, repeats: int) -> dict:
     build_s = nb.eval("(lambda t: (App(app.project), time.time() - t)[1])(time.time())", timeout_s=900)
     page = nb.page
     page.wait_for_timeout(1500)
+    # the kernel's side: when each part's selected_ids last changed (wall clock, shared with this process)
+    nb.execute("_changed = {}\nfor _w in app.parts:\n    _w.observe(lambda c: _changed.__setitem__(id(c['owner']),"
+               " time.time()), 'selected_ids')")
     views_ms, frame_ms, kernel_ms, ok = [], [], [], True
     for k in range(max(1, repeats)):
         x0, y0, x1, y1 = BOXES[k % len(BOXES)]
@@ -85,12 +93,14 @@ def measure(lab, out_dir: Path, n: int, repeats: int) -> dict:
         page.mouse.move(ax, ay)
         page.mouse.down()
         page.mouse.move(bx, by, steps=4)
-        page.evaluate("window.__ptlBrushT0 = performance.now()")
+        nb.execute("_changed.clear()")
+        page.evaluate(MARK)
         wall0 = time.time()
         page.mouse.up()
         views, frame = page.evaluate(WAIT_VIEWS, [expected])
-        nb.wait_for(f"all(len(w.selected_ids) == {expected} for w in app.parts)", timeout_s=300, interval_s=0.02)
-        kernel_ms.append((time.time() - wall0) * 1000)
+        nb.wait_for(f"all(len(w.selected_ids) == {expected} for w in app.parts) and len(_changed) == 5",
+                    timeout_s=300, interval_s=0.05)
+        kernel_ms.append((nb.eval("max(_changed.values())") - wall0) * 1000)
         ok &= views is not None and frame is not None
         if views is not None:
             views_ms.append(views)
