@@ -91,7 +91,7 @@ def test_webgl_render_matches_python_and_sliders_work(lab, tmp_path):
     page.click(".ptl-scrub button:has-text('day')")
     assert nb.wait_for(f"abs(s.time_ms - {t_before}) > 3600e3", timeout_s=30)
     page.click(".ptl-scrub button:has-text('day')")
-    assert page.inner_text(".ptl-scrub button >> nth=0").startswith("▶")
+    assert page.inner_text(".ptl-scrub button:has-text('day')").startswith("▶")
     page.wait_for_timeout(600)  # the last throttled update may still be on its way
     t_stop = nb.eval("s.time_ms")
     page.wait_for_timeout(1500)
