@@ -85,7 +85,7 @@ def pack_tags(image_ids: np.ndarray, labels: pd.DataFrame) -> tuple[dict, dict]:
 
 
 class LabelTool(ImageSelection, anywidget.AnyWidget):
-    """A paged thumbnail grid for tagging and annotating a project's images or sessions.
+    """A virtualised thumbnail grid for tagging and annotating a project's images or sessions.
 
     Parameters
     ----------

@@ -157,21 +157,23 @@ def test_widgets_follow_jupyterlab_dark_theme(lab, tmp_path):
     assert luminance(rgb(light["app_bg"])) > 0.8 and luminance(rgb(light["app_fg"])) < 0.3
     assert min(light["scatter"]) > 200 and min(light["graph"]) > 200
     page.evaluate("window.jupyterapp.commands.execute('apputils:change-theme', {theme: 'JupyterLab Dark'})")
-    page.wait_for_function("document.body.dataset.jpThemeLight === 'false'", timeout=30_000)
-    # the canvases redraw once the theme's stylesheet is in: wait for the explorer's background to darken
-    page.wait_for_function("""() => {
-      const c = document.querySelector('.ptl-app .ptl-scatter canvas.ptl-base');
-      return c.getContext('2d').getImageData(2, 2, 1, 1).data[0] < 100;
-    }""", timeout=15_000)
-    page.wait_for_timeout(500)  # the graph's next animation frame
-    dark = colours()
-    assert luminance(rgb(dark["app_bg"])) < 0.25, dark
-    assert luminance(rgb(dark["app_fg"])) > 0.6 and luminance(rgb(dark["tile_fg"])) > 0.5, dark
-    assert luminance(rgb(dark["panel_bg"])) < 0.25, dark
-    assert rgb(dark["app_bg"]) != rgb(light["app_bg"])
-    assert max(dark["scatter"]) < 100 and max(dark["graph"]) < 100, dark
-    nb.screenshot("app_dark", ".ptl-app")
-    page.evaluate("window.jupyterapp.commands.execute('apputils:change-theme', {theme: 'JupyterLab Light'})")
-    page.wait_for_function("document.body.dataset.jpThemeLight === 'true'", timeout=30_000)
+    try:
+        page.wait_for_function("document.body.dataset.jpThemeLight === 'false'", timeout=30_000)
+        # the canvases redraw once the theme's stylesheet is in: wait for the explorer's background to darken
+        page.wait_for_function("""() => {
+          const c = document.querySelector('.ptl-app .ptl-scatter canvas.ptl-base');
+          return c.getContext('2d').getImageData(2, 2, 1, 1).data[0] < 100;
+        }""", timeout=15_000)
+        page.wait_for_timeout(500)  # the graph's next animation frame
+        dark = colours()
+        assert luminance(rgb(dark["app_bg"])) < 0.25, dark
+        assert luminance(rgb(dark["app_fg"])) > 0.6 and luminance(rgb(dark["tile_fg"])) > 0.5, dark
+        assert luminance(rgb(dark["panel_bg"])) < 0.25, dark
+        assert rgb(dark["app_bg"]) != rgb(light["app_bg"])
+        assert max(dark["scatter"]) < 100 and max(dark["graph"]) < 100, dark
+        nb.screenshot("app_dark", ".ptl-app")
+    finally:  # the lab is shared by the tests that follow: give it back in its light theme
+        page.evaluate("window.jupyterapp.commands.execute('apputils:change-theme', {theme: 'JupyterLab Light'})")
+        page.wait_for_function("document.body.dataset.jpThemeLight === 'true'", timeout=30_000)
     assert real_errors(nb.console_errors) == []
     assert np.isfinite(nb.eval("app.render_ms"))
