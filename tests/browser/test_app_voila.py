@@ -89,7 +89,7 @@ def test_ptl_app_serves_the_linked_app(served, browser):
             ".ptl-app .ptl-labeltool .ptl-tile.ptl-selected", "els => els.map(e => e.dataset.id)"))
         assert tiles == expected
         page.wait_for_selector(f".ptl-app .ptl-graph[data-highlighted='{n}']", timeout=15_000)
-        page.wait_for_selector(f".ptl-app .ptl-scrub[data-steps]:not([data-steps='0'])", timeout=15_000)
+        page.wait_for_selector(".ptl-app .ptl-scrub[data-steps]:not([data-steps='0'])", timeout=15_000)
         # the page's kernel hears of it: the filter box's count follows the one selection
         page.wait_for_selector(f".ptl-app[data-selected='{n}']", timeout=15_000)
         page.screenshot(path=str(log.parent / "voila_brushed.png"), full_page=True)
