@@ -8,11 +8,17 @@ project folder, keeping ids stable across re-runs and never writing inside the i
 Capture time, in order of preference:
 
 1. EXIF ``DateTimeOriginal`` (+ ``SubSecTimeOriginal``) with ``OffsetTimeOriginal`` -> ``time_source='exif'``;
-   without an offset, the ``tz`` option gives one (``'exif+tz'``), else the time is taken as UTC
-   (``'exif-naive'``) and a warning says so.
+   without an offset, the ``tz`` option gives one (``'exif+tz'``); else, for a photo with GPS, the time zone at
+   its position (``timezonefinder``, offline) and that zone's offset on that date (``zoneinfo``, daylight saving
+   time included) -> ``'exif+gps-tz'``; else the time is taken as UTC (``'exif-naive'``) and a warning says so.
 2. A time stamp in the file name (``2024-11-20T14:45:52.jpeg``, ``20240501T120000.png``, ``IMG_20240501_120000``)
    -> ``'filename'``, localised with ``tz`` when given.
 3. The file's modification time -> ``'mtime'`` (flagged, since copies and downloads change it).
+
+What a real photo folder holds is handled file by file, and every file left out is named with its reason: other
+files (not an image), empty, truncated or corrupt images, photos over ``MAX_PHOTO_PIXELS`` (250 MP), byte-for-byte
+duplicates. File names with spaces or bytes that are not UTF-8 are ingested (``image`` writes such bytes as
+``\\xNN``, see ``ptl_core.project.image_name``). A folder with no photo at all is an error.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import hashlib
 import logging
 import os
 import re
+import threading
 from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -32,8 +39,9 @@ import numpy as np
 import pandas as pd
 from PIL import Image
 
-from .images import IMAGE_SUFFIXES, ImageReadError
-from .project import Project, ProjectError
+from .crashinfo import at
+from .images import IMAGE_SUFFIXES, MAX_PHOTO_PIXELS, ImageReadError
+from .project import Project, image_name
 
 log = logging.getLogger(__name__)
 
@@ -190,6 +198,29 @@ def _localise(naive: datetime, tz: ZoneInfo | None) -> tuple[pd.Timestamp, float
     return pd.Timestamp(aware).tz_convert("UTC"), offset.total_seconds() / 60.0
 
 
+_TZ_FINDER = None
+_TZ_LOCK = threading.Lock()
+
+
+def zone_at(lat: float, lon: float) -> ZoneInfo | None:
+    """The IANA time zone at a position (timezonefinder's offline polygons), or None (open sea, bad values)."""
+    global _TZ_FINDER
+    if not (np.isfinite(lat) and np.isfinite(lon) and -90 <= lat <= 90 and -180 <= lon <= 180):
+        return None
+    with _TZ_LOCK:  # one finder (it loads its polygons once); its queries are not thread-safe
+        if _TZ_FINDER is None:
+            from timezonefinder import TimezoneFinder
+
+            _TZ_FINDER = TimezoneFinder()
+        name = _TZ_FINDER.timezone_at(lng=float(lon), lat=float(lat))
+    if not name:
+        return None
+    try:
+        return ZoneInfo(name)
+    except (ZoneInfoNotFoundError, ValueError):
+        return None
+
+
 def read_metadata(path: str | os.PathLike, tz: ZoneInfo | None = None) -> dict:
     """Read one image's metadata and check that its pixels decode.
 
@@ -205,10 +236,15 @@ def read_metadata(path: str | os.PathLike, tz: ZoneInfo | None = None) -> dict:
             fmt = im.format or path.suffix.lstrip(".").upper()
             exif = im.getexif()
             raw_w, raw_h = im.size
+            if raw_w * raw_h > MAX_PHOTO_PIXELS:
+                raise ImageReadError(f"{path}: too large ({raw_w}x{raw_h}, {raw_w * raw_h / 1e6:.0f} MP; photos up "
+                                     f"to {MAX_PHOTO_PIXELS / 1e6:.0f} MP are read)")
             # Decode fully (at reduced scale for JPEG) so truncated files are caught at ingest.
             if fmt == "JPEG":
                 im.draft("RGB", (max(1, raw_w // 8), max(1, raw_h // 8)))
             im.load()
+    except ImageReadError:
+        raise
     except Exception as exc:
         kind = "not an image or corrupt" if not isinstance(exc, OSError) or "truncated" not in str(exc) else \
             "truncated image"
@@ -221,6 +257,8 @@ def read_metadata(path: str | os.PathLike, tz: ZoneInfo | None = None) -> dict:
         orientation = 1
     width, height = (raw_h, raw_w) if orientation in (5, 6, 7, 8) else (raw_w, raw_h)
 
+    lat = _dms_to_deg(gps.get(2), gps.get(1, "N")) if gps and 2 in gps else float("nan")
+    lon = _dms_to_deg(gps.get(4), gps.get(3, "E")) if gps and 4 in gps else float("nan")
     naive = parse_exif_datetime(ifd.get(_DATETIME_ORIGINAL), ifd.get(_SUBSEC_ORIGINAL))
     offset = parse_utc_offset(ifd.get(_OFFSET_ORIGINAL))
     if naive is None:  # some phones only fill IFD0 DateTime
@@ -233,6 +271,9 @@ def read_metadata(path: str | os.PathLike, tz: ZoneInfo | None = None) -> dict:
         elif tz is not None:
             time, offset = _localise(naive, tz)
             source = "exif+tz"
+        elif (gps_zone := zone_at(lat, lon)) is not None:
+            time, offset = _localise(naive, gps_zone)
+            source = "exif+gps-tz"
         else:
             time, offset = pd.Timestamp(naive, tz="UTC"), float("nan")
             source = "exif-naive"
@@ -246,8 +287,6 @@ def read_metadata(path: str | os.PathLike, tz: ZoneInfo | None = None) -> dict:
             offset = (time.tz_convert(tz).utcoffset() or timedelta(0)).total_seconds() / 60.0
         source = "mtime"
 
-    lat = _dms_to_deg(gps.get(2), gps.get(1, "N")) if gps and 2 in gps else float("nan")
-    lon = _dms_to_deg(gps.get(4), gps.get(3, "E")) if gps and 4 in gps else float("nan")
     alt = _ratio(gps.get(6)) if gps and 6 in gps else float("nan")
     if gps and gps.get(5) in (1, b"\x01") and not np.isnan(alt):
         alt = -alt
@@ -434,14 +473,33 @@ def ingest(images_dir: str | os.PathLike, project_dir: str | os.PathLike,
 
     Existing rows keep their ``image_id``; only new files are read. Files that cannot be ingested are listed in
     the report (each naming the file and the reason) and the rest are still ingested. Catalogued images no
-    longer on disk are kept and reported. Sessions are recomputed over the whole catalog.
+    longer on disk are kept and reported. Sessions are recomputed over the whole catalog, and the user labels
+    are pointed at their photos again (``ptl_core.user_labels.reattach_user_labels``).
+
+    Raises
+    ------
+    IngestError
+        When the image folder is missing or is a file, or when not one photo could be ingested (the message
+        says why: an empty folder, or every file skipped, with the reasons).
     """
     options = options or IngestOptions()
     tz = options.zone()
     images_dir = Path(images_dir).expanduser().resolve()
+    if images_dir.exists() and not images_dir.is_dir():
+        raise IngestError(f"{images_dir} is a file, not a folder (give the folder of photos)")
     if not images_dir.is_dir():
         raise IngestError(f"{images_dir}: image folder not found")
+    project_dir = Path(project_dir).expanduser()
+    if project_dir.exists() and not project_dir.is_dir():
+        raise IngestError(f"{project_dir.resolve()} is a file, not a folder (give a project folder)")
     project = Project.create(project_dir, images_dir)
+    with project.lock("ingest"):
+        return _ingest(images_dir, project, options, tz, progress)
+
+
+def _ingest(images_dir: Path, project: Project, options: IngestOptions, tz: ZoneInfo | None,
+            progress: bool) -> IngestReport:
+    from .user_labels import reattach_user_labels
 
     old = project.read("catalog") if project.has("catalog") else _empty_catalog()
     known = dict(zip(old["image"], old["sha1"], strict=True))
@@ -452,12 +510,12 @@ def ingest(images_dir: str | os.PathLike, project_dir: str | os.PathLike,
     present = set()
     todo: list[tuple[Path, str]] = []
     for f in files:
-        rel = f.relative_to(images_dir).as_posix()
+        rel = image_name(f.relative_to(images_dir).as_posix())  # names that are not UTF-8 written \xNN
         present.add(rel)
         if rel in known:
             continue
         if f.suffix.lower() not in IMAGE_SUFFIXES:
-            report.skipped.append(Skipped(rel, f"not an image file (suffix {f.suffix or 'none'!r})"))
+            report.skipped.append(Skipped(rel, f"not an image file (suffix {image_name(f.suffix) or 'none'!r})"))
             continue
         todo.append((f, rel))
     report.missing = sorted(set(known) - present)
@@ -467,13 +525,13 @@ def ingest(images_dir: str | os.PathLike, project_dir: str | os.PathLike,
     def work(item: tuple[Path, str]):
         f, rel = item
         try:
-            meta = read_metadata(f, tz)
+            meta = at(f"ingest: reading {rel!r}", read_metadata, f, tz)
             meta["sha1"] = file_sha1(f)
             return rel, meta, None
         except ImageReadError as exc:
             return rel, None, str(exc).replace(str(f), rel)
         except OSError as exc:
-            return rel, None, f"{rel}: cannot read ({exc})"
+            return rel, None, f"{rel}: cannot read ({exc.strerror or exc})"
 
     rows = []
     iterator: Iterable = todo
@@ -486,6 +544,7 @@ def ingest(images_dir: str | os.PathLike, project_dir: str | os.PathLike,
         iterator = results
         for rel, meta, err in iterator:
             if err:
+                err = image_name(err)
                 report.skipped.append(Skipped(rel, err.split(": ", 1)[-1] if err.startswith(rel) else err))
                 continue
             if meta["sha1"] in known_hashes:
@@ -504,6 +563,11 @@ def ingest(images_dir: str | os.PathLike, project_dir: str | os.PathLike,
     if naive:
         report.warnings.append(f"{len(naive)} images have an EXIF time without UTC offset (e.g. {naive[0]}); "
                                "taken as UTC: pass --tz ZONE to set their time zone")
+    by_gps = [r["image"] for r in rows if r["time_source"] == "exif+gps-tz"]
+    if by_gps:
+        report.warnings.append(f"{len(by_gps)} images have an EXIF time without UTC offset (e.g. {by_gps[0]}); "
+                               "their time zone comes from their GPS position (time_source 'exif+gps-tz'; "
+                               "--tz ZONE overrides)")
 
     next_id = int(old["image_id"].max()) + 1 if len(old) else 0
     new = pd.DataFrame(rows)
@@ -516,24 +580,30 @@ def ingest(images_dir: str | os.PathLike, project_dir: str | os.PathLike,
             _coerce(new[CATALOG_COLUMNS])
     else:
         cat = old.copy()
-    if len(cat):
-        roles = cat["image"].map(layout_role)
-        session, is_primary = assign_sessions(cat["time"], options.session_gap, roles=roles, names=cat["image"])
-        cat["session"] = session
-        cat["is_primary"] = is_primary
-        cat = cat.sort_values(["time", "image"], kind="stable").reset_index(drop=True)
-    cat = _coerce(cat) if len(cat) else _empty_catalog()
+    if cat.empty:
+        if not files:
+            raise IngestError(f"{images_dir}: no photos found (the folder and its sub-folders hold no files)")
+        reasons = "; ".join(str(s) for s in report.skipped[:5])
+        more = f" and {len(report.skipped) - 5} more" if len(report.skipped) > 5 else ""
+        raise IngestError(f"{images_dir}: no photo could be ingested; {len(report.skipped)} file(s) skipped: "
+                          f"{reasons}{more}")
+    roles = cat["image"].map(layout_role)
+    session, is_primary = assign_sessions(cat["time"], options.session_gap, roles=roles, names=cat["image"])
+    cat["session"] = session
+    cat["is_primary"] = is_primary
+    cat = cat.sort_values(["time", "image"], kind="stable").reset_index(drop=True)
+    cat = _coerce(cat)
     project.write("catalog", cat)
     project.update_meta(session_gap=options.session_gap, tz=options.tz)
     report.catalog = cat
     report.added = len(new)
     report.kept = len(old)
+    reattached = reattach_user_labels(project, cat, previous=old if len(old) else None)
+    report.warnings.extend(reattached.messages)
     return report
 
 
 def load_catalog(project: Project | str | os.PathLike) -> pd.DataFrame:
     """Read a project's catalog (ProjectError naming the file when missing)."""
     project = project if isinstance(project, Project) else Project(project)
-    if not project.has("catalog"):
-        raise ProjectError(f"{project.path('catalog')}: no catalog; run `ptl ingest IMAGES_DIR {project.root}`")
     return project.read("catalog")

@@ -2,15 +2,20 @@
 
 Each step lives in ``ptl_core.commands.<name>`` and exposes ``configure(parser)`` and ``run(args) -> int``;
 this module only dispatches, so adding a step never touches another step's code.
-Errors print as one line (``ptl: error: ...``) unless ``--debug`` is given.
+Errors print as one line (``ptl STEP: error: ...``) unless ``--debug`` is given. ``faulthandler`` is on, so a
+crash inside a native library (an abort or a segfault, which Python cannot catch) still prints the Python stack
+of every thread, with the step and the file it was on (``ptl_core.crashinfo`` breadcrumbs).
 """
 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import importlib
 import logging
 import sys
+
+from .crashinfo import at
 
 # name -> (module, one-line help); the order is the pipeline's order.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -47,8 +52,19 @@ def build_parser(available_only: bool = True) -> argparse.ArgumentParser:
     return parser
 
 
+def _enable_faulthandler() -> None:
+    """Dump every thread's Python stack on SIGSEGV, SIGFPE, SIGABRT, SIGBUS and SIGILL (to stderr)."""
+    if faulthandler.is_enabled():
+        return
+    try:
+        faulthandler.enable(file=sys.stderr, all_threads=True)
+    except (AttributeError, ValueError, OSError):  # stderr without a file descriptor (some notebook front ends)
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    _enable_faulthandler()
     debug = "--debug" in argv
     logging.basicConfig(level=logging.DEBUG if debug else logging.INFO, format="%(message)s")
     for noisy in ("matplotlib", "PIL", "urllib3", "numba"):
@@ -59,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return int(args._run(args) or 0)
+        return int(at(args.command, args._run, args) or 0)
     except KeyboardInterrupt:
         print("ptl: interrupted", file=sys.stderr)
         return 130

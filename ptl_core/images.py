@@ -16,6 +16,13 @@ try:  # HEIC/HEIF support is optional at import time so a broken libheif never b
 except Exception:  # pragma: no cover - depends on the platform wheel
     HEIF_AVAILABLE = False
 
+# Phones write 50-200 megapixel photos now. Pillow refuses images over 2 x MAX_IMAGE_PIXELS (default ~179 MP) as
+# "decompression bombs"; photos up to MAX_PHOTO_PIXELS are read (large JPEGs decoded at a reduced scale where a
+# smaller size is asked for), and ingest names larger files as too large instead of reading them.
+MAX_PHOTO_PIXELS = 250_000_000
+if Image.MAX_IMAGE_PIXELS is not None and Image.MAX_IMAGE_PIXELS < MAX_PHOTO_PIXELS:
+    Image.MAX_IMAGE_PIXELS = MAX_PHOTO_PIXELS
+
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".heic", ".heif", ".tif", ".tiff", ".webp"}
 HEIF_SUFFIXES = {".heic", ".heif"}
 
@@ -29,11 +36,18 @@ def is_image_name(path: str | os.PathLike) -> bool:
     return Path(path).suffix.lower() in IMAGE_SUFFIXES
 
 
-def open_upright(path: str | os.PathLike) -> Image.Image:
-    """Open an image with PIL, fully decoded and rotated upright by its EXIF Orientation."""
+def open_upright(path: str | os.PathLike, max_size: int | None = None) -> Image.Image:
+    """Open an image with PIL, fully decoded and rotated upright by its EXIF Orientation.
+
+    With ``max_size``, a JPEG is decoded at the smallest of 1/1, 1/2, 1/4, 1/8 scale whose longer side is still at
+    least ``max_size`` (the decoder's own reduction: a 200 MP photo never needs its full 600 MB of pixels).
+    """
     path = Path(path)
     try:
         with Image.open(path) as im:
+            if max_size is not None and im.format == "JPEG" and max(im.size) > max_size:
+                scale = max_size / max(im.size)
+                im.draft("RGB", (max(1, int(im.width * scale)), max(1, int(im.height * scale))))
             im.load()  # force a full decode so truncated files fail here, not later
             return ImageOps.exif_transpose(im)
     except FileNotFoundError:
@@ -52,7 +66,7 @@ def read_image(path: str | os.PathLike, max_size: int | None = None) -> np.ndarr
     max_size : int, optional
         If given, downscale (area interpolation) so the longer side is at most this many pixels.
     """
-    im = open_upright(path)
+    im = open_upright(path, max_size)
     if im.mode != "RGB":
         im = im.convert("RGB")
     if max_size is not None and max(im.size) > max_size:

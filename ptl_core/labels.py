@@ -14,6 +14,7 @@ recomputing them never touches what a person wrote.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import socket
@@ -24,7 +25,8 @@ import numpy as np
 import pandas as pd
 
 from .catalog import load_catalog
-from .project import Project, ProjectError, atomic_write_parquet
+from .options import require
+from .project import Project, ProjectError, atomic_write_parquet, writes_project
 
 log = logging.getLogger(__name__)
 
@@ -322,11 +324,30 @@ def cloud_cover(sessions: pd.DataFrame, cache_dir: str | os.PathLike, opts: Weat
 
 @dataclass
 class LabelOptions:
-    """Options of the labels step (position fallback and weather source)."""
+    """Options of the labels step (position fallback and weather source).
+
+    ``lat`` (-90..90) and ``lon`` (-180..180) are checked when the options are made: NaN, infinity or a value out
+    of range raises ValueError naming the option.
+    """
 
     lat: float | None = None
     lon: float | None = None
     weather: WeatherOptions = field(default_factory=WeatherOptions)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first option with a bad value."""
+        for name, limit in (("lat", 90.0), ("lon", 180.0)):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            try:
+                ok = bool(np.isfinite(float(v)) and -limit <= float(v) <= limit)
+            except (TypeError, ValueError):
+                ok = False
+            require(ok, self, name, f"a number from -{limit:g} to {limit:g} (degrees)")
 
 
 def compute_labels(catalog: pd.DataFrame, cache_dir: str | os.PathLike, options: LabelOptions | None = None
@@ -372,10 +393,63 @@ class LabelReport:
                                        f"cloud cover for {n_cloud}"])
 
 
+@writes_project("labels")
 def label_project(project: Project | str | os.PathLike, options: LabelOptions | None = None) -> LabelReport:
-    """Compute and write ``labels.parquet`` for a project (user labels are a separate table, untouched)."""
+    """Compute and write ``labels.parquet`` for a project (user labels are a separate table, untouched).
+
+    The weather source is remembered: a ``weather_file`` given once is written into ``project.json`` and used
+    again by a later run that names none. A re-run never replaces a known cloud cover with an unknown one: where
+    the weather source gives nothing this time (offline, no file), the earlier value and its ``cloud_source``
+    are kept, and the summary says for how many images.
+    """
     project = project if isinstance(project, Project) else Project(project)
+    options = options or LabelOptions()
+    options.validate()
     catalog = load_catalog(project)
+    if catalog.empty:
+        raise ProjectError(f"{project.path('catalog')}: the catalog is empty; run `ptl ingest` on a folder of "
+                           "photos first")
+    meta = project.meta()
+    given = options.weather.weather_file
+    remembered = meta.get("weather_file")
+    pre = []
+    if given is None and remembered:
+        if Path(remembered).is_file():
+            options = dataclasses.replace(options, weather=dataclasses.replace(options.weather,
+                                                                               weather_file=remembered))
+            pre.append(f"weather: using {remembered}, the weather file given before (project.json)")
+        else:
+            pre.append(f"weather: the weather file given before, {remembered}, is gone; pass --weather-file again")
     labels, notes = compute_labels(catalog, project.weather_dir, options)
+    notes = pre + notes
+    old = _earlier_labels(project)
+    if old is not None:
+        prev = old.set_index("image_id")
+        ids = labels["image_id"]
+        lost = labels["cloud_cover"].isna().to_numpy() & ids.isin(prev.index[prev["cloud_cover"].notna()]).to_numpy()
+        if lost.any():
+            labels.loc[lost, "cloud_cover"] = ids[lost].map(prev["cloud_cover"]).to_numpy(float)
+            labels.loc[lost, "cloud_source"] = ids[lost].map(prev["cloud_source"]).astype(str).to_numpy()
+            notes.append(f"weather: kept the known cloud cover of {int(lost.sum())} images from the earlier labels "
+                         "(this run's weather source gave none for them)")
     project.write("labels", labels)
+    sources = labels["cloud_source"].value_counts()
+    updates = {"weather_source": str(sources.index[0]) if len(sources) else "none"}
+    if given is not None:
+        updates["weather_file"] = str(Path(given).expanduser().resolve())
+    project.update_meta(**updates)
     return LabelReport(labels, notes)
+
+
+def _earlier_labels(project: Project) -> pd.DataFrame | None:
+    """The labels table written before, when there is a readable one with cloud cover."""
+    if not project.has("labels"):
+        return None
+    try:
+        old = project.read("labels")
+    except ProjectError as exc:
+        log.warning("%s; computing the labels anew", exc)
+        return None
+    if not {"image_id", "cloud_cover", "cloud_source"} <= set(old.columns):
+        return None
+    return old

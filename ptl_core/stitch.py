@@ -60,7 +60,14 @@ from .homography import (
     normalize,
 )
 from .images import ImageReadError, linear_to_srgb, read_image, srgb_to_linear
-from .project import Project, ProjectError, as_project, atomic_write_bytes, atomic_write_parquet
+from .project import (
+    Project,
+    ProjectError,
+    as_project,
+    atomic_write_bytes,
+    atomic_write_parquet,
+    writes_project,
+)
 
 log = logging.getLogger(__name__)
 
@@ -635,6 +642,7 @@ class StitchReport:
     stitched: list[int] = field(default_factory=list)
     up_to_date: list[int] = field(default_factory=list)
     failed: dict[int, str] = field(default_factory=dict)
+    kept: list[int] = field(default_factory=list)  # failed now, the earlier panorama kept
     unregistered: list[int] = field(default_factory=list)
     skipped_images: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
@@ -751,6 +759,7 @@ class Stitcher:
         return self.canvas.make(reference_size, quads)
 
     # -- the project ----------------------------------------------------------------
+    @writes_project("stitch")
     def run(self, project: Project | str | os.PathLike, sessions: Sequence[int] | None = None,
             force: bool = False, progress: bool = True,
             on_session: Callable[[int, Panorama], None] | None = None) -> StitchReport:
@@ -788,6 +797,9 @@ class Stitcher:
         if ref_rows.empty:
             raise ProjectError(f"reference image {ref_name} is not in {project.path('registration')}")
         ref_size = _image_size(project, next(ref_rows.itertuples()))
+        if not project.image_path(ref_name).is_file():
+            notes.append(f"warning: the reference image {ref_name} is no longer on disk (deleted after "
+                         "registration?): the canvas keeps its frame; run `ptl register` again to choose another")
         canvas = self.make_canvas(table.assign(registered=table.index.isin(reg_ok.index)), ref_size, project)
         report = StitchReport(canvas, notes=notes)
         if self.undistorter.active:
@@ -842,9 +854,15 @@ class Stitcher:
                 try:
                     pano, info = self._stitch_rows(project, g, canvas, report)
                 except (StitchError, ImageReadError, CalibrationError) as exc:
-                    report.failed[s] = str(exc)
-                    if rows.pop(s, None) is not None:
-                        dirty += 1
+                    if prev is not None and (project.root / prev["file"]).exists() \
+                            and (project.root / prev["alpha_file"]).exists():
+                        # a good panorama from an earlier run stays (in the table too) until one replaces it
+                        report.failed[s] = f"{exc} (kept the earlier panorama {prev['file']})"
+                        report.kept.append(s)
+                    else:
+                        report.failed[s] = str(exc)
+                        if rows.pop(s, None) is not None:
+                            dirty += 1
                     continue
                 write_panorama(pano, project.root / color_rel, project.root / alpha_rel, self.output)
                 rows[s] = {"session": s, "file": color_rel, "alpha_file": alpha_rel, "time": info["time"],
@@ -918,6 +936,7 @@ def stitch_project(project: Project | str | os.PathLike, stitcher: Stitcher | No
 def panorama_table(project: Project | str | os.PathLike) -> pd.DataFrame:
     """``panoramas.parquet`` sorted by time, with a clear error when it is missing."""
     project = as_project(project)
+    project.check_folder()
     if not project.has("panoramas"):
         raise ProjectError(f"{project.path('panoramas')}: no panoramas yet; run `ptl stitch {project.root}` first")
     df = project.read("panoramas")

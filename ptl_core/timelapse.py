@@ -21,6 +21,7 @@ time-of-day and day-of-year windows, tags) into such an expression.
 from __future__ import annotations
 
 import logging
+import math
 import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -30,13 +31,15 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from .project import Project, ProjectError, as_project, atomic_path
+from .options import require
+from .project import Project, ProjectError, as_project, atomic_path, check_output_path
 from .stitch import as_linear, linear_to_srgb8, panorama_table, read_panorama
 
 log = logging.getLogger(__name__)
 
 VIDEO_SUFFIXES = {".mp4": "libx264", ".webm": "libvpx-vp9"}
 IMAGE_SUFFIXES = {".gif", ".webp"}
+MIN_WIDTH = 16  # pixels: below this a video is a smudge (and H.264 needs even sizes of at least 2)
 # Cloud cover (percent) at or below which a sample counts as sunny: 2 oktas, "few clouds" in METAR terms.
 SUNNY_CLOUD_COVER = 25.0
 
@@ -248,6 +251,22 @@ class TimelapseOptions:
     quality: int = 8
     background: tuple[int, int, int] = (0, 0, 0)
 
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first option with a bad value."""
+        require(isinstance(self.fps, (int, float)) and math.isfinite(self.fps) and self.fps > 0, self, "fps",
+                "a positive number of frames per second")
+        require(self.width is None or (isinstance(self.width, int) and self.width >= MIN_WIDTH), self, "width",
+                f"a frame width of at least {MIN_WIDTH} pixels")
+        require(self.spacing in ("session", "even"), self, "spacing", "'session' or 'even'")
+        require(self.n_frames is None or self.n_frames >= 1, self, "n_frames", "at least one frame")
+        require(isinstance(self.smooth, str) or self.smooth >= 0, self, "smooth",
+                "a width >= 0 (sessions) or a duration such as 3D")
+        require(0 <= self.quality <= 10, self, "quality", "0..10")
+        require(self.max_members >= 1, self, "max_members", "at least 1")
+
 
 def output_size(canvas_w: int, canvas_h: int, width: int | None, even: bool) -> tuple[int, int]:
     """Frame size for the canvas aspect ratio at ``width``; rounded to even numbers when ``even``."""
@@ -394,10 +413,12 @@ def make_timelapse(project: Project | str | os.PathLike, out: str | os.PathLike,
     """
     project = as_project(project)
     options = options or TimelapseOptions()
+    options.validate()
     out = Path(out).expanduser()
     suffix = out.suffix.lower()
     if suffix not in VIDEO_SUFFIXES and suffix not in IMAGE_SUFFIXES:
         raise TimelapseError(f"{out}: unknown time-lapse format {suffix or '(none)'}; use .mp4, .webm, .gif or .webp")
+    check_output_path(out)
     panos = select_panoramas(project, where)
     if panos.empty:
         raise TimelapseError("no panorama matches the selection" + (f" {where!r}" if where else ""))

@@ -1,13 +1,19 @@
 """People's tags and notes per image: ``PROJECT/user_labels.parquet``.
 
 One row per image that has a tag or a note: ``image_id`` (int64), ``tags`` (str, comma-separated, sorted,
-no repeats), ``note`` (str) and ``updated`` (UTC timestamp of the last change). Nothing recomputes this
+no repeats), ``note`` (str) and ``updated`` (UTC timestamp of the last change), and the photo's identity,
+``image`` (its path relative to the image folder) and ``sha1`` (its content hash). Nothing recomputes this
 table; it is written only by people (the LabelTool widget or these functions), so it is guarded closely:
 
 - every write is atomic (a temporary file renamed over the table), so a crash never leaves half a table;
-- every change is a read-modify-write under an exclusive lock file, so two widgets or processes editing
-  the same project never lose each other's changes;
-- a table that cannot be read raises ``UserLabelsError`` naming the file, and is never overwritten.
+- every change is a read-modify-write under the project's user-label lock (``Project.lock``), so two widgets or
+  processes editing the same project never lose each other's changes;
+- a table that cannot be read raises ``UserLabelsError`` naming the file, and is never overwritten;
+- tags follow the photo, not a row number: after a rebuilt catalog or a re-ingest that gives photos other ids,
+  ``reattach_user_labels`` (run by ingest) finds each row's photo again by ``sha1``, else by ``image``, and moves
+  the row to its new ``image_id``. A row whose photo is not in the catalog any more is kept with ``image_id``
+  -1 (and re-attached when the photo comes back); nothing a person wrote is dropped. Tables written before these
+  columns existed get them filled in from the catalog the ids referred to.
 
 Tag names are normalised to lower case with runs of other characters replaced by ``_`` (``"Snow day"`` ->
 ``"snow_day"``), so each tag is a valid ``tag_<name>`` column of ``ptl_core.filters.sample_table`` and the
@@ -16,13 +22,12 @@ same word typed twice is one tag.
 
 from __future__ import annotations
 
-import fcntl
 import io
 import os
 import re
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +36,10 @@ import pandas as pd
 from .project import Project, ProjectError, as_project, atomic_write_parquet
 
 USER_LABEL_COLUMNS = ["image_id", "tags", "note", "updated"]
+IDENTITY_COLUMNS = ["image", "sha1"]
+DETACHED = -1  # image_id of a row whose photo is not in the catalog now
 LOCK_NAME = ".user_labels.lock"
+LOCK_TIMEOUT_S = 60.0
 
 
 class UserLabelsError(ProjectError):
@@ -64,6 +72,8 @@ def empty_user_labels() -> pd.DataFrame:
         "tags": pd.Series(dtype="object"),
         "note": pd.Series(dtype="object"),
         "updated": pd.Series(dtype="datetime64[ns, UTC]"),
+        "image": pd.Series(dtype="object"),
+        "sha1": pd.Series(dtype="object"),
     })
 
 
@@ -72,7 +82,10 @@ def _path(project: Project) -> Path:
 
 
 def validate_user_labels(df: pd.DataFrame, source: str = "user labels") -> pd.DataFrame:
-    """Check the columns and types and normalise tags; UserLabelsError naming ``source`` if malformed."""
+    """Check the columns and types and normalise tags; UserLabelsError naming ``source`` if malformed.
+
+    A table without the identity columns (written before they existed) gets them empty.
+    """
     missing = [c for c in USER_LABEL_COLUMNS if c not in df.columns]
     if missing:
         raise UserLabelsError(f"{source}: missing column(s) {', '.join(missing)} "
@@ -83,17 +96,31 @@ def validate_user_labels(df: pd.DataFrame, source: str = "user labels") -> pd.Da
         raise UserLabelsError(f"{source}: image_id is not numeric ({exc})") from exc
     if ids.isna().any() or not np.array_equal(ids.to_numpy(), ids.to_numpy().astype(np.int64)):
         raise UserLabelsError(f"{source}: image_id must be whole numbers without gaps")
+
+    def text(col: str) -> np.ndarray:
+        if col not in df.columns:
+            return np.full(len(df), "", dtype=object)
+        return df[col].fillna("").astype(str).to_numpy(dtype=object)
+
     out = pd.DataFrame({
         "image_id": ids.astype("int64").to_numpy(),
         "tags": [format_tags(parse_tags(t)) for t in df["tags"]],
-        "note": df["note"].fillna("").astype(str).to_numpy(),
+        "note": text("note"),
         "updated": pd.to_datetime(df["updated"], utc=True).to_numpy(),
+        "image": text("image"),
+        "sha1": text("sha1"),
     })
     out["updated"] = pd.to_datetime(out["updated"], utc=True)
-    if out["image_id"].duplicated().any():
-        dup = out.loc[out["image_id"].duplicated(), "image_id"].iloc[0]
+    attached = out["image_id"] >= 0
+    if out.loc[attached, "image_id"].duplicated().any():
+        dup = out.loc[attached & out["image_id"].duplicated(), "image_id"].iloc[0]
         raise UserLabelsError(f"{source}: image_id {dup} appears more than once")
     return out
+
+
+def attached(table: pd.DataFrame) -> pd.DataFrame:
+    """The rows whose photo is in the catalog (``image_id`` >= 0)."""
+    return table[table["image_id"] >= 0]
 
 
 def read_user_labels(project: Project | str | os.PathLike) -> pd.DataFrame:
@@ -129,15 +156,26 @@ def write_user_labels(project: Project | str | os.PathLike, df: pd.DataFrame) ->
 
 @contextmanager
 def locked(project: Project | str | os.PathLike) -> Iterator[None]:
-    """Hold the project's exclusive user-label lock (between processes too) for a read-modify-write."""
+    """Hold the project's user-label lock (between threads and processes, on every platform) for a
+    read-modify-write; waits up to ``LOCK_TIMEOUT_S`` seconds for another writer."""
     project = as_project(project)
     project.root.mkdir(parents=True, exist_ok=True)
-    with open(project.root / LOCK_NAME, "a+") as f:
-        fcntl.flock(f.fileno(), fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+    with project.lock("edit user labels", scope="user_labels", timeout=LOCK_TIMEOUT_S):
+        yield
+
+
+def _identities(project: Project, ids) -> dict[int, tuple[str, str]]:
+    """image_id -> (image, sha1) from the catalog ({} without one)."""
+    if not project.has("catalog"):
+        return {}
+    try:
+        cat = project.read("catalog")
+    except ProjectError:
+        return {}
+    cat = cat[cat["image_id"].isin(list(ids))]
+    images = cat["image"] if "image" in cat else pd.Series("", index=cat.index)
+    hashes = cat["sha1"] if "sha1" in cat else pd.Series("", index=cat.index)
+    return {int(i): (str(im), str(h)) for i, im, h in zip(cat["image_id"], images, hashes, strict=True)}
 
 
 @dataclass(frozen=True)
@@ -153,17 +191,25 @@ class LabelEdit:
     table: pd.DataFrame
 
 
-def _apply(table: pd.DataFrame, changes: dict[int, tuple[set[str], str]], stamp: pd.Timestamp) -> pd.DataFrame:
-    """``table`` with the rows of ``changes`` (image_id -> (tags, note)) replaced."""
-    rows = [{"image_id": i, "tags": format_tags(t), "note": n, "updated": stamp} for i, (t, n) in changes.items()]
+def _apply(table: pd.DataFrame, changes: dict[int, tuple[set[str], str]], stamp: pd.Timestamp,
+           identity: dict[int, tuple[str, str]] | None = None) -> pd.DataFrame:
+    """``table`` with the attached rows of ``changes`` (image_id -> (tags, note)) replaced."""
+    identity = identity or {}
+    known = {int(r.image_id): (r.image, r.sha1) for r in attached(table).itertuples()}
+    rows = []
+    for i, (t, n) in changes.items():
+        image, sha1 = identity.get(i) or known.get(i) or ("", "")
+        rows.append({"image_id": i, "tags": format_tags(t), "note": n, "updated": stamp, "image": image,
+                     "sha1": sha1})
     if not rows:
         return table
     changed = pd.DataFrame(rows)
-    return pd.concat([table[~table["image_id"].isin(changed["image_id"])], changed], ignore_index=True)
+    keep = ~(table["image_id"].isin(changed["image_id"]) & (table["image_id"] >= 0))
+    return pd.concat([table[keep], changed], ignore_index=True)
 
 
 def _current(table: pd.DataFrame) -> dict[int, tuple[set[str], str]]:
-    return {int(r.image_id): (set(parse_tags(r.tags)), str(r.note)) for r in table.itertuples()}
+    return {int(r.image_id): (set(parse_tags(r.tags)), str(r.note)) for r in attached(table).itertuples()}
 
 
 def edit_user_labels(project: Project | str | os.PathLike, image_ids: Iterable[int],
@@ -194,7 +240,7 @@ def edit_user_labels(project: Project | str | os.PathLike, image_ids: Iterable[i
     stamp = pd.Timestamp.now(tz="UTC") if now is None else pd.Timestamp(now).tz_convert("UTC")
     with locked(project):
         table = read_user_labels(project)  # raises (and writes nothing) if the file is damaged
-        before = table[table["image_id"].isin(ids)].copy()
+        before = attached(table)[attached(table)["image_id"].isin(ids)].copy()
         current = _current(before)
         changes = {}
         for image_id in ids.tolist():
@@ -204,7 +250,7 @@ def edit_user_labels(project: Project | str | os.PathLike, image_ids: Iterable[i
             if new_tags != tags or new_note != old_note:
                 changes[image_id] = (new_tags, new_note)
         if changes:
-            write_user_labels(project, _apply(table, changes, stamp))
+            write_user_labels(project, _apply(table, changes, stamp, _identities(project, changes)))
             table = read_user_labels(project)
     return LabelEdit(ids, add_set, remove_set, note, before, table)
 
@@ -222,7 +268,7 @@ def undo_user_labels(project: Project | str | os.PathLike, edit: LabelEdit,
     old = _current(edit.before)
     with locked(project):
         table = read_user_labels(project)
-        current = _current(table[table["image_id"].isin(edit.image_ids)])
+        current = _current(attached(table)[attached(table)["image_id"].isin(edit.image_ids)])
         changes = {}
         for image_id in edit.image_ids.tolist():
             old_tags, old_note = old.get(image_id, (set(), ""))
@@ -232,5 +278,110 @@ def undo_user_labels(project: Project | str | os.PathLike, edit: LabelEdit,
             if new_tags != tags or new_note != cur_note:
                 changes[image_id] = (new_tags, new_note)
         if changes:
-            write_user_labels(project, _apply(table, changes, stamp))
+            write_user_labels(project, _apply(table, changes, stamp, _identities(project, changes)))
         return read_user_labels(project)
+
+
+@dataclass
+class ReattachReport:
+    """What :func:`reattach_user_labels` did; ``messages`` name each photo concerned."""
+
+    moved: int = 0
+    detached: list[str] = field(default_factory=list)
+    returned: int = 0
+    filled: int = 0
+    merged: int = 0
+    messages: list[str] = field(default_factory=list)
+
+
+def _describe(image: str, sha1: str, image_id: int) -> str:
+    return image or (f"sha1 {sha1[:12]}" if sha1 else f"image_id {image_id}")
+
+
+def reattach_user_labels(project: Project | str | os.PathLike, catalog: pd.DataFrame,
+                         previous: pd.DataFrame | None = None) -> ReattachReport:
+    """Point every user-label row at its photo in ``catalog`` again (see the module docstring).
+
+    Parameters
+    ----------
+    project : path or Project
+    catalog : DataFrame
+        The catalog as it is now (``image_id``, ``image``, ``sha1``).
+    previous : DataFrame, optional
+        The catalog the table's ids referred to until now (before a re-ingest); fills the identity of rows
+        written before the identity columns existed. Without it, such rows keep their ids as they are.
+
+    Returns
+    -------
+    ReattachReport
+        Rows moved to new ids, rows whose photo is gone (kept, ``image_id`` -1), rows given back their photo.
+    """
+    project = as_project(project)
+    report = ReattachReport()
+    if not project.has("user_labels"):
+        return report
+    with locked(project):
+        table = read_user_labels(project)
+        if table.empty:
+            return report
+        by_sha = {str(h): int(i) for i, h in zip(catalog["image_id"], catalog["sha1"], strict=True) if str(h)}
+        by_image = {str(im): int(i) for i, im in zip(catalog["image_id"], catalog["image"], strict=True)}
+        prev = {}
+        if previous is not None and len(previous):
+            prev = {int(i): (str(im), str(h))
+                    for i, im, h in zip(previous["image_id"], previous["image"], previous["sha1"], strict=True)}
+        now_ids = set(by_image.values())
+        out = table.copy()
+        for k, row in table.iterrows():
+            image_id, image, sha1 = int(row["image_id"]), str(row["image"]), str(row["sha1"])
+            if not image and not sha1:
+                if image_id in prev:
+                    image, sha1 = prev[image_id]
+                    report.filled += 1
+                elif previous is None and image_id in now_ids:
+                    continue  # an older table and no earlier catalog to check it against: keep the id
+                out.loc[k, ["image", "sha1"]] = [image, sha1]
+            new_id = by_sha.get(sha1) if sha1 else None
+            if new_id is None and image:
+                new_id = by_image.get(image)
+            if new_id is None:
+                new_id = image_id if (not image and not sha1 and image_id in now_ids) else DETACHED
+            if new_id == image_id:
+                continue
+            out.loc[k, "image_id"] = new_id
+            what = _describe(image, sha1, image_id)
+            if new_id == DETACHED:
+                report.detached.append(what)
+                report.messages.append(f"user labels: tags of {what} kept, but the photo is not in the catalog "
+                                       f"any more (row kept with image_id {DETACHED})")
+            elif image_id == DETACHED:
+                report.returned += 1
+                report.messages.append(f"user labels: tags of {what} attached again (image_id {new_id})")
+            else:
+                report.moved += 1
+        out = _merge_rows(out, report)
+        if report.moved:
+            report.messages.insert(0, f"user labels: {report.moved} row(s) followed their photo to a new image_id")
+        if report.moved or report.detached or report.returned or report.filled or report.merged:
+            write_user_labels(project, out)
+    return report
+
+
+def _merge_rows(table: pd.DataFrame, report: ReattachReport) -> pd.DataFrame:
+    """Rows that now point at the same photo (a detached row whose photo came back while it has a new row) become
+    one: tags united, the newest note kept."""
+    att = table[table["image_id"] >= 0]
+    dup_ids = att.loc[att["image_id"].duplicated(), "image_id"].unique()
+    if len(dup_ids) == 0:
+        return table
+    merged = []
+    for i in dup_ids:
+        rows = att[att["image_id"] == i].sort_values("updated")
+        tags = set().union(*(parse_tags(t) for t in rows["tags"]))
+        notes = [n for n in rows["note"] if n]
+        last = rows.iloc[-1]
+        merged.append({"image_id": int(i), "tags": format_tags(tags), "note": notes[-1] if notes else "",
+                       "updated": last["updated"], "image": last["image"], "sha1": last["sha1"]})
+        report.merged += len(rows) - 1
+    rest = table[~((table["image_id"] >= 0) & table["image_id"].isin(dup_ids))]
+    return pd.concat([rest, pd.DataFrame(merged)], ignore_index=True)

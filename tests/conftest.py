@@ -34,3 +34,26 @@ def tiny_synth(tmp_path_factory) -> Path:
     synthetic.generate(out, "demo", n_sessions=4, width=320, height=240, night_fraction=0.0, seed=3,
                        secondaries=(1, 2))
     return out
+
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """``make(size)`` mounts a tmpfs of ``size`` (e.g. ``"64k"``) in a fresh folder and returns that folder: a
+    disk that fills up. Unmounted after the test; skips where mounting is not allowed (not root, no tmpfs)."""
+    import subprocess
+
+    mounted = []
+
+    def make(size: str, name: str = "disk") -> Path:
+        folder = tmp_path / name
+        folder.mkdir(parents=True, exist_ok=True)
+        r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)],
+                           capture_output=True, text=True)
+        if r.returncode != 0:
+            pytest.skip(f"cannot mount a small tmpfs here ({r.stderr.strip() or r.returncode})")
+        mounted.append(folder)
+        return folder
+
+    yield make
+    for folder in reversed(mounted):
+        subprocess.run(["umount", "-l", str(folder)], capture_output=True)

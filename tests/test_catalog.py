@@ -93,8 +93,9 @@ def test_exif_samples_gps_and_time(shared_data, tmp_path):
     # values read independently with exiftool: 43°28'2.81"N 11°53'6.46"E, 2008:10:22 16:28:39
     assert row["lat"] == pytest.approx(43 + 28 / 60 + 2.81 / 3600, abs=1e-4)
     assert row["lon"] == pytest.approx(11 + 53 / 60 + 6.46 / 3600, abs=1e-4)
-    assert row["time"] == pd.Timestamp("2008-10-22 16:28:39", tz="UTC")
-    assert row["time_source"] == "exif-naive"
+    # no OffsetTimeOriginal: the zone at the GPS position (Tuscany: Europe/Rome, CEST on 22 Oct 2008) gives it
+    assert row["time"] == pd.Timestamp("2008-10-22 14:28:39", tz="UTC")
+    assert row["time_source"] == "exif+gps-tz" and row["utc_offset"] == 120
     assert row["camera"] == "NIKON COOLPIX P6000"
     assert row["focal_mm"] == pytest.approx(24.0)
     assert len(cat) == 9 and rep.skipped and all("not an image file" in s.reason for s in rep.skipped)

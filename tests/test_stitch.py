@@ -339,7 +339,7 @@ def test_missing_tables_give_clear_errors(tmp_path):
     with pytest.raises(ProjectError, match="no panoramas yet"):
         st.panorama_table(sp.project)
     sp.project.path("registration").unlink()
-    with pytest.raises(ProjectError, match="registration.parquet: table not found"):
+    with pytest.raises(ProjectError, match="registration.parquet: not there yet; run `ptl register"):
         st.stitch_project(sp.project, progress=False)
 
 

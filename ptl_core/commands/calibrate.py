@@ -13,6 +13,7 @@ from pathlib import Path
 
 from ..calibrate import CalibrationError, calibrate_checkerboard, calibration_from_values, save_calibration
 from ..images import is_image_name
+from ..project import check_output_path
 
 
 def _pair(text: str) -> tuple[int, int]:
@@ -46,6 +47,8 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # calibration.json is this command's own file in a project folder; every other project file is refused
+    check_output_path(args.out, allowed=[args.out] if Path(args.out).name == "calibration.json" else [])
     given = [args.fx, args.fy, args.cx, args.cy, args.size]
     if any(v is not None for v in given):
         if any(v is None for v in given) or args.photos:

@@ -11,16 +11,18 @@ from __future__ import annotations
 import argparse
 
 from ..labels import LabelOptions, WeatherOptions, label_project
+from ._checks import latitude, longitude, positive_int
 
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("project_dir", metavar="PROJECT_DIR")
-    p.add_argument("--lat", type=float, default=None, help="latitude for photos without GPS")
-    p.add_argument("--lon", type=float, default=None, help="longitude for photos without GPS")
+    p.add_argument("--lat", type=latitude, default=None, help="latitude for photos without GPS (-90..90)")
+    p.add_argument("--lon", type=longitude, default=None, help="longitude for photos without GPS (-180..180)")
     p.add_argument("--weather-file", default=None, metavar="FILE",
-                   help="local meteostat-format hourly CSV (year,month,day,hour,...,cldc) instead of the network")
+                   help="local meteostat-format hourly CSV (year,month,day,hour,...,cldc) instead of the network; "
+                        "remembered in project.json for later runs")
     p.add_argument("--offline", action="store_true", help="do not try the network for weather")
-    p.add_argument("--stations", type=int, default=WeatherOptions.stations,
+    p.add_argument("--stations", type=positive_int, default=WeatherOptions.stations,
                    help="nearest stations to try (default %(default)s)")
 
 

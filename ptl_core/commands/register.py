@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import logging
 
+from ..project import Project, check_output_path
 from ..registration import (
     REFINE_MODELS,
     STRATEGIES,
@@ -72,6 +73,8 @@ def options_from_args(args: argparse.Namespace) -> RegistrationOptions:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.out:
+        check_output_path(args.out, allowed=[Project(args.project).path("registration")])
     result = register(args.project, options_from_args(args))
     print(result.summary())
     print(f"wrote {result.out_path}")

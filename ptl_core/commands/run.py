@@ -19,6 +19,7 @@ from ..catalog import IngestOptions
 from ..labels import LabelOptions, WeatherOptions
 from ..pipeline import Pipeline, SplatStep, run_demo
 from ..registration import FeatureOptions, RegistrationOptions
+from ._checks import latitude, longitude, positive_int
 
 NOTEBOOKS = Path(__file__).resolve().parents[2] / "notebooks"
 
@@ -30,13 +31,13 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tz", default=None, help="time zone for photos without a UTC offset (ingest)")
     p.add_argument("--session-gap", type=float, default=IngestOptions.session_gap,
                    help="seconds that start a new session (default %(default)g)")
-    p.add_argument("--lat", type=float, default=None)
-    p.add_argument("--lon", type=float, default=None)
+    p.add_argument("--lat", type=latitude, default=None, help="latitude for photos without GPS (-90..90)")
+    p.add_argument("--lon", type=longitude, default=None, help="longitude for photos without GPS (-180..180)")
     p.add_argument("--weather-file", default=None, help="local meteostat-format hourly CSV")
     p.add_argument("--max-image-size", type=int, default=FeatureOptions.max_image_size,
                    help="registration: longest side for SIFT (default %(default)s)")
     p.add_argument("--no-splat", action="store_true", help="skip time splatting")
-    p.add_argument("--splat-iterations", type=int, default=SplatStep.iterations,
+    p.add_argument("--splat-iterations", type=positive_int, default=SplatStep.iterations,
                    help="time splatting: training steps (default %(default)s)")
     p.add_argument("--lab", dest="lab", action="store_true", default=False,
                    help="open JupyterLab on the notebooks at the end")

@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ._checks import positive_int
+
 log = logging.getLogger(__name__)
 
 
@@ -45,9 +47,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="splat_command", metavar="ACTION", required=True)
     t = sub.add_parser("train", help="fit a model to the project's panoramas")
     t.add_argument("project", type=Path, metavar="PROJECT_DIR")
-    t.add_argument("--size", type=int, default=256, help="training resolution, longer side in px (256)")
-    t.add_argument("--gaussians", type=int, default=20000, help="initial Gaussians, both sets together (20000)")
-    t.add_argument("--iterations", type=int, default=3000, help="training steps (3000)")
+    t.add_argument("--size", type=positive_int, default=256, help="training resolution, longer side in px (256)")
+    t.add_argument("--gaussians", type=positive_int, default=20000,
+                   help="initial Gaussians, both sets together (20000)")
+    t.add_argument("--iterations", type=positive_int, default=3000, help="training steps, at least 1 (3000)")
     t.add_argument("--device", default="cpu", help="cpu or cuda (cpu)")
     t.add_argument("--holdout", type=_sessions, default=[], help="sessions never shown to training, e.g. 3,17,42")
     t.add_argument("--diagonal", action="store_true", help="diagonal label covariance (the paper's code)")
@@ -198,16 +201,23 @@ def run(args) -> int:
 
     if args.splat_command == "train":
         return _train(args)
+    from ptl_core.project import check_output_path
+
     project = Project(args.project)
+    project.check_folder()
     if args.splat_command == "export":
         from ptl_core.splat import export
 
+        folder = check_output_path(args.out or project.splat_dir / "export", folder=True,
+                                   allowed=[project.splat_dir / "export"])
         model = _model(project)
-        out = export.write_export(model, args.out or project.splat_dir / "export")
+        with project.lock("splat export", scope="splat"):
+            out = export.write_export(model, folder)
         print(f"wrote {out} and {out.with_name('splat.bin')}")
         return 0
     import torch
 
+    check_output_path(args.out)
     model = _model(project)
     if args.splat_command == "render":
         row = _session_row(project, args.like)

@@ -12,7 +12,8 @@ import argparse
 from pathlib import Path
 
 from ..project import Project
-from ..timelapse import TimelapseOptions, build_where, make_timelapse
+from ..timelapse import MIN_WIDTH, TimelapseOptions, build_where, make_timelapse
+from ._checks import at_least, positive_float, positive_int
 
 
 def _range(text: str) -> tuple[float, float]:
@@ -32,10 +33,13 @@ def _smooth(text: str) -> float | str:
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("project_dir", metavar="PROJECT_DIR", help="project folder (after `ptl stitch`)")
-    p.add_argument("--out", type=Path, required=True, metavar="FILE", help=".mp4, .webm, .gif or .webp")
-    p.add_argument("--fps", type=float, default=TimelapseOptions.fps, help="frames per second (default %(default)g)")
-    p.add_argument("--width", type=int, default=None, help="frame width in pixels (default: the canvas width)")
-    p.add_argument("--even", type=int, default=None, metavar="N",
+    p.add_argument("--out", type=Path, required=True, metavar="FILE",
+                   help=".mp4, .webm, .gif or .webp (its folder is created when the folder above it exists)")
+    p.add_argument("--fps", type=positive_float, default=TimelapseOptions.fps,
+                   help="frames per second (default %(default)g)")
+    p.add_argument("--width", type=at_least(MIN_WIDTH, "a frame width in pixels"), default=None,
+                   help=f"frame width in pixels, at least {MIN_WIDTH} (default: the canvas width)")
+    p.add_argument("--even", type=positive_int, default=None, metavar="N",
                    help="N frames evenly spaced in time instead of one per session")
     p.add_argument("--smooth", type=_smooth, default=TimelapseOptions.smooth, metavar="WIDTH",
                    help="Gaussian width: sessions (a number) or a duration (3D, 12h); default %(default)g")

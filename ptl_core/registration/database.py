@@ -39,20 +39,44 @@ def load_pycolmap():
     return pycolmap
 
 
+class DatabaseUnreadable(DatabaseError):
+    """The database may be intact but cannot be opened now (permissions, locked by another program, I/O)."""
+
+
+# SQLite's primary result codes for a damaged file; anything else (busy, locked, cannot open, permission, I/O,
+# read-only) says nothing about the file's contents
+_CORRUPT_CODES = {"SQLITE_CORRUPT", "SQLITE_NOTADB", "SQLITE_FORMAT"}
+
+
 def check_database(db_path: str | os.PathLike) -> None:
-    """Raise DatabaseError naming the file when ``db_path`` exists but is not a readable SQLite database."""
+    """Raise DatabaseError naming the file when ``db_path`` exists but is not a readable SQLite database.
+
+    :class:`DatabaseUnreadable` (a subclass) when the file cannot be opened or read now although it may be
+    intact (no permission, locked by another program, an I/O error): such a file is never set aside.
+    """
     db_path = Path(db_path)
     if not db_path.exists():
         return
+    if not db_path.is_file():
+        raise DatabaseUnreadable(f"{db_path}: is not a file; move it away to start a new database")
+    if not os.access(db_path, os.R_OK | os.W_OK):
+        raise DatabaseUnreadable(f"{db_path}: cannot open the COLMAP database (no permission to read and write "
+                                 "it); it was left as it is")
     try:
-        con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+        con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=2)
         try:
             ok = con.execute("PRAGMA quick_check").fetchone()[0]
             con.execute("SELECT count(*) FROM images").fetchone()
         finally:
             con.close()
     except sqlite3.Error as exc:
-        raise DatabaseError(f"{db_path}: corrupt COLMAP database ({exc})") from exc
+        code = getattr(exc, "sqlite_errorname", "") or ""
+        text = str(exc).lower()
+        corrupt = any(code.startswith(c) for c in _CORRUPT_CODES)
+        if corrupt or "not a database" in text or "malformed" in text or "no such table" in text:
+            raise DatabaseError(f"{db_path}: corrupt COLMAP database ({exc})") from exc
+        raise DatabaseUnreadable(f"{db_path}: cannot read the COLMAP database now ({exc}; another program using "
+                                 "it?); it was left as it is") from exc
     if ok != "ok":
         raise DatabaseError(f"{db_path}: corrupt COLMAP database (sqlite quick_check: {ok})")
 
@@ -60,12 +84,15 @@ def check_database(db_path: str | os.PathLike) -> None:
 def set_aside_corrupt_database(db_path: str | os.PathLike) -> Path | None:
     """If the database is corrupt, rename it to ``colmap.db.corrupt-<time>`` (kept, never deleted).
 
-    Returns the new path, or None when the database is fine or absent.
+    Returns the new path, or None when the database is fine or absent. A database that cannot be read now but
+    may be intact raises :class:`DatabaseUnreadable` instead (nothing is moved or extracted again).
     """
     db_path = Path(db_path)
     try:
         check_database(db_path)
         return None
+    except DatabaseUnreadable:
+        raise
     except DatabaseError as exc:
         stamp = time.strftime("%Y%m%dT%H%M%S")
         aside = db_path.with_name(f"{db_path.name}.corrupt-{stamp}")

@@ -1,14 +1,27 @@
 """SIFT features, matching and two-view verification through pycolmap, kept in a COLMAP database.
 
-The database (``PROJECT/colmap.db``) is a real COLMAP SQLite file, so COLMAP's own tools can open it.
-Images are stored in it under their catalog ``image`` name when COLMAP can read them as they are; HEIC/HEIF
-files (COLMAP cannot decode them) and images whose EXIF Orientation is not 1 (COLMAP would see them sideways)
-are first written upright by :func:`ptl_core.images.read_image` into ``PROJECT/colmap_images/`` and stored
-under ``<image>.upright.jpg``.
+The database (``PROJECT/colmap.db``) is a real COLMAP SQLite file, so COLMAP's own tools can open it (with
+``--image_path PROJECT/colmap_images``). COLMAP knows each image by a name of ours that it cannot misread
+(COLMAP splits ``pairs.txt`` at spaces, and its text files cannot hold names that are not UTF-8): the catalog's
+``image_id``, e.g. ``17.jpg``. ``PROJECT/colmap_images/`` holds every image under that name:
+
+- ``<image_id><ext>``: a link to the photo (a hard link or a copy where the system has no symbolic links);
+- ``<image_id>.upright.jpg``: an upright copy, for HEIC/HEIF files (COLMAP cannot decode them) and images whose
+  EXIF Orientation is not 1 (COLMAP would see them sideways);
+- ``<image_id>.small.jpg``: for photos over ``LARGE_PHOTO_PIXELS`` (phones' 50-200 MP modes), an upright copy
+  already at the size SIFT works at (``max_image_size``), read by Pillow at a reduced JPEG scale. COLMAP would
+  decode the full photo first (600 MB of pixels for 200 MP, tens of seconds); after extraction the keypoints and
+  the camera are scaled back to the photo's own pixels, as COLMAP does for the images it downsamples itself.
+
+The user's names stay everywhere else (catalog, tables, widgets). A database made by an earlier version, which
+named images by their catalog ``image`` (``<image>.upright.jpg`` for copies), is renamed in place on first use,
+in one SQLite transaction: features and matches are kept, nothing is extracted again, and the register summary
+says so. The naming is recorded in the database's own table ``ptl_meta``.
 
 Only images missing from the database are extracted and only pairs not yet tried are matched, so adding
 sessions to a project later costs only the new work. Pairs that were tried and gave no matches are recorded
-with an empty match list, which makes COLMAP (and us) skip them next time too.
+with an empty match list, which makes COLMAP (and us) skip them next time too. An image whose photo is no longer
+on disk is left out (and named), even when its features are in the database.
 
 What the database holds is read back by :mod:`.database`, which converts COLMAP's pixel convention to OpenCV's.
 """
@@ -16,6 +29,9 @@ What the database holds is read back by :mod:`.database`, which converts COLMAP'
 from __future__ import annotations
 
 import logging
+import os
+import shutil
+import sqlite3
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -25,14 +41,18 @@ import numpy as np
 import pandas as pd
 from PIL import Image
 
+from ..crashinfo import at
 from ..images import HEIF_SUFFIXES, ImageReadError, read_image
 from ..options import require
-from ..project import Project, atomic_path, atomic_write_text
+from ..project import Project, atomic_path, atomic_write_text, disk_full_as_error
 from .database import database_images, load_pycolmap, tried_pairs
 
 log = logging.getLogger(__name__)
 
 UPRIGHT_SUFFIX = ".upright.jpg"
+SMALL_SUFFIX = ".small.jpg"
+LARGE_PHOTO_PIXELS = 30_000_000  # above this, SIFT reads a downscaled copy (see the module docstring)
+NAMING = "image_id"  # what ptl_meta records: names are <image_id>.<ext>
 
 
 @dataclass
@@ -111,6 +131,7 @@ class ExtractionReport:
     already: list[int] = field(default_factory=list)
     skipped: dict[int, str] = field(default_factory=dict)
     converted: int = 0
+    renamed: int = 0  # images of an earlier version's database renamed to today's names
     seconds: float = 0.0
 
 
@@ -130,61 +151,212 @@ def needs_upright_copy(image: str, orientation: int = 1, fmt: str = "") -> bool:
             or int(orientation) != 1)
 
 
+def is_large_photo(width: float, height: float) -> bool:
+    """True for photos SIFT reads from a downscaled copy (more than ``LARGE_PHOTO_PIXELS``)."""
+    return float(width) * float(height) > LARGE_PHOTO_PIXELS
+
+
+def colmap_name(image_id: int, image: str, orientation: int = 1, fmt: str = "", width: float = 0,
+                height: float = 0) -> str:
+    """The name of one catalog image in the COLMAP database and in ``colmap_images/`` (module docstring)."""
+    if is_large_photo(width, height):
+        return f"{int(image_id)}{SMALL_SUFFIX}"
+    if needs_upright_copy(image, orientation, fmt):
+        return f"{int(image_id)}{UPRIGHT_SUFFIX}"
+    suffix = Path(image).suffix.lower()
+    return f"{int(image_id)}{suffix if suffix.isascii() else '.img'}"
+
+
+def _column(catalog: pd.DataFrame, name: str, default) -> pd.Series:
+    return catalog[name].fillna(default) if name in catalog else pd.Series(default, index=catalog.index)
+
+
 def colmap_names(catalog: pd.DataFrame) -> pd.Series:
     """The name each catalog image has in the COLMAP database, indexed by image_id."""
-    orient = catalog["orientation"] if "orientation" in catalog else pd.Series(1, index=catalog.index)
-    fmt = catalog["format"] if "format" in catalog else pd.Series("", index=catalog.index)
-    names = [img + UPRIGHT_SUFFIX if needs_upright_copy(img, o, f) else img
-             for img, o, f in zip(catalog["image"], orient.fillna(1), fmt.fillna(""), strict=True)]
+    names = [colmap_name(i, img, o, f, w, h) for i, img, o, f, w, h in zip(
+        catalog["image_id"], catalog["image"], _column(catalog, "orientation", 1), _column(catalog, "format", ""),
+        _column(catalog, "width", 0), _column(catalog, "height", 0), strict=True)]
     return pd.Series(names, index=catalog["image_id"].to_numpy(), name="colmap_name")
 
 
+def legacy_colmap_names(catalog: pd.DataFrame) -> pd.Series:
+    """The names an earlier version gave the images in the database: the catalog ``image`` (``+ .upright.jpg``
+    for the upright copies), indexed by image_id."""
+    names = [img + UPRIGHT_SUFFIX if needs_upright_copy(img, o, f) else img
+             for img, o, f in zip(catalog["image"], _column(catalog, "orientation", 1),
+                                  _column(catalog, "format", ""), strict=True)]
+    return pd.Series(names, index=catalog["image_id"].to_numpy(), name="legacy_name")
+
+
+def database_naming(db_path: str | os.PathLike) -> str | None:
+    """The naming recorded in the database (``"image_id"``), or None for a database without ``ptl_meta``."""
+    con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=5)
+    try:
+        row = con.execute("SELECT value FROM ptl_meta WHERE key = 'names'").fetchone()
+    except sqlite3.OperationalError:  # no such table: an older database, or a fresh one
+        row = None
+    finally:
+        con.close()
+    return row[0] if row else None
+
+
+def _record_naming(con: sqlite3.Connection) -> None:
+    con.execute("CREATE TABLE IF NOT EXISTS ptl_meta (key TEXT PRIMARY KEY NOT NULL, value TEXT)")
+    con.execute("INSERT OR REPLACE INTO ptl_meta (key, value) VALUES ('names', ?)", (NAMING,))
+
+
+def migrate_database_names(project: Project, catalog: pd.DataFrame) -> int:
+    """Rename the images of a database made by an earlier version to today's names (module docstring).
+
+    Runs once per database (it records the naming in ``ptl_meta``); a database that has it, or none, is left
+    alone. Returns how many images were renamed. The renaming is one SQLite transaction: it happens whole or not
+    at all. Old upright copies in ``colmap_images/`` are moved to their new names too.
+    """
+    db = project.colmap_db
+    if not db.exists() or database_naming(db) == NAMING:
+        return 0
+    new, old = colmap_names(catalog), legacy_colmap_names(catalog)
+    con = sqlite3.connect(str(db), timeout=5)
+    try:
+        try:
+            in_db = {name: int(i) for i, name in con.execute("SELECT image_id, name FROM images")}
+        except sqlite3.OperationalError:  # an empty database (no tables yet)
+            in_db = {}
+        plan = [(in_db[old[i]], old[i], new[i]) for i in new.index if old[i] in in_db and old[i] != new[i]]
+        moving = {cid for cid, _, _ in plan}
+        targets = {to for _, _, to in plan}
+        # an image of no catalog row (a photo deleted from the catalog) whose name is one of the new names
+        strays = [(cid, name, f"{name}.unused-{cid}") for name, cid in in_db.items()
+                  if cid not in moving and name in targets]
+        with con:  # one transaction: all renamed, or none
+            for cid, _, _ in plan + strays:  # through unique temporary names, so no two names ever collide
+                con.execute("UPDATE images SET name = ? WHERE image_id = ?", (f"__ptl_renaming_{cid}", cid))
+            for cid, _, to in plan + strays:
+                con.execute("UPDATE images SET name = ? WHERE image_id = ?", (to, cid))
+            _record_naming(con)
+    finally:
+        con.close()
+    for _, name, to in plan:  # upright copies of the earlier version, by their old names
+        src = project.colmap_images_dir / name
+        if name.endswith(UPRIGHT_SUFFIX) and src.is_file():
+            os.replace(src, project.colmap_images_dir / to)
+    if plan:
+        log.info("%s: renamed %d images to the image-id naming (features kept)", db, len(plan))
+    return len(plan)
+
+
+def _link(src: Path, dst: Path) -> None:
+    """``dst`` -> ``src`` as a symbolic link; a hard link or a copy where the system allows no symbolic links."""
+    if dst.is_symlink() or dst.exists():
+        if dst.is_symlink() and Path(os.readlink(dst)) == src:
+            return
+        dst.unlink()
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.symlink(src, dst)
+    except OSError:
+        try:
+            os.link(src, dst)
+        except OSError:
+            shutil.copyfile(src, dst)
+
+
 # -- extraction -----------------------------------------------------------------------------------------
-def _write_upright_copy(src: Path, dst: Path, quality: int) -> None:
-    pixels = read_image(src)
+def _write_copy(src: Path, dst: Path, quality: int, max_size: int | None = None) -> tuple[int, int]:
+    pixels = read_image(src, max_size=max_size)
     with atomic_path(dst, suffix=".jpg") as tmp:
         Image.fromarray(pixels).save(tmp, format="JPEG", quality=quality)
+    return pixels.shape[1], pixels.shape[0]
+
+
+def _rescale_to_photo(db_path: Path, cid: int, width: int, height: int) -> bool:
+    """Scale one image's keypoints and camera from its downscaled copy to the photo's ``width`` x ``height``.
+
+    Idempotent: the camera's size tells whether it was done (keypoints and camera change in one transaction).
+    Returns whether anything changed.
+    """
+    pycolmap = load_pycolmap()
+    with pycolmap.Database.open(str(db_path)) as db:
+        image = db.read_image(cid)
+        camera = db.read_camera(image.camera_id)
+    if (camera.width, camera.height) == (width, height):
+        return False
+    sx, sy = width / camera.width, height / camera.height
+    camera.rescale(width, height)
+    con = sqlite3.connect(str(db_path), timeout=5)
+    try:
+        with con:
+            row = con.execute("SELECT rows, cols, data FROM keypoints WHERE image_id = ?", (cid,)).fetchone()
+            if row is not None and row[0]:
+                kp = np.frombuffer(row[2], dtype=np.float32).reshape(row[0], row[1]).copy()
+                # COLMAP's FeatureKeypoint::Rescale: positions (pixel-corner convention) and the affine shape
+                kp[:, 0] *= sx
+                kp[:, 1] *= sy
+                if kp.shape[1] >= 6:
+                    kp[:, [2, 4]] *= sx
+                    kp[:, [3, 5]] *= sy
+                elif kp.shape[1] == 4:
+                    kp[:, 2] *= (sx + sy) / 2  # scale, orientation
+                con.execute("UPDATE keypoints SET data = ? WHERE image_id = ?", (kp.tobytes(), cid))
+            con.execute("UPDATE cameras SET width = ?, height = ?, params = ? WHERE camera_id = ?",
+                        (int(width), int(height), np.asarray(camera.params, np.float64).tobytes(),
+                         int(image.camera_id)))
+    finally:
+        con.close()
+    return True
 
 
 def extract_features(project: Project, catalog: pd.DataFrame, options: FeatureOptions | None = None,
                      ) -> ExtractionReport:
     """Extract SIFT into ``project.colmap_db`` for the catalog images not yet in it.
 
-    Images missing from disk or that cannot be decoded are skipped and reported (``report.skipped``), never
-    fatal. Returns an :class:`ExtractionReport`.
+    Images missing from disk (deleted since ingest, even when their features are in the database) or that
+    cannot be decoded are skipped and reported (``report.skipped``), never fatal. Returns an
+    :class:`ExtractionReport`.
     """
     options = options or FeatureOptions()
     pycolmap = load_pycolmap()
     t0 = time.perf_counter()
     report = ExtractionReport()
+    fresh = not project.colmap_db.exists()
+    report.renamed = migrate_database_names(project, catalog)
     names = colmap_names(catalog)
     present = database_images(project.colmap_db)
-    images_dir = project.images_dir
-    direct: list[str] = []
-    converted: list[str] = []
+    links = project.colmap_images_dir
+    batch: list[str] = []
+    large: dict[str, tuple[int, int]] = {}
+    catalog_image: dict[str, str] = {}
     id_of_name = {}
     for image_id, image in zip(catalog["image_id"], catalog["image"], strict=True):
         name = names[image_id]
         id_of_name[name] = int(image_id)
+        src = project.image_path(image)
+        if not src.is_file():
+            report.skipped[int(image_id)] = f"{image}: file not found (deleted since ingest?)"
+            continue
+        if name.endswith(SMALL_SUFFIX):
+            row = catalog.loc[catalog["image_id"] == image_id].iloc[0]
+            large[name] = (int(row["width"]), int(row["height"]))
         if name in present:
             report.already.append(int(image_id))
             continue
-        src = images_dir / image
-        if not src.is_file():
-            report.skipped[int(image_id)] = f"{src}: file not found (deleted since ingest?)"
-            continue
-        if name.endswith(UPRIGHT_SUFFIX):
-            dst = project.colmap_images_dir / name
-            if not dst.exists():
-                try:
-                    _write_upright_copy(src, dst, options.upright_quality)
+        catalog_image[name] = image
+        dst = links / name
+        try:
+            if name.endswith(SMALL_SUFFIX):
+                at(f"register: reading {image!r}", _write_copy, src, dst, options.upright_quality,
+                   options.max_image_size)
+                report.converted += 1
+            elif name.endswith(UPRIGHT_SUFFIX):
+                if not dst.exists():
+                    at(f"register: reading {image!r}", _write_copy, src, dst, options.upright_quality)
                     report.converted += 1
-                except ImageReadError as exc:
-                    report.skipped[int(image_id)] = str(exc)
-                    continue
-            converted.append(name)
-        else:
-            direct.append(name)
+            else:
+                _link(src.resolve(), dst)
+        except ImageReadError as exc:
+            report.skipped[int(image_id)] = str(exc).replace(str(src), image)
+            continue
+        batch.append(name)
 
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = options.max_image_size
@@ -193,19 +365,33 @@ def extract_features(project: Project, catalog: pd.DataFrame, options: FeatureOp
     extraction.sift.first_octave = options.first_octave
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = options.camera_model
-    for root, batch in ((images_dir, direct), (project.colmap_images_dir, converted)):
-        if not batch:
-            continue
+    if batch:
         project.root.mkdir(parents=True, exist_ok=True)
-        pycolmap.extract_features(str(project.colmap_db), str(root), image_names=batch,
-                                  camera_mode=pycolmap.CameraMode.PER_IMAGE, reader_options=reader,
-                                  extraction_options=extraction, device=pycolmap.Device.cpu)
+        with disk_full_as_error(project.colmap_db):
+            at(f"register: COLMAP SIFT extraction of {len(batch)} images ({batch[0]} = {catalog_image[batch[0]]!r}"
+               f"{', ...' if len(batch) > 1 else ''}) into {project.colmap_db}",
+               pycolmap.extract_features, str(project.colmap_db), str(links), image_names=batch,
+               camera_mode=pycolmap.CameraMode.PER_IMAGE, reader_options=reader, extraction_options=extraction,
+               device=pycolmap.Device.cpu)
     now = database_images(project.colmap_db)
-    for name in direct + converted:
+    for name in batch:
         if name in now:
             report.extracted.append(id_of_name[name])
         else:  # COLMAP logs and skips files it cannot decode
-            report.skipped[id_of_name[name]] = f"{name}: COLMAP could not read the image"
+            image_id = id_of_name[name]
+            image = catalog.loc[catalog["image_id"] == image_id, "image"].iloc[0]
+            report.skipped[image_id] = f"{image}: COLMAP could not read the image"
+    with disk_full_as_error(project.colmap_db):
+        for name, (w, h) in large.items():  # also finishes a run killed between extraction and rescaling
+            if name in now:
+                _rescale_to_photo(project.colmap_db, now[name], w, h)
+        if fresh and project.colmap_db.exists():
+            con = sqlite3.connect(str(project.colmap_db), timeout=5)
+            try:
+                with con:
+                    _record_naming(con)
+            finally:
+                con.close()
     report.seconds = time.perf_counter() - t0
     return report
 
@@ -243,8 +429,10 @@ def match_pairs(project: Project, name_pairs: Sequence[tuple[str, str]], options
         verification = pycolmap.TwoViewGeometryOptions()
         verification.min_num_inliers = options.min_num_inliers
         verification.ransac.max_error = options.max_error
-        pycolmap.match_image_pairs(str(project.colmap_db), matching_options=matching, pairing_options=pairing,
-                                   verification_options=verification, device=pycolmap.Device.cpu)
+        with disk_full_as_error(project.colmap_db):
+            at(f"register: COLMAP matching of {len(todo)} pairs ({project.pairs_txt}) in {project.colmap_db}",
+               pycolmap.match_image_pairs, str(project.colmap_db), matching_options=matching,
+               pairing_options=pairing, verification_options=verification, device=pycolmap.Device.cpu)
         after = tried_pairs(project.colmap_db)
         empty = np.zeros((0, 2), dtype=np.uint32)
         with pycolmap.Database.open(str(project.colmap_db)) as db:

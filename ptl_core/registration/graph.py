@@ -160,12 +160,20 @@ def build_graph(nodes: pd.DataFrame, pairs: pd.DataFrame, options: GraphOptions 
     h1 = size.loc[hom["image_id1"], "height"].to_numpy(float)
     w2 = size.loc[hom["image_id2"], "width"].to_numpy(float)
     h2 = size.loc[hom["image_id2"], "height"].to_numpy(float)
-    keep, reasons = plausible_homographies(hs, w1, h1, options.max_scale)
+    # the scale limit is about zoom, not pixel counts: a 200 MP and a 12 MP photo of one view differ by 4x in
+    # pixels, so each homography is judged as if both images had the same size
+    r = np.sqrt((w1 * h1) / np.maximum(w2 * h2, 1.0))
+    to_same = np.zeros((len(r), 3, 3))
+    to_same[:, 0, 0] = to_same[:, 1, 1] = r
+    to_same[:, 2, 2] = 1.0
+    keep, reasons = plausible_homographies(to_same @ hs, w1, h1, options.max_scale)
     # the inverse must be sane on the other image too (catches folds outside image 1)
     det = np.linalg.det(np.where(keep[:, None, None], hs, np.eye(3)))
     keep &= np.abs(det) > 1e-12
     inv = np.linalg.inv(np.where(keep[:, None, None], hs, np.eye(3)))
-    keep2, reasons2 = plausible_homographies(inv, w2, h2, options.max_scale)
+    from_same = to_same.copy()
+    from_same[:, 0, 0] = from_same[:, 1, 1] = 1.0 / r
+    keep2, reasons2 = plausible_homographies(from_same @ inv, w2, h2, options.max_scale)
     reasons = np.where(keep, reasons2, reasons)
     keep &= keep2
     rejected = hom.loc[~keep, ["image_id1", "image_id2", "inliers"]].copy()

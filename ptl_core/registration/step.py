@@ -31,7 +31,15 @@ import pandas as pd
 
 from ..homography import H_COLS
 from ..options import require
-from ..project import Project, as_project, atomic_path, atomic_write_parquet, atomic_write_text
+from ..project import (
+    Project,
+    ProjectError,
+    as_project,
+    atomic_path,
+    atomic_write_parquet,
+    atomic_write_text,
+    writes_project,
+)
 from .bundle import RotationRefineOptions, RotationRefineReport, refine_rotations
 from .database import keypoint_counts, read_inlier_points, read_pair_geometries, set_aside_corrupt_database
 from .features import FeatureOptions, MatchOptions, colmap_names, extract_features, match_pairs
@@ -164,6 +172,7 @@ def _duplicates(cat: pd.DataFrame) -> dict[int, int]:
     return dict(zip(cat.loc[dup, "image_id"].astype(int), first[dup].astype(int), strict=True))
 
 
+@writes_project("register")
 def register(project: Project | str | os.PathLike, options: RegistrationOptions | None = None,
              catalog: pd.DataFrame | None = None) -> RegistrationResult:
     """Register every image of ``project`` to one reference image.
@@ -186,6 +195,9 @@ def register(project: Project | str | os.PathLike, options: RegistrationOptions 
     timings: dict[str, float] = {}
     t_all = time.perf_counter()
     cat = _prepare_catalog(project.read("catalog") if catalog is None else catalog, options, problems)
+    if cat.empty:
+        raise ProjectError(f"{project.path('catalog')}: the catalog is empty, nothing to register; run "
+                           "`ptl ingest` on a folder of photos first")
     notes = {int(i): "" for i in cat["image_id"]}
 
     dups = _duplicates(cat)
@@ -202,6 +214,9 @@ def register(project: Project | str | os.PathLike, options: RegistrationOptions 
     t = time.perf_counter()
     ext = extract_features(project, work, options.features)
     timings["extract"] = time.perf_counter() - t
+    if ext.renamed:
+        problems.append(f"{project.colmap_db.name} came from an earlier version: {ext.renamed} images renamed to "
+                        "image-id names in place; features and matches kept, nothing extracted again")
     for image_id, why in ext.skipped.items():
         notes[image_id] = why
         problems.append(why)

@@ -18,11 +18,14 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from ptl_core.project import Project, as_project, atomic_write_json
+import numpy as np
+import torch
+
+from ptl_core.project import Project, as_project, atomic_write_json, writes_project
 from ptl_core.splat import data as sdata
 from ptl_core.splat import evaluate, export
 from ptl_core.splat.model import save_model
-from ptl_core.splat.train import TrainOptions, TrainReport, fit, resolve_device
+from ptl_core.splat.train import TrainingError, TrainOptions, TrainReport, fit, resolve_device
 
 
 @dataclass
@@ -62,6 +65,7 @@ class TrainResult:
                 + (f" (resumed at step {r.resumed_from})" if r.resumed_from else ""))
 
 
+@writes_project("splat train", scope="splat")
 def train_project(project: Project | str | Path, options: TrainOptions | None = None,
                   holdout: Sequence[int] = (), restart: bool = False, progress: bool = True,
                   project_id: str | None = None) -> TrainResult:
@@ -91,9 +95,14 @@ def train_project(project: Project | str | Path, options: TrainOptions | None = 
         ckpt.unlink()
     model = fit(tr, options, checkpoint=ckpt, progress=progress, project_id=project_id)
     model_path = project.splat_dir / "model.pt"
-    if model_path.exists():  # keep the previous model rather than overwrite it silently
+    _check_finite(model, model_path)
+    # the new model is written in full before anything moves; only then model.pt -> model.prev.pt, so a failed
+    # or diverged run never costs the model that was there
+    fresh = project.splat_dir / "model.new.pt"
+    save_model(model, fresh, project_id=project_id)
+    if model_path.exists():
         os.replace(model_path, project.splat_dir / "model.prev.pt")
-    save_model(model, model_path, project_id=project_id)
+    os.replace(fresh, model_path)
     export_dir = project.splat_dir / "export"
     export.write_export(model, export_dir, tr)
     report = {"train": asdict(model.report), "options": options.flat(), "holdout": holdout,
@@ -106,3 +115,14 @@ def train_project(project: Project | str | Path, options: TrainOptions | None = 
         ckpt.unlink()  # finished: the next train starts fresh (the model is saved)
     return TrainResult(model_path=model_path, export_dir=export_dir, report_path=report_path, report=report,
                        train=model.report, skipped=list(full.skipped))
+
+
+def _check_finite(model, model_path: Path) -> None:
+    """TrainingError (and nothing written) unless the trained model and its final loss are finite."""
+    loss = float(model.report.final_loss)
+    bad = [name for name, p in model.state_dict().items()
+           if torch.is_tensor(p) and p.is_floating_point() and not torch.isfinite(p).all()]
+    if not np.isfinite(loss) or bad:
+        what = f"parameters {', '.join(bad[:3])} are not finite" if bad else f"the final loss is {loss}"
+        raise TrainingError(f"training gave no usable model ({what}, {model.report.steps} steps); "
+                            f"{model_path} was left as it was")
