@@ -28,6 +28,7 @@ import logging
 import os
 import re
 import threading
+import warnings
 from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -232,7 +233,10 @@ def read_metadata(path: str | os.PathLike, tz: ZoneInfo | None = None) -> dict:
     if size == 0:
         raise ImageReadError(f"{path}: empty file (0 bytes)")
     try:
-        with Image.open(path) as im:
+        with warnings.catch_warnings():  # the size is checked right below, with a message naming the file
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            im = Image.open(path)
+        with im:
             fmt = im.format or path.suffix.lstrip(".").upper()
             exif = im.getexif()
             raw_w, raw_h = im.size

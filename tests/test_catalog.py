@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 from datetime import datetime
 from pathlib import Path
@@ -307,3 +308,74 @@ def test_synthetic_sessions_and_primaries_exact(tmp_path):
     assert (merged.groupby("session_true")["session"].nunique() == 1).all()
     assert (merged["is_primary"] == merged["is_primary_true"]).all()
     assert (merged["time"] == pd.to_datetime(merged["time_true"], utc=True)).all()
+
+
+# -- real photo folders ---------------------------------------------------------------------------------------
+
+@pytest.mark.skipif(os.name != "posix", reason="file names are bytes only on POSIX")
+def test_a_name_that_is_not_utf8_is_ingested_and_read_back(tmp_path, capsys):
+    photos = tmp_path / "photos"
+    _jpeg(photos / "plain.jpg", datetime(2024, 1, 1, 12), "+00:00")
+    raw = os.path.join(os.fsencode(photos), b"caf\xe9 (2).jpg")
+    with open(raw, "wb") as f:
+        f.write((photos / "plain.jpg").read_bytes()[:-2] + b"\x00\xff\xd9")  # other bytes: not a duplicate
+    assert cli_main(["ingest", str(photos), str(tmp_path / "p"), "--quiet"]) == 0
+    cat = Project(tmp_path / "p").read("catalog")
+    assert sorted(cat["image"]) == ["caf\\xe9 (2).jpg", "plain.jpg"]
+    path = Project(tmp_path / "p").image_path("caf\\xe9 (2).jpg")
+    assert os.fsencode(path) == raw and read_image(path).shape == (48, 64, 3)
+    assert "catalog: 2 images" in capsys.readouterr().out
+
+
+def test_empty_folders_are_an_error_with_the_reason(tmp_path, capsys):
+    empty = tmp_path / "empty"
+    (empty / "sub").mkdir(parents=True)
+    assert cli_main(["ingest", str(empty), str(tmp_path / "p"), "--quiet"]) == 1
+    assert "no photos found" in capsys.readouterr().err
+    (empty / "notes.txt").write_text("x")
+    (empty / "broken.jpg").write_bytes(b"\xff\xd8 not a jpeg")
+    assert cli_main(["ingest", str(empty), str(tmp_path / "p"), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "no photo could be ingested; 2 file(s) skipped" in err and "broken.jpg" in err and "notes.txt" in err
+    assert not Project(tmp_path / "p").has("catalog")
+
+
+def test_time_zone_from_gps_when_the_offset_is_missing(tmp_path):
+    photos = tmp_path / "photos"
+    # New York: EST (-5 h) in January, EDT (-4 h) in July; no OffsetTimeOriginal in either
+    _jpeg(photos / "winter.jpg", datetime(2024, 1, 15, 8, 0), None, gps=(40.7128, -74.0060), seed=1)
+    _jpeg(photos / "summer.jpg", datetime(2024, 7, 15, 8, 0), None, gps=(40.7128, -74.0060), seed=2)
+    _jpeg(photos / "no gps.jpg", datetime(2024, 7, 16, 8, 0), None, seed=3)
+    cat = ingest(photos, tmp_path / "p").catalog.set_index("image")
+    assert cat.loc["winter.jpg", "utc_offset"] == -300 and cat.loc["summer.jpg", "utc_offset"] == -240
+    assert cat.loc["winter.jpg", "time"] == pd.Timestamp("2024-01-15 13:00", tz="UTC")
+    assert cat.loc["summer.jpg", "time"] == pd.Timestamp("2024-07-15 12:00", tz="UTC")
+    assert set(cat.loc[["winter.jpg", "summer.jpg"], "time_source"]) == {"exif+gps-tz"}
+    assert cat.loc["no gps.jpg", "time_source"] == "exif-naive"
+    # --tz overrides the zone found from GPS
+    cat = ingest(photos, tmp_path / "q", IngestOptions(tz="Europe/Paris")).catalog.set_index("image")
+    assert cat.loc["summer.jpg", "time_source"] == "exif+tz" and cat.loc["summer.jpg", "utc_offset"] == 120
+
+
+def _claims_size(jpeg: bytes, width: int, height: int) -> bytes:
+    """A JPEG whose frame header (SOF0) claims another size: enough for a header-only size check."""
+    k = jpeg.index(b"\xff\xc0")
+    return jpeg[: k + 5] + height.to_bytes(2, "big") + width.to_bytes(2, "big") + jpeg[k + 9:]
+
+
+def test_phone_photos_up_to_250_megapixels_are_read(tmp_path, capsys):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    exif = Image.Exif()
+    exif.get_ifd(0x8769)[36867] = "2024:05:01 10:00:00"
+    exif.get_ifd(0x8769)[36881] = "+02:00"
+    # 16384 x 12288 = 201 MP, what a 200 MP phone mode writes (Pillow's default limit refuses it as a "bomb")
+    Image.new("RGB", (16384, 12288), (90, 120, 150)).save(photos / "200mp.jpg", quality=40, exif=exif)
+    small = _jpeg(tmp_path / "small.jpg", datetime(2024, 5, 1, 10), "+02:00")
+    (photos / "fake 300mp.jpg").write_bytes(_claims_size(small.read_bytes(), 20000, 15000))
+    assert cli_main(["ingest", str(photos), str(tmp_path / "p"), "--quiet"]) == 3
+    out = capsys.readouterr().out
+    row = Project(tmp_path / "p").read("catalog").set_index("image").loc["200mp.jpg"]
+    assert (row["width"], row["height"]) == (16384, 12288) and row["time_source"] == "exif"
+    assert "skipped: fake 300mp.jpg: too large (20000x15000, 300 MP; photos up to 250 MP are read)" in out
+    assert read_image(photos / "200mp.jpg", max_size=1024).shape == (768, 1024, 3)

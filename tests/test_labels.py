@@ -155,3 +155,45 @@ def test_label_project_with_weather_file_keeps_user_labels(tmp_path):
     az, alt = noaa_sun(pd.DatetimeIndex(proj.read("catalog")["time"]), 46.52, 6.63)
     assert np.abs(labels["sun_altitude"].to_numpy() - alt).max() < 0.8
     assert (proj.read("labels")["image_id"] == labels["image_id"]).all()
+
+
+def test_a_rerun_never_replaces_known_cloud_cover_and_remembers_the_weather_file(tmp_path, capsys):
+    from ptl_core.cli import main
+
+    photos = tmp_path / "photos"
+    for k, h in enumerate([7, 13, 19]):
+        _jpeg(photos / f"s{k}.jpg", datetime(2024, 6, 2, h, 0), "+02:00", gps=(46.52, 6.63), seed=k)
+    ingest(photos, tmp_path / "p")
+    proj = Project(tmp_path / "p")
+    wf = _weather_fixture(tmp_path / "wx")
+    assert main(["labels", str(proj.root), "--weather-file", str(wf)]) == 0
+    first = proj.read("labels")
+    assert first["cloud_cover"].notna().all()
+    assert proj.meta()["weather_file"] == str(wf.resolve())
+    capsys.readouterr()
+    # again without --weather-file: the file given before is used, and said so
+    assert main(["labels", str(proj.root), "--offline"]) == 0
+    assert "the weather file given before" in capsys.readouterr().out
+    pd.testing.assert_series_equal(proj.read("labels")["cloud_cover"], first["cloud_cover"])
+    # the file is gone now: the known values stay (with their source), the summary says so
+    wf.rename(tmp_path / "elsewhere.csv")
+    report = label_project(proj, LabelOptions(weather=WeatherOptions(offline=True)))
+    again = proj.read("labels")
+    pd.testing.assert_series_equal(again["cloud_cover"], first["cloud_cover"])
+    assert (again["cloud_source"] == first["cloud_source"]).all() and first["cloud_source"].str.startswith("file:").all()
+    assert any("kept the known cloud cover of 3 images" in n for n in report.notes)
+    assert any("is gone" in n for n in report.notes)
+
+
+@pytest.mark.parametrize("flag, value", [("--lat", "91"), ("--lat", "nan"), ("--lon", "-180.5"), ("--lon", "inf"),
+                                         ("--lat", "north")])
+def test_lat_lon_are_validated(tmp_path, capsys, flag, value):
+    from ptl_core.cli import main
+
+    other = "--lon" if flag == "--lat" else "--lat"
+    with pytest.raises(SystemExit) as exc:
+        main(["labels", str(tmp_path), flag, value, other, "10"])
+    assert exc.value.code == 2
+    assert f"argument {flag}: expected a" in capsys.readouterr().err
+    with pytest.raises(ValueError, match=f"LabelOptions.{flag[2:]}="):
+        LabelOptions(**{flag[2:]: float(value) if value != "north" else value})

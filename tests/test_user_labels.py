@@ -128,3 +128,77 @@ def test_wrong_columns_are_a_clear_error(project):
     with pytest.raises(UserLabelsError, match="appears more than once"):
         write_user_labels(project, pd.DataFrame({"image_id": [1, 1], "tags": ["a", "b"], "note": ["", ""],
                                                  "updated": [pd.Timestamp.now(tz="UTC")] * 2}))
+
+
+# -- tags follow the photo ----------------------------------------------------------------------------------
+
+def _photos(folder, names_hours):
+    from datetime import datetime
+
+    from .test_catalog import _jpeg
+
+    for k, (name, hour) in enumerate(names_hours):
+        _jpeg(folder / name, datetime(2024, 6, 1, hour), "+02:00", seed=10 + k)
+
+
+def _tagged(project):
+    table = sample_table(project)
+    return sorted(table.loc[table["tag_snow"], "image"]) if "tag_snow" in table else []
+
+
+def test_tags_follow_their_photo_after_a_rebuilt_catalog(tmp_path):
+    from ptl_core.catalog import ingest
+    from ptl_core.project import Project
+
+    photos, root = tmp_path / "photos", tmp_path / "p"
+    _photos(photos, [("a.jpg", 8), ("b.jpg", 9), ("c.jpg", 10)])
+    ingest(photos, root)
+    project = Project(root)
+    b = int(project.read("catalog").set_index("image").loc["b.jpg", "image_id"])
+    edit_user_labels(project, [b], add=["snow"], note="first snow")
+    row = read_user_labels(project).iloc[0]
+    assert row["image"] == "b.jpg" and len(row["sha1"]) == 40  # the photo's identity is stored with the tag
+
+    # the catalog is rebuilt (the recovery from a corrupt one) and a new photo sorts first: ids shift
+    project.path("catalog").unlink()
+    _photos(photos, [("early.jpg", 6)])
+    report = ingest(photos, root)
+    assert project.read("catalog").set_index("image").loc["b.jpg", "image_id"] != b
+    assert _tagged(project) == ["b.jpg"]
+    assert any("followed their photo" in w for w in report.warnings)
+    assert sample_table(project).set_index("image").loc["b.jpg", "note"] == "first snow"
+
+    # the photo goes away: the row is kept (nothing a person wrote is dropped) and named
+    (photos / "b.jpg").rename(tmp_path / "b.jpg")
+    project.path("catalog").unlink()
+    report = ingest(photos, root)
+    assert any("tags of b.jpg kept" in w for w in report.warnings)
+    kept = read_user_labels(project)
+    assert kept["image_id"].tolist() == [-1] and kept["tags"].tolist() == ["snow"]
+    assert _tagged(project) == []
+    # ... and comes back: attached again
+    (tmp_path / "b.jpg").rename(photos / "b.jpg")
+    report = ingest(photos, root)
+    assert any("attached again" in w for w in report.warnings)
+    assert _tagged(project) == ["b.jpg"]
+
+
+def test_an_older_table_gets_its_identity_from_the_catalog_it_was_made_for(tmp_path):
+    from ptl_core.catalog import ingest
+    from ptl_core.project import Project
+
+    photos, root = tmp_path / "photos", tmp_path / "p"
+    _photos(photos, [("a.jpg", 8), ("b.jpg", 9)])
+    ingest(photos, root)
+    project = Project(root)
+    b = int(project.read("catalog").set_index("image").loc["b.jpg", "image_id"])
+    # a table as earlier versions wrote it: image_id, tags, note, updated only
+    pd.DataFrame({"image_id": [b], "tags": ["snow"], "note": [""],
+                  "updated": [pd.Timestamp.now(tz="UTC")]}).to_parquet(project.path("user_labels"))
+    assert _tagged(project) == ["b.jpg"]
+    _photos(photos, [("early.jpg", 6)])
+    ingest(photos, root)  # the ids of the old catalog still hold: identities filled in from it
+    assert read_user_labels(project).iloc[0]["image"] == "b.jpg"
+    project.path("catalog").unlink()
+    ingest(photos, root)
+    assert _tagged(project) == ["b.jpg"]
