@@ -180,7 +180,8 @@ def test_a_rerun_never_replaces_known_cloud_cover_and_remembers_the_weather_file
     report = label_project(proj, LabelOptions(weather=WeatherOptions(offline=True)))
     again = proj.read("labels")
     pd.testing.assert_series_equal(again["cloud_cover"], first["cloud_cover"])
-    assert (again["cloud_source"] == first["cloud_source"]).all() and first["cloud_source"].str.startswith("file:").all()
+    assert (again["cloud_source"] == first["cloud_source"]).all()
+    assert first["cloud_source"].str.startswith("file:").all()
     assert any("kept the known cloud cover of 3 images" in n for n in report.notes)
     assert any("is gone" in n for n in report.notes)
 
