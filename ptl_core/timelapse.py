@@ -355,17 +355,30 @@ def write_video(frames: Iterator[np.ndarray], path: Path, size: tuple[int, int],
 
     codec = VIDEO_SUFFIXES[path.suffix.lower()]
     params = ["-movflags", "+faststart"] if codec == "libx264" else ["-row-mt", "1"]
+    # ffmpeg's own messages only with --debug: what goes wrong is said once, below, naming the file
+    level = "error" if log.isEnabledFor(logging.DEBUG) else "fatal"
     writer = imageio_ffmpeg.write_frames(str(path), size, fps=fps, codec=codec, quality=quality,
                                          pix_fmt_in="rgb24", pix_fmt_out="yuv420p", macro_block_size=1,
-                                         output_params=params, ffmpeg_log_level="error")
+                                         output_params=params, ffmpeg_log_level=level)
     writer.send(None)  # start ffmpeg
     n = 0
     try:
         for frame in tqdm(frames, total=total, desc="time-lapse", unit="frame", disable=not progress):
-            writer.send(np.ascontiguousarray(frame))
+            try:
+                writer.send(np.ascontiguousarray(frame))
+            except OSError as exc:  # imageio-ffmpeg's message holds ffmpeg's whole command line
+                raise TimelapseError(f"ffmpeg stopped after {n} frames ({str(exc).splitlines()[0]})") from exc
             n += 1
     finally:
         writer.close()
+    # imageio-ffmpeg does not look at ffmpeg's exit status: a video whose trailer could not be written (a full
+    # disk) would pass as finished. Count what the file holds (a stream copy, no decoding).
+    try:
+        readable = imageio_ffmpeg.count_frames_and_secs(str(path))[0]
+    except (RuntimeError, OSError):
+        readable = 0
+    if readable != n:
+        raise TimelapseError(f"ffmpeg could not finish the video ({readable} of {n} frames readable)")
     return n
 
 
@@ -430,9 +443,12 @@ def make_timelapse(project: Project | str | os.PathLike, out: str | os.PathLike,
     cw, ch = int(panos["width"].iloc[0]), int(panos["height"].iloc[0])
     size = output_size(cw, ch, options.width, even=suffix in VIDEO_SUFFIXES)
     frames = render_frames(project, panos, plan, size, options)
-    with atomic_path(out, suffix=suffix) as tmp:
-        if suffix in VIDEO_SUFFIXES:
-            n = write_video(frames, tmp, size, options.fps, options.quality, len(plan), progress)
-        else:
-            n = write_animation(frames, tmp, options.fps, options.quality, len(plan), progress)
+    try:
+        with atomic_path(out, suffix=suffix) as tmp:
+            if suffix in VIDEO_SUFFIXES:
+                n = write_video(frames, tmp, size, options.fps, options.quality, len(plan), progress)
+            else:
+                n = write_animation(frames, tmp, options.fps, options.quality, len(plan), progress)
+    except TimelapseError as exc:
+        raise TimelapseError(f"{out}: {exc}") from exc
     return TimelapseReport(out, n, len(panos), size, [int(s) for s in panos["session"]])

@@ -194,6 +194,6 @@ def test_full_disk_while_writing_leaves_nothing_behind(stitched, tmp_path, monke
 
     monkeypatch.setattr(tl, "write_video", failing)
     out = tmp_path / "full.mp4"
-    with pytest.raises(OSError, match="No space left"):
+    with pytest.raises(OSError, match="no space left on device while writing .*full.mp4"):
         tl.make_timelapse(stitched.project, out, progress=False)
     assert list(tmp_path.iterdir()) == []  # neither the target nor the temporary file
