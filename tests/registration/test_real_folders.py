@@ -159,3 +159,15 @@ def test_the_scale_limit_compares_views_not_pixel_counts():
     # a real zoom of more than 4x between equally sized photos is still refused
     nodes["width"], nodes["height"] = 4000, 3000
     assert len(build_graph(nodes, pairs).edges) == 0
+
+
+def test_register_on_a_full_disk_is_one_line(folder, tiny_disk, capsys):
+    from ptl_core.cli import main
+
+    _, project = folder
+    disk = tiny_disk("160k")
+    p = _copy(project, disk / "p")
+    rc = main(["register", str(p.root), "--max-image-size", "320", "--max-features", "1500"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and err == f"ptl register: error: no space left on device while writing {p.colmap_db}"
+    assert not p.has("registration")
