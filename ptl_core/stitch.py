@@ -50,6 +50,7 @@ import numpy as np
 import pandas as pd
 
 from .calibrate import Calibration, CalibrationError, load_calibration
+from .crashinfo import at
 from .homography import (
     H_COLS,
     MAX_PERSPECTIVE,
@@ -895,7 +896,10 @@ class Stitcher:
         for r in g.itertuples():
             path = project.image_path(r.image)
             try:
-                img = read_image(path, max_size=self.max_image_size)
+                # a photo with many more pixels than the canvas (a 200 MP phone mode) is read at twice the canvas
+                # size at most (JPEGs decoded at a reduced scale), never as gigabytes of float pixels
+                limit = self.max_image_size or 2 * max(canvas.width, canvas.height)
+                img = at(f"stitch: reading {r.image!r}", read_image, path, max_size=limit)
             except ImageReadError as exc:
                 report.skipped_images.append(str(exc))
                 continue
