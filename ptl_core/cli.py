@@ -84,6 +84,14 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"ptl {args.command}: error: {exc}", file=sys.stderr)
         return 1
+    finally:
+        # what the step printed reaches a pipe or a file now, not at exit: a native library crashing while the
+        # interpreter shuts down (its thread pools torn down) must not take the summary with it
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
 
 
 if __name__ == "__main__":  # pragma: no cover

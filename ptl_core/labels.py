@@ -26,7 +26,7 @@ import pandas as pd
 
 from .catalog import load_catalog
 from .options import require
-from .project import Project, ProjectError, atomic_write_parquet, writes_project
+from .project import Project, ProjectError, atomic_write_parquet, read_parquet, writes_project
 
 log = logging.getLogger(__name__)
 
@@ -243,7 +243,7 @@ def _fetch_meteostat(lat: float, lon: float, start: pd.Timestamp, end: pd.Timest
             sid = str(getattr(st, "id", st))
             cache = cache_dir / f"hourly_{sid}_{start:%Y%m%d%H}_{end:%Y%m%d%H}.parquet"
             if cache.exists():
-                return pd.read_parquet(cache).set_index("time"), f"meteostat:{sid}"
+                return read_parquet(cache).set_index("time"), f"meteostat:{sid}"
             df = ms.hourly(st, start.tz_convert(None).to_pydatetime(), end.tz_convert(None).to_pydatetime(),
                            parameters=[ms.Parameter.CLDC]).fetch()
             if df is None or "cldc" not in df or df["cldc"].dropna().empty:

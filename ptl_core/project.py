@@ -246,8 +246,10 @@ def read_parquet(path: str | os.PathLike) -> pd.DataFrame:
         raise ProjectError(f"{path}: table not found")
     try:
         # one read of the whole file: pyarrow opens a path more than once (footer, then pages), and a writer
-        # renaming a new version in between would pair one file's footer with the other's pages
-        return pd.read_parquet(io.BytesIO(path.read_bytes()))
+        # renaming a new version in between would pair one file's footer with the other's pages. No threads:
+        # the tables are small, and Arrow's thread pool torn down while a read's worker is still finishing
+        # aborts the process at exit now and then (apache/arrow#34314)
+        return pd.read_parquet(io.BytesIO(path.read_bytes()), use_threads=False)
     except Exception as exc:  # pyarrow raises several types for corrupt files
         raise ProjectError(f"{path}: cannot read table ({exc.__class__.__name__}: {exc})") from exc
 

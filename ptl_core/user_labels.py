@@ -138,7 +138,7 @@ def read_user_labels(project: Project | str | os.PathLike) -> pd.DataFrame:
         return empty_user_labels()
     try:
         # one read of the whole file, so a concurrent atomic replace cannot mix two versions (see project.py)
-        df = pd.read_parquet(io.BytesIO(path.read_bytes()))
+        df = pd.read_parquet(io.BytesIO(path.read_bytes()), use_threads=False)  # see project.read_parquet
     except Exception as exc:  # pyarrow raises several types for a damaged file
         raise UserLabelsError(
             f"{path}: cannot read the user labels ({exc.__class__.__name__}: {exc}). The file was left "

@@ -171,3 +171,30 @@ def test_register_on_a_full_disk_is_one_line(folder, tiny_disk, capsys):
     err = capsys.readouterr().err.strip()
     assert rc == 1 and err == f"ptl register: error: no space left on device while writing {p.colmap_db}"
     assert not p.has("registration")
+
+
+def test_two_registers_on_one_project(registered, tmp_path):
+    import os
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    _, project, _ = registered
+    p = _copy(project, tmp_path / "p")
+    repo = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": str(repo)}
+    cmd = [sys.executable, "-m", "ptl_core.cli", "register", str(p.root), "--max-image-size", "320"]
+    first = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while not (p.root / ".ptl.lock.json").exists() and first.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert first.poll() is None, "the first register finished before the second could start"
+        second = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    finally:
+        first.wait(120)
+    assert first.returncode == 0
+    assert second.returncode == 1
+    err = second.stderr.strip().splitlines()
+    assert len(err) == 1 and f"process {first.pid}" in err[0] and "register" in err[0], second.stderr
