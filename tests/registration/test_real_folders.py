@@ -166,7 +166,10 @@ def test_register_on_a_full_disk_is_one_line(folder, tiny_disk, capsys):
 
     _, project = folder
     disk = tiny_disk("160k")
-    p = _copy(project, disk / "p")
+    p = Project(disk / "p")  # the catalog only: no features yet
+    p.root.mkdir()
+    for name in ("project.json", "catalog.parquet"):
+        shutil.copyfile(project.root / name, p.root / name)
     rc = main(["register", str(p.root), "--max-image-size", "320", "--max-features", "1500"])
     err = capsys.readouterr().err.strip()
     assert rc == 1 and err == f"ptl register: error: no space left on device while writing {p.colmap_db}"
@@ -182,17 +185,31 @@ def test_two_registers_on_one_project(registered, tmp_path):
 
     _, project, _ = registered
     p = _copy(project, tmp_path / "p")
+    go = tmp_path / "go"
     repo = Path(__file__).resolve().parents[2]
     env = {**os.environ, "PYTHONPATH": str(repo)}
-    cmd = [sys.executable, "-m", "ptl_core.cli", "register", str(p.root), "--max-image-size", "320"]
-    first = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    args = ["register", str(p.root), "--max-image-size", "320"]
+    # the first `ptl register`, held inside its work until the second has tried (a slow extraction, made sure)
+    code = ("import sys, time, pathlib\n"
+            "import ptl_core.registration.step as step\n"
+            "real = step.extract_features\n"
+            "def slow(*a, **k):\n"
+            f"    while not pathlib.Path({str(go)!r}).exists(): time.sleep(0.05)\n"
+            "    return real(*a, **k)\n"
+            "step.extract_features = slow\n"
+            "from ptl_core.cli import main\n"
+            "sys.exit(main(sys.argv[1:]))\n")
+    first = subprocess.Popen([sys.executable, "-c", code, *args], env=env, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
-        while not (p.root / ".ptl.lock.json").exists() and first.poll() is None and time.monotonic() < deadline:
+        while not (p.root / ".ptl.lock.json").exists() and time.monotonic() < deadline:
+            assert first.poll() is None, first.stderr.read()
             time.sleep(0.05)
-        assert first.poll() is None, "the first register finished before the second could start"
-        second = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+        second = subprocess.run([sys.executable, "-m", "ptl_core.cli", *args], env=env, capture_output=True,
+                                text=True, timeout=120)
     finally:
+        go.touch()
         first.wait(120)
     assert first.returncode == 0
     assert second.returncode == 1
