@@ -21,6 +21,7 @@ time-of-day and day-of-year windows, tags) into such an expression.
 from __future__ import annotations
 
 import logging
+import math
 import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -30,13 +31,15 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from .project import Project, ProjectError, as_project, atomic_path
+from .options import require
+from .project import Project, ProjectError, as_project, atomic_path, check_output_path
 from .stitch import as_linear, linear_to_srgb8, panorama_table, read_panorama
 
 log = logging.getLogger(__name__)
 
 VIDEO_SUFFIXES = {".mp4": "libx264", ".webm": "libvpx-vp9"}
 IMAGE_SUFFIXES = {".gif", ".webp"}
+MIN_WIDTH = 16  # pixels: below this a video is a smudge (and H.264 needs even sizes of at least 2)
 # Cloud cover (percent) at or below which a sample counts as sunny: 2 oktas, "few clouds" in METAR terms.
 SUNNY_CLOUD_COVER = 25.0
 
@@ -248,6 +251,22 @@ class TimelapseOptions:
     quality: int = 8
     background: tuple[int, int, int] = (0, 0, 0)
 
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first option with a bad value."""
+        require(isinstance(self.fps, (int, float)) and math.isfinite(self.fps) and self.fps > 0, self, "fps",
+                "a positive number of frames per second")
+        require(self.width is None or (isinstance(self.width, int) and self.width >= MIN_WIDTH), self, "width",
+                f"a frame width of at least {MIN_WIDTH} pixels")
+        require(self.spacing in ("session", "even"), self, "spacing", "'session' or 'even'")
+        require(self.n_frames is None or self.n_frames >= 1, self, "n_frames", "at least one frame")
+        require(isinstance(self.smooth, str) or self.smooth >= 0, self, "smooth",
+                "a width >= 0 (sessions) or a duration such as 3D")
+        require(0 <= self.quality <= 10, self, "quality", "0..10")
+        require(self.max_members >= 1, self, "max_members", "at least 1")
+
 
 def output_size(canvas_w: int, canvas_h: int, width: int | None, even: bool) -> tuple[int, int]:
     """Frame size for the canvas aspect ratio at ``width``; rounded to even numbers when ``even``."""
@@ -336,17 +355,30 @@ def write_video(frames: Iterator[np.ndarray], path: Path, size: tuple[int, int],
 
     codec = VIDEO_SUFFIXES[path.suffix.lower()]
     params = ["-movflags", "+faststart"] if codec == "libx264" else ["-row-mt", "1"]
+    # ffmpeg's own messages only with --debug: what goes wrong is said once, below, naming the file
+    level = "error" if log.isEnabledFor(logging.DEBUG) else "fatal"
     writer = imageio_ffmpeg.write_frames(str(path), size, fps=fps, codec=codec, quality=quality,
                                          pix_fmt_in="rgb24", pix_fmt_out="yuv420p", macro_block_size=1,
-                                         output_params=params, ffmpeg_log_level="error")
+                                         output_params=params, ffmpeg_log_level=level)
     writer.send(None)  # start ffmpeg
     n = 0
     try:
         for frame in tqdm(frames, total=total, desc="time-lapse", unit="frame", disable=not progress):
-            writer.send(np.ascontiguousarray(frame))
+            try:
+                writer.send(np.ascontiguousarray(frame))
+            except OSError as exc:  # imageio-ffmpeg's message holds ffmpeg's whole command line
+                raise TimelapseError(f"ffmpeg stopped after {n} frames ({str(exc).splitlines()[0]})") from exc
             n += 1
     finally:
         writer.close()
+    # imageio-ffmpeg does not look at ffmpeg's exit status: a video whose trailer could not be written (a full
+    # disk) would pass as finished. Count what the file holds (a stream copy, no decoding).
+    try:
+        readable = imageio_ffmpeg.count_frames_and_secs(str(path))[0]
+    except (RuntimeError, OSError):
+        readable = 0
+    if readable != n:
+        raise TimelapseError(f"ffmpeg could not finish the video ({readable} of {n} frames readable)")
     return n
 
 
@@ -394,10 +426,12 @@ def make_timelapse(project: Project | str | os.PathLike, out: str | os.PathLike,
     """
     project = as_project(project)
     options = options or TimelapseOptions()
+    options.validate()
     out = Path(out).expanduser()
     suffix = out.suffix.lower()
     if suffix not in VIDEO_SUFFIXES and suffix not in IMAGE_SUFFIXES:
         raise TimelapseError(f"{out}: unknown time-lapse format {suffix or '(none)'}; use .mp4, .webm, .gif or .webp")
+    check_output_path(out)
     panos = select_panoramas(project, where)
     if panos.empty:
         raise TimelapseError("no panorama matches the selection" + (f" {where!r}" if where else ""))
@@ -409,9 +443,12 @@ def make_timelapse(project: Project | str | os.PathLike, out: str | os.PathLike,
     cw, ch = int(panos["width"].iloc[0]), int(panos["height"].iloc[0])
     size = output_size(cw, ch, options.width, even=suffix in VIDEO_SUFFIXES)
     frames = render_frames(project, panos, plan, size, options)
-    with atomic_path(out, suffix=suffix) as tmp:
-        if suffix in VIDEO_SUFFIXES:
-            n = write_video(frames, tmp, size, options.fps, options.quality, len(plan), progress)
-        else:
-            n = write_animation(frames, tmp, options.fps, options.quality, len(plan), progress)
+    try:
+        with atomic_path(out, suffix=suffix) as tmp:
+            if suffix in VIDEO_SUFFIXES:
+                n = write_video(frames, tmp, size, options.fps, options.quality, len(plan), progress)
+            else:
+                n = write_animation(frames, tmp, options.fps, options.quality, len(plan), progress)
+    except TimelapseError as exc:
+        raise TimelapseError(f"{out}: {exc}") from exc
     return TimelapseReport(out, n, len(panos), size, [int(s) for s in panos["session"]])
