@@ -25,19 +25,17 @@ per size (recorded, never asserted):
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import sys
 import time
 from pathlib import Path
 
-from _common import REPO, RESULTS_DIR, machine_info, write_results
-from widgets import bench_context, chromium_version
+from _common import REPO, machine_info, write_results
+from widgets import bench_context, browser_bench_args, chromium_version
 
 sys.path.insert(0, str(REPO / "tests" / "browser"))
-from harness import real_errors  # noqa: E402
+from harness import panel_point, real_errors  # noqa: E402
 from sample_data import make_app_project  # noqa: E402
-from test_explorer_browser import panel_point  # noqa: E402
 
 DAY_TOD = ".ptl-app .ptl-scatter[data-x='day_of_year'][data-y='time_of_day']"
 READY = ".ptl-app[data-rendered='1'] .ptl-graph canvas[data-frames]"
@@ -119,12 +117,7 @@ def measure(lab, out_dir: Path, n: int, repeats: int) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[250, 1000, 10_000])
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--out", type=Path, default=RESULTS_DIR / "app.json")
-    ap.add_argument("--keep", type=Path, default=None, help="folder to keep screenshots in")
-    args = ap.parse_args(argv)
+    args = browser_bench_args(__doc__, [250, 1000, 10_000], "app.json", argv)
     results: dict = {
         "benchmark": "app",
         "machine": machine_info(browser=chromium_version(), gpu="none (Chromium with SwiftShader: software WebGL)"),

@@ -41,7 +41,7 @@ from pathlib import Path
 from _common import REPO, RESULTS_DIR, machine_info, write_results
 
 sys.path.insert(0, str(REPO / "tests" / "browser"))
-from harness import CHROMIUM, CHROMIUM_ARGS, LabSession, real_errors, start_lab, stop_lab  # noqa: E402
+from harness import CHROMIUM, CHROMIUM_ARGS, LabSession, panel_point, real_errors, start_lab, stop_lab  # noqa: E402
 
 ROOT = ".ptl-explorer[data-rendered='1']"
 DAY_TOD = ".ptl-scatter[data-x='day_of_year'][data-y='time_of_day']"
@@ -78,15 +78,6 @@ def bench_context(sizes: list[int], repeats: int, keep: Path | None, prefix: str
             stop_lab(server)
 
 
-def _point(page, x: float, y: float) -> tuple[float, float]:
-    panel = page.locator(DAY_TOD).first
-    box = panel.bounding_box()
-    plot = json.loads(panel.get_attribute("data-plot"))
-    px = plot["x"] + (x - plot["x0"]) / (plot["x1"] - plot["x0"]) * plot["w"]
-    py = plot["y"] + plot["h"] - (y - plot["y0"]) / (plot["y1"] - plot["y0"]) * plot["h"]
-    return box["x"] + px, box["y"] + py
-
-
 def measure_explorer(ctx: BenchContext, n: int) -> dict:
     nb = ctx.lab.open_notebook([
         "from ptl_widgets import SampleExplorer",
@@ -109,8 +100,8 @@ def measure_explorer(ctx: BenchContext, n: int) -> dict:
     brush_ms = []
     boxes = [(45, 14.5, 185, 5.5), (95, 20.5, 305, 2.5), (5, 23.5, 355, 0.5)][: max(1, ctx.repeats)]
     for k, (x0, y0, x1, y1) in enumerate(boxes):
-        ax, ay = _point(page, x0, y0)
-        bx, by = _point(page, x1, y1)
+        ax, ay = panel_point(page, DAY_TOD, x0, y0)
+        bx, by = panel_point(page, DAY_TOD, x1, y1)
         page.mouse.move(ax, ay)
         page.mouse.down()
         page.mouse.move(bx, by, steps=4)
@@ -177,13 +168,18 @@ def chromium_version() -> str:
         return "unknown"
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10_000, 50_000])
+def browser_bench_args(doc: str, sizes: list[int], out_name: str, argv: list[str] | None) -> argparse.Namespace:
+    """The flags every browser benchmark takes: photo counts, repeats, the results file, a screenshot folder."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=sizes)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--out", type=Path, default=RESULTS_DIR / "widgets.json")
+    ap.add_argument("--out", type=Path, default=RESULTS_DIR / out_name)
     ap.add_argument("--keep", type=Path, default=None, help="folder to keep screenshots in")
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = browser_bench_args(__doc__, [1000, 10_000, 50_000], "widgets.json", argv)
     results: dict = {
         "benchmark": "widgets",
         "machine": machine_info(browser=chromium_version(), gpu="none (Chromium with SwiftShader; explorer draws "

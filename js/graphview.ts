@@ -6,7 +6,7 @@
 import type { RenderProps } from "@anywidget/types";
 import { decodeIds, encodeIds, typedFrom } from "./lib/buffers";
 import { viridisGradient } from "./lib/colors";
-import { type Theme, h, jpegUrl, readTheme, watchTheme } from "./lib/dom";
+import { type Theme, h, jpegUrl, listen, readTheme, watchTheme } from "./lib/dom";
 import { GraphRenderer, STATE_CLICKED, STATE_ON_PATH, STATE_SELECTED, type GraphData } from "./lib/graph_render";
 
 interface GraphModel {
@@ -343,20 +343,22 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
   const onSize = (): void => { renderer.nodeSize = model.get("node_size"); dirty = true; };
   const dataKeys = ["node_xy", "node_ids", "node_flags", "parent", "edge_nodes", "edge_usage", "edge_in_tree"];
   const onColorBy = (): void => updateColorOptions();
-  model.on("change:node_value", onValues);
-  model.on("change:color_by", onColorBy);
-  model.on("change:color_options", onColorBy);
-  for (const k of dataKeys) model.on(`change:${k}`, onData);
-  model.on("change:selected_ids", onState);
-  model.on("change:clicked", onState);
-  model.on("change:legend", onLegend);
-  model.on("change:value_range", onLegend);
-  model.on("change:summary", onLegend);
-  model.on("change:tree_only", onTree);
-  model.on("change:info", onInfo);
-  model.on("change:image_jpeg", onImages);
-  model.on("change:warp_jpeg", onImages);
-  model.on("change:node_size", onSize);
+  const unlisten = listen(model, {
+    node_value: onValues,
+    color_by: onColorBy,
+    color_options: onColorBy,
+    ...Object.fromEntries(dataKeys.map((k) => [k, onData])),
+    selected_ids: onState,
+    clicked: onState,
+    legend: onLegend,
+    value_range: onLegend,
+    summary: onLegend,
+    tree_only: onTree,
+    info: onInfo,
+    image_jpeg: onImages,
+    warp_jpeg: onImages,
+    node_size: onSize,
+  });
   const observer = new ResizeObserver(() => resize());
   observer.observe(main);
 
@@ -372,20 +374,7 @@ function render({ model, el }: RenderProps<GraphModel>): () => void {
     cancelAnimationFrame(rafId);
     stopTheme();
     observer.disconnect();
-    for (const k of dataKeys) model.off(`change:${k}`, onData);
-    model.off("change:node_value", onValues);
-    model.off("change:color_by", onColorBy);
-    model.off("change:color_options", onColorBy);
-    model.off("change:selected_ids", onState);
-    model.off("change:clicked", onState);
-    model.off("change:legend", onLegend);
-    model.off("change:value_range", onLegend);
-    model.off("change:summary", onLegend);
-    model.off("change:tree_only", onTree);
-    model.off("change:info", onInfo);
-    model.off("change:image_jpeg", onImages);
-    model.off("change:warp_jpeg", onImages);
-    model.off("change:node_size", onSize);
+    unlisten();
     if (imageUrl) URL.revokeObjectURL(imageUrl);
     if (warpUrl) URL.revokeObjectURL(warpUrl);
   };

@@ -9,7 +9,7 @@
 
 import type { RenderProps } from "@anywidget/types";
 import { type PackedColumn, decodeColumns, decodeIds, encodeIds, typedFrom } from "./lib/buffers";
-import { h, jpegUrl } from "./lib/dom";
+import { h, jpegUrl, listen } from "./lib/dom";
 import { SplatRenderer, type SplatSet } from "./lib/splat_render";
 import { sunPosition } from "./lib/splat_solar";
 
@@ -393,13 +393,17 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
     nearCap.textContent = info.caption ? String(info.caption) : "";
   };
   const stateKeys = ["time_ms", "sun_mode", "sun_azimuth", "sun_altitude", "cloud_cover", "relight", "relight_time_ms", "time_range", "location"];
-  for (const k of stateKeys) model.on(`change:${k}`, onState);
-  model.on("change:view", onView);
-  model.on("change:zoom", onView);
-  for (const k of ["reflectance", "shading", "spec"]) model.on(`change:${k}`, onModel);
-  model.on("change:frame_jpeg", onFrame);
-  model.on("change:nearest_jpeg", onNearest);
-  model.on("change:nearest_info", onNearest);
+  const unlistenView = listen(model, {
+    ...Object.fromEntries(stateKeys.map((k) => [k, onState])),
+    view: onView,
+    zoom: onView,
+    reflectance: onModel,
+    shading: onModel,
+    spec: onModel,
+    frame_jpeg: onFrame,
+    nearest_jpeg: onNearest,
+    nearest_info: onNearest,
+  });
 
   // -- the selection's step list and the player ---------------------------------------------------------
   const frames = new FrameClient(model as never);
@@ -551,12 +555,14 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
     modelStatus.textContent = model.get("model_status") || "";
     modelStatus.style.display = model.get("model_status") ? "" : "none";
   };
-  model.on("change:selected_ids", onSelection);
-  model.on("change:images", onTables);
-  model.on("change:sessions", onTables);
-  model.on("change:cursor_session", onCursor);
-  model.on("change:smooth", onSmooth);
-  model.on("change:model_status", onModelStatus);
+  const unlistenPlayer = listen(model, {
+    selected_ids: onSelection,
+    images: onTables,
+    sessions: onTables,
+    cursor_session: onCursor,
+    smooth: onSmooth,
+    model_status: onModelStatus,
+  });
   onModelStatus();
   smoothSel.value = String(model.get("smooth") || 0);
   loadTables();
@@ -589,19 +595,8 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
     cancelAnimationFrame(rafId);
     playSelection(null, true);
     frames.dispose();
-    model.off("change:selected_ids", onSelection);
-    model.off("change:images", onTables);
-    model.off("change:sessions", onTables);
-    model.off("change:cursor_session", onCursor);
-    model.off("change:smooth", onSmooth);
-    model.off("change:model_status", onModelStatus);
-    for (const k of stateKeys) model.off(`change:${k}`, onState);
-    model.off("change:view", onView);
-    model.off("change:zoom", onView);
-    for (const k of ["reflectance", "shading", "spec"]) model.off(`change:${k}`, onModel);
-    model.off("change:frame_jpeg", onFrame);
-    model.off("change:nearest_jpeg", onNearest);
-    model.off("change:nearest_info", onNearest);
+    unlistenPlayer();
+    unlistenView();
     if (frameUrl) URL.revokeObjectURL(frameUrl);
     if (nearUrl) URL.revokeObjectURL(nearUrl);
   };

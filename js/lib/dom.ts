@@ -111,3 +111,18 @@ export function watchTheme(el: Element, onChange: (theme: Theme) => void): () =>
     timers.forEach((t) => window.clearTimeout(t));
   };
 }
+
+type Listenable = { on(ev: string, fn: () => void): void; off(ev: string, fn: () => void): void };
+
+/**
+ * Subscribe each handler to its trait's `change:` event; returns the function that unsubscribes them all, so a
+ * widget's cleanup cannot forget one.
+ */
+export function listen(model: unknown, handlers: Record<string, () => void>): () => void {
+  const m = model as Listenable;
+  const pairs = Object.entries(handlers).map(([k, fn]) => [`change:${k}`, fn] as const);
+  for (const [ev, fn] of pairs) m.on(ev, fn);
+  return () => {
+    for (const [ev, fn] of pairs) m.off(ev, fn);
+  };
+}

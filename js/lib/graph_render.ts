@@ -3,7 +3,7 @@
 // panning never re-uploads buffers; only selection/path changes touch the small per-node state buffer.
 
 import { VIRIDIS_GLSL } from "./colors";
-import { compileProgram } from "./webgl";
+import { compileProgram, GLSL_HEAD } from "./webgl";
 
 export const NODE_REGISTERED = 1;
 export const NODE_ROOT = 2;
@@ -12,41 +12,39 @@ export const STATE_SELECTED = 1;
 export const STATE_ON_PATH = 2;
 export const STATE_CLICKED = 4;
 
-const EDGE_VS = `#version 300 es
-precision highp float;
+// World -> screen pixels -> clip space, shared by the edge and node shaders (uniform pan/zoom).
+const VIEW_GLSL = `uniform vec2 u_center;
+uniform float u_scale;
+uniform vec2 u_view;
+vec2 toPx(vec2 w) { return (w - u_center) * u_scale + 0.5 * u_view; }
+vec4 toClip(vec2 px) { return vec4(px.x / u_view.x * 2.0 - 1.0, 1.0 - px.y / u_view.y * 2.0, 0.0, 1.0); }`;
+
+const EDGE_VS = `${GLSL_HEAD}
 layout(location=0) in vec2 a_corner;
 layout(location=1) in vec2 a_a;
 layout(location=2) in vec2 a_b;
 layout(location=3) in float a_width;
-uniform vec2 u_center;
-uniform float u_scale;
-uniform vec2 u_view;
-vec2 toPx(vec2 w) { return (w - u_center) * u_scale + 0.5 * u_view; }
+${VIEW_GLSL}
 void main() {
   vec2 pa = toPx(a_a), pb = toPx(a_b);
   vec2 d = pb - pa;
   float len = length(d);
   vec2 dir = len > 1e-6 ? d / len : vec2(1.0, 0.0);
   vec2 normal = vec2(-dir.y, dir.x);
-  vec2 px = mix(pa, pb, a_corner.x) + normal * a_corner.y * 0.5 * a_width;
-  gl_Position = vec4(px.x / u_view.x * 2.0 - 1.0, 1.0 - px.y / u_view.y * 2.0, 0.0, 1.0);
+  gl_Position = toClip(mix(pa, pb, a_corner.x) + normal * a_corner.y * 0.5 * a_width);
 }`;
 
-const EDGE_FS = `#version 300 es
-precision highp float;
+const EDGE_FS = `${GLSL_HEAD}
 uniform vec4 u_color;
 out vec4 color;
 void main() { color = u_color; }`;
 
-const NODE_VS = `#version 300 es
-precision highp float;
+const NODE_VS = `${GLSL_HEAD}
+${VIEW_GLSL}
 layout(location=0) in vec2 a_pos;
 layout(location=1) in float a_value;
 layout(location=2) in float a_flags;
 layout(location=3) in float a_state;
-uniform vec2 u_center;
-uniform float u_scale;
-uniform vec2 u_view;
 uniform float u_size;
 uniform vec2 u_range;
 uniform vec3 u_fg;
@@ -56,8 +54,7 @@ out vec3 v_ringColor;
 out float v_hollow;
 ${VIRIDIS_GLSL}
 void main() {
-  vec2 px = (a_pos - u_center) * u_scale + 0.5 * u_view;
-  gl_Position = vec4(px.x / u_view.x * 2.0 - 1.0, 1.0 - px.y / u_view.y * 2.0, 0.0, 1.0);
+  gl_Position = toClip(toPx(a_pos));
   int flags = int(a_flags + 0.5);
   int state = int(a_state + 0.5);
   bool registered = (flags & 1) != 0;
@@ -76,8 +73,7 @@ void main() {
   gl_PointSize = size;
 }`;
 
-const NODE_FS = `#version 300 es
-precision highp float;
+const NODE_FS = `${GLSL_HEAD}
 in vec3 v_fill;
 in float v_ring;
 in vec3 v_ringColor;

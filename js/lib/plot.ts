@@ -109,30 +109,31 @@ export function drawAxes(
   ctx.lineWidth = 1;
   ctx.font = "10px sans-serif";
   ctx.strokeRect(plot.x - 0.5, plot.y - 0.5, plot.w + 1, plot.h + 1);
-  const xt = xTime ? timeTicks(xs.d0, xs.d1, 4) : ticks(xs.d0, xs.d1, 5);
+  // each tick inside the plot: its pixel position (on the pixel grid) and its label
+  const eachTick = (sc: Scale, time: boolean, lo: number, len: number, mark: (p: number, label: string) => void) => {
+    for (const t of time ? timeTicks(sc.d0, sc.d1, 4) : ticks(sc.d0, sc.d1, 5)) {
+      const p = Math.round(sc.map(t)) + 0.5;
+      if (p >= lo && p <= lo + len) mark(p, formatTick(t, time, sc.d1 - sc.d0));
+    }
+  };
+  const tickLine = (x0: number, y0: number, x1: number, y1: number): void => {
+    ctx.beginPath();
+    ctx.moveTo(x0, y0);
+    ctx.lineTo(x1, y1);
+    ctx.stroke();
+  };
   ctx.textAlign = "center";
   ctx.textBaseline = "top";
-  for (const t of xt) {
-    const px = Math.round(xs.map(t)) + 0.5;
-    if (px < plot.x || px > plot.x + plot.w) continue;
-    ctx.beginPath();
-    ctx.moveTo(px, plot.y + plot.h);
-    ctx.lineTo(px, plot.y + plot.h + 4);
-    ctx.stroke();
-    ctx.fillText(formatTick(t, xTime, xs.d1 - xs.d0), px, plot.y + plot.h + 5);
-  }
-  const yt = yTime ? timeTicks(ys.d0, ys.d1, 4) : ticks(ys.d0, ys.d1, 5);
+  eachTick(xs, xTime, plot.x, plot.w, (px, label) => {
+    tickLine(px, plot.y + plot.h, px, plot.y + plot.h + 4);
+    ctx.fillText(label, px, plot.y + plot.h + 5);
+  });
   ctx.textAlign = "right";
   ctx.textBaseline = "middle";
-  for (const t of yt) {
-    const py = Math.round(ys.map(t)) + 0.5;
-    if (py < plot.y || py > plot.y + plot.h) continue;
-    ctx.beginPath();
-    ctx.moveTo(plot.x - 4, py);
-    ctx.lineTo(plot.x, py);
-    ctx.stroke();
-    ctx.fillText(formatTick(t, yTime, ys.d1 - ys.d0), plot.x - 6, py);
-  }
+  eachTick(ys, yTime, plot.y, plot.h, (py, label) => {
+    tickLine(plot.x - 4, py, plot.x, py);
+    ctx.fillText(label, plot.x - 6, py);
+  });
   ctx.fillStyle = cssRgb(theme.fg);
   ctx.font = "11px sans-serif";
   ctx.textAlign = "center";

@@ -8,7 +8,7 @@
 //   I = R * exp(clamp(log S, -8, 4)) * L_wb(l_S) * L_exp
 // and writes sRGB. Label changes only change uniforms: no buffer upload, no kernel round trip.
 
-import { compileProgram } from "./webgl";
+import { compileProgram, GLSL_HEAD } from "./webgl";
 
 export const MAX_LABELS = 6;
 const TEX_WIDTH = 2048;
@@ -22,8 +22,7 @@ export interface SplatSet {
   periodic: boolean[];
 }
 
-const SPLAT_VS = `#version 300 es
-precision highp float;
+const SPLAT_VS = `${GLSL_HEAD}
 precision highp sampler2D;
 layout(location=0) in vec2 a_corner;
 uniform sampler2D u_data;
@@ -89,8 +88,7 @@ void main() {
   v_amp = amp;
 }`;
 
-const SPLAT_FS = `#version 300 es
-precision highp float;
+const SPLAT_FS = `${GLSL_HEAD}
 in vec2 v_mean;
 in vec3 v_conic;
 in vec3 v_amp;
@@ -102,15 +100,13 @@ void main() {
   color = vec4(v_amp * exp(-0.5 * q), 0.0);
 }`;
 
-const FULL_VS = `#version 300 es
-precision highp float;
+const FULL_VS = `${GLSL_HEAD}
 void main() {
   vec2 p = vec2(float((gl_VertexID << 1) & 2), float(gl_VertexID & 2));
   gl_Position = vec4(p * 2.0 - 1.0, 0.0, 1.0);
 }`;
 
-const COMPOSE_FS = `#version 300 es
-precision highp float;
+const COMPOSE_FS = `${GLSL_HEAD}
 uniform sampler2D u_refl;
 uniform sampler2D u_shade;
 uniform int u_view;        // 0 image, 1 reflectance, 2 shading

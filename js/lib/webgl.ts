@@ -1,5 +1,9 @@
 // WebGL2 helpers shared by the graph view and the splat scrubber.
 
+/** First lines of every shader: GLSL ES 3.00 (must be the very first line) at high precision. */
+export const GLSL_HEAD = `#version 300 es
+precision highp float;`;
+
 /** Compile and link a WebGL2 program; throws with the driver's log so a shader typo is visible. */
 export function compileProgram(gl: WebGL2RenderingContext, vertex: string, fragment: string): WebGLProgram {
   const make = (type: number, src: string): WebGLShader => {

@@ -293,6 +293,16 @@ class LabSession:
         self.pages.append(nbp)
         return nbp
 
+    def show(self, cells: list[str], wait_for: str, timeout_s: float = 60, name: str | None = None) -> NotebookPage:
+        """Open a notebook of ``cells``, run them all, wait for ``wait_for`` (a CSS selector) and check no cell
+        raised: what every widget test starts with."""
+        nb = self.open_notebook(cells, name=name)
+        nb.run_all()
+        nb.page.wait_for_selector(wait_for, timeout=timeout_s * 1000)
+        errors = nb.cell_errors()
+        assert errors == [], f"cells raised: {errors}"
+        return nb
+
     def close(self) -> None:
         for p in self.pages:
             try:
@@ -308,3 +318,28 @@ def real_errors(messages: list[str]) -> list[str]:
     return [m for m in messages if not any(s in m for s in IGNORED_CONSOLE)]
 
 
+
+
+def panel_point(page, selector: str, x: float, y: float) -> tuple[float, float]:
+    """Page coordinates of data point (x, y) in the explorer's scatter panel matching ``selector``."""
+    panel = page.locator(selector).first
+    box = panel.bounding_box()
+    plot = json.loads(panel.get_attribute("data-plot"))
+    px = plot["x"] + (x - plot["x0"]) / (plot["x1"] - plot["x0"]) * plot["w"]
+    py = plot["y"] + plot["h"] - (y - plot["y0"]) / (plot["y1"] - plot["y0"]) * plot["h"]
+    return box["x"] + px, box["y"] + py
+
+
+def brush(page, selector: str, x0: float, y0: float, x1: float, y1: float, modifier: str | None = None) -> None:
+    """Drag a rectangle from data point (x0, y0) to (x1, y1) in a scatter panel, with a key held if asked."""
+    ax, ay = panel_point(page, selector, x0, y0)
+    bx, by = panel_point(page, selector, x1, y1)
+    if modifier:
+        page.keyboard.down(modifier)
+    page.mouse.move(ax, ay)
+    page.mouse.down()
+    page.mouse.move((ax + bx) / 2, (ay + by) / 2, steps=3)
+    page.mouse.move(bx, by, steps=3)
+    page.mouse.up()
+    if modifier:
+        page.keyboard.up(modifier)

@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from harness import real_errors
+from harness import brush, real_errors
 from sample_data import make_app_project
-from test_explorer_browser import brush
 
 from ptl_core.user_labels import read_user_labels
 
@@ -43,14 +42,8 @@ def test_app_links_one_selection_plays_it_and_tags(lab, tmp_path):
     project = make_app_project(tmp_path / "p", n=32, model=True)
     labels = project.read("labels")
     catalog = project.read("catalog")
-    nb = lab.open_notebook([
-        "from ptl_widgets import App",
-        f"app = App({str(project.root)!r})\napp",
-    ])
-    nb.run_all()
+    nb = lab.show(["from ptl_widgets import App", f"app = App({str(project.root)!r})\napp"], wait_for=APP, timeout_s=90)
     page = nb.page
-    page.wait_for_selector(APP, timeout=90_000)
-    assert nb.cell_errors() == []
     for part in ("explorer", "labeltool", "graph", "scrub"):
         page.wait_for_selector(f".ptl-app .ptl-{part}", timeout=30_000)
     assert page.get_attribute(".ptl-app .ptl-explorer", "data-n") == "32"

@@ -11,9 +11,8 @@ import time
 from urllib.parse import urlparse
 
 import pytest
-from harness import REPO, free_port, real_errors, require_browser_stack
+from harness import REPO, brush, free_port, real_errors, require_browser_stack
 from sample_data import make_app_project
-from test_explorer_browser import brush
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 

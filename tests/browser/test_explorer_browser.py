@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from harness import real_errors
+from harness import brush, panel_point, real_errors
 from sample_data import make_project
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
@@ -15,41 +15,14 @@ pytestmark = [pytest.mark.browser, pytest.mark.slow]
 ROOT = ".ptl-explorer[data-rendered='1']"
 
 
-def panel_point(page, selector: str, x: float, y: float) -> tuple[float, float]:
-    """Page coordinates of data point (x, y) in the scatter panel matching ``selector``."""
-    panel = page.locator(selector).first
-    box = panel.bounding_box()
-    plot = json.loads(panel.get_attribute("data-plot"))
-    px = plot["x"] + (x - plot["x0"]) / (plot["x1"] - plot["x0"]) * plot["w"]
-    py = plot["y"] + plot["h"] - (y - plot["y0"]) / (plot["y1"] - plot["y0"]) * plot["h"]
-    return box["x"] + px, box["y"] + py
-
-
-def brush(page, selector: str, x0: float, y0: float, x1: float, y1: float, modifier: str | None = None) -> None:
-    ax, ay = panel_point(page, selector, x0, y0)
-    bx, by = panel_point(page, selector, x1, y1)
-    if modifier:
-        page.keyboard.down(modifier)
-    page.mouse.move(ax, ay)
-    page.mouse.down()
-    page.mouse.move((ax + bx) / 2, (ay + by) / 2, steps=3)
-    page.mouse.move(bx, by, steps=3)
-    page.mouse.up()
-    if modifier:
-        page.keyboard.up(modifier)
-
-
 def test_explorer_renders_brushes_and_syncs(lab, tmp_path):
     project = make_project(tmp_path / "p", n=60)
     _, labels = project.read("catalog"), project.read("labels")
-    nb = lab.open_notebook([
+    nb = lab.show([
         "from ptl_widgets import SampleExplorer",
         f"ex = SampleExplorer({str(project.root)!r}, color_by='cloud_cover')\nex",
-    ])
-    nb.run_all()
+    ], wait_for=ROOT, timeout_s=60)
     page = nb.page
-    page.wait_for_selector(ROOT, timeout=60_000)
-    assert nb.cell_errors() == []
     root = page.locator(ROOT)
     assert root.get_attribute("data-n") == "60"
     scatters = page.locator(".ptl-explorer .ptl-scatter")
@@ -111,13 +84,11 @@ def in_polygon(x: float, y: float, poly: list[tuple[float, float]]) -> bool:
 def test_lasso_and_histogram_brush(lab, tmp_path):
     project = make_project(tmp_path / "p", n=80, n_images=0)
     labels = project.read("labels")
-    nb = lab.open_notebook([
+    nb = lab.show([
         "from ptl_widgets import SampleExplorer",
         f"ex = SampleExplorer({str(project.root)!r}, color_by='registered')\nex",
-    ])
-    nb.run_all()
+    ], wait_for=ROOT, timeout_s=60)
     page = nb.page
-    page.wait_for_selector(ROOT, timeout=60_000)
     sel = ".ptl-scatter[data-x='day_of_year'][data-y='time_of_day']"
 
     # an L-shaped lasso (edges half-way between grid values) selects exactly the points inside the L

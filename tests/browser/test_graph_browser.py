@@ -38,14 +38,11 @@ def count_color(px: np.ndarray, rgb: tuple[int, int, int], tol: int = 40) -> int
 
 def test_graph_renders_click_reports_path_and_selection_syncs(lab, tmp_path):
     project = make_graph_project(tmp_path)
-    nb = lab.open_notebook([
+    nb = lab.show([
         "import numpy as np\nfrom ptl_widgets.graphview import AlignmentGraphView",
         f"view = AlignmentGraphView({str(project.root)!r}, node_size=14)\nview",
-    ])
-    nb.run_all()
+    ], wait_for=CANVAS, timeout_s=60)
     page = nb.page
-    page.wait_for_selector(CANVAS, timeout=60_000)
-    assert nb.cell_errors() == []
     assert nb.wait_for("view.render_ms > 0", timeout_s=20)
     assert "8 images, 5 registered, 3 components" in page.inner_text(".ptl-graph")
     before = canvas_pixels(page)

@@ -35,15 +35,12 @@ def wait_disk(page, project, check, timeout_ms: int = 15_000):
 def test_labeltool_tags_notes_undo_and_links(lab, tmp_path):
     project = make_project(tmp_path / "p", n=24)
     ids = project.read("catalog").sort_values(["time", "image_id"])["image_id"].tolist()
-    nb = lab.open_notebook([
+    nb = lab.show([
         "from ptl_widgets import LabelTool, SampleExplorer",
         f"root = {str(project.root)!r}\ntool = LabelTool(root, height=300)\ntool",
         "tool2 = LabelTool(root, group='session')\ntool2",
-    ])
-    nb.run_all()
+    ], wait_for=ROOT, timeout_s=60)
     page = nb.page
-    page.wait_for_selector(ROOT, timeout=60_000)
-    assert nb.cell_errors() == []
     first = page.locator(".ptl-labeltool").nth(0)
     second = page.locator(".ptl-labeltool").nth(1)
     assert first.get_attribute("data-total") == "24"
