@@ -5,6 +5,9 @@ this module only dispatches, so adding a step never touches another step's code.
 Errors print as one line (``ptl STEP: error: ...``) unless ``--debug`` is given. ``faulthandler`` is on, so a
 crash inside a native library (an abort or a segfault, which Python cannot catch) still prints the Python stack
 of every thread, with the step and the file it was on (``ptl_core.crashinfo`` breadcrumbs).
+
+``main`` configures only the step it runs (``ptl STEP ...``): building the others would import their modules
+(pandas, OpenCV, SciPy) for nothing, and ``ptl --help`` / ``ptl --version`` import none of them.
 """
 
 from __future__ import annotations
@@ -14,7 +17,9 @@ import faulthandler
 import importlib
 import logging
 import sys
+from collections.abc import Iterable
 
+from . import __version__
 from .crashinfo import at
 
 # name -> (module, one-line help); the order is the pipeline's order.
@@ -29,17 +34,27 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "splat": ("ptl_core.commands.splat", "time splatting: train, render, relight, export"),
     "run": ("ptl_core.commands.run", "the whole pipeline on a photo folder (or the demo data)"),
     "app": ("ptl_core.commands.app", "serve the exploration app (the four widgets, linked) as a web page"),
+    "notebooks": ("ptl_core.commands.notebooks", "copy the tutorial notebooks into a folder"),
 }
 
 
-def build_parser(available_only: bool = True) -> argparse.ArgumentParser:
+def build_parser(available_only: bool = True, steps: Iterable[str] | None = None) -> argparse.ArgumentParser:
+    """The ``ptl`` parser; ``steps`` limits which subcommands get their flags (default: every one).
+
+    A step left out is still listed in ``ptl --help`` (from ``COMMANDS``) but its module is not imported.
+    """
     parser = argparse.ArgumentParser(
         prog="ptl",
         description="pocket-timelapse: registered panoramic time-lapses from casual phone photos.",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     parser.add_argument("--debug", action="store_true", help="show full tracebacks and debug logging")
     sub = parser.add_subparsers(dest="command", metavar="STEP")
+    wanted = set(COMMANDS) if steps is None else set(steps)
     for name, (module_name, help_text) in COMMANDS.items():
+        if name not in wanted:
+            sub.add_parser(name, help=help_text)
+            continue
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as exc:
@@ -70,7 +85,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if debug else logging.INFO, format="%(message)s")
     for noisy in ("matplotlib", "PIL", "urllib3", "numba"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
-    parser = build_parser()
+    # the step is the first word naming one (flags before it are ptl's own: --debug, --help, --version)
+    step = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(steps=[step] if step in COMMANDS else [])
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()

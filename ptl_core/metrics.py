@@ -3,15 +3,20 @@
 Images are float arrays in [0, 1] (sRGB-encoded for PSNR/SSIM/LPIPS, as the literature reports them), shaped
 (H, W, 3) or (H, W); masks are (H, W) bool and restrict every score to covered pixels. ``ssim_map`` is also the
 differentiable training loss term (torch, (C, H, W) tensors).
+
+``psnr`` and ``scale_invariant_mse`` are numpy only; ``ssim``, ``ssim_map`` and ``lpips`` import PyTorch when
+called (the ``[splat]`` extra), so importing this module never does.
 """
 
 from __future__ import annotations
 
 import functools
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-import torch.nn.functional as F
+
+if TYPE_CHECKING:
+    import torch
 
 
 def _as_hwc(x: np.ndarray) -> np.ndarray:
@@ -29,6 +34,8 @@ def psnr(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None, pe
 
 @functools.lru_cache(maxsize=8)
 def _gauss_taps(size: int, sigma: float, device: str, dtype: torch.dtype) -> torch.Tensor:
+    import torch
+
     x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
     g = torch.exp(-0.5 * (x / sigma) ** 2)
     return g / g.sum()
@@ -36,6 +43,8 @@ def _gauss_taps(size: int, sigma: float, device: str, dtype: torch.dtype) -> tor
 
 def _blur_separable(z: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
     """Gaussian blur of every (H, W) plane of ``z`` (K, H, W): two 1-D passes, reflect padding."""
+    import torch.nn.functional as F
+
     k, n = z.shape[0], taps.numel()
     pad = n // 2
     out = F.conv2d(F.pad(z[None], (pad, pad, pad, pad), mode="reflect"), taps.view(1, 1, 1, n).expand(k, 1, 1, n),
@@ -48,6 +57,8 @@ def ssim_map(x: torch.Tensor, y: torch.Tensor, window: int = 11, sigma: float = 
 
     ``y`` is the reference: no gradient flows into it (the training loss's target).
     """
+    import torch
+
     c = x.shape[0]
     taps = _gauss_taps(window, sigma, str(x.device), x.dtype)
     # Separable window, moments batched, the reference's moments without autograd: the loss's hot spot
@@ -63,6 +74,9 @@ def ssim_map(x: torch.Tensor, y: torch.Tensor, window: int = 11, sigma: float = 
 
 def ssim(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None) -> float:
     """Mean SSIM over the masked pixels (Gaussian 11x11 window, sigma 1.5)."""
+    from ptl_core.extras import require
+
+    torch = require("torch", "SSIM (ptl_core.metrics.ssim)")
     p = torch.from_numpy(_as_hwc(pred)).permute(2, 0, 1)
     t = torch.from_numpy(_as_hwc(truth)).permute(2, 0, 1)
     m = ssim_map(p, t).numpy()
@@ -86,6 +100,9 @@ def _lpips_net():
 
 def lpips(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None) -> float:
     """Shift-tolerant LPIPS (AlexNet) distance; uncovered pixels are set equal in both images first."""
+    from ptl_core.extras import require
+
+    torch = require("torch", "LPIPS (ptl_core.metrics.lpips)")
     p, t = _as_hwc(pred).copy(), _as_hwc(truth).copy()
     if mask is not None:
         p[~mask] = t[~mask]

@@ -30,7 +30,7 @@ import pandas as pd
 from ptl_core.images import ImageReadError, read_image, srgb_to_linear
 from ptl_core.project import Project, ProjectError, as_project
 from ptl_core.splat._constants import LABEL_NORMALISATION, REFLECTANCE_LABELS, SHADING_LABELS
-from ptl_core.splat.model import LabelSpec
+from ptl_core.splat.spec import LabelSpec
 
 log = logging.getLogger(__name__)
 

@@ -51,7 +51,9 @@ Image at output scale ``s`` (output px per canvas px, pixel ``p`` in output pixe
 
 Evaluating ``q`` in canvas coordinates equals the model's output-pixel evaluation exactly (the affine map
 cancels), so a shader may draw each Gaussian as a sprite of half-size ``radius * s`` output pixels.
-``render_export`` is the reference implementation of these formulas (numpy for labels, PyTorch splats).
+``render_export`` is the reference implementation of these formulas, in numpy (the same binned windows as
+``ptl_core.splat.raster.rasterize_windows``): reading and rendering an export needs no PyTorch; only
+``write_export`` (from a ``SplatModel``) does.
 """
 
 from __future__ import annotations
@@ -59,15 +61,16 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from ptl_core.project import atomic_write_bytes, atomic_write_json
-from ptl_core.splat._constants import CUTOFF_Q
-from ptl_core.splat.data import LABEL_NORMALISATION, TrainingSet
-from ptl_core.splat.model import SplatModel, ldl_matrices
-from ptl_core.splat.raster import conic_from_scales, rasterize_windows
+from ptl_core.splat._constants import CUTOFF_Q, LABEL_NORMALISATION, WINDOW_HALF_WIDTHS
+
+if TYPE_CHECKING:
+    from ptl_core.splat.data import TrainingSet
+    from ptl_core.splat.model import SplatModel
 
 EXPORT_FORMAT = "ptl-splat-export"
 EXPORT_VERSION = 1
@@ -79,6 +82,11 @@ class ExportError(ValueError):
 
 
 def _set_arrays(gset) -> dict[str, np.ndarray]:
+    import torch
+
+    from ptl_core.splat.model import ldl_matrices
+    from ptl_core.splat.raster import conic_from_scales
+
     with torch.no_grad():
         conic, radius = conic_from_scales(gset.scales(), gset.angles)
         _, prec = ldl_matrices(gset.label_lower_used().double(), gset.label_diag().double())
@@ -108,6 +116,8 @@ def _label_block(spec, data: TrainingSet | None) -> dict:
 
 def write_export(model: SplatModel, folder: str | Path, data: TrainingSet | None = None) -> Path:
     """Write ``splat.json`` + ``splat.bin`` into ``folder`` (atomically, .bin first); returns the JSON path."""
+    import torch
+
     model = model.cpu()
     folder = Path(folder)
     blob = bytearray()
@@ -180,9 +190,64 @@ def _set_image(arrays: dict, periodic: list[bool], labels: np.ndarray, h: int, w
     if "shift" in arrays:
         mean = mean + np.einsum("nij,nj->ni", arrays["shift"].astype(np.float64), dl)
     amp = arrays["amp"].astype(np.float64) * weight[:, None]
-    img = rasterize_windows(torch.from_numpy((mean + 0.5) * s - 0.5), torch.from_numpy(arrays["conic"] / s ** 2),
-                            torch.from_numpy(amp), torch.from_numpy(arrays["radius"] * s).double(), h, w)
-    return img.numpy()
+    return rasterize_windows_numpy((mean + 0.5) * s - 0.5, arrays["conic"].astype(np.float64) / s ** 2, amp,
+                                   arrays["radius"].astype(np.float64) * s, h, w)
+
+
+# Pixels evaluated per chunk of one window size: bounds the temporary arrays to some tens of MB.
+_CHUNK_PIXELS = 1 << 21
+
+
+def rasterize_windows_numpy(means: np.ndarray, conic: np.ndarray, amps: np.ndarray, half_width: np.ndarray,
+                            height: int, width: int) -> np.ndarray:
+    """``ptl_core.splat.raster.rasterize_windows``'s image (forward only) in numpy: ``(C, height, width)``.
+
+    Each Gaussian is evaluated on the square window around its rounded centre whose half-width is the
+    smallest of ``WINDOW_HALF_WIDTHS`` holding ``half_width + 0.5`` (larger ones are cut at the biggest),
+    with the ``q <= CUTOFF_Q`` support; windows of one size are evaluated together.
+
+    Parameters
+    ----------
+    means : (N, 2) array
+        Centres (x, y) in output pixels (pixel centres at integers).
+    conic : (N, 3) array
+        ``(a, b, c)`` of the inverse image-space covariance.
+    amps : (N, C) array
+        Amplitude of each channel.
+    half_width : (N,) array
+        3-sigma half-width in pixels.
+    height, width : int
+        Output size.
+    """
+    n_channels = amps.shape[1]
+    out = np.zeros((n_channels, height * width), np.float64)
+    centre = np.round(means)
+    need = half_width + 0.5
+    visible = ((centre[:, 0] + need >= 0) & (centre[:, 0] - need <= width - 1)
+               & (centre[:, 1] + need >= 0) & (centre[:, 1] - need <= height - 1))
+    # torch.bucketize(right=False): the first bin edge >= need
+    bins = np.minimum(np.searchsorted(np.asarray(WINDOW_HALF_WIDTHS, np.float64), need, side="left"),
+                      len(WINDOW_HALF_WIDTHS) - 1)
+    for k, r in enumerate(WINDOW_HALF_WIDTHS):
+        members = np.flatnonzero(visible & (bins == k))
+        per = (2 * r + 1) ** 2
+        step = max(1, _CHUNK_PIXELS // per)
+        offs = np.arange(-r, r + 1, dtype=np.float64)
+        for start in range(0, members.size, step):
+            idx = members[start:start + step]
+            px = centre[idx, 0, None] + offs[None, :]  # (n, w) pixel x of each window column
+            py = centre[idx, 1, None] + offs[None, :]  # (n, w) pixel y of each window row
+            dx, dy = px - means[idx, 0, None], py - means[idx, 1, None]
+            a, b, c = (conic[idx, j, None, None] for j in range(3))
+            q = a * (dx * dx)[:, None, :] + c * (dy * dy)[:, :, None] + (2.0 * b * dy[:, :, None]) * dx[:, None, :]
+            inside = ((py >= 0) & (py <= height - 1))[:, :, None] & ((px >= 0) & (px <= width - 1))[:, None, :]
+            g = np.where((q <= CUTOFF_Q) & inside, np.exp(-0.5 * np.minimum(q, 2 * CUTOFF_Q)), 0.0)
+            flat = (np.clip(py, 0, height - 1).astype(np.int64)[:, :, None] * width
+                    + np.clip(px, 0, width - 1).astype(np.int64)[:, None, :]).ravel()
+            g = g.reshape(idx.size, -1)
+            for ch in range(n_channels):
+                out[ch] += np.bincount(flat, weights=(g * amps[idx, ch, None]).ravel(), minlength=height * width)
+    return out.reshape(n_channels, height, width)
 
 
 def white_balance_gain(export: dict, shading_labels: np.ndarray) -> np.ndarray:

@@ -40,25 +40,7 @@ import torch
 from torch import nn
 
 from ptl_core.splat.raster import conic_from_scales, rasterize
-
-
-@dataclass(frozen=True)
-class LabelSpec:
-    """Names and kinds of a label vector (already normalised: linear dims about [0, 1], periodic period 1)."""
-
-    names: tuple[str, ...]
-    periodic: tuple[bool, ...]
-
-    @property
-    def dim(self) -> int:
-        return len(self.names)
-
-    def to_dict(self) -> dict:
-        return {"names": list(self.names), "periodic": list(self.periodic)}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> LabelSpec:
-        return cls(tuple(d["names"]), tuple(bool(p) for p in d["periodic"]))
+from ptl_core.splat.spec import LabelSpec  # defined there, torch-free (data and the export readers use it)
 
 
 def wrapped_difference(a: torch.Tensor, b: torch.Tensor, periodic: torch.Tensor) -> torch.Tensor:
