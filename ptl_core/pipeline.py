@@ -44,6 +44,9 @@ class SplatStep:
     device: str = "cpu"
 
     def __call__(self, project: Project, progress: bool = True) -> SplatStepReport:
+        from .extras import require
+
+        require("torch", "the time-splatting step")
         from .splat import TrainOptions, train_project
 
         opts = TrainOptions(gaussians=self.gaussians, iterations=self.iterations, long_side=self.size,

@@ -68,8 +68,10 @@ def serve(project_dir: str | os.PathLike, port: int = DEFAULT_PORT, ip: str = "1
     project = Project(project_dir)
     if not project.has("catalog"):
         raise ProjectError(f"{project.path('catalog')}: no catalog yet; run `ptl ingest` (or `ptl run`) first")
-    if importlib.util.find_spec("voila") is None:
-        raise RuntimeError("Voila is not installed: pip install voila (or pip install 'pocket-timelapse[lab]')")
+    from ..extras import available, install_hint
+
+    if not available("voila"):
+        raise RuntimeError(f"ptl app needs Voila, which is not installed: {install_hint('voila')}")
     if importlib.util.find_spec("ptl_widgets") is None:
         raise RuntimeError("ptl_widgets is not importable: reinstall pocket-timelapse")
     if ip not in ("127.0.0.1", "localhost", "::1"):

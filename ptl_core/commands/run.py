@@ -4,6 +4,8 @@
 pocket time-lapse into DIR/photos and runs on it into DIR/project. Every step is resumable: re-running after
 adding photos only does the new work. At the end it prints where every result is, then (with --lab) opens
 JupyterLab on the notebooks, or (with --app) serves the exploration app on the project (`ptl app`).
+The time-splatting step needs PyTorch (pip install 'pocket-timelapse[splat]'; without it the step is skipped
+with a note), --lab and --app need JupyterLab and Voila (pip install 'pocket-timelapse[lab]').
 """
 
 from __future__ import annotations
@@ -15,16 +17,16 @@ import subprocess
 import sys
 from pathlib import Path
 
-from ..catalog import IngestOptions
-from ..labels import LabelOptions, WeatherOptions
-from ..pipeline import Pipeline, SplatStep, run_demo
-from ..registration import FeatureOptions, RegistrationOptions
+from ..extras import available, install_hint
 from ._checks import latitude, longitude, positive_int
-
-NOTEBOOKS = Path(__file__).resolve().parents[2] / "notebooks"
 
 
 def configure(p: argparse.ArgumentParser) -> None:
+    # the defaults' one source is the options dataclasses (importing them loads pandas/SciPy: `ptl run` only)
+    from ..catalog import IngestOptions
+    from ..pipeline import SplatStep
+    from ..registration import FeatureOptions
+
     p.add_argument("paths", nargs="*", metavar="PATH", help="IMAGES_DIR PROJECT_DIR, or DIR with --demo")
     p.add_argument("--demo", action="store_true", help="generate and use the synthetic demo data")
     p.add_argument("--sessions", type=int, default=None, help="demo: number of sessions (default: the preset's)")
@@ -40,7 +42,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--splat-iterations", type=positive_int, default=SplatStep.iterations,
                    help="time splatting: training steps (default %(default)s)")
     p.add_argument("--lab", dest="lab", action="store_true", default=False,
-                   help="open JupyterLab on the notebooks at the end")
+                   help="open JupyterLab on the notebooks at the end (from an installed wheel: on copies in a "
+                        "notebooks/ folder beside the project)")
     p.add_argument("--no-lab", dest="lab", action="store_false", help="stop after printing the results (default)")
     p.add_argument("--app", action="store_true",
                    help="serve the exploration app on the project at the end (`ptl app`, on 127.0.0.1)")
@@ -49,6 +52,22 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..catalog import IngestOptions
+    from ..labels import LabelOptions, WeatherOptions
+    from ..pipeline import Pipeline, SplatStep, run_demo
+    from ..registration import FeatureOptions, RegistrationOptions
+    from .notebooks import QUICKSTART, notebooks_dir
+
+    # what the end of the run needs is checked before minutes of work, not after
+    for flag, module in (("--lab", "jupyterlab"), ("--app", "voila")):
+        if getattr(args, flag[2:], False) and not available(module):
+            raise RuntimeError(f"{flag} needs {'JupyterLab' if module == 'jupyterlab' else 'Voila'}, which is not "
+                               f"installed: {install_hint(module)}")
+    notebooks = notebooks_dir() if args.lab else None
+    if not args.no_splat and not available("torch"):
+        print(f"note: time splatting is skipped: PyTorch is not installed ({install_hint('torch')}); "
+              "--no-splat skips it without this note", file=sys.stderr)
+        args.no_splat = True
     reg = RegistrationOptions(features=FeatureOptions(max_image_size=args.max_image_size))
     pipe = Pipeline(
         ingest=IngestOptions(session_gap=args.session_gap, tz=args.tz),
@@ -74,13 +93,20 @@ def run(args: argparse.Namespace) -> int:
 
         return serve(report.project.root, port=args.port or DEFAULT_PORT)
     if args.lab:
-        jupyter = shutil.which("jupyter")
+        jupyter = shutil.which("jupyter") or shutil.which("jupyter", path=str(Path(sys.executable).parent))
         if not jupyter:
-            raise RuntimeError("jupyter not found: pip install jupyterlab")
+            raise RuntimeError(f"jupyter not found on PATH: {install_hint('jupyterlab')}")
+        if notebooks.parent.name == "ptl_core":
+            # an installed package: open copies next to the demo (the notebooks save outputs, and
+            # site-packages may be read-only), never the shipped originals
+            from .notebooks import copy_notebooks
+
+            copy_notebooks(report.project.root.parent / "notebooks")
+            notebooks = report.project.root.parent / "notebooks"
         env = dict(os.environ, PTL_PROJECT=str(report.project.root))
-        print(f"opening JupyterLab on {NOTEBOOKS} (PTL_PROJECT={report.project.root})")
-        cmd = [jupyter, "lab", str(NOTEBOOKS / "01_quickstart.ipynb")]
+        print(f"opening JupyterLab on {notebooks} (PTL_PROJECT={report.project.root})")
+        cmd = [jupyter, "lab", str(notebooks / QUICKSTART)]
         if hasattr(os, "geteuid") and os.geteuid() == 0:
             cmd.append("--allow-root")  # containers and CI machines run as root
-        return subprocess.call(cmd, env=env, cwd=str(NOTEBOOKS), stdin=sys.stdin)
+        return subprocess.call(cmd, env=env, cwd=str(notebooks), stdin=sys.stdin)
     return 0

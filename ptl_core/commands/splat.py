@@ -9,7 +9,7 @@ sweep and export for the browser.
 
 Files in PROJECT/splat/: checkpoint.pt while training (a killed run resumes from it), model.pt,
 report.json (training report, held-out sessions and their scores), export/ (splat.json + splat.bin).
-Held-out sessions are never shown to training.
+Held-out sessions are never shown to training. Every action needs PyTorch: pip install 'pocket-timelapse[splat]'.
 """
 
 from __future__ import annotations
@@ -17,11 +17,14 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from ._checks import positive_int
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 log = logging.getLogger(__name__)
 
@@ -44,26 +47,35 @@ def _names(text: str) -> tuple[str, ...]:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    # defaults from the options dataclasses (ptl_core.splat.options imports no torch)
+    from ptl_core.splat.options import ModelOptions, OptimOptions, PriorOptions, TrainOptions
+
     sub = parser.add_subparsers(dest="splat_command", metavar="ACTION", required=True)
     t = sub.add_parser("train", help="fit a model to the project's panoramas")
     t.add_argument("project", type=Path, metavar="PROJECT_DIR")
-    t.add_argument("--size", type=positive_int, default=256, help="training resolution, longer side in px (256)")
-    t.add_argument("--gaussians", type=positive_int, default=20000,
-                   help="initial Gaussians, both sets together (20000)")
-    t.add_argument("--iterations", type=positive_int, default=3000, help="training steps, at least 1 (3000)")
-    t.add_argument("--device", default="cpu", help="cpu or cuda (cpu)")
+    t.add_argument("--size", type=positive_int, default=TrainOptions.long_side,
+                   help="training resolution, longer side in px (%(default)s)")
+    t.add_argument("--gaussians", type=positive_int, default=TrainOptions.gaussians,
+                   help="initial Gaussians, both sets together (%(default)s)")
+    t.add_argument("--iterations", type=positive_int, default=TrainOptions.iterations,
+                   help="training steps, at least 1 (%(default)s)")
+    t.add_argument("--device", default=TrainOptions.device, help="cpu or cuda (%(default)s)")
     t.add_argument("--holdout", type=_sessions, default=[], help="sessions never shown to training, e.g. 3,17,42")
     t.add_argument("--diagonal", action="store_true", help="diagonal label covariance (the paper's code)")
     t.add_argument("--moving-mean", action="store_true", help="image-space means shift with the labels")
-    t.add_argument("--lr-scale", type=float, default=1.0, help="multiply every learning rate (1.0)")
-    t.add_argument("--reflectance-labels", type=_names, default=("t",), metavar="t[,cloud_cover]",
+    t.add_argument("--lr-scale", type=float, default=OptimOptions.lr_scale,
+                   help="multiply every learning rate (%(default)s)")
+    t.add_argument("--reflectance-labels", type=_names, default=ModelOptions.reflectance_labels,
+                   metavar="t[,cloud_cover]",
                    help="labels reflectance is a Gaussian over (t); t,cloud_cover lets the sky's clouds go to "
                         "reflectance")
-    t.add_argument("--shading-channels", type=int, choices=(1, 3), default=1,
+    t.add_argument("--shading-channels", type=int, choices=(1, 3), default=ModelOptions.shading_channels,
                    help="1: grey shading (the paper); 3: RGB shading, the light's colour")
-    t.add_argument("--ssim-weight", type=float, default=None, help="SSIM's share of the image loss (0.3)")
+    # None: the option's default, which --help shows
+    t.add_argument("--ssim-weight", type=float, default=None,
+                   help=f"SSIM's share of the image loss ({OptimOptions.ssim_weight})")
     t.add_argument("--shading-chroma", type=float, default=None,
-                   help="weight of the prior that keeps RGB shading grey (0.5)")
+                   help=f"weight of the prior that keeps RGB shading grey ({PriorOptions.shading_chroma})")
     t.add_argument("--prior-days", type=float, default=None, metavar="DAYS",
                    help="half-width in days of the captures the shadow-free reflectance estimate looks at "
                         "(default: 0.15 of the time span)")
@@ -71,10 +83,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
                    help="take that estimate's large scales from Weiss's median of log-gradients, below this "
                         "Gaussian sigma as a fraction of the long side (0: off)")
     t.add_argument("--prior-decay", type=float, default=None, metavar="FRACTION",
-                   help="the reflectance priors fall to this fraction of their weight by the last step (0.3)")
+                   help="the reflectance priors fall to this fraction of their weight by the last step "
+                        f"({PriorOptions.prior_decay})")
     t.add_argument("--restart", action="store_true", help="ignore an existing checkpoint and start over")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--threads", type=int, default=1,
+    t.add_argument("--seed", type=int, default=TrainOptions.seed)
+    t.add_argument("--threads", type=int, default=TrainOptions.threads,
                    help="CPU threads (1: robust when cores are shared; 2 is faster on an idle machine)")
 
     r = sub.add_parser("render", help="render the canvas at one session's labels (mean exposure)")
@@ -197,8 +210,11 @@ def _train(args) -> int:
 
 
 def run(args) -> int:
+    from ptl_core.extras import require
     from ptl_core.project import Project
 
+    # every action reads or trains a SplatModel (the export's readers need none, but writing one does)
+    require("torch", f"ptl splat {args.splat_command}")
     if args.splat_command == "train":
         return _train(args)
     from ptl_core.project import check_output_path
