@@ -84,14 +84,24 @@ def render_sweep(model: SplatModel, raw: pd.DataFrame, long_side: int | None = N
 
 
 def write_video(frames: list[np.ndarray], path: str | Path, fps: int = 12) -> Path:
-    """Write frames as MP4 (H.264, even sizes) or GIF by the suffix, atomically."""
-    import imageio.v2 as imageio
+    """Write frames as MP4/WebM (even sizes) or GIF/WebP by the suffix, atomically.
+
+    The time-lapse's writers (``ptl_core.timelapse``): ffmpeg streaming from imageio-ffmpeg for video, Pillow
+    for animations; one writer for every video the package makes.
+    """
+    from ptl_core.timelapse import IMAGE_SUFFIXES, VIDEO_SUFFIXES, write_animation
+    from ptl_core.timelapse import write_video as stream_video
 
     path = Path(path)
-    if path.suffix.lower() == ".gif":
-        return atomic_write_with(path, lambda tmp: imageio.mimsave(tmp, frames, format="GIF", duration=1 / fps),
-                                 suffix=".gif")
+    suffix = path.suffix.lower()
+    if not frames:
+        raise ValueError(f"{path}: no frames to write")
+    if suffix in IMAGE_SUFFIXES:
+        return atomic_write_with(path, lambda tmp: write_animation(iter(frames), tmp, fps, progress=False),
+                                 suffix=suffix)
+    if suffix not in VIDEO_SUFFIXES:
+        raise ValueError(f"{path}: write .mp4, .webm, .gif or .webp")
     h, w = frames[0].shape[:2]
-    even = [f[: h - h % 2, : w - w % 2] for f in frames]
-    return atomic_write_with(path, lambda tmp: imageio.mimsave(tmp, even, fps=fps, codec="libx264",
-                                                               macro_block_size=2), suffix=".mp4")
+    even = (f[: h - h % 2, : w - w % 2] for f in frames)  # yuv420p needs even sizes
+    return atomic_write_with(path, lambda tmp: stream_video(even, tmp, (w - w % 2, h - h % 2), fps, total=len(frames),
+                                                            progress=False), suffix=suffix)

@@ -504,7 +504,7 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
     m = len(data)
     bar = None
     if progress:
-        from tqdm import tqdm
+        from tqdm.auto import tqdm
 
         bar = tqdm(total=options.iterations, initial=start, desc="splat train", unit="step")
     t0 = time.perf_counter()
