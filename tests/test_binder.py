@@ -12,6 +12,7 @@ what is missing instead of writing gigabytes.
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
 import shutil
@@ -175,10 +176,11 @@ def test_quickstart_runs_in_a_fresh_venv_built_from_binder(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
     env.update(PATH=f"{bin_dir}{os.pathsep}{env.get('PATH', '')}", VIRTUAL_ENV=str(venv),
                PIP_DISABLE_PIP_VERSION_CHECK="1")
-    torch = pytest.importorskip("torch", reason="the test takes the installed torch instead of the CPU index's")
+    pytest.importorskip("torch", reason="the test takes the installed torch instead of the CPU index's")
     requirements = tmp_path / "requirements-local-torch.txt"
+    # the distribution's version (torch.__version__ may carry a local tag such as +cu132 that pip does not see)
     requirements.write_text(local_torch_requirements((clone / "binder" / "requirements.txt").read_text(),
-                                                     torch.__version__))
+                                                     importlib.metadata.version("torch")))
     timings = {}
     try:
         timings["venv"] = _run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], log)
