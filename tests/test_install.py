@@ -56,7 +56,13 @@ PIPELINE = textwrap.dedent("""\
         codes["run"] = main(["run", images, project, "--quiet", "--weather-file", weather, "--max-image-size", "320"])
         codes["splat train"] = main(["splat", "train", project])
         codes["run --lab"] = main(["run", images, project, "--quiet", "--no-splat", "--lab"])
-    print(json.dumps({"codes": codes, "stderr": err.getvalue(),
+        codes["app"] = main(["app", project, "--no-browser"])
+    try:
+        from ptl_core.splat import fit  # noqa: F401
+        api = "imported"
+    except ModuleNotFoundError as exc:
+        api = str(exc)
+    print(json.dumps({"codes": codes, "stderr": err.getvalue(), "api": api,
                       "loaded": sorted(m for m in ("torch", "jupyterlab", "voila") if m in sys.modules)}))
     """)
 
@@ -154,11 +160,13 @@ def test_core_workflow_without_torch_jupyterlab_or_voila(tmp_path):
     for step in ("ingest", "labels", "register", "stitch", "timelapse", "run"):
         assert codes[step] == 0, (step, out)
     assert (project / "timelapse.mp4").stat().st_size > 0
-    assert codes["splat train"] == 1 and codes["run --lab"] == 1, out
+    assert codes["splat train"] == 1 and codes["run --lab"] == 1 and codes["app"] == 1, out
     stderr = out["stderr"]
     assert "time splatting is skipped" in stderr and "pocket-timelapse[splat]" in stderr, stderr
     assert "ptl splat train needs PyTorch" in stderr, stderr
     assert "--lab needs JupyterLab" in stderr and "pocket-timelapse[lab]" in stderr, stderr
+    assert "ptl app needs Voila" in stderr, stderr
+    assert "needs PyTorch" in out["api"] and "pocket-timelapse[splat]" in out["api"], out["api"]
     assert out["loaded"] == [], out
 
     # An exported model for the scrubber: written here, where torch may be installed (reading needs none).
