@@ -211,16 +211,14 @@ def _train(args) -> int:
 
 def run(args) -> int:
     from ptl_core.extras import require
-    from ptl_core.project import Project
+    from ptl_core.project import Project, check_output_path
 
+    project = Project(args.project)
+    project.check_folder()  # a wrong folder is said first, as by every step
     # every action reads or trains a SplatModel (the export's readers need none, but writing one does)
     require("torch", f"ptl splat {args.splat_command}")
     if args.splat_command == "train":
         return _train(args)
-    from ptl_core.project import check_output_path
-
-    project = Project(args.project)
-    project.check_folder()
     if args.splat_command == "export":
         from ptl_core.splat import export
 
