@@ -237,6 +237,25 @@ def test_installed_wheel_runs_the_core_workflow_without_extras(venv, tmp_path):
     assert "pocket-timelapse[splat]" in out["stderr"] and out["loaded"] == []
     assert (tmp_path / "project" / "timelapse.mp4").stat().st_size > 0
 
+    # `ptl run ... --lab` from the wheel opens copies of the shipped notebooks with this venv's JupyterLab
+    # (the server itself is not started: subprocess.call records the command)
+    code = ("import json, subprocess, sys\n"
+            "calls = []\n"
+            "subprocess.call = lambda cmd, **kw: calls.append(cmd) or 0\n"
+            "from ptl_core.cli import main\n"
+            "rc = main(['run', sys.argv[1], sys.argv[2], '--quiet', '--no-splat', '--lab',"
+            " '--weather-file', sys.argv[3], '--max-image-size', '320'])\n"
+            "print(json.dumps({'rc': rc, 'calls': calls}))")
+    proc = _in_venv(venv, [venv / "bin" / "python", "-c", code, tmp_path / "photos" / "images", tmp_path / "project",
+                           tmp_path / "photos" / "weather_hourly.csv.gz"], tmp_path)
+    lab = json.loads(proc.stdout.strip().splitlines()[-1])
+    opened = [c for c in lab["calls"] if "jupyterlab" in c]  # (imageio-ffmpeg calls ffmpeg -version too)
+    assert lab["rc"] == 0 and len(opened) == 1, lab
+    cmd = opened[0]
+    assert cmd[:3] == [str(venv / "bin" / "python"), "-m", "jupyterlab"], cmd
+    assert cmd[3] == str(tmp_path / "notebooks" / notebooks()[0]), cmd
+    assert sorted(p.name for p in (tmp_path / "notebooks").glob("*.ipynb")) == notebooks()
+
 
 @pytest.mark.packaging
 @pytest.mark.slow

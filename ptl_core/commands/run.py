@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -93,9 +92,6 @@ def run(args: argparse.Namespace) -> int:
 
         return serve(report.project.root, port=args.port or DEFAULT_PORT)
     if args.lab:
-        jupyter = shutil.which("jupyter") or shutil.which("jupyter", path=str(Path(sys.executable).parent))
-        if not jupyter:
-            raise RuntimeError(f"jupyter not found on PATH: {install_hint('jupyterlab')}")
         if notebooks.parent.name == "ptl_core":
             # an installed package: open copies next to the demo (the notebooks save outputs, and
             # site-packages may be read-only), never the shipped originals
@@ -105,7 +101,9 @@ def run(args: argparse.Namespace) -> int:
             notebooks = report.project.root.parent / "notebooks"
         env = dict(os.environ, PTL_PROJECT=str(report.project.root))
         print(f"opening JupyterLab on {notebooks} (PTL_PROJECT={report.project.root})")
-        cmd = [jupyter, "lab", str(notebooks / QUICKSTART)]
+        # this Python's JupyterLab (checked above), not the first `jupyter` on PATH: its kernel then sees
+        # this installation of pocket-timelapse
+        cmd = [sys.executable, "-m", "jupyterlab", str(notebooks / QUICKSTART)]
         if hasattr(os, "geteuid") and os.geteuid() == 0:
             cmd.append("--allow-root")  # containers and CI machines run as root
         return subprocess.call(cmd, env=env, cwd=str(notebooks), stdin=sys.stdin)
