@@ -214,24 +214,24 @@ def run(args) -> int:
     from ptl_core.project import Project, check_output_path
 
     project = Project(args.project)
-    project.check_folder()  # a wrong folder is said first, as by every step
+    project.check_folder()  # a wrong folder or output path is said first, as by every step
+    if args.splat_command == "export":
+        folder = check_output_path(args.out or project.splat_dir / "export", folder=True,
+                                   allowed=[project.splat_dir / "export"])
+    elif args.splat_command != "train":
+        check_output_path(args.out)
     # every action reads or trains a SplatModel (the export's readers need none, but writing one does)
-    require("torch", f"ptl splat {args.splat_command}")
+    torch = require("torch", f"ptl splat {args.splat_command}")
     if args.splat_command == "train":
         return _train(args)
     if args.splat_command == "export":
         from ptl_core.splat import export
 
-        folder = check_output_path(args.out or project.splat_dir / "export", folder=True,
-                                   allowed=[project.splat_dir / "export"])
         model = _model(project)
         with project.lock("splat export", scope="splat"):
             out = export.write_export(model, folder)
         print(f"wrote {out} and {out.with_name('splat.bin')}")
         return 0
-    import torch
-
-    check_output_path(args.out)
     model = _model(project)
     if args.splat_command == "render":
         row = _session_row(project, args.like)
