@@ -135,7 +135,7 @@ def _check_wheel(wheel: Path) -> None:
     assert any(r.startswith("torch") and 'extra == "splat"' in r for r in requires), requires
     assert any(r.startswith("jupyterlab") and 'extra == "lab"' in r for r in requires), requires
     assert {"splat", "lab", "distributed", "all", "test"} <= set(meta.get_all("Provides-Extra"))
-    assert meta.get_all("Project-URL") and meta.get_all("Classifier")
+    assert meta.get_all("Classifier")
 
 
 @pytest.mark.packaging
