@@ -33,7 +33,7 @@ import os
 import shutil
 import sqlite3
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -106,12 +106,16 @@ class MatchOptions:
         RANSAC inlier threshold in pixels.
     num_threads : int
         Threads for COLMAP (-1: all cores).
+    random_seed : int
+        Seed of each pair's RANSAC, so a pair verifies the same way whichever thread, process or cluster
+        worker runs it (repeatable registrations); -1 lets COLMAP draw a new one every time.
     """
 
     max_num_matches: int = 16384
     min_num_inliers: int = 15
     max_error: float = 4.0
     num_threads: int = -1
+    random_seed: int = 0
 
     def __post_init__(self) -> None:
         self.validate()
@@ -306,16 +310,52 @@ def _rescale_to_photo(db_path: Path, cid: int, width: int, height: int) -> bool:
     return True
 
 
+def colmap_extract(db_path: str | os.PathLike, image_dir: str | os.PathLike, names: Sequence[str],
+                   options: FeatureOptions, num_threads: int | None = None) -> None:
+    """COLMAP's SIFT extraction of ``names`` (in ``image_dir``) into the database ``db_path``, one camera each.
+
+    ``num_threads`` overrides ``options.num_threads`` (a cluster's task gives its share of the cores).
+    """
+    pycolmap = load_pycolmap()
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = options.max_image_size
+    extraction.num_threads = options.num_threads if num_threads is None else num_threads
+    extraction.sift.max_num_features = options.max_features
+    extraction.sift.first_octave = options.first_octave
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = options.camera_model
+    pycolmap.extract_features(str(db_path), str(image_dir), image_names=list(names),
+                              camera_mode=pycolmap.CameraMode.PER_IMAGE, reader_options=reader,
+                              extraction_options=extraction, device=pycolmap.Device.cpu)
+
+
+def colmap_match(db_path: str | os.PathLike, pairs_txt: str | os.PathLike, options: MatchOptions,
+                 num_threads: int | None = None) -> None:
+    """COLMAP's matching and two-view verification of the pairs listed in ``pairs_txt`` (``name1 name2`` lines)."""
+    pycolmap = load_pycolmap()
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = options.num_threads if num_threads is None else num_threads
+    matching.max_num_matches = options.max_num_matches
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = str(pairs_txt)
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.min_num_inliers = options.min_num_inliers
+    verification.ransac.max_error = options.max_error
+    verification.ransac.random_seed = options.random_seed
+    pycolmap.match_image_pairs(str(db_path), matching_options=matching, pairing_options=pairing,
+                               verification_options=verification, device=pycolmap.Device.cpu)
+
+
 def extract_features(project: Project, catalog: pd.DataFrame, options: FeatureOptions | None = None,
-                     ) -> ExtractionReport:
+                     extractor: Callable | None = None) -> ExtractionReport:
     """Extract SIFT into ``project.colmap_db`` for the catalog images not yet in it.
 
     Images missing from disk (deleted since ingest, even when their features are in the database) or that
-    cannot be decoded are skipped and reported (``report.skipped``), never fatal. Returns an
-    :class:`ExtractionReport`.
+    cannot be decoded are skipped and reported (``report.skipped``), never fatal. ``extractor(db, image_dir,
+    names, options)`` does the extraction itself (default :func:`colmap_extract` in this process; a cluster's
+    in :mod:`ptl_core.distributed`). Returns an :class:`ExtractionReport`.
     """
     options = options or FeatureOptions()
-    pycolmap = load_pycolmap()
     t0 = time.perf_counter()
     report = ExtractionReport()
     fresh = not project.colmap_db.exists()
@@ -358,21 +398,12 @@ def extract_features(project: Project, catalog: pd.DataFrame, options: FeatureOp
             continue
         batch.append(name)
 
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.max_image_size = options.max_image_size
-    extraction.num_threads = options.num_threads
-    extraction.sift.max_num_features = options.max_features
-    extraction.sift.first_octave = options.first_octave
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = options.camera_model
     if batch:
         project.root.mkdir(parents=True, exist_ok=True)
         with disk_full_as_error(project.colmap_db):
             at(f"register: COLMAP SIFT extraction of {len(batch)} images ({batch[0]} = {catalog_image[batch[0]]!r}"
                f"{', ...' if len(batch) > 1 else ''}) into {project.colmap_db}",
-               pycolmap.extract_features, str(project.colmap_db), str(links), image_names=batch,
-               camera_mode=pycolmap.CameraMode.PER_IMAGE, reader_options=reader, extraction_options=extraction,
-               device=pycolmap.Device.cpu)
+               extractor or colmap_extract, project.colmap_db, links, batch, options)
     now = database_images(project.colmap_db)
     for name in batch:
         if name in now:
@@ -398,11 +429,12 @@ def extract_features(project: Project, catalog: pd.DataFrame, options: FeatureOp
 
 # -- matching -------------------------------------------------------------------------------------------
 def match_pairs(project: Project, name_pairs: Sequence[tuple[str, str]], options: MatchOptions | None = None,
-                ) -> MatchReport:
+                matcher: Callable | None = None) -> MatchReport:
     """Match and verify ``name_pairs`` (COLMAP names) that the database has not tried yet.
 
     The pairs go to ``project.pairs_txt`` (COLMAP's imported-pairs format) and through
-    ``pycolmap.match_image_pairs``. Pairs with no matches get an empty entry so they are not retried.
+    ``pycolmap.match_image_pairs`` (:func:`colmap_match`), or to ``matcher(db, name_pairs, options)`` (a
+    cluster's, :mod:`ptl_core.distributed`). Pairs with no matches get an empty entry so they are not retried.
     """
     options = options or MatchOptions()
     pycolmap = load_pycolmap()
@@ -421,18 +453,13 @@ def match_pairs(project: Project, name_pairs: Sequence[tuple[str, str]], options
     report = MatchReport(requested=len(name_pairs), matched=len(todo))
     if todo:
         atomic_write_text(project.pairs_txt, "".join(f"{a} {b}\n" for a, b, _ in todo))
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = options.num_threads
-        matching.max_num_matches = options.max_num_matches
-        pairing = pycolmap.ImportedPairingOptions()
-        pairing.match_list_path = str(project.pairs_txt)
-        verification = pycolmap.TwoViewGeometryOptions()
-        verification.min_num_inliers = options.min_num_inliers
-        verification.ransac.max_error = options.max_error
         with disk_full_as_error(project.colmap_db):
-            at(f"register: COLMAP matching of {len(todo)} pairs ({project.pairs_txt}) in {project.colmap_db}",
-               pycolmap.match_image_pairs, str(project.colmap_db), matching_options=matching,
-               pairing_options=pairing, verification_options=verification, device=pycolmap.Device.cpu)
+            if matcher is None:
+                at(f"register: COLMAP matching of {len(todo)} pairs ({project.pairs_txt}) in {project.colmap_db}",
+                   colmap_match, project.colmap_db, project.pairs_txt, options)
+            else:
+                at(f"register: matching {len(todo)} pairs ({project.pairs_txt}) on the cluster into "
+                   f"{project.colmap_db}", matcher, project.colmap_db, [(a, b) for a, b, _ in todo], options)
         after = tried_pairs(project.colmap_db)
         empty = np.zeros((0, 2), dtype=np.uint32)
         with pycolmap.Database.open(str(project.colmap_db)) as db:

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..distributed import Distributed
 from ..homography import H_COLS
 from ..options import require
 from ..project import (
@@ -79,6 +80,9 @@ class RegistrationOptions:
         Images with fewer SIFT keypoints are reported as featureless and not matched.
     out : path, optional
         Where to write the table (default PROJECT/registration.parquet; ``.csv`` accepted).
+    distributed : Distributed, optional
+        Run feature extraction and matching as tasks on a dask.distributed cluster
+        (:mod:`ptl_core.distributed`); the database, the tables, graph and refinement stay in this process.
     """
 
     features: FeatureOptions = field(default_factory=FeatureOptions)
@@ -91,6 +95,7 @@ class RegistrationOptions:
     session_gap_s: float = 3600.0
     min_keypoints: int = 20
     out: str | os.PathLike | None = None
+    distributed: Distributed | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -102,6 +107,8 @@ class RegistrationOptions:
         require(self.min_keypoints >= 0, self, "min_keypoints", "a count >= 0")
         for step in (self.features, self.matching, self.pairs, self.graph, self.refine):
             step.validate()
+        if self.distributed is not None:
+            self.distributed.validate()
 
 
 @dataclass
@@ -191,6 +198,14 @@ def register(project: Project | str | os.PathLike, options: RegistrationOptions 
     options = options or RegistrationOptions()
     options.validate()  # fields may have been set since the options were made: check before any work
     project = as_project(project)
+    if options.distributed is not None:
+        with options.distributed.connect() as pool:
+            return _register(project, options, catalog, pool)
+    return _register(project, options, catalog, None)
+
+
+def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFrame | None, pool,
+              ) -> RegistrationResult:
     problems: list[str] = []
     timings: dict[str, float] = {}
     t_all = time.perf_counter()
@@ -212,7 +227,7 @@ def register(project: Project | str | os.PathLike, options: RegistrationOptions 
     if aside is not None:
         problems.append(f"{project.colmap_db.name} was corrupt: kept as {aside.name}, features re-extracted")
     t = time.perf_counter()
-    ext = extract_features(project, work, options.features)
+    ext = extract_features(project, work, options.features, extractor=pool.extract if pool else None)
     timings["extract"] = time.perf_counter() - t
     if ext.renamed:
         problems.append(f"{project.colmap_db.name} came from an earlier version: {ext.renamed} images renamed to "
@@ -243,7 +258,8 @@ def register(project: Project | str | os.PathLike, options: RegistrationOptions 
 
     def match(pairs: np.ndarray) -> None:
         nonlocal matched
-        rep = match_pairs(project, [(names[a], names[b]) for a, b in pairs], options.matching)
+        rep = match_pairs(project, [(names[a], names[b]) for a, b in pairs], options.matching,
+                          matcher=pool.match if pool else None)
         matched += rep.matched
 
     if options.primary_by_centrality and not options.pairs.exhaustive:
@@ -330,6 +346,9 @@ def register(project: Project | str | os.PathLike, options: RegistrationOptions 
     timings["total"] = time.perf_counter() - t_all
     counts = {"strategy": options.strategy, "pairs_selected": selected_total, "pairs_matched": matched,
               "pairs_fraction": frac, "extracted": len(ext.extracted), "images": len(cat)}
+    if pool is not None:
+        counts["tasks"] = pool.tasks
+        counts["workers"] = pool.n_workers
     result = RegistrationResult(table=table, graph=graph, tree=tree, reference_image=ref_image,
                                 refinement=refinement, timings=timings, counts=counts, problems=problems,
                                 out_path=out_path)
