@@ -124,6 +124,9 @@ class Distributed:
     def connect(self) -> Iterator[Pool]:
         """A :class:`Pool` on the cluster for the duration of the ``with`` block (a LocalCluster is closed)."""
         dd = require_dask()
+        if not log.isEnabledFor(logging.DEBUG):  # dask's INFO lines (workers starting, closing) drown ptl's report
+            for name in ("distributed", "distributed.nanny", "distributed.scheduler", "distributed.worker"):
+                logging.getLogger(name).setLevel(logging.WARNING)
         cluster = None
         if self.workers is not None:
             # processes, not threads: COLMAP and NumPy release the GIL only in parts, and a killed process is
@@ -398,7 +401,7 @@ def _match_task(features: dict, pairs: list[tuple[str, str]], options, per_host:
         return _dump(db, _MATCH_TABLES)
 
 
-def _stitch_task(stitcher, root: str, rows, canvas) -> dict:
+def _stitch_task(stitcher, root: str, rows, canvas, session: int, digest: str) -> dict:
     """One session stitched on a worker: the encoded panorama and alpha, or the error, plus the report lines."""
     from .calibrate import CalibrationError
     from .images import ImageReadError
@@ -406,7 +409,7 @@ def _stitch_task(stitcher, root: str, rows, canvas) -> dict:
     from .stitch import StitchError, StitchReport, encode_alpha
 
     report = StitchReport(canvas)
-    out = {"skipped": report.skipped_images, "notes": report.notes}
+    out = {"session": session, "digest": digest, "skipped": report.skipped_images, "notes": report.notes}
     try:
         pano, info = stitcher._stitch_rows(Project(root), rows, canvas, report)
     except (StitchError, ImageReadError, CalibrationError) as exc:
@@ -415,3 +418,28 @@ def _stitch_task(stitcher, root: str, rows, canvas) -> dict:
     out.update(color=stitcher.output.encode(pano.to_srgb8()), alpha=encode_alpha(pano.alpha8()), info=info,
                n_used=len(pano.used))
     return out
+
+
+# -- command line ---------------------------------------------------------------------------------------
+def add_arguments(parser) -> None:
+    """``--workers`` and ``--scheduler`` for ``ptl register``, ``ptl stitch`` and ``ptl run``."""
+    g = parser.add_argument_group(f"cluster (dask.distributed; pip install '{EXTRA}')")
+    g.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="run extraction, matching and stitching on a local cluster of N worker processes")
+    g.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run them on the dask cluster at ADDRESS (tcp://HOST:8786); its workers must see the "
+                        "project folder and the photos at the same paths")
+
+
+def from_args(args) -> Distributed | None:
+    """The :class:`Distributed` the flags ask for (None without them); fails early, naming the extra, when
+    dask.distributed is not installed."""
+    workers, scheduler = getattr(args, "workers", None), getattr(args, "scheduler", None)
+    if workers is None and scheduler is None:
+        return None
+    if workers is not None and scheduler is not None:
+        raise ValueError("give --workers N or --scheduler ADDRESS, not both")
+    if workers is not None and workers < 1:
+        raise ValueError(f"--workers must be at least 1, not {workers}")
+    require_dask()
+    return Distributed(workers=workers, scheduler=scheduler)

@@ -51,6 +51,7 @@ import pandas as pd
 
 from .calibrate import Calibration, CalibrationError, load_calibration
 from .crashinfo import at
+from .distributed import Distributed
 from .homography import (
     H_COLS,
     MAX_PERSPECTIVE,
@@ -610,7 +611,11 @@ def encode_alpha(alpha8: np.ndarray) -> bytes:
 
 def write_panorama(pano: Panorama, color_path: Path, alpha_path: Path, output: OutputOptions) -> None:
     """Write colour and alpha atomically; if the second write fails the first is removed (no half result)."""
-    color_bytes, alpha_bytes = output.encode(pano.to_srgb8()), encode_alpha(pano.alpha8())
+    write_encoded(output.encode(pano.to_srgb8()), encode_alpha(pano.alpha8()), color_path, alpha_path)
+
+
+def write_encoded(color_bytes: bytes, alpha_bytes: bytes, color_path: Path, alpha_path: Path) -> None:
+    """Write an encoded panorama and its alpha atomically (as :func:`write_panorama`)."""
     atomic_write_bytes(color_path, color_bytes)
     try:
         atomic_write_bytes(alpha_path, alpha_bytes)
@@ -727,6 +732,7 @@ class Stitcher:
     max_image_size: int | None = None
     max_scale: float = 20.0
     flush_every: int = 25
+    distributed: Distributed | None = None  # stitch the sessions as tasks on a dask cluster (ptl_core.distributed)
 
     # -- one session ----------------------------------------------------------------
     def stitch(self, images: Sequence[np.ndarray], homographies: Sequence[np.ndarray], canvas: Canvas,
@@ -775,8 +781,17 @@ class Stitcher:
         progress : bool
             Show a tqdm progress bar.
         on_session : callable, optional
-            Called with (session, Panorama) after each session is written (e.g. for previews or metrics).
+            Called with (session, Panorama) after each session is written (e.g. for previews or metrics); not
+            with ``distributed`` (the panoramas stay on the workers, only their encoded files come back).
         """
+        if self.distributed is not None:
+            if on_session is not None:
+                raise ValueError("on_session needs the panoramas in this process; stitch without `distributed`")
+            with self.distributed.connect() as pool:
+                return self._run(project, sessions, force, progress, on_session, pool)
+        return self._run(project, sessions, force, progress, on_session, None)
+
+    def _run(self, project, sessions, force, progress, on_session, pool) -> StitchReport:
         from tqdm.auto import tqdm
 
         t0 = _time.perf_counter()
@@ -841,20 +856,24 @@ class Stitcher:
             atomic_write_parquet(df, project.path("panoramas"))
 
         groups = {int(s): g for s, g in reg_ok.groupby("session", sort=True)}
+        jobs = []
+        for s in todo:
+            g = groups[s]
+            digest = self._session_hash(base, g)
+            prev = rows.get(s)
+            if (not force and prev is not None and prev.get("settings_hash") == digest
+                    and (project.root / prev["file"]).exists() and (project.root / prev["alpha_file"]).exists()):
+                report.up_to_date.append(s)
+                continue
+            jobs.append((s, digest))
         try:
-            for s in tqdm(todo, desc="stitch", unit="session", disable=not progress):
-                g = groups[s]
-                digest = self._session_hash(base, g)
+            done = self._stitched(project, jobs, groups, canvas, report, pool)
+            for s, digest, out in tqdm(done, total=len(jobs), desc="stitch", unit="session", disable=not progress):
                 color_rel = f"panoramas/session_{s:06d}.{self.output.format}"
                 alpha_rel = f"panoramas/session_{s:06d}_alpha.png"
                 prev = rows.get(s)
-                if (not force and prev is not None and prev.get("settings_hash") == digest
-                        and (project.root / prev["file"]).exists() and (project.root / prev["alpha_file"]).exists()):
-                    report.up_to_date.append(s)
-                    continue
-                try:
-                    pano, info = self._stitch_rows(project, g, canvas, report)
-                except (StitchError, ImageReadError, CalibrationError) as exc:
+                if isinstance(out, Exception):
+                    exc = out
                     if prev is not None and (project.root / prev["file"]).exists() \
                             and (project.root / prev["alpha_file"]).exists():
                         # a good panorama from an earlier run stays (in the table too) until one replaces it
@@ -865,15 +884,19 @@ class Stitcher:
                         if rows.pop(s, None) is not None:
                             dirty += 1
                     continue
-                write_panorama(pano, project.root / color_rel, project.root / alpha_rel, self.output)
+                pano, color_bytes, alpha_bytes, n_used, info = out
+                if pano is not None:
+                    write_panorama(pano, project.root / color_rel, project.root / alpha_rel, self.output)
+                else:
+                    write_encoded(color_bytes, alpha_bytes, project.root / color_rel, project.root / alpha_rel)
                 rows[s] = {"session": s, "file": color_rel, "alpha_file": alpha_rel, "time": info["time"],
                            **dict(zip(H_COLS, h_canvas.tolist(), strict=True)),
                            "width": canvas.width, "height": canvas.height, "settings_hash": digest,
-                           "n_images": info["n_images"], "n_used": len(pano.used), "primary": info["primary"]}
+                           "n_images": info["n_images"], "n_used": n_used, "primary": info["primary"]}
                 report.stitched.append(s)
-                if on_session is not None:
+                if on_session is not None and pano is not None:
                     on_session(s, pano)
-                del pano
+                del pano, out
                 dirty += 1
                 if dirty >= self.flush_every:
                     flush()
@@ -884,6 +907,34 @@ class Stitcher:
                 flush()
             report.seconds = _time.perf_counter() - t0
         return report
+
+    def _stitched(self, project: Project, jobs: list[tuple[int, str]], groups: dict[int, pd.DataFrame],
+                  canvas: Canvas, report: StitchReport, pool):
+        """Yield ``(session, digest, outcome)`` per job: the exception it failed with, or ``(pano, color bytes,
+        alpha bytes, images used, info)``; in this process one session at a time (``pano`` set, no bytes), on a
+        cluster as the workers finish (``pano`` None, the encoded files)."""
+        if pool is None:
+            for s, digest in jobs:
+                try:
+                    pano, info = self._stitch_rows(project, groups[s], canvas, report)
+                except (StitchError, ImageReadError, CalibrationError) as exc:
+                    yield s, digest, exc
+                    continue
+                yield s, digest, (pano, None, None, len(pano.used), info)
+                del pano
+            return
+        from .distributed import _stitch_task
+
+        local = dataclasses.replace(self, distributed=None)
+        args = ((local, str(project.root), groups[s], canvas, s, digest) for s, digest in jobs)
+        for out in pool.imap(_stitch_task, args):
+            s, digest = out["session"], out["digest"]
+            report.skipped_images.extend(out["skipped"])
+            report.notes.extend(out["notes"])
+            if "error" in out:
+                yield s, digest, StitchError(out["error"])
+            else:
+                yield s, digest, (None, out["color"], out["alpha"], out["n_used"], out["info"])
 
     def _session_hash(self, base: dict, g: pd.DataFrame) -> str:
         cols = ["image", *H_COLS] + (["sha1"] if "sha1" in g.columns else [])

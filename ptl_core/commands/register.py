@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 import logging
 
+from ..distributed import add_arguments as add_cluster_arguments
+from ..distributed import from_args as cluster_from_args
 from ..project import Project, check_output_path
 from ..registration import (
     REFINE_MODELS,
@@ -55,6 +57,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="primaries spread over time that are matched with every primary (default %(default)s)")
     parser.add_argument("--primary-by-centrality", action="store_true",
                         help="pick each session's primary as its most central image (unlabelled folders)")
+    add_cluster_arguments(parser)
 
 
 def options_from_args(args: argparse.Namespace) -> RegistrationOptions:
@@ -69,6 +72,7 @@ def options_from_args(args: argparse.Namespace) -> RegistrationOptions:
         strategy=args.strategy,
         primary_by_centrality=args.primary_by_centrality,
         out=args.out,
+        distributed=cluster_from_args(args),
     )
 
 

@@ -16,9 +16,12 @@ import sys
 from pathlib import Path
 
 from ..catalog import IngestOptions
+from ..distributed import add_arguments as add_cluster_arguments
+from ..distributed import from_args as cluster_from_args
 from ..labels import LabelOptions, WeatherOptions
 from ..pipeline import Pipeline, SplatStep, run_demo
 from ..registration import FeatureOptions, RegistrationOptions
+from ..stitch import Stitcher
 from ._checks import latitude, longitude, positive_int
 
 NOTEBOOKS = Path(__file__).resolve().parents[2] / "notebooks"
@@ -46,11 +49,14 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="serve the exploration app on the project at the end (`ptl app`, on 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="--app: port to serve on (default: ptl app's)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_cluster_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
-    reg = RegistrationOptions(features=FeatureOptions(max_image_size=args.max_image_size))
+    cluster = cluster_from_args(args)
+    reg = RegistrationOptions(features=FeatureOptions(max_image_size=args.max_image_size), distributed=cluster)
     pipe = Pipeline(
+        stitcher=Stitcher(distributed=cluster),
         ingest=IngestOptions(session_gap=args.session_gap, tz=args.tz),
         labels=LabelOptions(lat=args.lat, lon=args.lon, weather=WeatherOptions(weather_file=args.weather_file)),
         registration=reg,

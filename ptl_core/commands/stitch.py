@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..distributed import add_arguments as add_cluster_arguments
+from ..distributed import from_args as cluster_from_args
 from ..project import Project
 from ..stitch import BlendOptions, CanvasOptions, OutputOptions, Stitcher, Undistorter
 
@@ -60,6 +62,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="only these sessions, e.g. 0,3,10-20")
     g.add_argument("--force", action="store_true", help="re-stitch sessions that are up to date")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_cluster_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -76,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
         undistorter=Undistorter.from_file(cal_path),
         output=OutputOptions(format=args.format, jpeg_quality=args.jpeg_quality),
         max_image_size=args.max_image_size,
+        distributed=cluster_from_args(args),
     )
     report = stitcher.run(project, sessions=args.sessions, force=args.force, progress=not args.quiet)
     print(report.summary())
