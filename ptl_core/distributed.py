@@ -48,6 +48,7 @@ import math
 import os
 import sqlite3
 import tempfile
+import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -168,6 +169,8 @@ class Pool:
                                      range(int(workers[addr].get("nthreads", 1)))))
         self.n_workers = len(workers)
         self.tasks = 0
+        self.bytes_moved = 0  # task inputs and results that went through the driver
+        self.driver_seconds = 0.0  # the driver's own share: reading rows for tasks, writing results
 
     @property
     def window(self) -> int:
@@ -216,7 +219,7 @@ class Pool:
         args = ((str(Path(image_dir).resolve()), chunk, base + i * k, options, self.per_host)
                 for i, chunk in enumerate(chunks))
         for rows in self.imap(_extract_task, args):
-            _insert(db_path, rows, replace=False)
+            self._merge(db_path, rows, replace=False)
 
     def match(self, db_path: str | os.PathLike, name_pairs: Sequence[tuple[str, str]], options) -> None:
         """Match and verify ``name_pairs`` on the workers and merge the results into ``db_path``."""
@@ -229,10 +232,25 @@ class Pool:
             for i in range(0, len(pairs), k):
                 chunk = pairs[i:i + k]
                 names = sorted({n for p in chunk for n in p})
-                yield _feature_rows(db_path, names), chunk, options, self.per_host
+                t = time.perf_counter()
+                rows = _feature_rows(db_path, names)
+                self.driver_seconds += time.perf_counter() - t
+                self.bytes_moved += _size(rows)
+                yield rows, chunk, options, self.per_host
 
         for rows in self.imap(_match_task, args()):
-            _insert(db_path, rows, replace=True)
+            self._merge(db_path, rows, replace=True)
+
+    def _merge(self, db_path, rows: dict, replace: bool) -> None:
+        t = time.perf_counter()
+        _insert(db_path, rows, replace=replace)
+        self.driver_seconds += time.perf_counter() - t
+        self.bytes_moved += _size(rows)
+
+
+def _size(rows: dict) -> int:
+    """Bytes of the blobs and texts in dumped rows (what dominates what a task sends or returns)."""
+    return sum(len(v) for _, data in rows.values() for r in data for v in r if isinstance(v, (bytes, str)))
 
 
 def _takes_n_workers(client) -> bool:

@@ -4,7 +4,8 @@ Writes OUT_DIR/images/*.jpg (EXIF time with UTC offset, GPS, camera), OUT_DIR/tr
 homography to the canvas, session, exposure, white balance, sun, clouds, night, snow), OUT_DIR/scene.json
 (canvas, H_ref, K, lens, location) and OUT_DIR/weather_hourly.csv.gz (meteostat hourly format, for
 `ptl labels --weather-file`). Presets: demo (60 sessions over a year), hard (night, snow, construction, big
-exposure swings), mini (a 70-photo single-day burst). A finished folder with the same options is reused.
+exposure swings), mini (a 70-photo single-day burst), scale (demo at 1024x768 over five years, for
+`--sessions` in the thousands). A finished folder with the same options is reused.
 """
 
 from __future__ import annotations

@@ -347,8 +347,8 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
     counts = {"strategy": options.strategy, "pairs_selected": selected_total, "pairs_matched": matched,
               "pairs_fraction": frac, "extracted": len(ext.extracted), "images": len(cat)}
     if pool is not None:
-        counts["tasks"] = pool.tasks
-        counts["workers"] = pool.n_workers
+        counts.update(tasks=pool.tasks, workers=pool.n_workers, bytes_moved=pool.bytes_moved,
+                      driver_s=pool.driver_seconds)
     result = RegistrationResult(table=table, graph=graph, tree=tree, reference_image=ref_image,
                                 refinement=refinement, timings=timings, counts=counts, problems=problems,
                                 out_path=out_path)

@@ -136,6 +136,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     # one summer day, a primary every 10 minutes: the time-splatting benchmark
     "mini": dict(n_sessions=70, mini_timelapse=70, secondaries=(0, 0), start="2025-06-21", span_days=1,
                  night_fraction=0.0, snow_prob=0.0, construction=False),
+    # the demo street at the paper's working size (long side 1024 px) over five years, for the scale
+    # benchmark: `ptl synth OUT --preset scale --sessions 2900` is about 10,000 photos, written a session at a time
+    "scale": dict(width=1024, height=768, span_days=5 * 365.0),
 }
 
 

@@ -1,0 +1,376 @@
+"""Scale benchmark: the whole pipeline at N photos, each stage in its own process, time and peak memory per stage,
+growth exponents over N, an incremental re-run, 1 vs 2 dask workers and a projection to 100k photos.
+
+    PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --sizes 250,1000 [--workers-at 250] [--no-incremental]
+
+For each N the synthetic generator (preset ``scale``: the demo street at the paper's working size, 1024x768)
+writes about N photos (N / 3.5 sessions: a primary and 1-4 secondaries each). The last session is held back;
+the stages run as separate processes (``ptl`` commands, or a few lines of ``ptl_core`` for the parts of
+registration), each timed by wall clock, with the peak resident memory of its whole process tree (sampled
+every 0.1 s with psutil, dask workers included):
+
+ingest, labels (offline, the generator's weather file), features (SIFT into colmap.db), pairs (selection
+alone) and matching, graph and refinement (one registration whose own timings split them), stitching,
+time-lapse, splat (data loading plus a fixed number of training steps, when torch is installed).
+
+Also per N: disk used (photos, project), pairs per photo, accuracy against the synthetic truth (sessions whose
+every photo is within 2 px), and the incremental run: the held-back session's photos copied into the photo
+folder and ``ptl run`` again, timed, with a check that only its photos were extracted and only pairs with one of
+them matched. With ``--workers-at N``: extraction plus matching of that project again from an empty database in
+one process, on 1 dask worker and on 2 (speed-up, overhead per task, bytes through the driver), and from those
+per-task costs a labelled projection for a 100k-photo project on a 16-node cluster.
+
+Results merge into benchmarks/results/scale.json by N, so sizes can be run at different times; the growth
+exponent of each stage (least squares of log time on log N over every N in the file) is printed and written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from _common import REPO, RESULTS_DIR, machine_info, read_results, write_results
+
+OUT = RESULTS_DIR / "scale.json"
+PHOTOS_PER_SESSION = 3.5  # the demo's primary plus 1..4 secondaries
+SPLAT_STEPS = 20
+STAGES = ("ingest", "labels", "features", "pairs", "matching", "graph", "refinement", "stitching", "timelapse",
+          "splat")
+
+
+def run_measured(cmd: list[str], cwd: Path | None = None) -> dict:
+    """Run ``cmd``; wall seconds, peak RSS of its process tree (MB), return code and its stdout's last lines."""
+    import psutil
+
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=cwd)
+    peak = [0]
+    stop = threading.Event()
+
+    def sample():
+        try:
+            root = psutil.Process(proc.pid)
+        except psutil.NoSuchProcess:
+            return
+        while not stop.is_set():
+            try:
+                rss = root.memory_info().rss
+                for c in root.children(recursive=True):
+                    try:
+                        rss += c.memory_info().rss
+                    except psutil.NoSuchProcess:
+                        pass
+                peak[0] = max(peak[0], rss)
+            except psutil.NoSuchProcess:
+                return
+            stop.wait(0.1)
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    out = proc.communicate()[0]
+    stop.set()
+    th.join()
+    seconds = time.perf_counter() - t0
+    lines = [ln for ln in out.splitlines() if ln.strip() and (ln[:1] not in "IW" or ln.startswith("{"))]
+    if proc.returncode != 0:
+        print(out[-3000:])
+        raise RuntimeError(f"{' '.join(map(str, cmd[:4]))} ... failed ({proc.returncode})")
+    result = {"seconds": round(seconds, 3), "peak_rss_mb": round(peak[0] / 2**20, 1)}
+    for ln in reversed(lines):  # a stage script prints one JSON line last
+        if ln.startswith("{"):
+            result["report"] = json.loads(ln)
+            break
+    result["tail"] = lines[-3:]
+    return result
+
+
+def ptl(*args) -> list[str]:
+    return [sys.executable, "-m", "ptl_core.cli", *map(str, args)]
+
+
+def py(code: str, *args) -> list[str]:
+    return [sys.executable, "-c", code, *map(str, args)]
+
+
+# the parts of registration, each in its own process (a few lines of ptl_core)
+FEATURES = """
+import json, sys
+from ptl_core.project import Project
+from ptl_core.registration import FeatureOptions
+from ptl_core.registration.features import extract_features
+p = Project(sys.argv[1])
+rep = extract_features(p, p.read("catalog"), FeatureOptions())
+print(json.dumps({"extracted": len(rep.extracted), "skipped": len(rep.skipped), "seconds": rep.seconds}))
+"""
+REGISTER = """
+import json, sys, time
+from ptl_core.project import Project
+from ptl_core.registration import RegistrationOptions, register
+from ptl_core.registration.pairs import pairs_for_sessions
+p = Project(sys.argv[1])
+opt = RegistrationOptions()
+opt.refine.enabled = sys.argv[2] == "refine"
+if len(sys.argv) > 3 and sys.argv[3] != "0":
+    from ptl_core.distributed import Distributed
+    opt.distributed = Distributed(workers=int(sys.argv[3]))
+cat = p.read("catalog")
+t = time.perf_counter()
+po = opt.pairs
+pairs = pairs_for_sessions(cat, po.session_window, po.secondary_window, po.global_primaries)
+pairs_s = time.perf_counter() - t
+r = register(p, opt)
+print(json.dumps({"timings": r.timings, "counts": r.counts, "pairs_s": pairs_s, "pairs": len(pairs),
+                  "refinement": None if r.refinement is None else {
+                      "model": r.refinement.model, "n_points": r.refinement.n_points,
+                      "after_median": r.refinement.after_median}}, default=float))
+"""
+
+
+def db_state(db: Path) -> tuple[set[str], set[int]]:
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        names = {r[0] for r in con.execute("SELECT name FROM images")}
+        pairs = {int(r[0]) for r in con.execute("SELECT pair_id FROM matches")}
+        ids = dict(con.execute("SELECT image_id, name FROM images"))
+    finally:
+        con.close()
+    return names, pairs, ids
+
+
+def du_mb(path: Path) -> float:
+    total = 0
+    for root, _, files in os.walk(path):
+        for f in files:
+            fp = Path(root) / f
+            if not fp.is_symlink():
+                total += fp.stat().st_size
+    return round(total / 2**20, 1)
+
+
+def accuracy(project: Path, photos: Path) -> dict:
+    from ptl_core.project import Project
+    from ptl_core.synthetic import load_truth
+    from ptl_core.synthetic.truth import registration_errors, session_errors
+
+    p = Project(project)
+    err = registration_errors(p.read("registration"), load_truth(photos), p.read("catalog"))
+    s = session_errors(err)
+    return {"sessions": len(s), "sessions_within_2px": int(s["within"].sum()),
+            "fraction_within_2px": float(s["within"].mean()),
+            "registered": int(err["registered"].sum()), "images": len(err),
+            "median_error_px": float(np.nanmedian(err["error"])), "p95_error_px": float(np.nanpercentile(
+                err["error"].dropna(), 95)) if err["error"].notna().any() else None}
+
+
+def one_size(n: int, work: Path, incremental: bool, splat: bool) -> dict:
+    from ptl_core.synthetic import load_truth
+
+    root = work / f"n{n}"
+    photos, project, held = root / "photos", root / "project", root / "held_back"
+    sessions = max(2, round(n / PHOTOS_PER_SESSION))
+    res: dict = {"n_sessions": sessions}
+    print(f"\n=== N ~ {n}: {sessions} sessions")
+    if project.exists():
+        shutil.rmtree(project)
+    res["synth"] = run_measured(ptl("synth", photos, "--preset", "scale", "--sessions", sessions, "--quiet"))
+    truth = load_truth(photos)
+    last = int(truth["session"].max())
+    new = truth.loc[truth["session"] == last, "image"].tolist()
+    held.mkdir(parents=True, exist_ok=True)
+    for name in new:  # held back for the incremental run
+        if (photos / "images" / name).exists():
+            shutil.move(photos / "images" / name, held / name)
+    res["photos"] = len(truth) - len(new)
+    res["held_back"] = len(new)
+    print(f"{res['photos']} photos (+{len(new)} held back), synth {res['synth']['seconds']:.0f} s")
+    weather = photos / "weather_hourly.csv.gz"
+    stages: dict = {}
+    stages["ingest"] = run_measured(ptl("ingest", photos / "images", project, "--quiet"))
+    stages["labels"] = run_measured(ptl("labels", project, "--weather-file", weather, "--offline"))
+    stages["features"] = run_measured(py(FEATURES, project))
+    m = run_measured(py(REGISTER, project, "norefine"))
+    rep = m["report"]
+    stages["pairs"] = {"seconds": rep["pairs_s"], "peak_rss_mb": m["peak_rss_mb"], "in": "matching process"}
+    stages["matching"] = {"seconds": rep["timings"]["match"], "peak_rss_mb": m["peak_rss_mb"],
+                          "process_seconds": m["seconds"]}
+    g = run_measured(py(REGISTER, project, "refine"))
+    rep2 = g["report"]
+    stages["graph"] = {"seconds": rep2["timings"]["graph"], "peak_rss_mb": g["peak_rss_mb"]}
+    stages["refinement"] = {"seconds": rep2["timings"]["solve"], "peak_rss_mb": g["peak_rss_mb"],
+                            "process_seconds": g["seconds"], **(rep2["refinement"] or {})}
+    stages["stitching"] = run_measured(ptl("stitch", project, "--quiet"))
+    stages["timelapse"] = run_measured(ptl("timelapse", project, "--out", project / "timelapse.mp4"))
+    if splat:
+        stages["splat"] = run_measured(ptl("splat", "train", project, "--iterations", SPLAT_STEPS, "--size", 128,
+                                           "--gaussians", 2000))
+        stages["splat"]["steps"] = SPLAT_STEPS
+    for k, v in stages.items():
+        v.pop("tail", None)
+        v.pop("report", None)
+        print(f"  {k:<11} {v['seconds']:9.2f} s  peak {v['peak_rss_mb']:8.1f} MB")
+    res["stages"] = stages
+    res["register_counts"] = rep2["counts"]
+    res["pairs_selected"] = int(rep["counts"]["pairs_selected"])
+    res["pairs_per_photo"] = res["pairs_selected"] / res["photos"]
+    res["accuracy"] = accuracy(project, photos)
+    res["peak_rss_mb"] = max(v["peak_rss_mb"] for v in stages.values())
+    res["pipeline_seconds"] = sum(v["seconds"] for v in stages.values())
+    res["disk_mb"] = {"photos": du_mb(photos), "project": du_mb(project),
+                      "colmap_db": round((project / "colmap.db").stat().st_size / 2**20, 1)}
+    a = res["accuracy"]
+    print(f"  accuracy: {a['sessions_within_2px']}/{a['sessions']} sessions within 2 px; pairs/photo "
+          f"{res['pairs_per_photo']:.2f}; peak {res['peak_rss_mb']:.0f} MB; disk {res['disk_mb']}")
+
+    if incremental:
+        before_names, before_pairs, _ = db_state(project / "colmap.db")
+        for name in new:
+            shutil.copy2(held / name, photos / "images" / name)
+        inc = run_measured(ptl("run", photos / "images", project, "--no-splat", "--quiet", "--weather-file",
+                               weather))
+        after_names, after_pairs, ids = db_state(project / "colmap.db")
+        from ptl_core.project import Project
+
+        cat = Project(project).read("catalog")
+        new_ids = set(cat.loc[cat["image"].isin(new), "image_id"].astype(int))
+        added = after_names - before_names
+        new_cids = {cid for cid, nm in ids.items() if nm in added}
+        fresh = after_pairs - before_pairs
+        only_new = all((pid // 2147483647) in new_cids or (pid % 2147483647) in new_cids for pid in fresh)
+        inc.pop("report", None)
+        res["incremental"] = {**inc, "new_photos": len(new), "extracted": len(added),
+                              "extracted_only_new": {n.split(".")[0] for n in added} == {str(i) for i in new_ids},
+                              "pairs_matched": len(fresh), "matched_only_pairs_with_new": bool(only_new)}
+        print(f"  incremental (+{len(new)} photos, ptl run): {inc['seconds']:.1f} s, extracted {len(added)}, "
+              f"matched {len(fresh)} pairs, only new: {res['incremental']['extracted_only_new']} / {only_new}")
+    return res
+
+
+def workers_compare(n: int, work: Path) -> dict:
+    """Extraction + matching from an empty database: one process, 1 dask worker, 2 dask workers."""
+    src = work / f"n{n}" / "project"
+    out: dict = {}
+    for label, workers in (("one_process", 0), ("workers_1", 1), ("workers_2", 2)):
+        dst = work / f"n{n}" / f"project_{label}"
+        if dst.exists():
+            shutil.rmtree(dst)
+        dst.mkdir(parents=True)
+        for f in ("project.json", "catalog.parquet", "labels.parquet"):
+            if (src / f).exists():
+                shutil.copy2(src / f, dst / f)
+        r = run_measured(py(REGISTER, dst, "norefine", workers))
+        rep = r["report"]
+        out[label] = {"seconds": rep["timings"]["extract"] + rep["timings"]["match"],
+                      "extract_s": rep["timings"]["extract"], "match_s": rep["timings"]["match"],
+                      "peak_rss_mb": r["peak_rss_mb"], "process_seconds": r["seconds"],
+                      **{k: rep["counts"].get(k) for k in ("tasks", "bytes_moved", "driver_s", "pairs_matched",
+                                                           "extracted")}}
+        print(f"  {label:<12} extract {rep['timings']['extract']:7.1f} s, match {rep['timings']['match']:7.1f} s, "
+              f"tasks {rep['counts'].get('tasks')}, peak {r['peak_rss_mb']:.0f} MB")
+        shutil.rmtree(dst)
+    one, w1, w2 = out["one_process"], out["workers_1"], out["workers_2"]
+    out["speedup_2_vs_1"] = w1["seconds"] / w2["seconds"]
+    out["overhead_per_task_s"] = (w1["seconds"] - one["seconds"]) / max(1, w1["tasks"])
+    out["bytes_per_photo"] = w2["bytes_moved"] / max(1, w2["extracted"])
+    out["driver_s_per_photo"] = w2["driver_s"] / max(1, w2["extracted"])
+    print(f"  speed-up 2 vs 1 workers {out['speedup_2_vs_1']:.2f}x, overhead per task "
+          f"{out['overhead_per_task_s']:.3f} s, {out['bytes_per_photo'] / 1e6:.2f} MB per photo through the driver")
+    return out
+
+
+def projection(res: dict, cmp: dict, n: int, photos: int = 100_000, nodes: int = 16, cores: int = 16) -> dict:
+    """How a ``photos`` project would split over ``nodes`` x ``cores``, from the per-task costs measured at ``n``."""
+    r = res[str(n)]
+    cpus = os.cpu_count() or 1
+    w = cmp["one_process"]
+    ext_core_s = w["extract_s"] * cpus / r["photos"]  # core-seconds per photo on this machine
+    match_core_s = w["match_s"] * cpus / max(1, w["pairs_matched"])  # per pair
+    ppp = r["pairs_per_photo"]
+    per_photo_core_s = ext_core_s + ppp * match_core_s
+    tasks = math.ceil(photos / 8) + math.ceil(photos * ppp / 200)
+    cluster_s = photos * per_photo_core_s / (nodes * cores) + tasks * cmp["overhead_per_task_s"] / (nodes * cores)
+    driver_s = photos * cmp["driver_s_per_photo"]
+    # the driver's own stages, extrapolated with their measured growth
+    exps = growth(res)
+    driver_stages = {}
+    for k in ("graph", "refinement"):
+        t, e = r["stages"][k]["seconds"], exps.get(k)
+        driver_stages[k] = t * (photos / r["photos"]) ** (e if e is not None else 1.0)
+    return {"label": "projection (computed from measured per-task costs, not run)", "photos": photos,
+            "nodes": nodes, "cores_per_node": cores, "from_n": n, "tasks": tasks,
+            "core_s_per_photo_extract": ext_core_s, "core_s_per_pair_match": match_core_s, "pairs_per_photo": ppp,
+            "bytes_moved_per_photo": cmp["bytes_per_photo"], "bytes_moved_total_gb": photos * cmp["bytes_per_photo"]
+            / 1e9, "cluster_wall_s": cluster_s, "driver_merge_s": driver_s,
+            "driver_graph_refinement_s": driver_stages, "growth_exponents_used": exps}
+
+
+def growth(res: dict) -> dict:
+    """Least-squares slope of log(seconds) on log(photos) per stage, over every N in ``res``."""
+    sizes = sorted((v["photos"], v) for k, v in res.items() if k.isdigit())
+    out = {}
+    if len(sizes) < 2:
+        return out
+    x = np.log([s for s, _ in sizes])
+    for stage in STAGES:
+        ys = [v["stages"].get(stage, {}).get("seconds") for _, v in sizes]
+        if any(y is None or y <= 0 for y in ys):
+            continue
+        out[stage] = float(np.polyfit(x, np.log(ys), 1)[0])
+    ys = [v["pipeline_seconds"] for _, v in sizes]
+    out["pipeline"] = float(np.polyfit(x, np.log(ys), 1)[0])
+    ys = [v["peak_rss_mb"] for _, v in sizes]
+    out["peak_rss"] = float(np.polyfit(x, np.log(ys), 1)[0])
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", default="250,1000", help="photo counts, e.g. 250,1000,2500,10000")
+    ap.add_argument("--work", type=Path, default=Path(os.environ.get("TMPDIR", "/tmp")) / "ptl_scale")
+    ap.add_argument("--workers-at", type=int, default=None, metavar="N",
+                    help="also compare 1 and 2 dask workers at this N (one of --sizes)")
+    ap.add_argument("--no-incremental", action="store_true")
+    ap.add_argument("--no-splat", action="store_true")
+    args = ap.parse_args()
+    sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
+    try:
+        import torch  # noqa: F401
+        splat = not args.no_splat
+    except ImportError:
+        splat = False
+    old = read_results(OUT)
+    res = {k: v for k, v in old.get("sizes", {}).items()}
+    for n in sizes:
+        t0 = time.perf_counter()
+        res[str(n)] = one_size(n, args.work, not args.no_incremental, splat)
+        res[str(n)]["benchmark_seconds"] = time.perf_counter() - t0
+        res[str(n)]["machine"] = machine_info()
+        write_results(OUT, {**old, "sizes": res, "growth_exponents": growth(res)})
+    result = {**old, "sizes": res, "growth_exponents": growth(res)}
+    if args.workers_at is not None:
+        print(f"\n=== dask workers at N ~ {args.workers_at}")
+        cmp = workers_compare(args.workers_at, args.work)
+        cmp["machine"] = machine_info()
+        result["workers"] = {str(args.workers_at): cmp}
+        result["projection_100k_16_nodes"] = projection(res, cmp, args.workers_at)
+        p = result["projection_100k_16_nodes"]
+        print(f"  projection (not run): 100k photos on 16 nodes x 16 cores: cluster {p['cluster_wall_s'] / 60:.1f} "
+              f"min, driver merge {p['driver_merge_s'] / 60:.1f} min, {p['bytes_moved_total_gb']:.0f} GB through "
+              f"the driver, {p['tasks']} tasks")
+    print("\ngrowth exponents (time ~ N^e):", json.dumps({k: round(v, 2) for k, v in
+                                                        result["growth_exponents"].items()}))
+    write_results(OUT, result)
+
+
+if __name__ == "__main__":
+    main()
