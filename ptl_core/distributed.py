@@ -64,6 +64,9 @@ EXTRA = "pocket-timelapse[distributed]"
 # COLMAP's tables whose ids count up by themselves; an extraction task starts them at its own offset
 _AUTOINCREMENT = ("cameras", "images", "rigs", "frames")
 _MATCH_TABLES = ("matches", "two_view_geometries")
+# ids no other table refers to, counted without AUTOINCREMENT: left out of a task's rows so the driver's
+# database numbers them (photos with GPS get a pose prior each)
+_RENUMBERED = {"pose_priors": "pose_prior_id"}
 
 
 class DistributedUnavailable(ImportError):
@@ -398,6 +401,11 @@ def _extract_task(image_dir: str, names: list[str], offset: int, options, per_ho
             con.close()
         colmap_extract(db, image_dir, names, options, num_threads=_task_threads(options.num_threads, per_host))
         rows = _dump(db)
+    for table, column in _RENUMBERED.items():
+        if table in rows and column in rows[table][0]:
+            cols, data = rows[table]
+            k = cols.index(column)
+            rows[table] = (cols[:k] + cols[k + 1:], [r[:k] + r[k + 1:] for r in data])
     ids = [r[0] for r in rows["images"][1]]
     if ids and not (offset < min(ids) and max(ids) <= offset + len(names)):
         raise RuntimeError(f"extraction task ids {min(ids)}..{max(ids)} outside its range {offset + 1}.."
