@@ -37,7 +37,7 @@ from scipy.spatial.transform import Rotation
 
 from ..homography import apply_homography, normalize
 from ..options import require
-from .refine import RefineReport, RobustSolveOptions, residual_stats
+from .refine import RefineReport, RobustSolveOptions, residual_stats, sparse_lm
 
 
 @dataclass
@@ -459,10 +459,13 @@ def _solve(r: dict[int, np.ndarray], focal: dict[int, float], reference: int,
         return csr_matrix((data, pattern.indices, pattern.indptr), shape=shape)
 
     x0 = np.r_[np.zeros(n_rot), s0[:1] if options.shared_focal else s0]
-    sol = least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", loss=loss, f_scale=f_scale,
-                        x_scale=1.0, max_nfev=options.max_nfev, ftol=options.tol, xtol=options.tol,
-                        gtol=options.tol, tr_options={"atol": options.lsmr_tol, "btol": options.lsmr_tol})
-    _, rot, s = unpack(sol.x)
+    if options.solver == "direct":
+        x_opt = sparse_lm(fun, jac, x0, loss=loss, f_scale=f_scale, max_nfev=options.max_nfev, tol=options.tol)
+    else:
+        x_opt = least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", loss=loss, f_scale=f_scale,
+                              x_scale=1.0, max_nfev=options.max_nfev, ftol=options.tol, xtol=options.tol,
+                              gtol=options.tol, tr_options={"atol": options.lsmr_tol, "btol": options.lsmr_tol}).x
+    _, rot, s = unpack(x_opt)
     r_out, f_out = dict(r), dict(focal)
     for i in active:
         r_out[i] = rot[slot[i]]

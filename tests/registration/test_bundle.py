@@ -153,8 +153,9 @@ def test_jacobian_matches_finite_differences(monkeypatch):
 
     monkeypatch.setattr(bundle, "least_squares", spy)
     for shared in (True, False):
+        # the spy sits on least_squares: the lsmr solver (the Jacobian is the same for both)
         refine_rotations(h_start, 0, sizes, points, RotationRefineOptions(shared_focal=shared, max_rounds=1,
-                                                                          focal_prior_sigma=0.1),
+                                                                          focal_prior_sigma=0.1, solver="lsmr"),
                          focal_guess=dict.fromkeys(h_start, 470.0))
         np.testing.assert_allclose(seen["analytic"], seen["numeric"], rtol=1e-4, atol=1e-4)
 
@@ -225,3 +226,38 @@ def test_synthetic_timelapse_registration_refined(tiny_synth, tmp_path):
     assert after.median() < 0.5 * chained.median() and after.max() < 0.5 * chained.max()
     assert abs(rep.focal[reference] / f_true - 1) < 0.01
     np.testing.assert_array_equal(refined[reference], np.eye(3))
+
+
+def test_direct_solver_agrees_with_lsmr():
+    """The sparse direct LM (default) and least_squares' LSMR trust region reach the same refinement."""
+    h_true, h_start, sizes, points = rotation_problem(12, points_per_edge=30, seed=11)
+    out = {s: refine_rotations(h_start, 0, sizes, points, RotationRefineOptions(solver=s))[0]
+           for s in ("direct", "lsmr")}
+    assert corner_errors(out["direct"], out["lsmr"], sizes).max() < 0.05
+    err = {s: corner_errors(h, h_true, sizes) for s, h in out.items()}
+    assert err["direct"].median() <= err["lsmr"].median() + 0.02 and err["direct"].max() < 2.0
+
+
+def test_sparse_lm_matches_least_squares_with_a_robust_loss():
+    from scipy.optimize import least_squares
+    from scipy.sparse import csr_matrix
+
+    from ptl_core.registration.refine import sparse_lm
+
+    rng = np.random.default_rng(2)
+    t = np.linspace(0, 1, 200)
+    y = 2.0 * np.exp(-1.5 * t) + 0.3 + rng.normal(0, 0.01, t.size)
+    y[::17] += 1.0  # outliers
+
+    def fun(x):
+        return x[0] * np.exp(-x[1] * t) + x[2] - y
+
+    def jac(x):
+        e = np.exp(-x[1] * t)
+        return csr_matrix(np.c_[e, -x[0] * t * e, np.ones_like(t)])
+
+    for loss in ("linear", "soft_l1", "cauchy", "huber"):
+        ref = least_squares(fun, [1.0, 1.0, 0.0], jac=lambda x: jac(x).toarray(), loss=loss, f_scale=0.05,
+                            xtol=1e-12, ftol=1e-12, gtol=1e-12).x
+        got = sparse_lm(fun, jac, np.array([1.0, 1.0, 0.0]), loss=loss, f_scale=0.05, tol=1e-12)
+        np.testing.assert_allclose(got, ref, atol=1e-5, err_msg=loss)
