@@ -13,6 +13,7 @@ import logging
 import os
 import sqlite3
 import time
+from collections import OrderedDict
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -24,6 +25,7 @@ from ..homography import H_COLS, apply_homography, normalize, opencv_from_colmap
 log = logging.getLogger(__name__)
 
 HOMOGRAPHY_CONFIGS = ("PLANAR", "PANORAMIC", "PLANAR_OR_PANORAMIC")
+KEYPOINT_CACHE_IMAGES = 512  # images whose keypoints read_inlier_points keeps at once (64 KB each at 4096)
 
 
 class DatabaseError(RuntimeError):
@@ -156,23 +158,36 @@ def read_pair_geometries(db_path: str | os.PathLike, id_of_name: dict[str, int])
         gave no homography).
     """
     pycolmap = load_pycolmap()
+    names = {}
     rows = []
-    with pycolmap.Database.open(str(db_path)) as db:
-        cid_to_iid = {int(im.image_id): id_of_name[im.name] for im in db.read_all_images() if im.name in id_of_name}
-        pair_ids, geoms = db.read_two_view_geometries()
-        for pid, g in zip(pair_ids, geoms, strict=True):
+    # straight from SQLite, without the inlier lists (pycolmap's read_two_view_geometries decodes every one:
+    # about 1.4 MB per photo at 25 pairs each, the registration's peak memory at thousands of photos);
+    # pycolmap leaves out pairs without inliers, and so do we
+    con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=30)
+    try:
+        cid_to_iid = {int(cid): id_of_name[name] for cid, name in con.execute("SELECT image_id, name FROM images")
+                      if name in id_of_name}
+        cur = con.execute("SELECT pair_id, rows, config, H FROM two_view_geometries WHERE rows > 0 "
+                          "ORDER BY pair_id")
+        for pid, n_inliers, config_id, h_blob in cur:
             c1, c2 = (int(v) for v in pycolmap.pair_id_to_image_pair(int(pid)))
             if c1 not in cid_to_iid or c2 not in cid_to_iid:
                 continue
             i1, i2 = cid_to_iid[c1], cid_to_iid[c2]
-            config = pycolmap.TwoViewGeometryConfiguration(int(g.config)).name
+            config = names.get(config_id)
+            if config is None:
+                config = names[config_id] = pycolmap.TwoViewGeometryConfiguration(int(config_id)).name
             h = np.full((3, 3), np.nan)
-            if g.H is not None and config in HOMOGRAPHY_CONFIGS and abs(g.H[2, 2]) > 0:
-                h = opencv_from_colmap(g.H)
+            if h_blob is not None and len(h_blob) == 72 and config in HOMOGRAPHY_CONFIGS:
+                hc = np.frombuffer(h_blob, dtype=np.float64).reshape(3, 3)  # row-major, as COLMAP writes it
+                if abs(hc[2, 2]) > 0:
+                    h = opencv_from_colmap(hc)
             if i1 > i2:
                 h = normalize(np.linalg.inv(h)) if np.isfinite(h).all() else h
                 i1, i2 = i2, i1
-            rows.append((i1, i2, config, len(g.inlier_matches), config in HOMOGRAPHY_CONFIGS, *h.ravel()))
+            rows.append((i1, i2, config, int(n_inliers), config in HOMOGRAPHY_CONFIGS, *h.ravel()))
+    finally:
+        con.close()
     cols = ["image_id1", "image_id2", "config", "inliers", "is_homography", *H_COLS]
     df = pd.DataFrame(rows, columns=cols)
     return df.astype({"image_id1": "int64", "image_id2": "int64", "inliers": "int64"})
@@ -190,13 +205,19 @@ def read_inlier_points(db_path: str | os.PathLike, id_of_name: dict[str, int],
     pycolmap = load_pycolmap()
     rng = np.random.default_rng(seed)
     out: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
-    keypoints: dict[int, np.ndarray] = {}
+    # the keypoints of the images met most recently: edges come image by image and the pair selection is local
+    # in time, so a bounded cache reads each image about once without holding every image's keypoints
+    keypoints: OrderedDict[int, np.ndarray] = OrderedDict()
     with pycolmap.Database.open(str(db_path)) as db:
         cid_of_iid = {id_of_name[im.name]: int(im.image_id) for im in db.read_all_images() if im.name in id_of_name}
 
         def kp(cid: int) -> np.ndarray:
-            if cid not in keypoints:
+            if cid in keypoints:
+                keypoints.move_to_end(cid)
+            else:
                 keypoints[cid] = np.asarray(db.read_keypoints(cid))[:, :2].astype(np.float64) - 0.5
+                if len(keypoints) > KEYPOINT_CACHE_IMAGES:
+                    keypoints.popitem(last=False)
             return keypoints[cid]
 
         for a, b in pairs:
