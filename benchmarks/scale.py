@@ -298,7 +298,9 @@ def projection(res: dict, cmp: dict, n: int, photos: int = 100_000, nodes: int =
     ppp = r["pairs_per_photo"]
     per_photo_core_s = ext_core_s + ppp * match_core_s
     tasks = math.ceil(photos / 8) + math.ceil(photos * ppp / 200)
-    cluster_s = photos * per_photo_core_s / (nodes * cores) + tasks * cmp["overhead_per_task_s"] / (nodes * cores)
+    # an overhead below the machine's noise can come out negative: count it as none
+    overhead = max(0.0, cmp["overhead_per_task_s"])
+    cluster_s = photos * per_photo_core_s / (nodes * cores) + tasks * overhead / (nodes * cores)
     driver_s = photos * cmp["driver_s_per_photo"]
     # the driver's own stages, extrapolated with their measured growth
     exps = growth(res)
@@ -307,7 +309,7 @@ def projection(res: dict, cmp: dict, n: int, photos: int = 100_000, nodes: int =
         t, e = r["stages"][k]["seconds"], exps.get(k)
         driver_stages[k] = t * (photos / r["photos"]) ** (e if e is not None else 1.0)
     return {"label": "projection (computed from measured per-task costs, not run)", "photos": photos,
-            "nodes": nodes, "cores_per_node": cores, "from_n": n, "tasks": tasks,
+            "nodes": nodes, "cores_per_node": cores, "from_n": n, "tasks": tasks, "overhead_per_task_s_used": overhead,
             "core_s_per_photo_extract": ext_core_s, "core_s_per_pair_match": match_core_s, "pairs_per_photo": ppp,
             "bytes_moved_per_photo": cmp["bytes_per_photo"], "bytes_moved_total_gb": photos * cmp["bytes_per_photo"]
             / 1e9, "cluster_wall_s": cluster_s, "driver_merge_s": driver_s,
