@@ -29,7 +29,8 @@ rows (cameras, images, rigs, frames, keypoints, descriptors); a matching task re
 images of its pairs and returns the rows of ``matches`` and ``two_view_geometries``; a stitching task returns
 the encoded panorama (JPEG or PNG) and its alpha mask. No worker opens the project's database, so nothing
 depends on SQLite locking over a network file system. Bytes moved per photo: its features once out of
-extraction (about 0.6 MB at 4096 SIFT features) and once into each matching chunk that holds one of its pairs.
+extraction (about 0.6 MB at 4096 SIFT features) and once into each matching chunk that holds one of its pairs
+(2.2 MB per photo in all, measured by ``benchmarks/scale.py``).
 
 Image ids: each extraction task is given its own range of COLMAP ids (one camera, rig, frame and image per
 photo), so results merge in any order; ids differ from a one-process run's, which assigns them in thread
