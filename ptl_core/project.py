@@ -254,6 +254,11 @@ def read_parquet(path: str | os.PathLike) -> pd.DataFrame:
         raise ProjectError(f"{path}: cannot read table ({exc.__class__.__name__}: {exc})") from exc
 
 
+def _in_root(rel: str, doc: str) -> property:
+    """A read-only attribute: the path ``rel`` inside the project folder."""
+    return property(lambda self: self.root / rel, doc=f"{doc} (``{rel}``).")
+
+
 @dataclass(frozen=True)
 class Project:
     """A project folder. Cheap to construct; reads nothing until asked.
@@ -351,37 +356,14 @@ class Project:
         """Path of a table by name (see ``TABLES``) or of any file relative to the project root."""
         return self.root / TABLES.get(name, name)
 
-    @property
-    def colmap_db(self) -> Path:
-        return self.root / "colmap.db"
-
-    @property
-    def pairs_txt(self) -> Path:
-        return self.root / "pairs.txt"
-
-    @property
-    def colmap_images_dir(self) -> Path:
-        return self.root / "colmap_images"
-
-    @property
-    def weather_dir(self) -> Path:
-        return self.root / "weather"
-
-    @property
-    def graph_dir(self) -> Path:
-        return self.root / "graph"
-
-    @property
-    def panoramas_dir(self) -> Path:
-        return self.root / "panoramas"
-
-    @property
-    def thumbnails_dir(self) -> Path:
-        return self.root / "thumbnails"
-
-    @property
-    def splat_dir(self) -> Path:
-        return self.root / "splat"
+    colmap_db = _in_root("colmap.db", "COLMAP's database (features, matches, two-view geometries)")
+    pairs_txt = _in_root("pairs.txt", "the selected image pairs, one pair a line")
+    colmap_images_dir = _in_root("colmap_images", "links to the photos under COLMAP-safe names")
+    weather_dir = _in_root("weather", "cached hourly weather")
+    graph_dir = _in_root("graph", "the alignment graph's arrays and its refinement state")
+    panoramas_dir = _in_root("panoramas", "one panorama (and alpha) per session")
+    thumbnails_dir = _in_root("thumbnails", "cached thumbnails for the widgets")
+    splat_dir = _in_root("splat", "the time-splatting model and its exports")
 
     # -- tables ---------------------------------------------------------------------
     def has(self, name: str) -> bool:
