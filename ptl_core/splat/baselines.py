@@ -10,6 +10,12 @@ cover it):
     width by leave-one-out on the training images (so held-out images never tune it).
 ``nearest_in_labels``
     The training image closest in the shading label space (time, sun, cloud; periodic labels wrapped).
+``label_knn``
+    The inverse-distance-weighted mean of the ``k`` training images closest in the shading labels;
+    ``tune_knn`` picks ``k`` by leave-one-out on the training images.
+``weiss_relit``
+    Weiss's single reflectance (below) times the ``k``-nearest-in-labels mean of the training images'
+    Weiss (grey) shadings: the intrinsic-image baseline made to predict an unseen moment.
 
 Intrinsic images:
 
@@ -62,6 +68,62 @@ def nearest_in_labels(train: TrainingSet, shading_labels: np.ndarray) -> np.ndar
     spec = label_spec(train.shading_names)
     dist = label_distance(train.shading_labels, shading_labels, spec.periodic)
     return _fill_in_order(train.images, train.masks, np.argsort(dist, kind="stable"))
+
+
+def _knn_weights(train: TrainingSet, shading_labels: np.ndarray, k: int, exclude: int | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(indices, weights) of the ``k`` training images nearest in the shading labels, inverse-distance
+    weighted (an exact label match takes all the weight)."""
+    from ptl_core.splat.data import label_spec
+
+    dist = label_distance(train.shading_labels, shading_labels, label_spec(train.shading_names).periodic)
+    if exclude is not None:
+        dist[exclude] = np.inf
+    order = np.argsort(dist, kind="stable")[:max(1, min(k, len(train) - (exclude is not None)))]
+    w = 1.0 / np.maximum(dist[order], 1e-6)
+    return order, (w / w.sum()).astype(np.float32)
+
+
+def _weighted_mean(images: np.ndarray, masks: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Per pixel, the ``w``-weighted mean of ``images`` (K, H, W[, C]) over those that cover it
+    (``masks`` (K, H, W)); uncovered pixels 0."""
+    wm = w[:, None, None] * masks
+    den = np.maximum(wm.sum(0), 1e-8)
+    if images.ndim == 4:
+        return (np.einsum("mhw,mhwc->hwc", wm, images) / den[..., None]).astype(np.float32)
+    return ((wm * images).sum(0) / den).astype(np.float32)
+
+
+def label_knn(train: TrainingSet, shading_labels: np.ndarray, k: int, exclude: int | None = None) -> np.ndarray:
+    """Inverse-distance-weighted mean of the ``k`` covering training images nearest in the shading labels."""
+    order, w = _knn_weights(train, shading_labels, k, exclude)
+    out = _weighted_mean(train.images[order], train.masks[order], w)
+    hole = ~train.masks[order].any(0)
+    if hole.any():  # none of the k covers it: the nearest image that does
+        out[hole] = nearest_in_labels(train, shading_labels)[hole]
+    return out
+
+
+def tune_knn(train: TrainingSet, ks: Sequence[int] = (1, 2, 3, 5, 8)) -> tuple[int, dict[int, float]]:
+    """The ``k`` of ``label_knn`` with the lowest leave-one-out masked MSE on the training images."""
+    scores = {}
+    for k in ks:
+        errs = []
+        for i in range(len(train)):
+            pred = label_knn(train, train.shading_labels[i], k, exclude=i)
+            m = train.masks[i]
+            errs.append(float(((pred[m] - train.images[i][m]) ** 2).mean()))
+        scores[int(k)] = float(np.mean(errs))
+    return min(scores, key=scores.get), scores
+
+
+def weiss_relit(train: TrainingSet, shading_labels: np.ndarray, k: int,
+                intrinsic: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Weiss reflectance times the ``k``-nearest-in-labels mean Weiss shading (``intrinsic``: the
+    ``weiss_intrinsic`` of ``train``, computed here when not given)."""
+    refl, shad = intrinsic if intrinsic is not None else weiss_intrinsic(train.images, train.masks)
+    order, w = _knn_weights(train, shading_labels, k)
+    return refl * _weighted_mean(shad[order], train.masks[order], w)[..., None]
 
 
 def temporal_lowpass(train: TrainingSet, t: float, width: float, exclude: int | None = None) -> np.ndarray:

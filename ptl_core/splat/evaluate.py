@@ -1,7 +1,11 @@
 """Scoring a fitted model on held-out sessions and its intrinsic images, side by side with the baselines.
 
 Held-out reconstruction: each held-out session is rendered at its labels with the mean exposure, and every
-baseline predicts it from the training images only; scores are on covered pixels, sRGB-encoded.
+baseline predicts it from the training images only; scores are on covered pixels, sRGB-encoded. With
+``extended=True`` the label-kNN and Weiss baselines and the oracle join them (``EXTENDED_METHODS``), and
+``gain=True`` fits one gain per channel (linear light, least squares on the covered pixels) to every
+prediction before it is scored: a camera's auto-exposure and white balance, which no method can know from
+labels, then cost none of them anything.
 Intrinsic images: scale-invariant MSE of reflectance and of shading against known truth (synthetic scenes),
 everywhere and inside cast shadows, next to Weiss (2001) computed on the same training images.
 """
@@ -19,6 +23,40 @@ from ptl_core.splat.model import SplatModel
 from ptl_core.splat.train import TrainOptions, fit
 
 METHODS = ("splat", "nearest_time", "lowpass_time", "nearest_labels")
+# ``oracle``: per held-out image the single training image that scores best against it (PSNR, after the
+# gain where fitted), picked knowing the answer: the ceiling of every method that returns one capture.
+EXTENDED_METHODS = (*METHODS, "label_knn", "weiss", "oracle")
+
+
+def fit_gain(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``pred`` times the per-channel gain that best fits ``truth`` on ``mask`` (least squares, linear light)."""
+    p, t = pred[mask].astype(np.float64), truth[mask].astype(np.float64)
+    gain = (p * t).sum(0) / np.maximum((p * p).sum(0), 1e-12)
+    return (pred * gain.astype(np.float32)).astype(np.float32)
+
+
+def _score(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, gain: bool, with_lpips: bool) -> dict:
+    if gain:
+        pred = fit_gain(pred, truth, mask)
+    p = linear_to_srgb(np.clip(pred, 0, 1))
+    t = linear_to_srgb(np.clip(truth, 0, 1))
+    out = {"psnr": metrics.psnr(p, t, mask), "ssim": metrics.ssim(p, t, mask)}
+    if with_lpips:
+        out["lpips"] = metrics.lpips(p, t, mask)
+    return out
+
+
+def oracle_index(train: TrainingSet, truth: np.ndarray, mask: np.ndarray, gain: bool = True) -> int:
+    """The training image with the best PSNR against ``truth`` on the pixels both cover (after the gain)."""
+    best, best_psnr = 0, -np.inf
+    for j in range(len(train)):
+        both = mask & train.masks[j]
+        if both.sum() < 16:
+            continue
+        value = _score(train.images[j], truth, both, gain, False)["psnr"]
+        if value > best_psnr:
+            best, best_psnr = j, value
+    return best
 
 
 def render_like(model: SplatModel, data: TrainingSet, index: int, long_side: int | None = None) -> dict:
@@ -34,9 +72,11 @@ def render_like(model: SplatModel, data: TrainingSet, index: int, long_side: int
 
 
 def heldout_predictions(model: SplatModel | None, train: TrainingSet, held: TrainingSet,
-                        lowpass_width: float) -> dict[str, list[np.ndarray]]:
-    """Linear-light predictions of every held-out image by each method."""
-    preds = {m: [] for m in METHODS}
+                        lowpass_width: float, knn: int | None = None) -> dict[str, list[np.ndarray]]:
+    """Linear-light predictions of every held-out image by each method (with ``knn``, the ``k`` of
+    label-kNN and Weiss, those two as well)."""
+    preds = {m: [] for m in METHODS + (("label_knn", "weiss") if knn else ())}
+    intrinsic = baselines.weiss_intrinsic(train.images, train.masks) if knn else None
     for i in range(len(held)):
         t = float(held.reflectance_labels[i, 0])
         if model is not None:
@@ -44,29 +84,41 @@ def heldout_predictions(model: SplatModel | None, train: TrainingSet, held: Trai
         preds["nearest_time"].append(baselines.nearest_in_time(train, t))
         preds["lowpass_time"].append(baselines.temporal_lowpass(train, t, lowpass_width))
         preds["nearest_labels"].append(baselines.nearest_in_labels(train, held.shading_labels[i]))
+        if knn:
+            preds["label_knn"].append(baselines.label_knn(train, held.shading_labels[i], knn))
+            preds["weiss"].append(baselines.weiss_relit(train, held.shading_labels[i], knn, intrinsic))
     return {k: v for k, v in preds.items() if v}
 
 
 def heldout_scores(model: SplatModel | None, train: TrainingSet, held: TrainingSet, with_lpips: bool = False,
-                   lowpass_width: float | None = None) -> dict:
-    """Mean PSNR / SSIM (/ LPIPS) over the held-out images for each method, plus the tuned low-pass width."""
+                   lowpass_width: float | None = None, extended: bool = False, gain: bool = False,
+                   per_image: bool = False) -> dict:
+    """Mean PSNR / SSIM (/ LPIPS) over the held-out images for each method, plus the tuned low-pass width.
+
+    ``extended``: label-kNN (``k`` tuned by leave-one-out on ``train``), Weiss and the oracle too (its
+    training image per held-out one under ``oracle_index``); ``gain``: a per-channel gain fitted to each
+    prediction first (see the module docstring); ``per_image``: every image's scores too (``per_image``
+    under each method). Masks: the held-out image's; the oracle's is where it and its capture both cover.
+    """
     if lowpass_width is None:
         lowpass_width, _ = baselines.tune_lowpass_width(train)
-    preds = heldout_predictions(model, train, held, lowpass_width)
     out = {"lowpass_width": lowpass_width, "n_heldout": len(held)}
+    knn = None
+    if extended:
+        knn, _ = baselines.tune_knn(train)
+        out["knn"] = knn
+    preds = heldout_predictions(model, train, held, lowpass_width, knn)
+    masks = {name: [held.masks[i] for i in range(len(held))] for name in preds}
+    if extended:
+        picks = [oracle_index(train, held.images[i], held.masks[i], gain) for i in range(len(held))]
+        preds["oracle"] = [train.images[j] for j in picks]
+        masks["oracle"] = [held.masks[i] & train.masks[j] for i, j in enumerate(picks)]
+        out["oracle_sessions"] = [int(train.sessions[j]) for j in picks]
     for name, images in preds.items():
-        scores = {"psnr": [], "ssim": []}
-        if with_lpips:
-            scores["lpips"] = []
-        for i, pred in enumerate(images):
-            p = linear_to_srgb(np.clip(pred, 0, 1))
-            t = linear_to_srgb(np.clip(held.images[i], 0, 1))
-            m = held.masks[i]
-            scores["psnr"].append(metrics.psnr(p, t, m))
-            scores["ssim"].append(metrics.ssim(p, t, m))
-            if with_lpips:
-                scores["lpips"].append(metrics.lpips(p, t, m))
-        out[name] = {k: float(np.mean(v)) for k, v in scores.items()}
+        rows = [_score(pred, held.images[i], masks[name][i], gain, with_lpips) for i, pred in enumerate(images)]
+        out[name] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+        if per_image:
+            out[name]["per_image"] = rows
     return out
 
 

@@ -29,3 +29,22 @@ def test_poisson_integration_inverts_forward_differences():
     g = baselines.poisson_integrate(gx, gy)
     assert np.abs((g - g.mean()) - (f - f.mean())).max() < 1e-10
 
+
+
+def test_label_knn_averages_the_nearest_in_labels_and_tunes_k_by_leave_one_out():
+    data, _, _ = moving_shadow_scene(n_images=14, height=16, width=24, seed=3)
+    one = baselines.label_knn(data, data.shading_labels[4], k=1)
+    # k = 1 at a training image's own labels is that image where it covers
+    assert np.allclose(one[data.masks[4]], data.images[4][data.masks[4]])
+    three = baselines.label_knn(data, data.shading_labels[4], k=3, exclude=4)
+    assert not np.allclose(three[data.masks[4]], data.images[4][data.masks[4]])
+    k, scores = baselines.tune_knn(data, ks=(1, 3))
+    assert k in (1, 3) and scores[k] == min(scores.values())
+
+
+def test_weiss_relit_keeps_the_single_reflectance_and_relights_it():
+    data, _, _ = moving_shadow_scene(n_images=12, height=16, width=24, seed=1)
+    refl, shad = baselines.weiss_intrinsic(data.images, data.masks)
+    pred = baselines.weiss_relit(data, data.shading_labels[2], 1, (refl, shad))
+    m = data.masks[2]
+    assert np.allclose(pred[m], (refl * shad[2][..., None])[m], atol=1e-6)

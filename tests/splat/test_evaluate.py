@@ -23,3 +23,23 @@ def test_choose_options_prefers_what_reconstructs_validation_sessions_better():
     with pytest.raises(ValueError, match="too few"):
         choose_options(data.subset(np.arange(4)), base, {"a": {}}, n_validation=3)
 
+
+
+def test_gain_oracle_and_extended_baselines():
+    from ptl_core.splat.evaluate import EXTENDED_METHODS, fit_gain, heldout_scores, oracle_index
+
+    data, _, _ = moving_shadow_scene(n_images=10, height=16, width=24, seed=4)
+    m = data.masks[0]
+    gained = fit_gain(data.images[0] * np.array([0.5, 2.0, 1.5], np.float32), data.images[0], m)
+    assert np.allclose(gained[m], data.images[0][m], atol=1e-5)  # a pure per-channel gain is undone
+    tr, te = data.split([3, 7])
+    # The oracle has the answer: a held-out image copied into the training set is its pick.
+    tr2 = tr.subset(np.arange(len(tr)))
+    tr2.images[5] = te.images[0]
+    tr2.masks[5] = te.masks[0]
+    assert oracle_index(tr2, te.images[0], te.masks[0]) == 5
+    scores = heldout_scores(None, tr, te, extended=True, gain=True, per_image=True)
+    assert set(EXTENDED_METHODS) - {"splat"} <= set(scores) and scores["knn"] >= 1
+    for name in ("nearest_time", "nearest_labels"):  # no single capture beats the best single capture
+        assert scores["oracle"]["psnr"] >= scores[name]["psnr"] - 1e-9
+    assert len(scores["oracle"]["per_image"]) == 2 and len(scores["oracle_sessions"]) == 2

@@ -1,0 +1,130 @@
+"""Time splatting on real light: held-out frames of two real webcam time-lapses, model vs baselines vs oracle.
+
+    PYTHONPATH=. python3 benchmarks/splat_real.py [--sets chamonix,mexico] [--variants defaults,...]
+
+Data: ``../shared/data/webcam_timelapse/{chamonix,mexico}`` (40 frames each over months, UTC time in the file
+name, no cloud-cover record; see that folder's README). Each set goes through the normal pipeline into
+``benchmarks/.cache/real-<set>/`` (made once, reused): ``ptl ingest``, ``ptl labels --lat --lon --offline``
+(places from the README; cloud cover stays unknown), ``ptl register``, ``ptl stitch --margin 0 --format png``
+(the reference frame's canvas: the frames are already aligned, so the margin would only be empty border).
+The training set is ``load_project`` at its default 256 px; every 8th session (4, 12, 20, 28, 36: the middle
+of each block of 8, so none is an extrapolation past the ends) is held out, the rest train the model with
+the given options ("defaults": ``TrainOptions()`` untouched). Held-out frames are rendered from their
+labels and scored beside nearest-in-time, nearest-in-sun (nearest in the shading labels t, sun azimuth,
+sun altitude), label-kNN, temporal low-pass, Weiss and the oracle (``evaluate.heldout_scores`` with
+``extended=True``): PSNR, SSIM and LPIPS (stlpips, offline) on the pixels both cover, sRGB, after a
+per-channel gain fitted to each prediction (``gain=True``). ``--variants a,b`` runs only those and merges
+them into the results file's earlier runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from _common import REPO, RESULTS_DIR, machine_info, read_results, write_results
+
+from ptl_core.splat import train
+from ptl_core.splat.data import load_project
+from ptl_core.splat.evaluate import EXTENDED_METHODS, heldout_scores
+
+RESULTS = RESULTS_DIR / "splat_real.json"
+DATA = REPO.parent / "shared" / "data" / "webcam_timelapse"
+CACHE = Path(__file__).resolve().parent / ".cache"
+PLACES = {"chamonix": (45.92, 6.87), "mexico": (19.43, -99.13)}  # the data README's approximate places
+HOLDOUT_EVERY, HOLDOUT_OFFSET = 8, 4
+CUDA_NOTE = "no GPU lent to this task (device status: not drawn)"
+
+# Option changes measured against the defaults (flat names, as ``TrainOptions.replace`` takes them).
+VARIANTS: dict[str, dict] = {
+    "defaults": {},
+}
+
+
+def build_project(name: str) -> tuple[Path, dict]:
+    """The pipeline's project of set ``name`` under benchmarks/.cache (each step run once); step seconds."""
+    src = DATA / name
+    if not src.is_dir():
+        sys.exit(f"{src}: not found (the shared real data lives in ../shared/data; see its README)")
+    root = CACHE / f"real-{name}"
+    lat, lon = PLACES[name]
+    steps = [("ingest", ["ingest", "--quiet", str(src), str(root)], "catalog.parquet"),
+             ("labels", ["labels", "--lat", str(lat), "--lon", str(lon), "--offline", str(root)], "labels.parquet"),
+             ("register", ["register", str(root)], "registration.parquet"),
+             ("stitch", ["stitch", "--quiet", "--margin", "0", "--format", "png", str(root)], "panoramas.parquet")]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    seconds = {}
+    for step, args, made in steps:
+        if (root / made).exists():
+            continue
+        t0 = time.perf_counter()
+        run = subprocess.run([sys.executable, "-m", "ptl_core.cli", *args], env=env, capture_output=True, text=True)
+        seconds[step] = round(time.perf_counter() - t0, 1)
+        if run.returncode not in (0, 3):
+            sys.exit(f"`ptl {step}` failed on {src} (exit {run.returncode}):\n{run.stdout}\n{run.stderr}")
+        print(f"[{name}] ptl {step}: {seconds[step]} s", flush=True)
+    return root, seconds
+
+
+def _line(name: str, label: str, s: dict) -> str:
+    cols = " | ".join(f"{m} {s[m]['psnr']:.2f}/{s[m]['ssim']:.3f}/{s[m]['lpips']:.3f}"
+                      for m in EXTENDED_METHODS if m in s)
+    return f"[{name}] {label}: PSNR/SSIM/LPIPS {cols}"
+
+
+def run_set(name: str, variants: dict[str, dict]) -> dict:
+    root, pipeline_seconds = build_project(name)
+    data = load_project(root)
+    sessions = np.sort(data.sessions)
+    held = sessions[HOLDOUT_OFFSET::HOLDOUT_EVERY].tolist()
+    tr, te = data.split(held)
+    out = {"project": str(root.relative_to(REPO)), "frames": len(data), "size": list(data.images.shape[2:0:-1]),
+           "shading_labels": list(data.shading_names), "reflectance_labels": list(data.reflectance_names),
+           "heldout_sessions": held, "notes": data.skipped, "runs": {}}
+    if pipeline_seconds:
+        out["pipeline_seconds"] = pipeline_seconds
+    for label, change in variants.items():
+        opts = train.TrainOptions().replace(**change)
+        t0 = time.perf_counter()
+        model = train.fit(tr, opts)
+        fit_s = time.perf_counter() - t0
+        scores = heldout_scores(model, tr, te, with_lpips=True, extended=True, gain=True, per_image=True)
+        out["runs"][label] = {"options_changed": change, "fit_seconds": round(fit_s, 1),
+                              "steps_per_second": model.report.steps_per_second,
+                              "gaussians": model.reflectance.count + model.shading.count, "heldout": scores}
+        print(_line(name, label, scores) + f"  (fit {fit_s:.0f} s)", flush=True)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sets", default="chamonix,mexico")
+    ap.add_argument("--variants", default="defaults", help=f"comma-separated, of {list(VARIANTS)}")
+    args = ap.parse_args()
+    unknown = [v for v in args.variants.split(",") if v not in VARIANTS]
+    if unknown:
+        sys.exit(f"unknown variant(s) {unknown}; known: {list(VARIANTS)}")
+    variants = {v: VARIANTS[v] for v in args.variants.split(",")}
+    result = {"machine": machine_info(torch=torch.__version__), "cuda": CUDA_NOTE,
+              "scoring": "PSNR/SSIM/LPIPS (stlpips alex, shift-tolerant) on sRGB, pixels both cover, after a "
+                         "per-channel linear gain fitted to each prediction; oracle = best single training frame "
+                         "by that PSNR, picked knowing the answer"}
+    for name in args.sets.split(","):
+        result[name] = run_set(name, variants)
+    latest = read_results(RESULTS)  # merge: earlier variants and sets stay
+    for name in args.sets.split(","):
+        if name in latest:
+            merged = {**latest[name], **{k: v for k, v in result[name].items() if k != "runs"}}
+            merged["runs"] = {**latest[name].get("runs", {}), **result[name]["runs"]}
+            result[name] = merged
+    write_results(RESULTS, {**latest, **result})
+
+
+if __name__ == "__main__":
+    main()
