@@ -541,7 +541,12 @@ LONG_SIDE = int(os.environ.get("PTL_SPLAT_LONG_SIDE", "128"))   # training resol
 GAUSSIANS = int(os.environ.get("PTL_SPLAT_GAUSSIANS", "3000"))
 ITERATIONS = int(os.environ.get("PTL_SPLAT_ITERATIONS", "200"))
 HOLDOUT = 2       # held-out daytime sessions
-RENDER_SIDE = 256  # longer side of the relighting frames (px)'''),
+RENDER_SIDE = 256  # longer side of the relighting frames (px)
+# The relighting check against the street's exact renders: its own model, trained once and cached.
+STREET_CAPTURES = int(os.environ.get("PTL_STREET_CAPTURES", "60"))
+STREET_SIDE = int(os.environ.get("PTL_STREET_SIDE", "128"))
+STREET_GAUSSIANS = int(os.environ.get("PTL_STREET_GAUSSIANS", "12000"))
+STREET_ITERATIONS = int(os.environ.get("PTL_STREET_ITERATIONS", "2400"))'''),
     code('''
 import pandas as pd
 import torch
@@ -706,6 +711,79 @@ show_animation(seasonal, fps=2, width=400)
 relit, _ = render_at(noon, reflectance_time=t_start)
 show_row([seasonal[-1], relit[-1]], [f"{(noon[-1] + offset):%b %Y}", "same light, first date's reflectance"],
          width=240)
+'''),
+    md("""
+## Relighting against the truth
+
+The demo's photos come from a synthetic street whose image, reflectance and shading are known exactly at any
+moment, so relighting can be checked, not only looked at. A model of the same kind is fitted to exact
+captures of the street (downscaled, with exposure jitter and noise) at random moments of two summer weeks,
+07:00 to 19:00 local time, under random clouds; it is then rendered hour by hour over one day of those
+weeks, at moments it never saw, beside the scene's own render at the same sun position and cloud cover.
+The model is trained once (a few minutes on 2 cores) and cached next to the demo project; a rerun loads it.
+"""),
+    code('''
+import hashlib
+import json
+
+from ptl_core import metrics
+from ptl_core.splat import load_model, save_model
+from ptl_core.splat.data import resize_to, synthetic_scene_set
+from ptl_core.synthetic import load_scene
+
+street_scene = load_scene(PHOTOS_DIR)
+scene_meta = json.loads((PHOTOS_DIR / "scene.json").read_text())
+site, first_day = scene_meta["location"], pd.Timestamp(scene_meta["config"]["start"])
+STREET = dict(n_images=STREET_CAPTURES, long_side=STREET_SIDE, days=(115.0, 129.0), hours=(7.0, 19.0))
+street_options = TrainOptions(gaussians=STREET_GAUSSIANS, iterations=STREET_ITERATIONS, long_side=STREET_SIDE,
+                              checkpoint_every=0)
+street_set, _ = synthetic_scene_set(PHOTOS_DIR, **STREET)
+key = hashlib.sha1(repr((sorted(STREET.items()), sorted(street_options.flat().items()),
+                         (PHOTOS_DIR / "scene.json").read_bytes())).encode()).hexdigest()[:12]
+cached = project.splat_dir / f"street_relight_{key}.pt"
+if cached.is_file():
+    street_model = load_model(cached)
+    print(f"loaded the cached street model {cached.name}")
+else:
+    t0 = time.perf_counter()
+    street_model = fit(street_set, street_options)
+    save_model(street_model, cached)
+    print(f"trained the street model in {time.perf_counter() - t0:.0f} s; cached as {cached.name}")
+print(f"{len(street_set)} exact captures at {street_set.images.shape[2]}x{street_set.images.shape[1]}")
+'''),
+    code('''
+# One day of those weeks, 07:00 to 19:00 local: the model at each hour's labels next to the scene's render.
+from ptl_core.labels import sun_position
+
+sweep_day = (first_day + pd.Timedelta(days=122)).tz_localize(site["tz"])
+sweep = (sweep_day + pd.to_timedelta(np.arange(7, 20), unit="h")).tz_convert("UTC")
+sweep_sun = sun_position(sweep, np.full(len(sweep), site["lat"]), np.full(len(sweep), site["lon"]))
+span = pd.Timedelta(days=float(scene_meta["config"]["span_days"]))
+SWEEP_CLOUD = 10.0
+renders, truths, rows = [], [], []
+for k, when in enumerate(sweep):
+    raw = {"t": (when - first_day.tz_localize(site["tz"]).tz_convert("UTC")) / span,
+           "sun_azimuth": float(sweep_sun["sun_azimuth"].iloc[k]),
+           "sun_altitude": float(sweep_sun["sun_altitude"].iloc[k]), "cloud_cover": SWEEP_CLOUD}
+    with torch.no_grad():
+        out = street_model.render(normalise_labels(raw, street_model.reflectance.spec.names)[0],
+                                  normalise_labels(raw, street_model.shading.spec.names)[0], long_side=STREET_SIDE)
+    pred = linear_to_srgb(np.clip(out["image"].permute(1, 2, 0).numpy(), 0, 1))
+    exact = street_scene.render(when, raw["sun_azimuth"], raw["sun_altitude"], SWEEP_CLOUD)["image"]
+    truth = linear_to_srgb(np.clip(resize_to(exact, STREET_SIDE), 0, 1))
+    renders.append(pred)
+    truths.append(truth)
+    rows.append({"local time": f"{when.tz_convert(site['tz']):%H:%M}", "sun altitude": raw["sun_altitude"],
+                 "sun azimuth": raw["sun_azimuth"], "PSNR (dB)": metrics.psnr(pred, truth),
+                 "SSIM": metrics.ssim(pred, truth)})
+sweep_scores = pd.DataFrame(rows)
+print(f"relighting sweep: mean PSNR {sweep_scores['PSNR (dB)'].mean():.2f} dB, lowest "
+      f"{sweep_scores['PSNR (dB)'].min():.2f} dB over {len(sweep_scores)} hours")
+display(sweep_scores.round(2))
+for k in range(0, len(sweep), 3):
+    show_row([renders[k], truths[k]], [f"{rows[k]['local time']} model ({rows[k]['PSNR (dB)']:.1f} dB)",
+                                       f"{rows[k]['local time']} truth"], width=240)
+show_animation([np.concatenate([r, t], axis=1) for r, t in zip(renders, truths, strict=True)], fps=3, width=560)
 '''),
     md("""
 ## The scrubber

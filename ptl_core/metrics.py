@@ -80,7 +80,17 @@ def _lpips_net():
     except ImportError as exc:
         raise LpipsUnavailable("LPIPS needs `pip install stlpips-pytorch torchvision` and "
                                f"`pip install --no-deps torchsummary` ({exc})") from exc
-    net = stlpips.LPIPS(net="alex", variant="shift_tolerant", verbose=False)
+    from pathlib import Path
+
+    # The wheel's weights are in torch's legacy (pre-zip) format, which torch >= 2.16 refuses to read under
+    # its default weights_only=True (stlpips' own load): read the file shipped in the installed package here.
+    net = stlpips.LPIPS(pretrained=False, net="alex", variant="shift_tolerant", verbose=False)
+    weights = Path(stlpips.__file__).parent / "weights" / "vST0.0" / "alex_shift_tolerant.pth"
+    try:
+        state = torch.load(weights, map_location="cpu", weights_only=False)
+    except OSError as exc:
+        raise LpipsUnavailable(f"{weights}: cannot read the LPIPS weights ({exc})") from exc
+    net.load_state_dict(state, strict=False)
     return net.eval()
 
 

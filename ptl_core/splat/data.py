@@ -342,11 +342,13 @@ def moving_shadow_scene(n_images: int = 24, height: int = 48, width: int = 64, s
 
 
 def synthetic_scene_set(scene_dir, n_images: int = 40, long_side: int = 128, seed: int = 0, noise: float = 0.01,
-                        exposure_ev: float = 0.15) -> tuple[TrainingSet, dict]:
+                        exposure_ev: float = 0.15, hours: tuple[float, float] = (8.0, 18.0),
+                        days: tuple[float, float] | None = None) -> tuple[TrainingSet, dict]:
     """Captures of a ``ptl synth`` scene (``ptl_core.synthetic.load_scene``) at ``n_images`` daytime moments.
 
-    Moments are uniform over the scene's span at local hours 8-18 with the sun at least 3 degrees up (pvlib at
-    the scene's site) and random cloud cover; each is the exact canvas render, downscaled to ``long_side``,
+    Moments are uniform over the scene's span (``days``: only between these days after its start) at local
+    ``hours`` with the sun at least 3 degrees up (pvlib at the scene's site) and random cloud cover; ``t`` is
+    normalised over the whole span either way. Each is the exact canvas render, downscaled to ``long_side``,
     with exposure jitter and noise. Truth: ``reflectance``, ``shading``, ``dark`` (shading below half of that
     image's 90th percentile) and ``shadow``, the cast shadows: dark, and below half of the pixel's own lit
     level (its 90th percentile over the captures), so the sun reaches it at other moments.
@@ -364,10 +366,11 @@ def synthetic_scene_set(scene_dir, n_images: int = 40, long_side: int = 128, see
     rng = np.random.default_rng(seed)
     start = pd.Timestamp(cfg["start"]).tz_localize(loc["tz"])
     span = pd.Timedelta(days=float(cfg["span_days"]))
+    lo, hi = (0.0, 1.0) if days is None else (days[0] / float(cfg["span_days"]), days[1] / float(cfg["span_days"]))
     rows = []
     while len(rows) < n_images:
-        day = start + span * rng.uniform(0, 1)
-        local = day.normalize() + pd.Timedelta(hours=rng.uniform(8, 18))
+        day = start + span * rng.uniform(lo, hi)
+        local = day.normalize() + pd.Timedelta(hours=rng.uniform(*hours))
         utc = local.tz_convert("UTC")
         pos = pvlib.solarposition.get_solarposition(pd.DatetimeIndex([utc]), loc["lat"], loc["lon"])
         alt = float(pos["apparent_elevation"].iloc[0])

@@ -111,9 +111,14 @@ class OptimOptions:
     label_noise: float = 0.3
     lr_scale: float = 1.0  # multiplies every learning rate
     coarse_fraction: float = 0.3  # the first steps at half resolution
+    # Beyond the paper: this fraction of each render's covered pixels, those the model fits worst (mean
+    # channel residual), is left out of L1 and SSIM (a trimmed loss, as RobustNeRF's): people, cars and
+    # other transients one capture holds then do not smear into the Gaussians. 0: every covered pixel.
+    trim_fraction: float = 0.0
 
     def __post_init__(self) -> None:
         _fraction("ssim_weight", self.ssim_weight)
+        _check(0 <= self.trim_fraction < 1, "trim_fraction", "in [0, 1)", self.trim_fraction)
         _check(self.loss_space in LOSS_SPACES, "loss_space", f"one of {LOSS_SPACES}", self.loss_space)
         _non_negative("label_noise", self.label_noise)
         _positive("lr_scale", self.lr_scale)

@@ -30,8 +30,10 @@ The pipeline (``fit``; options in ``ptl_core.splat.options``):
                                                                          render cannot know)
 
    L1 and SSIM are taken on sRGB-encoded values (``loss_space``), as the images are seen and scored: in
-   linear light a cast shadow weighs a fraction of a lit region. ``dR/dt`` comes from the same rasterisation
-   as R (``SplatModel.render(..., reflectance_rate=True)``). Reflectance label widths have a floor
+   linear light a cast shadow weighs a fraction of a lit region. With ``trim_fraction`` (beyond the paper)
+   the worst-fitted fraction of each render's pixels leaves both (a trimmed loss against transients).
+   ``dR/dt`` comes from the same rasterisation as R (``SplatModel.render(..., reflectance_rate=True)``).
+   Reflectance label widths have a floor
    (``reflectance_min_sigma_t``): R cannot follow one capture's shadows, it can only change over the months,
    so what varies with the sun must go to S. ``R_ref`` (``shadow_free_reference``) is, per pixel, a high
    percentile over the brightness-normalised captures within 0.15 in t of the capture: shadows only darken,
@@ -346,6 +348,10 @@ def _param_groups(model: SplatModel, options: TrainOptions) -> list[dict]:
     return groups
 
 
+# Options added after checkpoints were first written, with the default that means "as before".
+_NEW_OPTION_DEFAULTS = {"trim_fraction": 0.0}
+
+
 def _fingerprint(data: TrainingSet, options: TrainOptions) -> str:
     h = hashlib.sha1()
     h.update(np.ascontiguousarray(data.reflectance_labels).tobytes())
@@ -356,6 +362,9 @@ def _fingerprint(data: TrainingSet, options: TrainOptions) -> str:
     opts = options.flat()  # the flat names: checkpoints from before the options were grouped still resume
     for k in ("device", "checkpoint_every", "threads", "iterations", "method"):
         opts.pop(k)  # these may change between a run and its resume (the rasterisers agree to float tolerance)
+    for k, default in _NEW_OPTION_DEFAULTS.items():
+        if opts.get(k) == default:
+            opts.pop(k)  # options added later, at their default: older checkpoints still resume
     h.update(repr(sorted(opts.items())).encode())
     return h.hexdigest()
 
@@ -422,9 +431,17 @@ def _loss(model: SplatModel, out: dict, target: torch.Tensor, mask: torch.Tensor
     pred = out["image"]
     if optim.loss_space == "srgb":
         pred, target = srgb_encode(pred), srgb_encode(target)
+    err = (pred - target).abs()
+    fit_mask = mask
+    if optim.trim_fraction > 0 and mask.sum() > 0:
+        # The worst-fitted pixels of this render (a transient) leave the data term; the priors keep them.
+        per_px = err.detach().mean(0, keepdim=True)
+        cut = torch.quantile(per_px[mask > 0], 1 - optim.trim_fraction)
+        fit_mask = mask * (per_px <= cut).float()
+    fitted = fit_mask.sum().clamp(min=1)
+    l1 = (err * fit_mask).sum() / (fitted * 3)
+    ssim = (ssim_map(pred * mask, target * mask) * fit_mask[0]).sum() / fitted
     covered = mask.sum().clamp(min=1)
-    l1 = ((pred - target).abs() * mask).sum() / (covered * 3)
-    ssim = (ssim_map(pred * mask, target * mask) * mask[0]).sum() / covered
     log_s = torch.log(out["shading"])
     chroma = log_s - log_s.mean(0, keepdim=True)  # zero for grey shading
     log_s = log_s.mean(0, keepdim=True)  # the gauge and the L1 act on the brightness part

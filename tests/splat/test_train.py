@@ -177,3 +177,21 @@ def test_rgb_shading_carries_a_coloured_light_that_grey_shading_cannot():
     with pytest.raises(ValueError, match="shading_channels"):  # checked when the options are made
         train.fit(data, train.TrainOptions(iterations=2, model=ModelOptions(shading_channels=2)))
 
+
+
+def test_trimmed_loss_leaves_a_transient_out_of_the_fit():
+    """A bright blob in one capture (a passer-by) is fitted less with ``trim_fraction`` than without."""
+    from ptl_core.splat.evaluate import render_like
+
+    data, _, _ = moving_shadow_scene(n_images=10, height=24, width=32, seed=5)
+    data.images[3, 8:14, 10:16] = 1.0
+    base = train.TrainOptions(gaussians=800, iterations=300, long_side=32, densify=DensifyOptions(every=0),
+                              checkpoint_every=0, threads=1)
+    errs = {}
+    for trim in (0.0, 0.1):
+        model = train.fit(data, base.replace(trim_fraction=trim))
+        pred = render_like(model, data, 3)["image"]
+        errs[trim] = float(np.abs(pred[8:14, 10:16] - 1.0).mean())
+    assert errs[0.1] > errs[0.0] + 0.05, errs  # trimmed: the blob is not reproduced
+    with pytest.raises(ValueError, match="trim_fraction"):
+        train.TrainOptions().replace(trim_fraction=1.0)
