@@ -44,6 +44,16 @@ CUDA_NOTE = "no GPU lent to this task (device status: not drawn)"
 # Option changes measured against the defaults (flat names, as ``TrainOptions.replace`` takes them).
 VARIANTS: dict[str, dict] = {
     "defaults": {},
+    # a trimmed loss: the worst-fitted 10 % of each render's pixels (people, cars) leave the data term
+    "trim_0.1": {"trim_fraction": 0.1},
+    # wider label-width floors: no shading Gaussian can fit one capture's weather alone
+    "shading_sigma_0.1": {"shading_min_sigma": 0.1},
+    # more label noise: each capture also teaches its neighbourhood in label space
+    "label_noise_0.6": {"label_noise": 0.6},
+    # the priors keep their weight to the end
+    "prior_decay_1": {"prior_decay": 1.0},
+    # a longer schedule (the issue measured 9000 steps ahead of 3000 on another real set)
+    "steps_6000": {"iterations": 6000},
 }
 
 
@@ -78,15 +88,29 @@ def _line(name: str, label: str, s: dict) -> str:
     return f"[{name}] {label}: PSNR/SSIM/LPIPS {cols}"
 
 
-def run_set(name: str, variants: dict[str, dict]) -> dict:
+def _save(result: dict) -> None:
+    """Merge ``result`` into the results file (earlier variants and sets stay) and write it."""
+    latest = read_results(RESULTS)
+    merged = {**latest, **{k: v for k, v in result.items() if k not in PLACES}}
+    for name in PLACES:
+        if name in result:
+            old = latest.get(name, {})
+            merged[name] = {**old, **{k: v for k, v in result[name].items() if k != "runs"},
+                            "runs": {**old.get("runs", {}), **result[name]["runs"]}}
+    write_results(RESULTS, merged)
+
+
+def run_set(name: str, variants: dict[str, dict], result: dict) -> None:
+    """Train every variant on set ``name`` and score it; the results file is rewritten after each."""
     root, pipeline_seconds = build_project(name)
     data = load_project(root)
     sessions = np.sort(data.sessions)
     held = sessions[HOLDOUT_OFFSET::HOLDOUT_EVERY].tolist()
     tr, te = data.split(held)
-    out = {"project": str(root.relative_to(REPO)), "frames": len(data), "size": list(data.images.shape[2:0:-1]),
-           "shading_labels": list(data.shading_names), "reflectance_labels": list(data.reflectance_names),
-           "heldout_sessions": held, "notes": data.skipped, "runs": {}}
+    out = result[name] = {"project": str(root.relative_to(REPO)), "frames": len(data),
+                          "size": list(data.images.shape[2:0:-1]), "shading_labels": list(data.shading_names),
+                          "reflectance_labels": list(data.reflectance_names), "heldout_sessions": held,
+                          "notes": data.skipped, "runs": {}}
     if pipeline_seconds:
         out["pipeline_seconds"] = pipeline_seconds
     for label, change in variants.items():
@@ -97,9 +121,10 @@ def run_set(name: str, variants: dict[str, dict]) -> dict:
         scores = heldout_scores(model, tr, te, with_lpips=True, extended=True, gain=True, per_image=True)
         out["runs"][label] = {"options_changed": change, "fit_seconds": round(fit_s, 1),
                               "steps_per_second": model.report.steps_per_second,
+                              "load_average": os.getloadavg()[0],
                               "gaussians": model.reflectance.count + model.shading.count, "heldout": scores}
         print(_line(name, label, scores) + f"  (fit {fit_s:.0f} s)", flush=True)
-    return out
+        _save(result)
 
 
 def main() -> None:
@@ -116,14 +141,9 @@ def main() -> None:
                          "per-channel linear gain fitted to each prediction; oracle = best single training frame "
                          "by that PSNR, picked knowing the answer"}
     for name in args.sets.split(","):
-        result[name] = run_set(name, variants)
-    latest = read_results(RESULTS)  # merge: earlier variants and sets stay
-    for name in args.sets.split(","):
-        if name in latest:
-            merged = {**latest[name], **{k: v for k, v in result[name].items() if k != "runs"}}
-            merged["runs"] = {**latest[name].get("runs", {}), **result[name]["runs"]}
-            result[name] = merged
-    write_results(RESULTS, {**latest, **result})
+        if name not in PLACES:
+            sys.exit(f"unknown set {name!r}; known: {list(PLACES)}")
+        run_set(name, variants, result)
 
 
 if __name__ == "__main__":
