@@ -7,7 +7,9 @@ name, no cloud-cover record; see that folder's README). Each set goes through th
 ``benchmarks/.cache/real-<set>/`` (made once, reused): ``ptl ingest``, ``ptl labels --lat --lon --offline``
 (places from the README; cloud cover stays unknown), ``ptl register``, ``ptl stitch --margin 0 --format png``
 (the reference frame's canvas: the frames are already aligned, so the margin would only be empty border).
-The training set is ``load_project`` at its default 256 px; every 8th session (4, 12, 20, 28, 36: the middle
+The training set is ``load_project`` at its default 256 px, less every pair of frames that are the same
+picture under two time stamps (mexico holds six such pairs: a webcam serving a stale frame; see
+``duplicate_frames``); of the rest, every 8th session (4, 12, 20, 28, 36: the middle
 of each block of 8, so none is an extrapolation past the ends) is held out, the rest train the model with
 the given options ("defaults": ``TrainOptions()`` untouched). Held-out frames are rendered from their
 labels and scored beside nearest-in-time, nearest-in-sun (nearest in the shading labels t, sun azimuth,
@@ -82,6 +84,19 @@ def build_project(name: str) -> tuple[Path, dict]:
     return root, seconds
 
 
+def duplicate_frames(data, min_psnr: float = 45.0) -> list[tuple[int, int, float]]:
+    """(session, session, PSNR in dB) of every pair of frames that are the same picture (linear PSNR over
+    ``min_psnr``: far above what two real moments reach, about 25 dB at best)."""
+    flat = data.images.reshape(len(data), -1).astype(np.float64)
+    out = []
+    for i in range(len(data)):
+        mse = ((flat[i + 1:] - flat[i]) ** 2).mean(1)
+        for j in np.nonzero(10 * np.log10(1.0 / np.maximum(mse, 1e-12)) > min_psnr)[0]:
+            out.append((int(data.sessions[i]), int(data.sessions[i + 1 + j]),
+                        float(10 * np.log10(1.0 / max(mse[j], 1e-12)))))
+    return out
+
+
 def _line(name: str, label: str, s: dict) -> str:
     cols = " | ".join(f"{m} {s[m]['psnr']:.2f}/{s[m]['ssim']:.3f}/{s[m]['lpips']:.3f}"
                       for m in EXTENDED_METHODS if m in s)
@@ -104,13 +119,21 @@ def run_set(name: str, variants: dict[str, dict], result: dict) -> None:
     """Train every variant on set ``name`` and score it; the results file is rewritten after each."""
     root, pipeline_seconds = build_project(name)
     data = load_project(root)
+    twins = duplicate_frames(data)
+    if twins:
+        # Same picture under two time stamps (a webcam serving a stale frame): at least one of each pair
+        # has labels that do not match its content, and a held-out twin would let any copy score ~57 dB.
+        drop = sorted({s for a, b, _ in twins for s in (a, b)})
+        print(f"[{name}] dropping sessions {drop}: near-identical pictures under different times {twins}")
+        data = data.subset(np.nonzero(~np.isin(data.sessions, drop))[0])
     sessions = np.sort(data.sessions)
     held = sessions[HOLDOUT_OFFSET::HOLDOUT_EVERY].tolist()
     tr, te = data.split(held)
     out = result[name] = {"project": str(root.relative_to(REPO)), "frames": len(data),
                           "size": list(data.images.shape[2:0:-1]), "shading_labels": list(data.shading_names),
                           "reflectance_labels": list(data.reflectance_names), "heldout_sessions": held,
-                          "notes": data.skipped, "runs": {}}
+                          "notes": data.skipped, "dropped_twins": [
+                              {"sessions": [a, b], "psnr_db": round(p, 1)} for a, b, p in twins], "runs": {}}
     if pipeline_seconds:
         out["pipeline_seconds"] = pipeline_seconds
     for label, change in variants.items():
