@@ -753,8 +753,6 @@ print(f"{len(street_set)} exact captures at {street_set.images.shape[2]}x{street
 '''),
     code('''
 # One day of those weeks, 07:00 to 19:00 local: the model at each hour's labels next to the scene's render.
-from ptl_core.labels import sun_position
-
 sweep_day = (first_day + pd.Timedelta(days=122)).tz_localize(site["tz"])
 sweep = (sweep_day + pd.to_timedelta(np.arange(7, 20), unit="h")).tz_convert("UTC")
 sweep_sun = sun_position(sweep, np.full(len(sweep), site["lat"]), np.full(len(sweep), site["lon"]))

@@ -179,19 +179,26 @@ def test_rgb_shading_carries_a_coloured_light_that_grey_shading_cannot():
 
 
 
-def test_trimmed_loss_leaves_a_transient_out_of_the_fit():
-    """A bright blob in one capture (a passer-by) is fitted less with ``trim_fraction`` than without."""
-    from ptl_core.splat.evaluate import render_like
+def test_trimmed_loss_leaves_the_worst_fitted_pixels_out_of_the_data_term():
+    """With ``trim_fraction`` a transient (a patch the render cannot match) gets no gradient from the L1
+    (SSIM windows of the pixels around it still see it)."""
+    h, w = 24, 32
+    target = torch.full((3, h, w), 0.4)
+    target[:, 8:12, 10:14] = 1.0  # 16 of 768 pixels: a passer-by
+    mask = torch.ones(1, h, w)
 
-    data, _, _ = moving_shadow_scene(n_images=10, height=24, width=32, seed=5)
-    data.images[3, 8:14, 10:16] = 1.0
-    base = train.TrainOptions(gaussians=800, iterations=300, long_side=32, densify=DensifyOptions(every=0),
-                              checkpoint_every=0, threads=1)
-    errs = {}
-    for trim in (0.0, 0.1):
-        model = train.fit(data, base.replace(trim_fraction=trim))
-        pred = render_like(model, data, 3)["image"]
-        errs[trim] = float(np.abs(pred[8:14, 10:16] - 1.0).mean())
-    assert errs[0.1] > errs[0.0] + 0.05, errs  # trimmed: the blob is not reproduced
+    class _Exposure:
+        def exposure(self, j):
+            return torch.tensor(1.0)
+
+    grads = {}
+    for trim in (0.0, 0.05):
+        opts = train.TrainOptions().replace(trim_fraction=trim, ssim_weight=0.0, reflectance_tv=0.0,
+                                               reflectance_prior=0.0)
+        pred = torch.full((3, h, w), 0.4, requires_grad=True)
+        out = {"image": pred, "shading": torch.ones(1, h, w), "reflectance": torch.full((3, h, w), 0.4)}
+        train._loss(_Exposure(), out, target, mask, None, 0, opts, 1.0).backward()
+        grads[trim] = pred.grad[:, 8:12, 10:14].abs().sum().item()
+    assert grads[0.0] > 0 and grads[0.05] == 0.0, grads
     with pytest.raises(ValueError, match="trim_fraction"):
         train.TrainOptions().replace(trim_fraction=1.0)
