@@ -43,3 +43,21 @@ def test_gain_oracle_and_extended_baselines():
     for name in ("nearest_time", "nearest_labels"):  # no single capture beats the best single capture
         assert scores["oracle"]["psnr"] >= scores[name]["psnr"] - 1e-9
     assert len(scores["oracle"]["per_image"]) == 2 and len(scores["oracle_sessions"]) == 2
+
+
+def test_lpips_reads_the_shipped_weights_offline():
+    stlpips = pytest.importorskip("stlpips_pytorch.stlpips", reason="LPIPS needs stlpips-pytorch")
+    from pathlib import Path
+
+    import torch
+
+    from ptl_core import metrics
+
+    a = np.random.default_rng(0).random((48, 64, 3))
+    b = np.clip(a + 0.3 * np.random.default_rng(1).random((48, 64, 3)), 0, 1)
+    assert metrics.lpips(a, a) == 0.0 and metrics.lpips(a, b) > 0
+    shipped = torch.load(Path(stlpips.__file__).parent / "weights" / "vST0.0" / "alex_shift_tolerant.pth",
+                         map_location="cpu", weights_only=False)
+    state = metrics._lpips_net().state_dict()
+    for key in ("lin0.model.1.weight", "lin4.model.1.weight"):  # the trained heads, not a random start
+        assert torch.equal(state[key], shipped[key])
