@@ -177,3 +177,28 @@ def test_rgb_shading_carries_a_coloured_light_that_grey_shading_cannot():
     with pytest.raises(ValueError, match="shading_channels"):  # checked when the options are made
         train.fit(data, train.TrainOptions(iterations=2, model=ModelOptions(shading_channels=2)))
 
+
+
+def test_trimmed_loss_leaves_the_worst_fitted_pixels_out_of_the_data_term():
+    """With ``trim_fraction`` a transient (a patch the render cannot match) gets no gradient from the L1
+    (SSIM windows of the pixels around it still see it)."""
+    h, w = 24, 32
+    target = torch.full((3, h, w), 0.4)
+    target[:, 8:12, 10:14] = 1.0  # 16 of 768 pixels: a passer-by
+    mask = torch.ones(1, h, w)
+
+    class _Exposure:
+        def exposure(self, j):
+            return torch.tensor(1.0)
+
+    grads = {}
+    for trim in (0.0, 0.05):
+        opts = train.TrainOptions().replace(trim_fraction=trim, ssim_weight=0.0, reflectance_tv=0.0,
+                                               reflectance_prior=0.0)
+        pred = torch.full((3, h, w), 0.4, requires_grad=True)
+        out = {"image": pred, "shading": torch.ones(1, h, w), "reflectance": torch.full((3, h, w), 0.4)}
+        train._loss(_Exposure(), out, target, mask, None, 0, opts, 1.0).backward()
+        grads[trim] = pred.grad[:, 8:12, 10:14].abs().sum().item()
+    assert grads[0.0] > 0 and grads[0.05] == 0.0, grads
+    with pytest.raises(ValueError, match="trim_fraction"):
+        train.TrainOptions().replace(trim_fraction=1.0)
