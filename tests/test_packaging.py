@@ -266,7 +266,6 @@ def test_installed_wheel_renders_a_widget_in_jupyterlab(venv, tmp_path):
     import harness
 
     harness.require_browser_stack()
-    from playwright.sync_api import sync_playwright
 
     from tests.test_widgets_graph import make_graph_project
 
@@ -305,25 +304,43 @@ def test_installed_wheel_renders_a_widget_in_jupyterlab(venv, tmp_path):
             except OSError:
                 assert time.time() < deadline, f"JupyterLab did not answer: {log.read_text()[-3000:]}"
                 time.sleep(0.25)
-        with sync_playwright() as p:
-            ctx = p.chromium.launch_persistent_context(
-                str(tmp_path / "chromium"), executable_path=str(harness.CHROMIUM), headless=True,
-                args=harness.CHROMIUM_ARGS, viewport={"width": 1200, "height": 900})
-            session = harness.LabSession(server, ctx, tmp_path)
-            try:
-                nb = session.open_notebook([
-                    "import sys, ptl_widgets\nfrom ptl_widgets.graphview import AlignmentGraphView",
-                    f"view = AlignmentGraphView({str(project.root)!r}, node_size=14)\nview",
-                ])
-                nb.run_all()
-                nb.page.wait_for_selector(".ptl-graph canvas[data-frames]", timeout=60_000)
-                assert nb.cell_errors() == []
-                assert nb.wait_for("view.render_ms > 0", timeout_s=30)
-                assert "8 images" in nb.page.inner_text(".ptl-graph")
-                assert nb.eval("ptl_widgets.__file__").startswith(str(venv))
-                assert nb.eval("sys.executable").startswith(str(venv))
-            finally:
-                session.close()
-                ctx.close()
+        # in a child process: the browser tests' session may hold Playwright's sync loop open in this one
+        check = tmp_path / "check_in_browser.py"
+        check.write_text(_BROWSER_CHECK)
+        args = [server.url, token, str(root), str(home), str(runtime), str(project.root), str(venv), str(tmp_path)]
+        res = subprocess.run([sys.executable, str(check), *args], capture_output=True, text=True, timeout=300,
+                             cwd=REPO)
+        assert res.returncode == 0, f"browser check failed:\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}"
     finally:
         harness.stop_lab(server)
+
+
+_BROWSER_CHECK = """
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path.cwd() / "tests" / "browser"))
+import harness
+from playwright.sync_api import sync_playwright
+
+url, token, root, home, runtime, project, venv, tmp = sys.argv[1:]
+server = harness.LabServer(url, token, Path(root), Path(home), Path(runtime), None, Path(tmp) / "lab.log")
+with sync_playwright() as p:
+    ctx = p.chromium.launch_persistent_context(
+        str(Path(tmp) / "chromium"), executable_path=str(harness.CHROMIUM), headless=True,
+        args=harness.CHROMIUM_ARGS, viewport={"width": 1200, "height": 900})
+    session = harness.LabSession(server, ctx, Path(tmp))
+    try:
+        nb = session.show([
+            "import sys, ptl_widgets\\nfrom ptl_widgets.graphview import AlignmentGraphView",
+            f"view = AlignmentGraphView({project!r}, node_size=14)\\nview",
+        ], wait_for=".ptl-graph canvas[data-frames]")
+        assert nb.wait_for("view.render_ms > 0", timeout_s=30)
+        assert "8 images" in nb.page.inner_text(".ptl-graph")
+        assert nb.eval("ptl_widgets.__file__").startswith(venv), nb.eval("ptl_widgets.__file__")
+        assert nb.eval("sys.executable").startswith(venv), nb.eval("sys.executable")
+    finally:
+        session.close()
+        ctx.close()
+print("rendered from", venv)
+"""
