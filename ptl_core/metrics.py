@@ -96,6 +96,8 @@ def _lpips_net():
                                f"`pip install --no-deps torchsummary` ({exc})") from exc
     from pathlib import Path
 
+    import torch
+
     # The wheel's weights are in torch's legacy (pre-zip) format, which torch >= 2.16 refuses to read under
     # its default weights_only=True (stlpips' own load): read the file shipped in the installed package here.
     net = stlpips.LPIPS(pretrained=False, net="alex", variant="shift_tolerant", verbose=False)
