@@ -56,11 +56,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlparse
 
+from .extras import install_hint
 from .options import require
 
 log = logging.getLogger(__name__)
-
-EXTRA = "pocket-timelapse[distributed]"
 
 # COLMAP's tables whose ids count up by themselves; an extraction task starts them at its own offset
 _AUTOINCREMENT = ("cameras", "images", "rigs", "frames")
@@ -80,7 +79,7 @@ def require_dask():
         import dask.distributed as dd
     except ImportError as exc:
         raise DistributedUnavailable(f"--workers/--scheduler need dask.distributed, which is not installed "
-                                     f"({exc}): pip install '{EXTRA}'") from exc
+                                     f"({exc}): {install_hint('distributed')}") from exc
     return dd
 
 
@@ -450,7 +449,7 @@ def _stitch_task(stitcher, root: str, rows, canvas, session: int, digest: str) -
 # -- command line ---------------------------------------------------------------------------------------
 def add_arguments(parser) -> None:
     """``--workers`` and ``--scheduler`` for ``ptl register``, ``ptl stitch`` and ``ptl run``."""
-    g = parser.add_argument_group(f"cluster (dask.distributed; pip install '{EXTRA}')")
+    g = parser.add_argument_group(f"cluster (dask.distributed; {install_hint('distributed')})")
     g.add_argument("--workers", type=int, default=None, metavar="N",
                    help="run extraction, matching and stitching on a local cluster of N worker processes")
     g.add_argument("--scheduler", default=None, metavar="ADDRESS",

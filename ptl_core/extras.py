@@ -51,6 +51,19 @@ def available(module: str) -> bool:
         return False
 
 
+def missing(module: str, what: str) -> MissingExtraError:
+    """The error for ``what`` needing ``module``, which is not installed."""
+    name, _ = EXTRAS[module]
+    return MissingExtraError(f"{what} needs {name}, which is not installed: {install_hint(module)}", name=module)
+
+
+def ensure(module: str, what: str) -> None:
+    """Raise :func:`missing`'s error unless ``module`` is installed, without importing it (checks made before
+    long work: ``ptl run --lab`` fails at once, not after the pipeline)."""
+    if not available(module):
+        raise missing(module, what)
+
+
 def require(module: str, what: str) -> ModuleType:
     """Import ``module`` for ``what`` (e.g. ``"ptl splat train"``), or raise :class:`MissingExtraError` naming
     the extra.
@@ -64,8 +77,7 @@ def require(module: str, what: str) -> ModuleType:
     except ModuleNotFoundError as exc:
         if exc.name is not None and exc.name != module and not exc.name.startswith(module + "."):
             raise  # one of the module's own dependencies: not ours to explain
-        raise MissingExtraError(f"{what} needs {name}, which is not installed: {install_hint(module)}",
-                                name=module) from exc
+        raise missing(module, what) from exc
     except (ImportError, OSError) as exc:
         raise MissingExtraError(f"{what} needs {name}, which is installed but does not import ({exc}); "
                                 f"reinstall it: {install_hint(module)}", name=module) from exc

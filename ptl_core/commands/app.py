@@ -68,10 +68,9 @@ def serve(project_dir: str | os.PathLike, port: int = DEFAULT_PORT, ip: str = "1
     project = Project(project_dir)
     if not project.has("catalog"):
         raise ProjectError(f"{project.path('catalog')}: no catalog yet; run `ptl ingest` (or `ptl run`) first")
-    from ..extras import available, install_hint
+    from ..extras import ensure
 
-    if not available("voila"):
-        raise RuntimeError(f"ptl app needs Voila, which is not installed: {install_hint('voila')}")
+    ensure("voila", "ptl app")
     if importlib.util.find_spec("ptl_widgets") is None:
         raise RuntimeError("ptl_widgets is not importable: reinstall pocket-timelapse")
     if ip not in ("127.0.0.1", "localhost", "::1"):

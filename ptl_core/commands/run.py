@@ -18,7 +18,7 @@ from pathlib import Path
 
 from ..distributed import add_arguments as add_cluster_arguments
 from ..distributed import from_args as cluster_from_args
-from ..extras import available, install_hint
+from ..extras import available, ensure, install_hint
 from ._checks import latitude, longitude, positive_int
 
 
@@ -62,10 +62,10 @@ def run(args: argparse.Namespace) -> int:
     from .notebooks import QUICKSTART, notebooks_dir
 
     # what the end of the run needs is checked before minutes of work, not after
-    for flag, module in (("--lab", "jupyterlab"), ("--app", "voila")):
-        if getattr(args, flag[2:], False) and not available(module):
-            raise RuntimeError(f"{flag} needs {'JupyterLab' if module == 'jupyterlab' else 'Voila'}, which is not "
-                               f"installed: {install_hint(module)}")
+    if args.lab:
+        ensure("jupyterlab", "--lab")
+    if args.app:
+        ensure("voila", "--app")
     notebooks = notebooks_dir() if args.lab else None
     if not args.no_splat and not available("torch"):
         print(f"note: time splatting is skipped: PyTorch is not installed ({install_hint('torch')}); "
