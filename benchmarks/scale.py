@@ -31,7 +31,6 @@ import json
 import math
 import os
 import shutil
-import sqlite3
 import subprocess
 import sys
 import threading
@@ -137,17 +136,6 @@ print(json.dumps({"timings": r.timings, "counts": r.counts, "pairs_s": pairs_s, 
 """
 
 
-def db_state(db: Path) -> tuple[set[str], set[int]]:
-    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
-    try:
-        names = {r[0] for r in con.execute("SELECT name FROM images")}
-        pairs = {int(r[0]) for r in con.execute("SELECT pair_id FROM matches")}
-        ids = dict(con.execute("SELECT image_id, name FROM images"))
-    finally:
-        con.close()
-    return names, pairs, ids
-
-
 def du_mb(path: Path) -> float:
     total = 0
     for root, _, files in os.walk(path):
@@ -233,20 +221,24 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool) -> dict:
           f"{res['pairs_per_photo']:.2f}; peak {res['peak_rss_mb']:.0f} MB; disk {res['disk_mb']}")
 
     if incremental:
-        before_names, before_pairs, _ = db_state(project / "colmap.db")
+        from ptl_core.registration.database import database_images, tried_pairs
+
+        db = project / "colmap.db"
+        before_names, before_pairs = set(database_images(db)), tried_pairs(db)
         for name in new:
             shutil.copy2(held / name, photos / "images" / name)
         inc = run_measured(ptl("run", photos / "images", project, "--no-splat", "--quiet", "--weather-file",
                                weather))
-        after_names, after_pairs, ids = db_state(project / "colmap.db")
+        ids = database_images(db)  # name -> COLMAP image_id
+        after_names, after_pairs = set(ids), tried_pairs(db)
         from ptl_core.project import Project
 
         cat = Project(project).read("catalog")
         new_ids = set(cat.loc[cat["image"].isin(new), "image_id"].astype(int))
         added = after_names - before_names
-        new_cids = {cid for cid, nm in ids.items() if nm in added}
+        new_cids = {ids[nm] for nm in added}
         fresh = after_pairs - before_pairs
-        only_new = all((pid // 2147483647) in new_cids or (pid % 2147483647) in new_cids for pid in fresh)
+        only_new = all(i in new_cids or j in new_cids for i, j in fresh)
         inc.pop("report", None)
         res["incremental"] = {**inc, "new_photos": len(new), "extracted": len(added),
                               "extracted_only_new": {n.split(".")[0] for n in added} == {str(i) for i in new_ids},
