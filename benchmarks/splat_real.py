@@ -46,6 +46,12 @@ CUDA_NOTE = "no GPU lent to this task (device status: not drawn)"
 # Option changes measured against the defaults (flat names, as ``TrainOptions.replace`` takes them).
 VARIANTS: dict[str, dict] = {
     "defaults": {},
+    # shading without the latent cloud cover (the default until it was measured here)
+    "no_latent": {"latent_cloud_cover": False},
+    # the latent cloud cover left at its overcast-index estimate (not learned)
+    "latent_fixed": {"latent_lr": 0.0},
+    # the latent learned faster
+    "latent_lr_0.01": {"latent_lr": 0.01},
     # a trimmed loss: the worst-fitted 10 % of each render's pixels (people, cars) leave the data term
     "trim_0.1": {"trim_fraction": 0.1},
     # wider label-width floors: no shading Gaussian can fit one capture's weather alone
@@ -129,7 +135,11 @@ def run_set(name: str, variants: dict[str, dict], result: dict) -> None:
     sessions = np.sort(data.sessions)
     held = sessions[HOLDOUT_OFFSET::HOLDOUT_EVERY].tolist()
     tr, te = data.split(held)
+    # Daylight frames whose time stamp puts the sun well below the horizon: the stamps' sun labels are wrong
+    # there (mexico's file names are not all UTC, and no one offset fixes them).
+    dark = data.labels["sun_altitude"].to_numpy() < -6
     out = result[name] = {"project": str(root.relative_to(REPO)), "frames": len(data),
+                          "frames_stamped_at_night": int(dark.sum()),
                           "size": list(data.images.shape[2:0:-1]), "shading_labels": list(data.shading_names),
                           "reflectance_labels": list(data.reflectance_names), "heldout_sessions": held,
                           "notes": data.skipped, "dropped_twins": [

@@ -85,6 +85,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--prior-decay", type=float, default=None, metavar="FRACTION",
                    help="the reflectance priors fall to this fraction of their weight by the last step "
                         f"({PriorOptions.prior_decay})")
+    t.add_argument("--no-latent-cloud", action="store_true",
+                   help="without a cloud-cover record, condition shading on the sun and time alone instead of "
+                        "learning a cloud cover per capture (averaged over at render time)")
     t.add_argument("--restart", action="store_true", help="ignore an existing checkpoint and start over")
     t.add_argument("--seed", type=int, default=TrainOptions.seed)
     t.add_argument("--threads", type=int, default=TrainOptions.threads,
@@ -146,9 +149,14 @@ def _normalised(model, row: pd.DataFrame, which: str) -> np.ndarray:
     from ptl_core.splat.data import normalise_labels
 
     spec = model.reflectance.spec if which == "reflectance" else model.shading.spec
+    if which == "shading":
+        from ptl_core.splat.evaluate import with_unknown_latents
+
+        row = with_unknown_latents(model, row)  # NaN there: the render averages over the learned values
     vals = normalise_labels(row, spec.names)[0]
-    if not np.isfinite(vals).all():
-        bad = [n for n, v in zip(spec.names, vals, strict=True) if not np.isfinite(v)]
+    latent = set(model.config.latent_labels) if which == "shading" else set()
+    if not all(np.isfinite(v) or n in latent for n, v in zip(spec.names, vals, strict=True)):
+        bad = [n for n, v in zip(spec.names, vals, strict=True) if not np.isfinite(v) and n not in latent]
         raise ValueError(f"session {int(row['session'].iloc[0])}: labels {bad} are missing")
     return vals
 
@@ -183,7 +191,8 @@ def train_options(args):
         gaussians=args.gaussians, iterations=args.iterations, long_side=args.size, device=args.device,
         seed=args.seed, threads=args.threads,
         model=ModelOptions(full_covariance=not args.diagonal, moving_mean=args.moving_mean,
-                           reflectance_labels=args.reflectance_labels, shading_channels=args.shading_channels),
+                           reflectance_labels=args.reflectance_labels, shading_channels=args.shading_channels,
+                           latent_cloud_cover=not args.no_latent_cloud),
         optim=OptimOptions(lr_scale=args.lr_scale, **given(ssim_weight=args.ssim_weight)),
         priors=PriorOptions(**given(shading_chroma=args.shading_chroma, reflectance_prior_days=args.prior_days,
                                     reflectance_prior_lowpass=args.prior_lowpass, prior_decay=args.prior_decay)))

@@ -153,6 +153,32 @@ def _check_labels(labels: pd.DataFrame, shading_names: Sequence[str], source: st
     return labels, tuple(names), notes
 
 
+def estimated_cloud_cover(images: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    """An overcast index per capture, in percent: 100 for the flattest capture, 0 for the most contrasted.
+
+    Direct sun casts shadows and overcast light does not, so the spread of log luminance over the covered
+    pixels orders captures from clear to overcast; the index is that order's rank, spread over 0..100 (only
+    the order is trusted, not the spread's scale, which the scene's own contrast sets). It starts the latent
+    cloud cover of time splatting (``ModelOptions.latent_cloud_cover``) where no weather was recorded.
+    """
+    spread = np.array([float(np.log(np.maximum(im.mean(-1), 1e-4))[m].std()) if m.any() else 0.0
+                       for im, m in zip(images, masks, strict=True)])
+    if len(spread) < 2:
+        return np.full(len(spread), 50.0)
+    rank = spread.argsort(kind="stable").argsort(kind="stable") / (len(spread) - 1)
+    return 100.0 * (1.0 - rank)
+
+
+def with_estimated_cloud_cover(data: TrainingSet) -> TrainingSet:
+    """``data`` with ``cloud_cover`` from ``estimated_cloud_cover`` as its last shading label (replacing a
+    column that holds no values)."""
+    labels = data.labels.copy()
+    labels["cloud_cover"] = estimated_cloud_cover(data.images, data.masks)
+    names = tuple(n for n in data.shading_names if n != "cloud_cover") + ("cloud_cover",)
+    return TrainingSet(data.images, data.masks, labels, data.reflectance_names, names, data.canvas_size,
+                       list(data.skipped))
+
+
 def session_labels(labels: pd.DataFrame) -> pd.DataFrame:
     """One label row per session: medians, circular mean for the azimuth."""
     rows = []

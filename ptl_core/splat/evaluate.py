@@ -13,6 +13,7 @@ everywhere and inside cast shadows, next to Weiss (2001) computed on the same tr
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import torch
 
 from ptl_core import metrics
@@ -64,11 +65,18 @@ def render_like(model: SplatModel, data: TrainingSet, index: int, long_side: int
     if long_side is None:
         long_side = max(data.images.shape[1:3])
     # The model's own label names: it may take more reflectance labels than the data's default.
-    row = data.labels.iloc[[index]]
+    row = with_unknown_latents(model, data.labels.iloc[[index]])
     with torch.no_grad():
         out = model.render(normalise_labels(row, model.reflectance.spec.names)[0],
                            normalise_labels(row, model.shading.spec.names)[0], long_side=long_side)
     return {k: v.permute(1, 2, 0).cpu().numpy() for k, v in out.items()}
+
+
+def with_unknown_latents(model: SplatModel, rows: pd.DataFrame) -> pd.DataFrame:
+    """``rows`` with NaN for the model's latent labels they do not hold: ``SplatModel.render`` averages
+    over those (the captures' learned values)."""
+    missing = {n: np.nan for n in model.config.latent_labels if n not in rows or rows[n].isna().all()}
+    return rows.assign(**missing) if missing else rows
 
 
 def heldout_predictions(model: SplatModel | None, train: TrainingSet, held: TrainingSet,

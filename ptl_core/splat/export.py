@@ -105,12 +105,20 @@ def _set_arrays(gset) -> dict[str, np.ndarray]:
     return arrays
 
 
-def _label_block(spec, data: TrainingSet | None) -> dict:
+def _label_block(spec, data: TrainingSet | None, latent: dict[str, np.ndarray] | None = None) -> dict:
+    """Names, periodicity, divisors and (with ``data``) the training range of each label; a latent label
+    (learned per capture, ``latent``: raw values) takes its range from the learned values."""
+    latent = latent or {}
     block = {"names": list(spec.names), "periodic": list(spec.periodic),
              "divisor": [LABEL_NORMALISATION[n][0] for n in spec.names]}
+    if latent:
+        block["latent"] = [n for n in spec.names if n in latent]
     if data is not None:
-        block["min"] = [float(data.labels[n].min()) for n in spec.names]
-        block["max"] = [float(data.labels[n].max()) for n in spec.names]
+        def values(n):
+            return latent[n] if n in latent else data.labels[n].to_numpy(dtype=float)
+
+        block["min"] = [float(np.min(values(n))) for n in spec.names]
+        block["max"] = [float(np.max(values(n))) for n in spec.names]
     return block
 
 
@@ -132,11 +140,13 @@ def write_export(model: SplatModel, folder: str | Path, data: TrainingSet | None
                       "moving_mean": bool(gset.options.moving_mean), "arrays": directory}
     with torch.no_grad():
         exposure = float(model.exposure(None))
+        latent = {n: model.latent_values()[:, i].numpy() * LABEL_NORMALISATION[n][0]
+                  for i, n in enumerate(model.config.latent_labels)}
     meta = {
         "format": EXPORT_FORMAT, "version": EXPORT_VERSION,
         "canvas": {"width": model.config.canvas_width, "height": model.config.canvas_height},
         "labels": {"reflectance": _label_block(model.reflectance.spec, data),
-                   "shading": _label_block(model.shading.spec, data)},
+                   "shading": _label_block(model.shading.spec, data, latent)},
         "sets": sets,
         "white_balance": {"w1": model.wb_hidden.weight.detach().tolist(), "b1": model.wb_hidden.bias.detach().tolist(),
                           "w2": model.wb_out.weight.detach().tolist(), "b2": model.wb_out.bias.detach().tolist()},

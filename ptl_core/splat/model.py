@@ -27,6 +27,11 @@ The image (paper eq. 6)::
                                                      L_exp: exp(linear(per-image embedding)); mean embedding
                                                      at render time
 
+Where the data has no cloud cover (no weather record), training can learn one per capture instead
+(``ModelConfig.latent_labels``, ``SplatModel.latent_values``; beyond the paper, after NeRF in the Wild's
+appearance codes): a render whose cloud cover is unknown (NaN) is the mean of renders over the captures'
+learned values, the expected image over the weather seen, instead of one capture's weather.
+
 ``g_i(x)`` is the image-space Gaussian cut at 3 sigma (``ptl_core.splat.raster``). Everything is linear light on
 the canvas; pixel coordinates follow OpenCV (pixel centres at integers) at the canvas's own size.
 """
@@ -222,6 +227,11 @@ class ModelConfig:
     exposure_dim: int = 4
     # 1: grey shading (the paper); 3: RGB shading, whose colour is the light's (beyond the paper)
     shading_channels: int = 1
+    # Shading labels the data did not record, learned per training capture instead (beyond the paper; in
+    # practice ``("cloud_cover",)`` where no weather record exists). See ``SplatModel.latent_values``.
+    latent_labels: tuple[str, ...] = ()
+    # How many of the training captures' latent values a render with the latent unknown averages over.
+    latent_samples: int = 16
 
 
 def _label_features(labels: torch.Tensor, periodic: torch.Tensor) -> torch.Tensor:
@@ -253,6 +263,15 @@ class SplatModel(nn.Module):
         self.exposure_embedding = nn.Parameter(0.1 * torch.randn(config.n_images, config.exposure_dim, generator=g))
         nn.init.zeros_(self.exposure_out.weight)  # L_exp starts at exactly 1
         nn.init.zeros_(self.exposure_out.bias)
+        self.config.latent_labels = tuple(config.latent_labels)
+        unknown = [n for n in self.config.latent_labels if n not in s_spec.names]
+        if unknown:
+            raise ValueError(f"latent labels {unknown} are not shading labels {list(s_spec.names)}")
+        self.latent_dims = [s_spec.names.index(n) for n in self.config.latent_labels]
+        # Logits of the per-capture latent labels (normalised values in (0, 1)); set by training. None
+        # without latent labels, so models saved before them load unchanged.
+        self.latent_raw = (nn.Parameter(torch.zeros(config.n_images, len(self.latent_dims))) if self.latent_dims
+                           else None)
 
     @property
     def canvas_size(self) -> tuple[int, int]:
@@ -274,10 +293,27 @@ class SplatModel(nn.Module):
         emb = self.exposure_embedding.mean(0) if image_index is None else self.exposure_embedding[image_index]
         return torch.exp(self.exposure_out(emb))[0]
 
+    def latent_values(self) -> torch.Tensor:
+        """The training captures' latent labels, normalised, ``(n_images, L)`` in (0, 1).
+
+        A label no record holds (cloud cover without a weather station, the usual case for old photos) is
+        a free variable per capture, as NeRF in the Wild's appearance codes: each capture's weather goes
+        there instead of into the labels the model is asked about, and a render that does not know it
+        averages over the captures' values (``render``), the expected image over the weather seen.
+        """
+        return torch.sigmoid(self.latent_raw)
+
+    def _latent_support(self) -> torch.Tensor:
+        """At most ``latent_samples`` rows of ``latent_values``, spread over their order (a marginal)."""
+        values = self.latent_values().detach()
+        k = min(self.config.latent_samples, len(values))
+        order = torch.argsort(values[:, 0])
+        return values[order[((torch.arange(k) + 0.5) * len(values) / k).long()]]
+
     def render(self, reflectance_labels, shading_labels, long_side: int | None = None,
                image_index: int | None = None, min_weight: float = 0.0,
                method: str = "auto", reflectance_rate: bool = False) -> dict[str, torch.Tensor]:
-        """Render at one label vector.
+        """Render at one label vector; a latent label given as NaN is averaged over (``latent_values``).
 
         Parameters
         ----------
@@ -299,6 +335,14 @@ class SplatModel(nn.Module):
         dev = self.reflectance.means.device
         lr = torch.as_tensor(reflectance_labels, dtype=torch.float32, device=dev).reshape(-1)
         ls = torch.as_tensor(shading_labels, dtype=torch.float32, device=dev).reshape(-1)
+        unknown = [d for d in self.latent_dims if torch.isnan(ls[d])]
+        if unknown:
+            renders = []
+            for row in self._latent_support().to(dev):
+                filled = ls.clone()
+                filled[self.latent_dims] = torch.where(torch.isnan(ls[self.latent_dims]), row, ls[self.latent_dims])
+                renders.append(self.render(lr, filled, long_side, image_index, min_weight, method, reflectance_rate))
+            return {k: torch.stack([r[k] for r in renders]).mean(0) for k in renders[0]}
         h, w, scale = self.output_size(long_side)
         refl = self.reflectance.render(lr, h, w, scale, min_weight, method,
                                        derivative_dim=0 if reflectance_rate else None)

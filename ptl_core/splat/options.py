@@ -83,6 +83,12 @@ class ModelOptions:
     # Reflectance colours start at a high percentile over nearby times (``shadow_free_reference``), not at
     # one random capture that may hold a shadow; 0 keeps the one-capture start.
     reflectance_init_percentile: float = 80.0
+    # Beyond the paper: where the data has no cloud cover (no weather record: old photos, offline runs, a
+    # webcam), shading is still conditioned on one, learned per capture (started from an overcast index,
+    # ``ptl_core.splat.data.estimated_cloud_cover``); a render that does not know it averages over the
+    # captures' values (``SplatModel.render``). The day's weather then goes there instead of smearing into
+    # what the sun and the season predict. False: shading without cloud cover, as before.
+    latent_cloud_cover: bool = True
 
     def __post_init__(self) -> None:
         from ptl_core.splat.data import check_reflectance_labels  # the label names live with the data
@@ -115,9 +121,13 @@ class OptimOptions:
     # channel residual), is left out of L1 and SSIM (a trimmed loss, as RobustNeRF's): people, cars and
     # other transients one capture holds then do not smear into the Gaussians. 0: every covered pixel.
     trim_fraction: float = 0.0
+    # Learning rate of the per-capture latent labels' logits (``ModelOptions.latent_cloud_cover``); 0 keeps
+    # them at their estimate.
+    latent_lr: float = 0.003
 
     def __post_init__(self) -> None:
         _fraction("ssim_weight", self.ssim_weight)
+        _non_negative("latent_lr", self.latent_lr)
         _check(0 <= self.trim_fraction < 1, "trim_fraction", "in [0, 1)", self.trim_fraction)
         _check(self.loss_space in LOSS_SPACES, "loss_space", f"one of {LOSS_SPACES}", self.loss_space)
         _non_negative("label_noise", self.label_noise)

@@ -57,6 +57,12 @@ The pipeline (``fit``; options in ``ptl_core.splat.options``):
    colour looks more like a sky, less is closer to the smooth mean), and the weight sets the trade
    ("rgb_shading*" in the benchmark). Intrinsic scores split RGB shading into its brightness and a colour
    that goes with the reflectance (``evaluate.grey_split``).
+   Where the data records no cloud cover (``ModelOptions.latent_cloud_cover``, on by default), shading is
+   conditioned on one learned per capture: started at an overcast index (``data.estimated_cloud_cover``:
+   the captures ranked by the spread of their log luminance), trained with the rest at ``latent_lr``. The
+   day's weather (haze, cloud shadows, a wet square) then has a label to go to instead of smearing into
+   what t and the sun predict, and a held-out render, whose weather nobody knows, averages over the
+   learned values (``SplatModel.render``). ``benchmarks/splat_real.py`` measures it on real webcams.
 3. The first ``coarse_fraction`` of the steps run at half resolution (coarse-to-fine).
 4. Densification (``ptl_core.splat.densify.DensifyStrategy``): every ``densify.every`` steps until
    ``densify.until``, Gaussians whose contribution is negligible at every training label vector are pruned;
@@ -84,7 +90,13 @@ import torch.nn.functional as F
 from ptl_core.metrics import ssim_map
 from ptl_core.project import atomic_path
 from ptl_core.splat.baselines import weiss_intrinsic
-from ptl_core.splat.data import SplatDataError, TrainingSet, check_reflectance_labels, label_spec
+from ptl_core.splat.data import (
+    SplatDataError,
+    TrainingSet,
+    check_reflectance_labels,
+    label_spec,
+    with_estimated_cloud_cover,
+)
 from ptl_core.splat.densify import DensifyStrategy
 from ptl_core.splat.model import ModelConfig, SplatModel, model_from_payload, model_payload
 from ptl_core.splat.options import DensifyOptions, ModelOptions, OptimOptions, PriorOptions, TrainOptions
@@ -262,8 +274,12 @@ def _sample_positions(prob: np.ndarray, n: int, rng: np.random.Generator) -> tup
     return pos.astype(np.float32), density.astype(np.float32)
 
 
-def initialise(data: TrainingSet, options: TrainOptions, images: np.ndarray, masks: np.ndarray) -> SplatModel:
-    """A model placed by change (see the module docstring); ``images``/``masks`` at training size."""
+def initialise(data: TrainingSet, options: TrainOptions, images: np.ndarray, masks: np.ndarray,
+               latent_labels: tuple[str, ...] = ()) -> SplatModel:
+    """A model placed by change (see the module docstring); ``images``/``masks`` at training size.
+
+    ``latent_labels``: shading labels learned per capture (``ModelConfig.latent_labels``), started at the
+    values ``data`` holds for them."""
     rng = np.random.default_rng(options.seed)
     mo = options.model
     m, h, w = masks.shape
@@ -290,10 +306,14 @@ def initialise(data: TrainingSet, options: TrainOptions, images: np.ndarray, mas
         shading_options={"full_covariance": mo.full_covariance, "moving_mean": mo.moving_mean,
                          "min_label_sigma": (mo.shading_min_sigma,) * s_spec.dim,
                          "max_scale": 0.08 * max(h0, w0)},
+        latent_labels=tuple(latent_labels),
     )
     model = SplatModel(config)
     r_labels, s_labels = data.reflectance_labels, data.shading_labels
     with torch.no_grad():
+        if model.latent_dims:
+            start = np.clip(s_labels[:, model.latent_dims], 0.02, 0.98)
+            model.latent_raw.copy_(torch.from_numpy(np.log(start / (1 - start)).astype(np.float32)))
         for gset, n, share, labels in ((model.reflectance, n_r, mo.reflectance_uniform_share, r_labels),
                                        (model.shading, n_s, mo.shading_uniform_share, s_labels)):
             prob = covered * (share + (1 - share) * change)
@@ -345,11 +365,13 @@ def _param_groups(model: SplatModel, options: TrainOptions) -> list[dict]:
     groups.append({"params": list(model.wb_hidden.parameters()) + list(model.wb_out.parameters()),
                    "lr": 0.003 * s})
     groups.append({"params": [model.exposure_embedding, *model.exposure_out.parameters()], "lr": 0.003 * s})
+    if model.latent_raw is not None:
+        groups.append({"params": [model.latent_raw], "lr": options.optim.latent_lr * s})
     return groups
 
 
 # Options added after checkpoints were first written, with the default that means "as before".
-_NEW_OPTION_DEFAULTS = {"trim_fraction": 0.0}
+_NEW_OPTION_DEFAULTS = {"trim_fraction": 0.0, "latent_cloud_cover": False, "latent_lr": 0.003}
 
 
 def _fingerprint(data: TrainingSet, options: TrainOptions) -> str:
@@ -485,6 +507,10 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
     r_names = reflectance_names_for(data, options.model.reflectance_labels)
     if r_names != data.reflectance_names:
         data = replace(data, reflectance_names=r_names)
+    latent = ()
+    if options.model.latent_cloud_cover and "cloud_cover" not in data.shading_names:
+        data, latent = with_estimated_cloud_cover(data), ("cloud_cover",)
+        log.info("no cloud cover recorded: learning one per capture (latent_cloud_cover)")
     if options.threads:
         torch.set_num_threads(options.threads)
     images, masks = _resize_stack(data.images, data.masks, options.long_side)
@@ -496,7 +522,7 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         report.resumed_from = start
         log.info("resuming from %s at step %d", checkpoint, start)
     else:
-        model, info = initialise(data, options, images, masks), {}
+        model, info = initialise(data, options, images, masks, latent), {}
         start, report = 0, TrainReport()
     model.to(device)
 
@@ -540,7 +566,11 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         for group, base in zip(opt.param_groups, base_lrs, strict=True):
             decay = 0.1 ** frac if group.get("name") == "means" else 1.0
             group["lr"] = base * decay
-        out = model.render(r_labels[j] + lr_noise, s_labels[j] + ls_noise, long_side=max(h, w), image_index=j,
+        ls = s_labels[j]
+        if model.latent_dims:  # this capture's latent labels, learned with the rest
+            ls = ls.clone()
+            ls[model.latent_dims] = model.latent_values()[j]
+        out = model.render(r_labels[j] + lr_noise, ls + ls_noise, long_side=max(h, w), image_index=j,
                            min_weight=options.model.min_weight, method=options.method,
                            reflectance_rate=options.priors.reflectance_tv > 0)
         loss = _loss(model, out, target, mask, target_set[2][j] if len(target_set) > 2 else None, j, options,
@@ -551,6 +581,9 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if model.latent_dims:
+            with torch.no_grad():  # densification's pruning looks at the current training labels
+                s_labels[:, model.latent_dims] = model.latent_values()
         loss_value = float(loss.detach())
         _check_parameters(model, step)
         if densify.step_post_backward(model, step):  # the sets changed: a fresh optimiser for them
