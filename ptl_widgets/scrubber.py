@@ -282,6 +282,11 @@ class SplatScrubber(ImageSelection, anywidget.AnyWidget):
                 self.reflectance = refl.tobytes()
                 self.shading = shade.tobytes()
                 self.spec = spec
+                shading = self.export["labels"]["shading"]
+                if "cloud_cover" in shading.get("latent", []) and "min" in shading:
+                    # a cloud cover learned per capture (no weather record): start mid-way through its range
+                    at = shading["names"].index("cloud_cover")
+                    self.cloud_cover = float((shading["min"][at] + shading["max"][at]) / 2)
             self.location = {"lat": lat, "lon": lon, "utc_offset_min": offset}
             self.time_range = [t0, t1]
             # Start at local noon of the middle of the time range.

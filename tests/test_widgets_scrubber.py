@@ -292,3 +292,30 @@ def test_project_export_is_found_and_missing_model_is_named(tmp_path):
     assert s.spec["reflectance"]["count"] == 25 and s.spec["shading"]["count"] == 15
     assert s.spec["normalisation"]["sun_azimuth"] == [360.0, True]
     assert s.render_srgb().shape == (24, 96, 3)
+
+
+def test_a_learned_cloud_cover_starts_mid_way_through_its_range(tmp_path):
+    """A model trained without a weather record learned cloud cover per capture: the slider starts in the
+    middle of what was learned, not at 0 (the clearest capture)."""
+    import pandas as pd
+
+    from ptl_core.splat.data import TrainingSet
+    from ptl_core.splat.export import read_export, write_export
+    from ptl_core.splat.model import ModelConfig, SplatModel
+    from ptl_widgets.scrubber import SplatScrubber
+
+    base = random_model(n_refl=5, n_shade=5)
+    model = SplatModel(ModelConfig(**{**base.config_dict(), "latent_labels": ("cloud_cover",)}))
+    model.load_state_dict(base.state_dict(), strict=False)
+    with torch.no_grad():
+        model.latent_raw.copy_(torch.logit(torch.tensor([[0.2], [0.3], [0.6], [0.7]])))
+    labels = pd.DataFrame({"session": range(4), "t": [0.0, 0.3, 0.6, 1.0], "sun_azimuth": [120.0, 150, 180, 210],
+                           "sun_altitude": [20.0, 40, 50, 30]})
+    data = TrainingSet(np.zeros((4, 48, 64, 3), np.float32), np.ones((4, 48, 64), bool), labels,
+                       shading_names=("t", "sun_azimuth", "sun_altitude"))
+    write_export(model, tmp_path / "export", data)
+    s = SplatScrubber(read_export(tmp_path / "export"), lat=46.5, lon=6.6, time_range=("2024-01-01", "2024-12-31"),
+                      long_side=16)
+    assert s.cloud_cover == pytest.approx(45.0, abs=1e-3)  # (20 + 70) / 2
+    plain = SplatScrubber(base, lat=46.5, lon=6.6, time_range=("2024-01-01", "2024-12-31"), long_side=16)
+    assert plain.cloud_cover == 0.0
