@@ -16,6 +16,14 @@ h0..h8 image pixels -> reference pixels in OpenCV convention, reference, hops, c
 missing files, undecodable images, images without features, duplicates, sessions that match nothing and
 separate graph components are named in the ``note`` column and the summary, and the rest is registered.
 A corrupt ``colmap.db`` is renamed aside (kept) and rebuilt.
+
+Re-running after adding photos does only the new work (:func:`previous_run`): features for the new images,
+matches for the selected pairs with at least one photo that an earlier run did not match (``graph/pairs.json``
+records which, and with which pair settings; pairs between two earlier photos that the earlier run did not
+select stay unmatched, so a shifted global pick does not add old-old pairs), the earlier reference is kept
+(the canvas and every panorama stay in its frame), the refinement starts from the earlier homographies, and an
+earlier image whose refined homography moved less than ``keep_within_px`` at its corners keeps its earlier one
+exactly, so ``ptl stitch`` finds its session up to date.
 """
 
 from __future__ import annotations
@@ -83,6 +91,10 @@ class RegistrationOptions:
     distributed : Distributed, optional
         Run feature extraction and matching as tasks on a dask.distributed cluster
         (:mod:`ptl_core.distributed`); the database, the tables, graph and refinement stay in this process.
+    keep_within_px : float
+        On a re-run, an image registered before whose new homography lands its corners within this many
+        reference pixels of the earlier one keeps the earlier one exactly (its session is then not stitched
+        again); 0 keeps only identical results.
     """
 
     features: FeatureOptions = field(default_factory=FeatureOptions)
@@ -96,6 +108,7 @@ class RegistrationOptions:
     min_keypoints: int = 20
     out: str | os.PathLike | None = None
     distributed: Distributed | None = None
+    keep_within_px: float = 0.05
 
     def __post_init__(self) -> None:
         self.validate()
@@ -105,6 +118,7 @@ class RegistrationOptions:
         require(self.strategy in STRATEGIES, self, "strategy", "one of " + ", ".join(STRATEGIES))
         require(self.session_gap_s > 0, self, "session_gap_s", "a positive number of seconds")
         require(self.min_keypoints >= 0, self, "min_keypoints", "a count >= 0")
+        require(self.keep_within_px >= 0, self, "keep_within_px", "a distance >= 0 in pixels")
         for step in (self.features, self.matching, self.pairs, self.graph, self.refine):
             step.validate()
         if self.distributed is not None:
@@ -138,6 +152,14 @@ class RegistrationResult:
             f"pairs: {int(c['pairs_selected'])} selected ({c['pairs_fraction']:.2%} of all N(N-1)/2), "
             f"{int(c['pairs_matched'])} matched now; features extracted now for {int(c['extracted'])} images",
         ]
+        if c.get("pairs_left_out_old"):
+            lines.append(f"pairs: {int(c['pairs_left_out_old'])} selected pairs between two photos an earlier run "
+                         "matched were left out (that run did not select them)")
+        if "kept_from_before" in c:
+            lines.append(f"re-run: {int(c['kept_from_before'])} images kept their earlier homography (moved < "
+                         f"{c['keep_within_px']:g} px), {int(c['moved_since_before'])} moved (largest "
+                         f"{c['largest_move_px']:.3f} px), {int(c['new_since_before'])} registered for the first "
+                         "time")
         if self.refinement is not None and self.refinement.status == "ok":
             r = self.refinement
             lines.append(f"refinement ({r.model} model): residual median "
@@ -177,6 +199,84 @@ def _duplicates(cat: pd.DataFrame) -> dict[int, int]:
     first = cat.groupby(key, sort=False)["image_id"].transform("first")
     dup = cat["image_id"] != first
     return dict(zip(cat.loc[dup, "image_id"].astype(int), first[dup].astype(int), strict=True))
+
+
+@dataclass
+class PreviousRun:
+    """What an earlier registration of the project left that a re-run builds on (:func:`previous_run`)."""
+
+    matched: set[int]                      # image_ids whose selected pairs were all matched
+    homographies: dict[int, np.ndarray]    # image_id -> image -> reference pixels, registered images only
+    reference: int | None                  # the earlier reference image_id
+
+
+PAIRS_STATE = "pairs.json"
+
+
+def _pair_settings(options: RegistrationOptions) -> dict:
+    po = options.pairs
+    return {"session_window": po.session_window, "secondary_window": po.secondary_window,
+            "global_primaries": po.global_primaries, "exhaustive": po.exhaustive, "strategy": options.strategy,
+            "primary_by_centrality": options.primary_by_centrality}
+
+
+def previous_run(project: Project, options: RegistrationOptions, cat: pd.DataFrame, out_path: Path) -> PreviousRun:
+    """The earlier run's matched images (from ``graph/pairs.json``, only when its pair settings are the same as
+    now) and homographies (from the table at ``out_path``, rows whose image still has the same image_id).
+
+    Anything missing or unreadable counts as no earlier run: the run then does everything, as a first one.
+    """
+    import json
+
+    matched: set[int] = set()
+    state = project.graph_dir / PAIRS_STATE
+    try:
+        meta = json.loads(state.read_text())
+        if meta.get("settings") == _pair_settings(options):
+            matched = {int(i) for i in meta.get("image_ids", [])}
+    except (OSError, ValueError, TypeError):
+        pass
+    homs: dict[int, np.ndarray] = {}
+    reference = None
+    try:
+        prev = pd.read_csv(out_path) if out_path.suffix.lower() == ".csv" else pd.read_parquet(out_path)
+    except Exception:  # noqa: BLE001 - no table, or one this run will overwrite anyway
+        prev = None
+    need = {"image_id", "image", "registered", "reference", *H_COLS}
+    if prev is not None and need <= set(prev.columns) and len(prev):
+        name_of = dict(zip(cat["image_id"].astype(int), cat["image"].astype(str), strict=True))
+        prev = prev[[name_of.get(int(i)) == str(n) for i, n in zip(prev["image_id"], prev["image"], strict=True)]]
+        ok = prev[prev["registered"].astype(bool) & prev[H_COLS].notna().all(axis=1)]
+        ref_name = ok["reference"].mode()
+        if len(ref_name):
+            ok = ok[ok["reference"] == ref_name.iloc[0]]
+            hit = ok.loc[ok["image"] == ref_name.iloc[0], "image_id"]
+            if len(hit):
+                reference = int(hit.iloc[0])
+                homs = {int(i): h.reshape(3, 3) for i, h in zip(ok["image_id"], ok[H_COLS].to_numpy(np.float64),
+                                                               strict=True)}
+    return PreviousRun(matched=matched, homographies=homs, reference=reference)
+
+
+def _warm_start(start: dict[int, np.ndarray], graph: AlignmentGraph, tree: TreeResult,
+                before: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    """Start the refinement from the earlier result: earlier images at their earlier homography, new ones chained
+    from their nearest tree ancestor that has one (``H_before[a] @ inv(H_tree[a]) @ H_tree[i]``)."""
+    out: dict[int, np.ndarray] = {}
+    parent = dict(zip(graph.node_ids.tolist(), tree.parent.tolist(), strict=True))
+    for i, h in start.items():
+        if i in before:
+            out[i] = before[i]
+            continue
+        a = parent.get(i, -1)
+        while a != -1 and a not in before:
+            a = parent.get(a, -1)
+        if a == -1 or a not in start:
+            out[i] = h
+            continue
+        out[i] = before[a] @ np.linalg.inv(start[a]) @ h
+        out[i] = out[i] / out[i][2, 2]
+    return out
 
 
 @writes_project("register")
@@ -276,7 +376,17 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
     if options.strategy != "graph" and len(work_ok):
         pairs = np.unique(np.concatenate([pairs, pairs_for_baseline(work_ok, options.strategy)]), axis=0)
     selected_total = len(pairs)
+    out_path = Path(options.out) if options.out else project.path("registration")
+    before = previous_run(project, options, cat, out_path)
+    left_out = 0
+    if before.matched and len(pairs):
+        # both photos matched by an earlier run with these settings: that run matched every pair between them
+        # it needed; pairs it did not select (the global pick moves as sessions are added) are not added now
+        old = np.isin(pairs, np.fromiter(before.matched, np.int64)).all(axis=1)
+        left_out = int((old & ~_tried(project, names, pairs)).sum())
+        pairs = pairs[~old]
     match(pairs)
+    atomic_write_text(project.graph_dir / PAIRS_STATE, _pairs_state(options, work_ok))
     timings["match"] = time.perf_counter() - t
     frac = pair_fraction(selected_total, len(work_ok))
     log.info("pairs: %d selected (%.2f%% of all %d), %d matched now", selected_total, 100 * frac,
@@ -287,7 +397,12 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
     geoms = read_pair_geometries(project.colmap_db, id_of_name) if id_of_name else _no_pairs()
     graph = build_graph(cat, geoms, options.graph)
     if options.strategy == "graph":
-        reference = choose_reference(graph, options.graph)
+        ref0 = before.reference
+        if (options.graph.reference is None and ref0 is not None and ref0 in id_of_name.values()
+                and graph.component[graph.index.get_loc(ref0)] == 0):
+            reference = ref0  # the earlier frame stays, and with it the canvas and every panorama in it
+        else:
+            reference = choose_reference(graph, options.graph)
         tree = shortest_path_tree(graph, reference)
     elif options.strategy == "all-to-one":
         tree = register_all_to_one(graph)
@@ -309,6 +424,8 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
         sizes = {int(i): (float(w), float(h)) for i, w, h in zip(cat["image_id"], cat["width"], cat["height"],
                                                                   strict=True)}
         start = {int(i): tree.H[graph.index.get_loc(i)] for i in reg_ids}
+        if before.reference == tree.reference and before.homographies:
+            start = _warm_start(start, graph, tree, before.homographies)
         model = options.refine.model
         refined = refinement = None
         if model in ("auto", "rotation"):
@@ -332,6 +449,7 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
             problems.append(f"refinement left out {len(refinement.dropped_edges)} inconsistent edges: " +
                             ", ".join(f"{a}-{b}" for a, b in refinement.dropped_edges[:10]))
     timings["solve"] = time.perf_counter() - t
+    keep = _keep_earlier(cat, graph, tree, before, options.keep_within_px)
 
     # duplicates take their original's result
     for d, orig in dups.items():
@@ -340,12 +458,12 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
 
     ref_image = str(by_id.loc[tree.reference, "image"])
     table = _table(cat, graph, tree, ref_image, notes, problems)
-    out_path = Path(options.out) if options.out else project.path("registration")
     _write_table(table, out_path)
     _write_graph(project, graph, tree)
     timings["total"] = time.perf_counter() - t_all
     counts = {"strategy": options.strategy, "pairs_selected": selected_total, "pairs_matched": matched,
-              "pairs_fraction": frac, "extracted": len(ext.extracted), "images": len(cat)}
+              "pairs_fraction": frac, "extracted": len(ext.extracted), "images": len(cat),
+              "pairs_left_out_old": left_out, **keep}
     if pool is not None:
         counts.update(tasks=pool.tasks, workers=pool.n_workers, bytes_moved=pool.bytes_moved,
                       driver_s=pool.driver_seconds)
@@ -371,6 +489,54 @@ def _refine_rotations(start: dict[int, np.ndarray], reference: int, sizes: dict[
     # every setting the two models share (point budget, losses, edge dropping, rounds, tolerance)
     opts = RotationRefineOptions(shared_focal=shared, **options.solver_options())
     return refine_rotations(start, reference, sizes, pts, opts, focal_guess=guess or None)
+
+
+def _tried(project: Project, names: pd.Series, pairs: np.ndarray) -> np.ndarray:
+    """Which image_id ``pairs`` already have a match entry in the database."""
+    from .database import database_images, tried_pairs
+
+    cid = database_images(project.colmap_db)
+    done = tried_pairs(project.colmap_db)
+    out = np.zeros(len(pairs), bool)
+    for k, (a, b) in enumerate(pairs):
+        i, j = cid.get(names[a]), cid.get(names[b])
+        out[k] = i is not None and j is not None and (min(i, j), max(i, j)) in done
+    return out
+
+
+def _pairs_state(options: RegistrationOptions, work_ok: pd.DataFrame) -> str:
+    import json
+
+    return json.dumps({"settings": _pair_settings(options),
+                       "image_ids": sorted(int(i) for i in work_ok["image_id"])}) + "\n"
+
+
+def _keep_earlier(cat: pd.DataFrame, graph: AlignmentGraph, tree: TreeResult, before: PreviousRun,
+                  tol: float) -> dict:
+    """Give images registered before whose homography moved less than ``tol`` px at the corners their earlier
+    one exactly (in ``tree.H``); counts for the summary, or {} on a first run / a changed reference."""
+    if not before.homographies or before.reference != tree.reference:
+        return {}
+    from ..homography import corner_distance
+
+    sizes = cat.set_index("image_id")[["width", "height"]].astype(float)
+    kept = moved = new = 0
+    largest = 0.0
+    for k in np.flatnonzero(tree.registered):
+        i = int(graph.node_ids[k])
+        h0 = before.homographies.get(i)
+        if h0 is None:
+            new += 1
+            continue
+        d = float(corner_distance(tree.H[k], h0, sizes.at[i, "width"], sizes.at[i, "height"]))
+        largest = max(largest, d)
+        if d < tol or i == tree.reference:
+            tree.H[k] = h0
+            kept += 1
+        else:
+            moved += 1
+    return {"kept_from_before": kept, "moved_since_before": moved, "new_since_before": new,
+            "largest_move_px": largest, "keep_within_px": tol}
 
 
 def _no_pairs() -> pd.DataFrame:

@@ -1,0 +1,109 @@
+"""Re-running registration and stitching after adding one session: only the new work, the same result.
+
+A small synthetic time-lapse (``test_registration.make_timelapse``, 7 sessions of 3 photos) is registered and
+stitched without its last session, then again with it. Pair settings are narrow (``global_primaries=3`` over 6
+then 7 sessions) so that the uniform global pick moves when the session is added: from scratch it would match
+pairs between two earlier photos that the first run did not select. The re-run leaves those out, so it is
+compared with a from-scratch registration of the same photos and the same matches (a from-scratch run that also
+matched the left-out pairs has those extra edges: measured here up to 0.23 px apart at the corners).
+"""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from ptl_core.homography import H_COLS, corner_distance
+from ptl_core.registration import GraphOptions, PairOptions, register
+from ptl_core.registration.database import database_images, tried_pairs
+from ptl_core.registration.pairs import pairs_for_sessions
+from ptl_core.stitch import Stitcher, panorama_table
+
+from .test_registration import VIEW_H, VIEW_W, make_timelapse, new_project, small_options
+
+PAIRS = {"session_window": 1, "secondary_window": 1, "global_primaries": 3}
+
+
+def options(**kw):
+    return small_options(pairs=PairOptions(**PAIRS), **kw)
+
+
+def homographies(table: pd.DataFrame) -> dict[int, np.ndarray]:
+    ok = table[table["registered"]]
+    return {int(i): h.reshape(3, 3) for i, h in zip(ok["image_id"], ok[H_COLS].to_numpy(float), strict=True)}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """The first run (sessions 0-5, registered and stitched), the re-run with session 5, and what changed."""
+    folder = tmp_path_factory.mktemp("incremental") / "images"
+    cat, truth = make_timelapse(folder, n_sessions=7, per_session=3, seed=4)
+    last = int(cat["session"].max())
+    first = cat[cat["session"] < last]
+    p = new_project(tmp_path_factory.mktemp("inc"), folder, first)
+    r1 = register(p, options())
+    stitcher = Stitcher(max_image_size=VIEW_W)
+    s1 = stitcher.run(p, progress=False)
+    cids_before, tried_before = database_images(p.colmap_db), tried_pairs(p.colmap_db)
+    p.write("catalog", cat)
+    r2 = register(p, options())
+    s2 = stitcher.run(p, progress=False)
+    cids, tried = database_images(p.colmap_db), tried_pairs(p.colmap_db)
+    # the same photos and matches registered from scratch (no earlier table: chained start, nothing kept), in the
+    # re-run's frame; with no pairs of its own to select it matches nothing, so its graph is the re-run's
+    scratch = new_project(tmp_path_factory.mktemp("scratch"), folder, cat)
+    shutil.copy(p.colmap_db, scratch.colmap_db)
+    r0 = register(scratch, small_options(pairs=PairOptions(0, 0, 0),
+                                         graph=GraphOptions(reference=r2.reference_image)))
+    return {"cat": cat, "first": first, "last": last, "project": p, "r1": r1, "r2": r2, "r0": r0, "s1": s1,
+            "s2": s2, "new_cids": {cids[n] for n in set(cids) - set(cids_before)}, "fresh": tried - tried_before}
+
+
+def test_the_uniform_global_pick_would_add_old_pairs(runs):
+    # the premise: from scratch, the selection for all sessions has old-old pairs the first run did not select
+    old = set(runs["first"]["image_id"])
+    before = {tuple(p) for p in pairs_for_sessions(runs["first"], **PAIRS).tolist()}
+    now = {tuple(p) for p in pairs_for_sessions(runs["cat"], **PAIRS).tolist()}
+    assert {p for p in now if p[0] in old and p[1] in old} - before
+
+
+def test_rerun_matches_only_pairs_with_a_new_photo(runs):
+    r2, new_cids = runs["r2"], runs["new_cids"]
+    assert r2.counts["extracted"] == 3 and len(new_cids) == 3
+    assert runs["fresh"] and all(i in new_cids or j in new_cids for i, j in runs["fresh"])
+    assert r2.counts["pairs_matched"] == len(runs["fresh"])
+    assert r2.counts["pairs_left_out_old"] > 0 and "were left out" in r2.summary()
+    assert r2.reference_image == runs["r1"].reference_image  # the frame (and the canvas) stays
+    assert r2.table["registered"].all()
+
+
+def test_rerun_keeps_earlier_homographies_and_restitches_only_what_moved(runs):
+    r1, r2, s2 = runs["r1"], runs["r2"], runs["s2"]
+    h1, h2 = homographies(r1.table), homographies(r2.table)
+    moved = {int(s) for i, s in zip(r2.table["image_id"], r2.table["session"], strict=True)
+             if int(i) in h1 and not np.array_equal(h1[int(i)], h2[int(i)])}
+    assert r2.counts["kept_from_before"] + r2.counts["moved_since_before"] == len(h1)
+    assert r2.counts["new_since_before"] == 3 and "re-run:" in r2.summary()
+    assert sorted(runs["s1"].stitched) == list(range(runs["last"]))
+    assert sorted(s2.stitched) == sorted({runs["last"]} | moved)
+    assert sorted(s2.up_to_date) == sorted(set(range(runs["last"])) - moved)
+    assert len(moved) < runs["last"]  # adding one session does not move everything
+    assert list(panorama_table(runs["project"])["session"]) == list(range(runs["last"] + 1))  # nothing lost
+
+
+def test_rerun_is_within_tolerance_of_a_from_scratch_run(runs):
+    r2, r0 = runs["r2"], runs["r0"]
+    assert r0.reference_image == r2.reference_image and r0.counts["pairs_matched"] == 0
+    assert r0.counts["extracted"] == 0 and "kept_from_before" not in r0.counts
+    h0, h2 = homographies(r0.table), homographies(r2.table)
+    assert set(h0) == set(h2)
+    ids = sorted(h0)
+    d = corner_distance(np.stack([h2[i] for i in ids]), np.stack([h0[i] for i in ids]), VIEW_W, VIEW_H)
+    assert d.max() < 0.05, dict(zip(ids, np.round(d, 4), strict=True))
+    # and the same run on the same catalog again changes nothing at all
+    again = register(runs["project"], options())
+    assert again.counts["pairs_matched"] == 0 and again.counts["moved_since_before"] == 0
+    assert all(np.array_equal(h2[i], h) for i, h in homographies(again.table).items())
