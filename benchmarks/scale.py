@@ -2,6 +2,7 @@
 growth exponents over N, an incremental re-run, 1 vs 2 dask workers and a projection to 100k photos.
 
     PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --sizes 250,1000 [--workers-at 250] [--no-incremental]
+    PYTHONPATH=. python3 benchmarks/scale.py --pairs-only      # the pair-count pass alone, seconds
 
 For each N the synthetic generator (preset ``scale``: the demo street at the paper's working size, 1024x768)
 writes about N photos (N / 3.5 sessions: a primary and 1-4 secondaries each). The last session is held back;
@@ -19,6 +20,10 @@ folder and ``ptl run`` again, timed, with a check that only its photos were extr
 them matched. With ``--workers-at N``: extraction plus matching of that project again from an empty database in
 one process, on 1 dask worker and on 2 (speed-up, overhead per task, bytes through the driver), and from those
 per-task costs a labelled projection for a 100k-photo project on a 16-node cluster.
+
+First, with no photos at all, a pass over synthetic catalogs of 250 to 100,000 photos times
+``pairs_for_sessions`` alone and records pairs per photo (``pair_scaling``), with the matching time those pairs
+would take at the largest measured run's seconds per pair: where the windows fill and pairs/photo saturates.
 
 Results merge into benchmarks/results/scale.json by N, so sizes can be run at different times; the growth
 exponent of each stage (least squares of log time on log N over every N in the file) is printed and written.
@@ -327,6 +332,55 @@ def growth(res: dict) -> dict:
     return out
 
 
+PAIR_SIZES = (250, 1000, 2500, 10_000, 100_000)
+
+
+def synthetic_catalog(n: int, seed: int = 0):
+    """About ``n`` photos in sessions as ``ptl synth`` makes them: a primary and 1-4 secondaries (uniform)."""
+    import pandas as pd
+
+    rng = np.random.default_rng(seed)
+    sizes = 1 + rng.integers(1, 5, size=int(n / 3.0) + 10)
+    sizes = sizes[:int(np.searchsorted(np.cumsum(sizes), n)) + 1]
+    session = np.repeat(np.arange(len(sizes)), sizes)
+    first = np.r_[True, session[1:] != session[:-1]]
+    return pd.DataFrame({"image_id": np.arange(len(session)), "session": session, "is_primary": first})
+
+
+def pair_scaling(res: dict, sizes=PAIR_SIZES) -> dict:
+    """``pairs_for_sessions`` alone (default settings) on synthetic catalogs of ``sizes`` photos: pairs per photo
+    and seconds, and matching time projected from the largest measured run's seconds per matched pair."""
+    from ptl_core.registration import PairOptions
+    from ptl_core.registration.pairs import pairs_for_sessions
+
+    po = PairOptions()
+    measured = sorted((v["photos"], v) for k, v in res.items() if k.isdigit())
+    per_pair = None
+    if measured:
+        n_m, v = measured[-1]
+        per_pair = v["stages"]["matching"]["seconds"] / max(1, v["pairs_selected"])
+    rows = {}
+    for n in sizes:
+        cat = synthetic_catalog(n)
+        t = time.perf_counter()
+        pairs = pairs_for_sessions(cat, po.session_window, po.secondary_window, po.global_primaries)
+        secs = time.perf_counter() - t
+        row = {"photos": len(cat), "sessions": int(cat["session"].nunique()), "pairs": len(pairs),
+               "pairs_per_photo": len(pairs) / len(cat), "pairs_seconds": secs}
+        if per_pair is not None:
+            row["matching_seconds_projected"] = len(pairs) * per_pair
+        rows[str(n)] = row
+        print(f"  {len(cat):>7} photos {row['sessions']:>6} sessions: {len(pairs):>9} pairs, "
+              f"{row['pairs_per_photo']:6.2f} pairs/photo, selection {secs:7.2f} s"
+              + (f", matching ~{row['matching_seconds_projected'] / 3600:7.2f} h" if per_pair else ""))
+    return {"label": "pair selection alone on synthetic catalogs (1 + U{1..4} photos a session, default "
+                     "PairOptions); matching time projected, not run",
+            "settings": {"session_window": po.session_window, "secondary_window": po.secondary_window,
+                         "global_primaries": po.global_primaries},
+            "matching_s_per_pair_used": per_pair, "from_n": measured[-1][0] if measured else None,
+            "sizes": rows, "machine": machine_info()}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default="250,1000", help="photo counts, e.g. 250,1000,2500,10000")
@@ -335,6 +389,8 @@ def main() -> None:
                     help="also compare 1 and 2 dask workers at this N (one of --sizes)")
     ap.add_argument("--no-incremental", action="store_true")
     ap.add_argument("--no-splat", action="store_true")
+    ap.add_argument("--pairs-only", action="store_true",
+                    help="only the pair-count pass (pairs_for_sessions on synthetic catalogs, no photos)")
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
     try:
@@ -344,6 +400,11 @@ def main() -> None:
         splat = False
     old = read_results(OUT)
     res = {k: v for k, v in old.get("sizes", {}).items()}
+    print("\n=== pair selection alone (synthetic catalogs)")
+    old["pair_scaling"] = pair_scaling(res)
+    write_results(OUT, old)
+    if args.pairs_only:
+        return
     for n in sizes:
         t0 = time.perf_counter()
         res[str(n)] = one_size(n, args.work, not args.no_incremental, splat)
