@@ -230,6 +230,7 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool) -> dict:
 
         db = project / "colmap.db"
         before_names, before_pairs = set(database_images(db)), tried_pairs(db)
+        panos = {f: f.stat().st_mtime_ns for f in (project / "panoramas").glob("session_*")}
         for name in new:
             shutil.copy2(held / name, photos / "images" / name)
         inc = run_measured(ptl("run", photos / "images", project, "--no-splat", "--quiet", "--weather-file",
@@ -245,11 +246,21 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool) -> dict:
         fresh = after_pairs - before_pairs
         only_new = all(i in new_cids or j in new_cids for i, j in fresh)
         inc.pop("report", None)
+        # panoramas written again (their files' mtimes changed) and the re-run line of the register summary
+        rewritten = sorted(f.name for f, t in panos.items() if not f.exists() or f.stat().st_mtime_ns != t)
+        pano_table = Project(project).read("panoramas")
+        rerun = [ln for ln in (project / "graph" / "summary.txt").read_text().splitlines()
+                 if ln.startswith(("re-run:", "pairs:"))]
         res["incremental"] = {**inc, "new_photos": len(new), "extracted": len(added),
                               "extracted_only_new": {n.split(".")[0] for n in added} == {str(i) for i in new_ids},
-                              "pairs_matched": len(fresh), "matched_only_pairs_with_new": bool(only_new)}
+                              "pairs_matched": len(fresh), "matched_only_pairs_with_new": bool(only_new),
+                              "sessions_before": len(panos) // 2, "panorama_files_rewritten": rewritten,
+                              "sessions_restitched": len({f.split("_")[1].split(".")[0] for f in rewritten}),
+                              "sessions_in_table": len(pano_table), "register_summary": rerun}
         print(f"  incremental (+{len(new)} photos, ptl run): {inc['seconds']:.1f} s, extracted {len(added)}, "
-              f"matched {len(fresh)} pairs, only new: {res['incremental']['extracted_only_new']} / {only_new}")
+              f"matched {len(fresh)} pairs, only new: {res['incremental']['extracted_only_new']} / {only_new}; "
+              f"re-stitched {res['incremental']['sessions_restitched']} of {len(pano_table)} sessions; "
+              + "; ".join(rerun))
     return res
 
 

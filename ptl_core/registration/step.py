@@ -379,10 +379,13 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
     out_path = Path(options.out) if options.out else project.path("registration")
     before = previous_run(project, options, cat, out_path)
     left_out = 0
-    if before.matched and len(pairs):
-        # both photos matched by an earlier run with these settings: that run matched every pair between them
-        # it needed; pairs it did not select (the global pick moves as sessions are added) are not added now
-        old = np.isin(pairs, np.fromiter(before.matched, np.int64)).all(axis=1)
+    # photos an earlier run with these settings matched, whose features are still the ones it matched (a
+    # rebuilt or deleted database extracts them again, and then nothing counts as matched)
+    earlier = before.matched - set(ext.extracted) if aside is None else set()
+    if earlier and len(pairs):
+        # that run matched every pair between two of them it needed; pairs it did not select (the global pick
+        # moves as sessions are added) are not added now
+        old = np.isin(pairs, np.fromiter(earlier, np.int64)).all(axis=1)
         left_out = int((old & ~_tried(project, names, pairs)).sum())
         pairs = pairs[~old]
     match(pairs)
