@@ -25,6 +25,7 @@ from ..registration import (
     RegistrationOptions,
     register,
 )
+from ._checks import non_negative_float
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +43,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference", metavar="IMAGE", default=GraphOptions.reference,
                         help="reference image (catalog `image` or image_id); default: most central")
     parser.add_argument("--no-refine", action="store_true", help="skip the joint refinement")
+    parser.add_argument("--keep-within", type=non_negative_float, metavar="PX",
+                        default=RegistrationOptions.keep_within_px,
+                        help="re-run: an image registered before keeps its earlier homography (and its session its "
+                             "panorama) when the new one moves its corners less than PX pixels (default %(default)s)")
     parser.add_argument("--refine-model", choices=REFINE_MODELS, default=RefineOptions.model,
                         help="joint refinement as rotations of one camera, free homographies, or auto (default): "
                              "rotations unless they do not fit, then the better of the two")
@@ -71,6 +76,7 @@ def options_from_args(args: argparse.Namespace) -> RegistrationOptions:
         refine=RefineOptions(enabled=not args.no_refine, model=args.refine_model),
         strategy=args.strategy,
         primary_by_centrality=args.primary_by_centrality,
+        keep_within_px=args.keep_within,
         out=args.out,
         distributed=cluster_from_args(args),
     )

@@ -19,14 +19,14 @@ from pathlib import Path
 from ..distributed import add_arguments as add_cluster_arguments
 from ..distributed import from_args as cluster_from_args
 from ..extras import available, ensure, install_hint
-from ._checks import latitude, longitude, positive_int
+from ._checks import latitude, longitude, non_negative_float, positive_int
 
 
 def configure(p: argparse.ArgumentParser) -> None:
     # the defaults' one source is the options dataclasses (importing them loads pandas/SciPy: `ptl run` only)
     from ..catalog import IngestOptions
     from ..pipeline import SplatStep
-    from ..registration import FeatureOptions
+    from ..registration import FeatureOptions, RegistrationOptions
 
     p.add_argument("paths", nargs="*", metavar="PATH", help="IMAGES_DIR PROJECT_DIR, or DIR with --demo")
     p.add_argument("--demo", action="store_true", help="generate and use the synthetic demo data")
@@ -39,6 +39,11 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weather-file", default=None, help="local meteostat-format hourly CSV")
     p.add_argument("--max-image-size", type=int, default=FeatureOptions.max_image_size,
                    help="registration: longest side for SIFT (default %(default)s)")
+    p.add_argument("--keep-within", type=non_negative_float, metavar="PX",
+                   default=RegistrationOptions.keep_within_px,
+                   help="registration re-run: an image registered before keeps its earlier homography (and its "
+                        "session its panorama) when the new one moves its corners less than PX pixels "
+                        "(default %(default)s)")
     p.add_argument("--no-splat", action="store_true", help="skip time splatting")
     p.add_argument("--splat-iterations", type=positive_int, default=SplatStep.iterations,
                    help="time splatting: training steps (default %(default)s)")
@@ -72,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
               "--no-splat skips it without this note", file=sys.stderr)
         args.no_splat = True
     cluster = cluster_from_args(args)
-    reg = RegistrationOptions(features=FeatureOptions(max_image_size=args.max_image_size), distributed=cluster)
+    reg = RegistrationOptions(features=FeatureOptions(max_image_size=args.max_image_size), distributed=cluster,
+                              keep_within_px=args.keep_within)
     pipe = Pipeline(
         stitcher=Stitcher(distributed=cluster),
         ingest=IngestOptions(session_gap=args.session_gap, tz=args.tz),
