@@ -3,6 +3,7 @@ growth exponents over N, an incremental re-run, 1 vs 2 dask workers and a projec
 
     PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --sizes 250,1000 [--workers-at 250] [--no-incremental]
     PYTHONPATH=. python3 benchmarks/scale.py --pairs-only      # the pair-count pass alone, seconds
+    PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --keep-sweep 250   # after a run at 250: keep_within_px
 
 For each N the synthetic generator (preset ``scale``: the demo street at the paper's working size, 1024x768)
 writes about N photos (N / 3.5 sessions: a primary and 1-4 secondaries each). The last session is held back;
@@ -392,6 +393,55 @@ def pair_scaling(res: dict, sizes=PAIR_SIZES) -> dict:
             "sizes": rows, "machine": machine_info()}
 
 
+def keep_sweep(n: int, work: Path, tolerances=(0.05, 0.25, 1.0)) -> dict:
+    """The re-run's ``keep_within_px`` against what it stitches again, on the size-``n`` project of a finished run.
+
+    The project without its last session is registered and stitched (its matches are all in ``colmap.db``
+    already, so registration times here are the graph and the solve only); then, per tolerance, a copy gets the
+    last session back and is registered and stitched again: images kept and moved, sessions stitched again.
+    """
+    from ptl_core.project import Project
+    from ptl_core.registration import RegistrationOptions, register
+    from ptl_core.stitch import Stitcher
+
+    src = work / f"n{n}" / "project"
+    base = work / f"n{n}" / "keep_sweep"
+    shutil.rmtree(base, ignore_errors=True)
+    skip = shutil.ignore_patterns("panoramas", "panoramas.parquet", "registration.parquet", "timelapse.mp4",
+                                  "splat", "thumbnails", "pairs.json")
+    old = base / "old"
+    shutil.copytree(src, old, ignore=skip)
+    p = Project(old)
+    full = p.read("catalog")
+    last = full["session"].max()
+    p.write("catalog", full[full["session"] < last])
+    register(p, RegistrationOptions())
+    Stitcher().run(p, progress=False)
+    out: dict = {"label": f"re-run with the last session added back, by keep_within_px (N={n}; matches already "
+                          "in the database)", "photos_added": int((full["session"] == last).sum())}
+    for tol in tolerances:
+        d = base / f"keep_{tol:g}"
+        shutil.copytree(old, d, symlinks=True)
+        q = Project(d)
+        q.write("catalog", full)
+        t = time.perf_counter()
+        r = register(q, RegistrationOptions(keep_within_px=tol))
+        reg_s = time.perf_counter() - t
+        st = Stitcher().run(q, progress=False)
+        c = r.counts
+        out[f"{tol:g}"] = {"register_s": reg_s, "solve_s": r.timings["solve"], "kept": c["kept_from_before"],
+                           "moved": c["moved_since_before"], "largest_move_px": c["largest_move_px"],
+                           "sessions_restitched": len(st.stitched), "sessions_up_to_date": len(st.up_to_date),
+                           "stitch_s": st.seconds, "load_average": os.getloadavg()[0]}
+        print(f"  keep_within {tol:g} px: kept {c['kept_from_before']}, moved {c['moved_since_before']} (largest "
+              f"{c['largest_move_px']:.3f} px); stitched {len(st.stitched)} sessions again, "
+              f"{len(st.up_to_date)} up to date; register {reg_s:.1f} s, stitch {st.seconds:.1f} s")
+        shutil.rmtree(d)
+    shutil.rmtree(base)
+    out["machine"] = machine_info()
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default="250,1000", help="photo counts, e.g. 250,1000,2500,10000")
@@ -402,7 +452,14 @@ def main() -> None:
     ap.add_argument("--no-splat", action="store_true")
     ap.add_argument("--pairs-only", action="store_true",
                     help="only the pair-count pass (pairs_for_sessions on synthetic catalogs, no photos)")
+    ap.add_argument("--keep-sweep", type=int, default=None, metavar="N",
+                    help="only the keep_within_px sweep on the finished size-N project under --work")
     args = ap.parse_args()
+    if args.keep_sweep is not None:
+        print(f"\n=== keep_within_px sweep at N ~ {args.keep_sweep}")
+        write_results(OUT, {"keep_sweep": {str(args.keep_sweep): keep_sweep(args.keep_sweep, args.work)}},
+                      merge=True)
+        return
     sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
     try:
         import torch  # noqa: F401
