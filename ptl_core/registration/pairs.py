@@ -65,7 +65,15 @@ def _canonical(pairs: list[np.ndarray]) -> np.ndarray:
     p = np.concatenate([np.asarray(x, dtype=np.int64).reshape(-1, 2) for x in pairs])
     p = p[p[:, 0] != p[:, 1]]
     p = np.sort(p, axis=1)
-    return np.unique(p, axis=0)
+    if len(p) == 0:
+        return p
+    # one int64 key per pair, sorted: far faster than np.unique(axis=0) on millions of rows, the same order
+    lo, span = int(p.min()), int(p.max() - p.min()) + 1
+    if span > 3_000_000_000:  # keys would overflow int64
+        return np.unique(p, axis=0)
+    key = np.sort((p[:, 0] - lo) * span + (p[:, 1] - lo))
+    key = key[np.r_[True, np.diff(key) != 0]]
+    return np.stack([key // span + lo, key % span + lo], axis=1)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -97,11 +105,14 @@ def pairs_for_sessions(catalog: pd.DataFrame, session_window: int = PairOptions.
         return _canonical([np.stack([ids[i], ids[j]], axis=1)])
     session = catalog["session"].to_numpy(np.int64)
     primary = catalog["is_primary"].to_numpy(bool).copy()
-    sessions = np.unique(session)
-    members = [ids[session == s] for s in sessions]
+    # one stable sort instead of a mask per session (that was O(N x sessions): 8 s at 100k photos)
+    order = np.argsort(session, kind="stable")
+    sessions, starts = np.unique(session[order], return_index=True)
+    members = np.split(ids[order], starts[1:])
+    is_prim = np.split(primary[order], starts[1:])
     prim_of = []
-    for r, s in enumerate(sessions):
-        p = ids[(session == s) & primary]
+    for r in range(len(sessions)):
+        p = members[r][is_prim[r]]
         prim_of.append(p if len(p) else members[r][:1])
     seconds = [np.setdiff1d(members[r], prim_of[r]) for r in range(len(sessions))]
     out: list[np.ndarray] = []
