@@ -28,6 +28,7 @@ from ptl_core.registration import (
     (lambda: GraphOptions(max_scale=1.0), "GraphOptions.max_scale"),
     (lambda: FeatureOptions(max_image_size=0), "FeatureOptions.max_image_size=0"),
     (lambda: RegistrationOptions(strategy="star"), "RegistrationOptions.strategy='star'"),
+    (lambda: RegistrationOptions(keep_within_px=-1), "RegistrationOptions.keep_within_px=-1"),
 ])
 def test_a_bad_value_fails_when_the_options_are_made(make, option):
     with pytest.raises(ValueError, match=option.replace("(", r"\(")):
@@ -62,3 +63,15 @@ def test_rotation_model_gets_the_shared_refinement_settings(monkeypatch):
     assert (got.first_loss, got.loss, got.max_rounds, got.tol, got.f_scale) == ("huber", "arctan", 2, 1e-8, 0.5)
     assert got.shared_focal  # one image size: one focal length
     assert got.max_nfev == RotationRefineOptions.max_nfev  # each model keeps its own evaluation budget
+
+
+def test_keep_within_reaches_the_options_and_rejects_negatives(capsys):
+    from ptl_core.cli import build_parser
+    from ptl_core.commands.register import options_from_args
+
+    args = build_parser().parse_args(["register", "proj", "--keep-within", "0.5"])
+    assert options_from_args(args).keep_within_px == 0.5
+    assert options_from_args(build_parser().parse_args(["register", "proj"])).keep_within_px == 0.05
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["run", "a", "b", "--keep-within", "-1"])
+    assert "--keep-within" in capsys.readouterr().err
