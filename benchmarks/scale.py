@@ -393,7 +393,7 @@ def pair_scaling(res: dict, sizes=PAIR_SIZES) -> dict:
             "sizes": rows, "machine": machine_info()}
 
 
-def keep_sweep(n: int, work: Path, tolerances=(0.05, 0.25, 1.0)) -> dict:
+def keep_sweep(n: int, work: Path, tolerances=(0.05, 0.25, 1.0, 2.0)) -> dict:
     """The re-run's ``keep_within_px`` against what it stitches again, on the size-``n`` project of a finished run.
 
     The project without its last session is registered and stitched (its matches are all in ``colmap.db``
