@@ -457,8 +457,9 @@ def main() -> None:
     args = ap.parse_args()
     if args.keep_sweep is not None:
         print(f"\n=== keep_within_px sweep at N ~ {args.keep_sweep}")
-        write_results(OUT, {"keep_sweep": {str(args.keep_sweep): keep_sweep(args.keep_sweep, args.work)}},
-                      merge=True)
+        sweep = keep_sweep(args.keep_sweep, args.work)
+        sweeps = {**read_results(OUT).get("keep_sweep", {}), str(args.keep_sweep): sweep}  # other sizes stay
+        write_results(OUT, {"keep_sweep": sweeps}, merge=True)
         return
     sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
     try:
