@@ -2,6 +2,8 @@
 growth exponents over N, an incremental re-run, 1 vs 2 dask workers and a projection to 100k photos.
 
     PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --sizes 250,1000 [--workers-at 250] [--no-incremental]
+    PYTHONPATH=. python3 benchmarks/scale.py --pairs-only      # the pair-count pass alone, seconds
+    PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --keep-sweep 250   # after a run at 250: keep_within_px
 
 For each N the synthetic generator (preset ``scale``: the demo street at the paper's working size, 1024x768)
 writes about N photos (N / 3.5 sessions: a primary and 1-4 secondaries each). The last session is held back;
@@ -19,6 +21,10 @@ folder and ``ptl run`` again, timed, with a check that only its photos were extr
 them matched. With ``--workers-at N``: extraction plus matching of that project again from an empty database in
 one process, on 1 dask worker and on 2 (speed-up, overhead per task, bytes through the driver), and from those
 per-task costs a labelled projection for a 100k-photo project on a 16-node cluster.
+
+First, with no photos at all, a pass over synthetic catalogs of 250 to 100,000 photos times
+``pairs_for_sessions`` alone and records pairs per photo (``pair_scaling``), with the matching time those pairs
+would take at the largest measured run's seconds per pair: where the windows fill and pairs/photo saturates.
 
 Results merge into benchmarks/results/scale.json by N, so sizes can be run at different times; the growth
 exponent of each stage (least squares of log time on log N over every N in the file) is printed and written.
@@ -225,6 +231,7 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool) -> dict:
 
         db = project / "colmap.db"
         before_names, before_pairs = set(database_images(db)), tried_pairs(db)
+        panos = {f: f.stat().st_mtime_ns for f in (project / "panoramas").glob("session_*")}
         for name in new:
             shutil.copy2(held / name, photos / "images" / name)
         inc = run_measured(ptl("run", photos / "images", project, "--no-splat", "--quiet", "--weather-file",
@@ -240,11 +247,21 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool) -> dict:
         fresh = after_pairs - before_pairs
         only_new = all(i in new_cids or j in new_cids for i, j in fresh)
         inc.pop("report", None)
+        # panoramas written again (their files' mtimes changed) and the re-run line of the register summary
+        rewritten = sorted(f.name for f, t in panos.items() if not f.exists() or f.stat().st_mtime_ns != t)
+        pano_table = Project(project).read("panoramas")
+        rerun = [ln for ln in (project / "graph" / "summary.txt").read_text().splitlines()
+                 if ln.startswith(("re-run:", "pairs:"))]
         res["incremental"] = {**inc, "new_photos": len(new), "extracted": len(added),
                               "extracted_only_new": {n.split(".")[0] for n in added} == {str(i) for i in new_ids},
-                              "pairs_matched": len(fresh), "matched_only_pairs_with_new": bool(only_new)}
+                              "pairs_matched": len(fresh), "matched_only_pairs_with_new": bool(only_new),
+                              "sessions_before": len(panos) // 2, "panorama_files_rewritten": rewritten,
+                              "sessions_restitched": len({f.split("_")[1].split(".")[0] for f in rewritten}),
+                              "sessions_in_table": len(pano_table), "register_summary": rerun}
         print(f"  incremental (+{len(new)} photos, ptl run): {inc['seconds']:.1f} s, extracted {len(added)}, "
-              f"matched {len(fresh)} pairs, only new: {res['incremental']['extracted_only_new']} / {only_new}")
+              f"matched {len(fresh)} pairs, only new: {res['incremental']['extracted_only_new']} / {only_new}; "
+              f"re-stitched {res['incremental']['sessions_restitched']} of {len(pano_table)} sessions; "
+              + "; ".join(rerun))
     return res
 
 
@@ -327,6 +344,104 @@ def growth(res: dict) -> dict:
     return out
 
 
+PAIR_SIZES = (250, 1000, 2500, 10_000, 100_000)
+
+
+def synthetic_catalog(n: int, seed: int = 0):
+    """About ``n`` photos in sessions as ``ptl synth`` makes them: a primary and 1-4 secondaries (uniform)."""
+    import pandas as pd
+
+    rng = np.random.default_rng(seed)
+    sizes = 1 + rng.integers(1, 5, size=int(n / 3.0) + 10)
+    sizes = sizes[:int(np.searchsorted(np.cumsum(sizes), n)) + 1]
+    session = np.repeat(np.arange(len(sizes)), sizes)
+    first = np.r_[True, session[1:] != session[:-1]]
+    return pd.DataFrame({"image_id": np.arange(len(session)), "session": session, "is_primary": first})
+
+
+def pair_scaling(res: dict, sizes=PAIR_SIZES) -> dict:
+    """``pairs_for_sessions`` alone (default settings) on synthetic catalogs of ``sizes`` photos: pairs per photo
+    and seconds, and matching time projected from the largest measured run's seconds per matched pair."""
+    from ptl_core.registration import PairOptions
+    from ptl_core.registration.pairs import pairs_for_sessions
+
+    po = PairOptions()
+    measured = sorted((v["photos"], v) for k, v in res.items() if k.isdigit())
+    per_pair = None
+    if measured:
+        n_m, v = measured[-1]
+        per_pair = v["stages"]["matching"]["seconds"] / max(1, v["pairs_selected"])
+    rows = {}
+    for n in sizes:
+        cat = synthetic_catalog(n)
+        t = time.perf_counter()
+        pairs = pairs_for_sessions(cat, po.session_window, po.secondary_window, po.global_primaries)
+        secs = time.perf_counter() - t
+        row = {"photos": len(cat), "sessions": int(cat["session"].nunique()), "pairs": len(pairs),
+               "pairs_per_photo": len(pairs) / len(cat), "pairs_seconds": secs}
+        if per_pair is not None:
+            row["matching_seconds_projected"] = len(pairs) * per_pair
+        rows[str(n)] = row
+        print(f"  {len(cat):>7} photos {row['sessions']:>6} sessions: {len(pairs):>9} pairs, "
+              f"{row['pairs_per_photo']:6.2f} pairs/photo, selection {secs:7.2f} s"
+              + (f", matching ~{row['matching_seconds_projected'] / 3600:7.2f} h" if per_pair else ""))
+    return {"label": "pair selection alone on synthetic catalogs (1 + U{1..4} photos a session, default "
+                     "PairOptions); matching time projected, not run",
+            "settings": {"session_window": po.session_window, "secondary_window": po.secondary_window,
+                         "global_primaries": po.global_primaries},
+            "matching_s_per_pair_used": per_pair, "from_n": measured[-1][0] if measured else None,
+            "sizes": rows, "machine": machine_info()}
+
+
+def keep_sweep(n: int, work: Path, tolerances=(0.05, 0.25, 1.0, 2.0)) -> dict:
+    """The re-run's ``keep_within_px`` against what it stitches again, on the size-``n`` project of a finished run.
+
+    The project without its last session is registered and stitched (its matches are all in ``colmap.db``
+    already, so registration times here are the graph and the solve only); then, per tolerance, a copy gets the
+    last session back and is registered and stitched again: images kept and moved, sessions stitched again.
+    """
+    from ptl_core.project import Project
+    from ptl_core.registration import RegistrationOptions, register
+    from ptl_core.stitch import Stitcher
+
+    src = work / f"n{n}" / "project"
+    base = work / f"n{n}" / "keep_sweep"
+    shutil.rmtree(base, ignore_errors=True)
+    skip = shutil.ignore_patterns("panoramas", "panoramas.parquet", "registration.parquet", "timelapse.mp4",
+                                  "splat", "thumbnails", "pairs.json")
+    old = base / "old"
+    shutil.copytree(src, old, ignore=skip)
+    p = Project(old)
+    full = p.read("catalog")
+    last = full["session"].max()
+    p.write("catalog", full[full["session"] < last])
+    register(p, RegistrationOptions())
+    Stitcher().run(p, progress=False)
+    out: dict = {"label": f"re-run with the last session added back, by keep_within_px (N={n}; matches already "
+                          "in the database)", "photos_added": int((full["session"] == last).sum())}
+    for tol in tolerances:
+        d = base / f"keep_{tol:g}"
+        shutil.copytree(old, d, symlinks=True)
+        q = Project(d)
+        q.write("catalog", full)
+        t = time.perf_counter()
+        r = register(q, RegistrationOptions(keep_within_px=tol))
+        reg_s = time.perf_counter() - t
+        st = Stitcher().run(q, progress=False)
+        c = r.counts
+        out[f"{tol:g}"] = {"register_s": reg_s, "solve_s": r.timings["solve"], "kept": c["kept_from_before"],
+                           "moved": c["moved_since_before"], "largest_move_px": c["largest_move_px"],
+                           "sessions_restitched": len(st.stitched), "sessions_up_to_date": len(st.up_to_date),
+                           "stitch_s": st.seconds, "load_average": os.getloadavg()[0]}
+        print(f"  keep_within {tol:g} px: kept {c['kept_from_before']}, moved {c['moved_since_before']} (largest "
+              f"{c['largest_move_px']:.3f} px); stitched {len(st.stitched)} sessions again, "
+              f"{len(st.up_to_date)} up to date; register {reg_s:.1f} s, stitch {st.seconds:.1f} s")
+        shutil.rmtree(d)
+    shutil.rmtree(base)
+    out["machine"] = machine_info()
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default="250,1000", help="photo counts, e.g. 250,1000,2500,10000")
@@ -335,7 +450,17 @@ def main() -> None:
                     help="also compare 1 and 2 dask workers at this N (one of --sizes)")
     ap.add_argument("--no-incremental", action="store_true")
     ap.add_argument("--no-splat", action="store_true")
+    ap.add_argument("--pairs-only", action="store_true",
+                    help="only the pair-count pass (pairs_for_sessions on synthetic catalogs, no photos)")
+    ap.add_argument("--keep-sweep", type=int, default=None, metavar="N",
+                    help="only the keep_within_px sweep on the finished size-N project under --work")
     args = ap.parse_args()
+    if args.keep_sweep is not None:
+        print(f"\n=== keep_within_px sweep at N ~ {args.keep_sweep}")
+        sweep = keep_sweep(args.keep_sweep, args.work)
+        sweeps = {**read_results(OUT).get("keep_sweep", {}), str(args.keep_sweep): sweep}  # other sizes stay
+        write_results(OUT, {"keep_sweep": sweeps}, merge=True)
+        return
     sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
     try:
         import torch  # noqa: F401
@@ -344,6 +469,11 @@ def main() -> None:
         splat = False
     old = read_results(OUT)
     res = {k: v for k, v in old.get("sizes", {}).items()}
+    print("\n=== pair selection alone (synthetic catalogs)")
+    old["pair_scaling"] = pair_scaling(res)
+    write_results(OUT, old)
+    if args.pairs_only:
+        return
     for n in sizes:
         t0 = time.perf_counter()
         res[str(n)] = one_size(n, args.work, not args.no_incremental, splat)
