@@ -30,7 +30,9 @@ The image (paper eq. 6)::
 Where the data has no cloud cover (no weather record), training can learn one per capture instead
 (``ModelConfig.latent_labels``, ``SplatModel.latent_values``; beyond the paper, after NeRF in the Wild's
 appearance codes): a render whose cloud cover is unknown (NaN) is the mean of renders over the captures'
-learned values, the expected image over the weather seen, instead of one capture's weather.
+learned values, the expected image over the weather seen, instead of one capture's weather; over the
+weather of its season where the training captures say the weather follows the season
+(``seasonal_width``, chosen by leave-one-out on their learned values).
 
 ``g_i(x)`` is the image-space Gaussian cut at 3 sigma (``ptl_core.splat.raster``). Everything is linear light on
 the canvas; pixel coordinates follow OpenCV (pixel centres at integers) at the canvas's own size.
@@ -41,6 +43,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -232,6 +235,27 @@ class ModelConfig:
     latent_labels: tuple[str, ...] = ()
     # How many of the training captures' latent values a render with the latent unknown averages over.
     latent_samples: int = 16
+    # Width in t of the season the latent's distribution is taken over at render time (weather depends on
+    # the season); None: every capture's value alike. Chosen by training (``seasonal_width``).
+    latent_season_width: float | None = None
+
+
+def seasonal_width(t: np.ndarray, z: np.ndarray, widths: tuple = (0.05, 0.1, 0.2, 0.4),
+                   bandwidth: float = 0.1) -> float | None:
+    """The width in t of the season whose captures best predict each capture's latent value ``z`` (leave
+    one out, log-likelihood of a Gaussian kernel density of bandwidth ``bandwidth``), or None where every
+    capture alike predicts best. Training data only: no held-out capture is needed."""
+    t, z = np.asarray(t, np.float64), np.asarray(z, np.float64).reshape(len(t), -1)
+    density = np.exp(-0.5 * ((z[:, None, :] - z[None, :, :]) ** 2).sum(-1) / bandwidth ** 2)
+    best, best_ll = None, -np.inf
+    for width in (None, *widths):  # None first: ties keep the plain marginal
+        w = np.ones((len(t), len(t))) if width is None else np.exp(-0.5 * ((t[:, None] - t[None, :]) / width) ** 2)
+        np.fill_diagonal(w, 0.0)
+        p = (w * density).sum(1) / np.maximum(w.sum(1), 1e-300)
+        ll = float(np.log(np.maximum(p, 1e-300)).sum())
+        if ll > best_ll + 1e-9:
+            best, best_ll = width, ll
+    return best
 
 
 def _label_features(labels: torch.Tensor, periodic: torch.Tensor) -> torch.Tensor:
@@ -272,6 +296,8 @@ class SplatModel(nn.Module):
         # without latent labels, so models saved before them load unchanged.
         self.latent_raw = (nn.Parameter(torch.zeros(config.n_images, len(self.latent_dims))) if self.latent_dims
                            else None)
+        if self.latent_dims:  # the training captures' t, for the seasonal marginal
+            self.register_buffer("latent_t", torch.zeros(config.n_images))
 
     @property
     def canvas_size(self) -> tuple[int, int]:
@@ -303,12 +329,20 @@ class SplatModel(nn.Module):
         """
         return torch.sigmoid(self.latent_raw)
 
-    def _latent_support(self) -> torch.Tensor:
-        """At most ``latent_samples`` rows of ``latent_values``, spread over their order (a marginal)."""
+    def _latent_support(self, t: float | None = None) -> torch.Tensor:
+        """At most ``latent_samples`` rows of ``latent_values`` at evenly spaced quantiles of their
+        distribution: every capture alike, or (``latent_season_width`` and ``t`` given) weighted by a
+        Gaussian in t around ``t``, the weather of that season."""
         values = self.latent_values().detach()
         k = min(self.config.latent_samples, len(values))
         order = torch.argsort(values[:, 0])
-        return values[order[((torch.arange(k) + 0.5) * len(values) / k).long()]]
+        width = self.config.latent_season_width
+        if width is None or t is None:
+            return values[order[((torch.arange(k) + 0.5) * len(values) / k).long()]]
+        w = torch.exp(-0.5 * ((self.latent_t.cpu() - t) / width) ** 2)[order]
+        cum = torch.cumsum(w, 0) / w.sum().clamp(min=1e-12)
+        at = torch.searchsorted(cum, (torch.arange(k, dtype=cum.dtype) + 0.5) / k).clamp(max=len(values) - 1)
+        return values[order[at]]
 
     def render(self, reflectance_labels, shading_labels, long_side: int | None = None,
                image_index: int | None = None, min_weight: float = 0.0,
@@ -338,7 +372,7 @@ class SplatModel(nn.Module):
         unknown = [d for d in self.latent_dims if torch.isnan(ls[d])]
         if unknown:
             renders = []
-            for row in self._latent_support().to(dev):
+            for row in self._latent_support(float(lr[0])).to(dev):  # reflectance label 0 is t
                 filled = ls.clone()
                 filled[self.latent_dims] = torch.where(torch.isnan(ls[self.latent_dims]), row, ls[self.latent_dims])
                 renders.append(self.render(lr, filled, long_side, image_index, min_weight, method, reflectance_rate))

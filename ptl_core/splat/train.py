@@ -62,7 +62,9 @@ The pipeline (``fit``; options in ``ptl_core.splat.options``):
    the captures ranked by the spread of their log luminance), trained with the rest at ``latent_lr``. The
    day's weather (haze, cloud shadows, a wet square) then has a label to go to instead of smearing into
    what t and the sun predict, and a held-out render, whose weather nobody knows, averages over the
-   learned values (``SplatModel.render``). ``benchmarks/splat_real.py`` measures it on real webcams.
+   learned values (``SplatModel.render``), weighted by closeness in t where leave-one-out on the training
+   captures finds that the season predicts them (``seasonal_width``). ``benchmarks/splat_real.py``
+   measures it on real webcams.
 3. The first ``coarse_fraction`` of the steps run at half resolution (coarse-to-fine).
 4. Densification (``ptl_core.splat.densify.DensifyStrategy``): every ``densify.every`` steps until
    ``densify.until``, Gaussians whose contribution is negligible at every training label vector are pruned;
@@ -98,7 +100,7 @@ from ptl_core.splat.data import (
     with_estimated_cloud_cover,
 )
 from ptl_core.splat.densify import DensifyStrategy
-from ptl_core.splat.model import ModelConfig, SplatModel, model_from_payload, model_payload
+from ptl_core.splat.model import ModelConfig, SplatModel, model_from_payload, model_payload, seasonal_width
 from ptl_core.splat.options import DensifyOptions, ModelOptions, OptimOptions, PriorOptions, TrainOptions
 
 __all__ = ["DensifyOptions", "ModelOptions", "OptimOptions", "PriorOptions", "TrainOptions", "TrainReport",
@@ -314,6 +316,7 @@ def initialise(data: TrainingSet, options: TrainOptions, images: np.ndarray, mas
         if model.latent_dims:
             start = np.clip(s_labels[:, model.latent_dims], 0.02, 0.98)
             model.latent_raw.copy_(torch.from_numpy(np.log(start / (1 - start)).astype(np.float32)))
+            model.latent_t.copy_(torch.from_numpy(r_labels[:, 0].astype(np.float32)))
         for gset, n, share, labels in ((model.reflectance, n_r, mo.reflectance_uniform_share, r_labels),
                                        (model.shading, n_s, mo.shading_uniform_share, s_labels)):
             prob = covered * (share + (1 - share) * change)
@@ -608,6 +611,9 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
     report.steps_per_second = done / elapsed if elapsed > 0 else float("nan")
     report.final_loss = loss_value
     report.n_reflectance, report.n_shading = model.reflectance.count, model.shading.count
+    if model.latent_dims:  # the season a held-out render's latent is averaged over (training data only)
+        model.config.latent_season_width = seasonal_width(data.reflectance_labels[:, 0],
+                                                          model.latent_values().detach().cpu().numpy())
     model.report = report
     model.train_options = options.flat()
     return model

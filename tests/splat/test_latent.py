@@ -78,13 +78,13 @@ def test_a_render_without_the_latent_averages_over_the_learned_values(latent_fit
     s = normalise_labels(row, model.shading.spec.names)[0]
     renders = []
     with torch.no_grad():
-        for z in model._latent_support()[:, 0].tolist():
+        for z in model._latent_support(float(r[0]))[:, 0].tolist():  # the season of the render's t
             s[-1] = z
             renders.append(model.render(r, s, long_side=32)["image"].permute(1, 2, 0).numpy())
     np.testing.assert_allclose(marginal, np.mean(renders, 0), atol=1e-6)
     assert np.abs(renders[0] - renders[-1]).max() > 1e-4  # the latent changes the render
     # a given cloud cover is used as it is
-    known = te.labels.iloc[[0]].assign(cloud_cover=100.0 * float(model._latent_support()[0, 0]))
+    known = te.labels.iloc[[0]].assign(cloud_cover=100.0 * float(model._latent_support(float(r[0]))[0, 0]))
     with torch.no_grad():
         out = model.render(r, normalise_labels(known, model.shading.spec.names)[0], long_side=32)["image"]
     np.testing.assert_allclose(out.permute(1, 2, 0).numpy(), renders[0], atol=1e-6)
@@ -116,3 +116,33 @@ def test_latent_model_saves_loads_and_exports(latent_fit, tmp_path):
         ref = model.render(normalise_labels(row, model.reflectance.spec.names)[0],
                            normalise_labels(row, model.shading.spec.names)[0])["image"].numpy()
     np.testing.assert_allclose(img, ref, atol=2e-3)
+
+
+def test_the_season_of_the_latent_is_chosen_on_the_training_captures():
+    from ptl_core.splat.model import seasonal_width
+
+    t = np.linspace(0, 1, 40)
+    seasonal = np.where((t > 0.3) & (t < 0.7), 0.9, 0.1)  # a cloudy season in the middle of the year
+    assert seasonal_width(t, seasonal) is not None and seasonal_width(t, seasonal) <= 0.2
+    alike = np.random.default_rng(0).uniform(size=40)  # weather unrelated to the season: no narrow season
+    assert seasonal_width(t, alike) in (None, 0.4)
+    assert seasonal_width(t, np.full(40, 0.5)) is None  # a tie keeps every capture alike
+
+
+def test_a_seasonal_marginal_weights_the_captures_near_the_render_time(latent_fit):
+    model, tr, te = latent_fit
+    assert model.latent_t.shape == (len(tr),)
+    np.testing.assert_allclose(model.latent_t.numpy(), tr.reflectance_labels[:, 0], atol=1e-6)
+    width = model.config.latent_season_width
+    try:
+        model.config.latent_season_width = None
+        plain = model._latent_support(0.0)
+        model.config.latent_season_width = 0.05
+        early, late = model._latent_support(0.0)[:, 0], model._latent_support(1.0)[:, 0]
+    finally:
+        model.config.latent_season_width = width
+    z, t = model.latent_values().detach()[:, 0], model.latent_t
+    # the support at t = 0 comes from the earliest captures' values, at t = 1 from the latest
+    assert set(early.tolist()) <= set(z[t < 0.35].tolist())
+    assert set(late.tolist()) <= set(z[t > 0.65].tolist())
+    assert len(plain) == min(model.config.latent_samples, len(tr))
