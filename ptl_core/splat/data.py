@@ -153,6 +153,25 @@ def _check_labels(labels: pd.DataFrame, shading_names: Sequence[str], source: st
     return labels, tuple(names), notes
 
 
+def daylight_at_night(data: TrainingSet, below: float = -6.0, ratio: float = 0.4) -> list[int]:
+    """Sessions whose capture time puts the sun below ``below`` degrees (night, past civil twilight) but
+    whose median brightness is at least ``ratio`` times the median of the captures with the sun above 10
+    degrees: daylight under a wrong time stamp (a camera clock in another zone, a webcam archive's times).
+    Night photos are far darker than that, street lights and all. Empty where there is no sun label or no
+    daytime capture to compare with."""
+    if "sun_altitude" not in data.labels:
+        return []
+    alt = data.labels["sun_altitude"].to_numpy(dtype=np.float64)
+    day = alt > 10
+    if not day.any():
+        return []
+    bright = np.array([np.median(im.mean(-1)[m]) if m.any() else 0.0
+                       for im, m in zip(data.images, data.masks, strict=True)])
+    reference = float(np.median(bright[day]))
+    lit = (alt < below) & (bright >= ratio * reference)
+    return sorted(int(s) for s in data.labels["session"].to_numpy()[lit])
+
+
 def estimated_cloud_cover(images: np.ndarray, masks: np.ndarray) -> np.ndarray:
     """An overcast index per capture, in percent: 100 for the flattest capture, 0 for the most contrasted.
 
@@ -263,6 +282,13 @@ def load_project(project: Project | str, long_side: int | None = 256, min_images
     table, shading_names, notes = _check_labels(table, SHADING_LABELS, str(project.path("labels")))
     data = TrainingSet(np.stack(images), np.stack(masks), table, REFLECTANCE_LABELS, shading_names,
                        canvas_size=canvas, skipped=skipped + notes)
+    lit = daylight_at_night(data)
+    if lit:
+        note = (f"{project.path('labels')}: sessions {lit} look like daylight but their capture times put the "
+                "sun more than 6 degrees below the horizon; their times (or time zone) are probably wrong, and "
+                "so are their sun labels")
+        log.warning(note)
+        data.skipped.append(note)
     if not np.isfinite(data.images).all():
         raise SplatDataError(f"{project.path('panoramas')}: NaN or infinite pixel values")
     return data

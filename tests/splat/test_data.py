@@ -24,3 +24,20 @@ def test_street_truth_counts_cast_shadows_not_surfaces_the_sun_never_reaches(tmp
         i = np.nonzero(shadow[:, y, x])[0][0]
         assert shad[:, y, x].max() >= 2 * shad[i, y, x]
 
+
+
+def test_daylight_under_a_night_time_stamp_is_named():
+    """A capture stamped with the sun well below the horizon but as bright as the day ones has a wrong
+    time (or time zone): its sun labels are wrong too, and the training set says which sessions."""
+    import pandas as pd
+
+    from ptl_core.splat.data import TrainingSet, daylight_at_night
+
+    levels = [0.30, 0.34, 0.02, 0.28]  # two days, a real night (street lights), daylight stamped at night
+    images = np.stack([np.full((6, 8, 3), v, np.float32) for v in levels])
+    labels = pd.DataFrame({"session": [10, 11, 12, 13], "t": [0.0, 0.3, 0.6, 1.0],
+                           "sun_azimuth": [150.0, 200.0, 20.0, 340.0], "sun_altitude": [35.0, 40.0, -20.0, -30.0]})
+    data = TrainingSet(images, np.ones((4, 6, 8), bool), labels)
+    assert daylight_at_night(data) == [13]
+    assert daylight_at_night(TrainingSet(images, np.ones((4, 6, 8), bool), labels.drop(columns=["sun_altitude"]),
+                                         shading_names=("t",))) == []
