@@ -155,8 +155,8 @@ def _normalised(model, row: pd.DataFrame, which: str) -> np.ndarray:
         row = with_unknown_latents(model, row)  # NaN there: the render averages over the learned values
     vals = normalise_labels(row, spec.names)[0]
     latent = set(model.config.latent_labels) if which == "shading" else set()
-    if not all(np.isfinite(v) or n in latent for n, v in zip(spec.names, vals, strict=True)):
-        bad = [n for n, v in zip(spec.names, vals, strict=True) if not np.isfinite(v) and n not in latent]
+    bad = [n for n, v in zip(spec.names, vals, strict=True) if not np.isfinite(v) and n not in latent]
+    if bad:
         raise ValueError(f"session {int(row['session'].iloc[0])}: labels {bad} are missing")
     return vals
 

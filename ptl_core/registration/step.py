@@ -28,6 +28,7 @@ exactly, so ``ptl stitch`` finds its session up to date.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import time
@@ -38,7 +39,7 @@ import numpy as np
 import pandas as pd
 
 from ..distributed import Distributed
-from ..homography import H_COLS
+from ..homography import H_COLS, corner_distance
 from ..options import require
 from ..project import (
     Project,
@@ -50,7 +51,14 @@ from ..project import (
     writes_project,
 )
 from .bundle import RotationRefineOptions, RotationRefineReport, refine_rotations
-from .database import keypoint_counts, read_inlier_points, read_pair_geometries, set_aside_corrupt_database
+from .database import (
+    database_images,
+    keypoint_counts,
+    read_inlier_points,
+    read_pair_geometries,
+    set_aside_corrupt_database,
+    tried_pairs,
+)
 from .features import FeatureOptions, MatchOptions, colmap_names, extract_features, match_pairs
 from .graph import (
     AlignmentGraph,
@@ -226,8 +234,6 @@ def previous_run(project: Project, options: RegistrationOptions, cat: pd.DataFra
 
     Anything missing or unreadable counts as no earlier run: the run then does everything, as a first one.
     """
-    import json
-
     matched: set[int] = set()
     state = project.graph_dir / PAIRS_STATE
     try:
@@ -496,8 +502,6 @@ def _refine_rotations(start: dict[int, np.ndarray], reference: int, sizes: dict[
 
 def _tried(project: Project, names: pd.Series, pairs: np.ndarray) -> np.ndarray:
     """Which image_id ``pairs`` already have a match entry in the database."""
-    from .database import database_images, tried_pairs
-
     cid = database_images(project.colmap_db)
     done = tried_pairs(project.colmap_db)
     out = np.zeros(len(pairs), bool)
@@ -508,8 +512,6 @@ def _tried(project: Project, names: pd.Series, pairs: np.ndarray) -> np.ndarray:
 
 
 def _pairs_state(options: RegistrationOptions, work_ok: pd.DataFrame) -> str:
-    import json
-
     return json.dumps({"settings": _pair_settings(options),
                        "image_ids": sorted(int(i) for i in work_ok["image_id"])}) + "\n"
 
@@ -520,8 +522,6 @@ def _keep_earlier(cat: pd.DataFrame, graph: AlignmentGraph, tree: TreeResult, be
     one exactly (in ``tree.H``); counts for the summary, or {} on a first run / a changed reference."""
     if not before.homographies or before.reference != tree.reference:
         return {}
-    from ..homography import corner_distance
-
     sizes = cat.set_index("image_id")[["width", "height"]].astype(float)
     kept = moved = new = 0
     largest = 0.0

@@ -153,6 +153,12 @@ def _check_labels(labels: pd.DataFrame, shading_names: Sequence[str], source: st
     return labels, tuple(names), notes
 
 
+def median_brightness(images: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    """Per capture, the median over covered pixels of the channel mean (1 where nothing is covered)."""
+    out = [np.median(im.mean(-1)[mk]) if mk.any() else 1.0 for im, mk in zip(images, masks, strict=True)]
+    return np.maximum(np.asarray(out, dtype=np.float32), 1e-6)
+
+
 def daylight_at_night(data: TrainingSet, below: float = -6.0, ratio: float = 0.4) -> list[int]:
     """Sessions whose capture time puts the sun below ``below`` degrees (night, past civil twilight) but
     whose median brightness is at least ``ratio`` times the median of the captures with the sun above 10
@@ -165,8 +171,7 @@ def daylight_at_night(data: TrainingSet, below: float = -6.0, ratio: float = 0.4
     day = alt > 10
     if not day.any():
         return []
-    bright = np.array([np.median(im.mean(-1)[m]) if m.any() else 0.0
-                       for im, m in zip(data.images, data.masks, strict=True)])
+    bright = np.where(data.masks.any(axis=(1, 2)), median_brightness(data.images, data.masks), 0.0)
     reference = float(np.median(bright[day]))
     lit = (alt < below) & (bright >= ratio * reference)
     return sorted(int(s) for s in data.labels["session"].to_numpy()[lit])

@@ -97,6 +97,7 @@ from ptl_core.splat.data import (
     TrainingSet,
     check_reflectance_labels,
     label_spec,
+    median_brightness,
     with_estimated_cloud_cover,
 )
 from ptl_core.splat.densify import DensifyStrategy
@@ -181,12 +182,6 @@ def label_noise_std(labels: np.ndarray, periodic: np.ndarray, factor: float, k: 
     return (factor * near.mean(1)).astype(np.float32)
 
 
-def _median_brightness(images: np.ndarray, masks: np.ndarray) -> np.ndarray:
-    """Per capture, the median over covered pixels of the channel mean (1 where nothing is covered)."""
-    out = [np.median(im.mean(-1)[mk]) if mk.any() else 1.0 for im, mk in zip(images, masks, strict=True)]
-    return np.maximum(np.asarray(out, dtype=np.float32), 1e-6)
-
-
 def _masked_percentile(vals: np.ndarray, valid: np.ndarray, percentile: float) -> np.ndarray:
     """Percentile along axis 0 over the entries where ``valid`` (linear interpolation, as numpy's default);
     NaN where none is valid. ``vals`` (k, n, c), ``valid`` (k, n)."""
@@ -223,7 +218,7 @@ def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, 
     lies on a pixel in most captures, where Weiss's median keeps it.
     """
     m, h, w = masks.shape
-    bright = _median_brightness(images, masks)
+    bright = median_brightness(images, masks)
     level = float(np.median(bright))
     flat = (images / bright[:, None, None, None]).reshape(m, h * w, 3)
     seen = masks.reshape(m, h * w)
