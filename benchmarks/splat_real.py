@@ -1,6 +1,7 @@
 """Time splatting on real light: held-out frames of two real webcam time-lapses, model vs baselines vs oracle.
 
     PYTHONPATH=. python3 benchmarks/splat_real.py [--sets chamonix,mexico] [--variants defaults,...]
+    PYTHONPATH=. python3 benchmarks/splat_real.py --sets mexico --folds 8   # every frame held out once
 
 Data: ``../shared/data/webcam_timelapse/{chamonix,mexico}`` (40 frames each over months, UTC time in the file
 name, no cloud-cover record; see that folder's README). Each set goes through the normal pipeline into
@@ -16,7 +17,8 @@ labels and scored beside nearest-in-time, nearest-in-sun (nearest in the shading
 sun altitude), label-kNN, temporal low-pass, Weiss and the oracle (``evaluate.heldout_scores`` with
 ``extended=True``): PSNR, SSIM and LPIPS (stlpips, offline) on the pixels both cover, sRGB, after a
 per-channel gain fitted to each prediction (``gain=True``). ``--variants a,b`` runs only those and merges
-them into the results file's earlier runs.
+them into the results file's earlier runs. ``--folds 8`` repeats the defaults for each of the 8 offsets
+(every frame held out once, the first and last included) and records the means over all frames ("folds").
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from _common import REPO, RESULTS_DIR, machine_info, read_results, write_results
 from ptl_core.splat import train
 from ptl_core.splat.data import load_project
 from ptl_core.splat.evaluate import EXTENDED_METHODS, heldout_scores
+from ptl_core.splat.select import WEATHERLESS_CANDIDATES
 
 RESULTS = RESULTS_DIR / "splat_real.json"
 DATA = REPO.parent / "shared" / "data" / "webcam_timelapse"
@@ -46,6 +49,10 @@ CUDA_NOTE = "no GPU lent to this task (device status: not drawn)"
 # Option changes measured against the defaults (flat names, as ``TrainOptions.replace`` takes them).
 VARIANTS: dict[str, dict] = {
     "defaults": {},
+    # choose between ptl_core.splat.select's candidates on every 6th training session (about 3x the time)
+    "validation_choice": {"validation_every": 6},
+    # the "steady" candidate of ptl_core.splat.select, always
+    "steady": {**WEATHERLESS_CANDIDATES["steady"], "validation_every": 0},
     # shading without the latent cloud cover (the default until it was measured here)
     "no_latent": {"latent_cloud_cover": False},
     # the latent cloud cover left at its overcast-index estimate (not learned)
@@ -155,15 +162,60 @@ def run_set(name: str, variants: dict[str, dict], result: dict) -> None:
         out["runs"][label] = {"options_changed": change, "fit_seconds": round(fit_s, 1),
                               "steps_per_second": model.report.steps_per_second,
                               "load_average": os.getloadavg()[0],
-                              "gaussians": model.reflectance.count + model.shading.count, "heldout": scores}
+                              "gaussians": model.reflectance.count + model.shading.count,
+                              "selection": model.report.selection, "heldout": scores}
         print(_line(name, label, scores) + f"  (fit {fit_s:.0f} s)", flush=True)
         _save(result)
+
+
+def run_folds(name: str, folds: int, result: dict) -> None:
+    """Every one of the ``folds`` hold-out offsets (every ``folds``-th frame from offset 0, 1, ...) with the
+    defaults: each frame is scored once, the model and the baselines over all of them. Three to five held-out
+    frames per set move a method's mean by tenths of a dB; this says what holds over every frame."""
+    root, _ = build_project(name)
+    data = load_project(root)
+    twins = duplicate_frames(data)
+    if twins:
+        drop = sorted({s for a, b, _ in twins for s in (a, b)})
+        data = data.subset(np.nonzero(~np.isin(data.sessions, drop))[0])
+    sessions = np.sort(data.sessions)
+    per_method: dict[str, list[dict]] = {}
+    per_fold = []
+    for offset in range(folds):
+        held = sessions[offset::folds].tolist()
+        tr, te = data.split(held)
+        t0 = time.perf_counter()
+        model = train.fit(tr, train.TrainOptions())
+        scores = heldout_scores(model, tr, te, with_lpips=True, extended=True, gain=True, per_image=True)
+        for method in EXTENDED_METHODS:
+            if method in scores:
+                per_method.setdefault(method, []).extend(scores[method]["per_image"])
+        per_fold.append({"offset": offset, "heldout_sessions": held, "fit_seconds": round(time.perf_counter() - t0, 1),
+                         **{m: {k: scores[m][k] for k in ("psnr", "ssim", "lpips")} for m in EXTENDED_METHODS
+                            if m in scores}})
+        print(f"[{name}] fold {offset}: " + _line(name, "defaults", scores), flush=True)
+    mean = {m: {k: float(np.mean([r[k] for r in rows])) for k in ("psnr", "ssim", "lpips")}
+            for m, rows in per_method.items()}
+    baselines = [m for m in mean if m not in ("splat", "oracle")]
+    best = {k: (min if k == "lpips" else max)(mean[m][k] for m in baselines) for k in ("psnr", "ssim", "lpips")}
+    result[name] = {"runs": {}, "folds": {
+        "folds": folds, "frames_scored": len(per_method["splat"]), "options": "defaults", "mean": mean,
+        "best_baseline": best, "per_fold": per_fold,
+        "splat_ahead_of_every_baseline": {k: (mean["splat"][k] < best[k]) if k == "lpips" else
+                                          (mean["splat"][k] > best[k]) for k in best},
+        "splat_ahead_of_oracle_psnr": mean["splat"]["psnr"] > mean["oracle"]["psnr"]}}
+    print(f"[{name}] all {folds} folds, {len(per_method['splat'])} frames: " + " | ".join(
+        f"{m} {v['psnr']:.2f}/{v['ssim']:.3f}/{v['lpips']:.3f}" for m, v in mean.items()), flush=True)
+    _save(result)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sets", default="chamonix,mexico")
     ap.add_argument("--variants", default="defaults", help=f"comma-separated, of {list(VARIANTS)}")
+    ap.add_argument("--folds", type=int, default=0,
+                    help="instead: every hold-out offset of every N-th frame with the defaults (N = 8: each "
+                         "frame held out once), the means over all frames")
     args = ap.parse_args()
     unknown = [v for v in args.variants.split(",") if v not in VARIANTS]
     if unknown:
@@ -176,7 +228,10 @@ def main() -> None:
     for name in args.sets.split(","):
         if name not in PLACES:
             sys.exit(f"unknown set {name!r}; known: {list(PLACES)}")
-        run_set(name, variants, result)
+        if args.folds:
+            run_folds(name, args.folds, result)
+        else:
+            run_set(name, variants, result)
 
 
 if __name__ == "__main__":

@@ -88,6 +88,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--no-latent-cloud", action="store_true",
                    help="without a cloud-cover record, condition shading on the sun and time alone instead of "
                         "learning a cloud cover per capture (averaged over at render time)")
+    t.add_argument("--validation-every", type=int, default=TrainOptions.validation_every, metavar="N",
+                   help="without a cloud-cover record, hold back every N-th session to choose how far to trust "
+                        "the learned weather (ptl_core.splat.select; about 3x the training time); 0: no choice "
+                        f"({TrainOptions.validation_every}; see the README on real light before using it)")
     t.add_argument("--restart", action="store_true", help="ignore an existing checkpoint and start over")
     t.add_argument("--seed", type=int, default=TrainOptions.seed)
     t.add_argument("--threads", type=int, default=TrainOptions.threads,
@@ -189,7 +193,7 @@ def train_options(args):
 
     return TrainOptions(
         gaussians=args.gaussians, iterations=args.iterations, long_side=args.size, device=args.device,
-        seed=args.seed, threads=args.threads,
+        seed=args.seed, threads=args.threads, validation_every=args.validation_every,
         model=ModelOptions(full_covariance=not args.diagonal, moving_mean=args.moving_mean,
                            reflectance_labels=args.reflectance_labels, shading_channels=args.shading_channels,
                            latent_cloud_cover=not args.no_latent_cloud),
@@ -251,7 +255,7 @@ def run(args) -> int:
         print(f"wrote {args.out} ({args.part} like session {args.like})")
         return 0
     if args.splat_command == "relight":
-        from ptl_core.splat.relight import relight
+        from ptl_core.splat.relighting import relight
 
         img = relight(model, _normalised(model, _session_row(project, args.reflectance_like), "reflectance"),
                       _normalised(model, _session_row(project, args.shading_like), "shading"), args.size)
@@ -259,8 +263,7 @@ def run(args) -> int:
         print(f"wrote {args.out}")
         return 0
     if args.splat_command == "sweep":
-        # The module, not ``ptl_core.splat.relight`` (the package binds that name to the function).
-        from ptl_core.splat.relight import day_labels, render_sweep, write_video, year_labels
+        from ptl_core.splat.relighting import day_labels, render_sweep, write_video, year_labels
 
         cat = project.read("catalog")
         labels = project.read("labels")

@@ -5,7 +5,7 @@ additive rasterisers + dense reference; ``compiled``: the C++ one), ``data`` (tr
 a synthetic scene), ``options`` (``TrainOptions`` and its model / optimiser / prior / densification groups),
 ``train`` (initialisation, loss, the training loop, checkpoints), ``densify`` (pruning and splitting),
 ``step`` (training a project folder: ``train_project``), ``baselines`` (nearest/low-pass/label-NN
-reconstructions, Weiss intrinsic images), ``evaluate`` (held-out and intrinsic scores), ``relight``
+reconstructions, Weiss intrinsic images), ``evaluate`` (held-out and intrinsic scores), ``relighting``
 (relighting, day/year sweeps, video) and ``export`` (the browser format).
 
 Typical use::
@@ -32,7 +32,7 @@ _WHERE = {
     "SplatModel": "model", "load_model": "model", "save_model": "model",
     "DensifyOptions": "options", "ModelOptions": "options", "OptimOptions": "options", "PriorOptions": "options",
     "TrainOptions": "options",
-    "relight": "relight",
+    "relight": "relighting",
     "TrainResult": "step", "train_project": "step",
     "fit": "train",
 }
@@ -47,7 +47,7 @@ if TYPE_CHECKING:
     from ptl_core.splat.export import read_export, render_export, render_export_layers, write_export
     from ptl_core.splat.model import SplatModel, load_model, save_model
     from ptl_core.splat.options import DensifyOptions, ModelOptions, OptimOptions, PriorOptions, TrainOptions
-    from ptl_core.splat.relight import relight
+    from ptl_core.splat.relighting import relight
     from ptl_core.splat.step import TrainResult, train_project
     from ptl_core.splat.train import fit
 

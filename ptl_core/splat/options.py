@@ -228,6 +228,12 @@ class TrainOptions:
     # pass 2 on an idle machine. None: torch's default.
     threads: int | None = 1
     method: str = "auto"  # rasteriser: "auto" is the compiled one on CPU where it builds, else "windows"
+    # Where the weather is unknown (the latent cloud cover is learned), hold back every n-th training session
+    # to choose between ``ptl_core.splat.select.WEATHERLESS_CANDIDATES`` (each trained on the rest), then
+    # train the winner on every session: about 3x the training time. 0 (the default): the options as given.
+    # Off by default: with 4-6 validation frames (the real webcams' 24-35 training frames) it chose the
+    # setting that scored worse on the held-out frames on both sets (``benchmarks/splat_real.py``).
+    validation_every: int = 0
     model: ModelOptions = field(default_factory=ModelOptions)
     optim: OptimOptions = field(default_factory=OptimOptions)
     priors: PriorOptions = field(default_factory=PriorOptions)
@@ -238,6 +244,7 @@ class TrainOptions:
         _check(self.iterations >= 1, "iterations", ">= 1", self.iterations)
         _check(self.long_side >= 1, "long_side", ">= 1", self.long_side)
         _non_negative("checkpoint_every", self.checkpoint_every)
+        _non_negative("validation_every", self.validation_every)
         if self.threads is not None:
             _check(self.threads >= 1, "threads", ">= 1 or None", self.threads)
         _check(self.method in RASTERIZER_METHODS, "method", f"one of {RASTERIZER_METHODS}", self.method)

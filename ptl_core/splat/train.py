@@ -63,8 +63,10 @@ The pipeline (``fit``; options in ``ptl_core.splat.options``):
    day's weather (haze, cloud shadows, a wet square) then has a label to go to instead of smearing into
    what t and the sun predict, and a held-out render, whose weather nobody knows, averages over the
    learned values (``SplatModel.render``), weighted by closeness in t where leave-one-out on the training
-   captures finds that the season predicts them (``seasonal_width``). ``benchmarks/splat_real.py``
-   measures it on real webcams.
+   captures finds that the season predicts them (``seasonal_width``). How far to trust that learned
+   weather differs between scenes; with ``validation_every`` (off by default) ``fit`` first chooses between
+   candidate settings on every n-th training session (``ptl_core.splat.select``) and trains the winner on
+   all of them. ``benchmarks/splat_real.py`` measures it on real webcams.
 3. The first ``coarse_fraction`` of the steps run at half resolution (coarse-to-fine).
 4. Densification (``ptl_core.splat.densify.DensifyStrategy``): every ``densify.every`` steps until
    ``densify.until``, Gaussians whose contribution is negligible at every training label vector are pruned;
@@ -151,6 +153,8 @@ class TrainReport:
     n_shading: int = 0
     resumed_from: int | None = None
     losses: list = field(default_factory=list)
+    # The choice made on validation sessions (``ptl_core.splat.select.choose_options``); None: none made.
+    selection: dict | None = None
 
 
 def srgb_encode(x: torch.Tensor) -> torch.Tensor:
@@ -380,7 +384,7 @@ def _fingerprint(data: TrainingSet, options: TrainOptions) -> str:
     if options.priors.reflectance_prior_days is not None and data.capture_days is not None:
         h.update(data.capture_days.tobytes())
     opts = options.flat()  # the flat names: checkpoints from before the options were grouped still resume
-    for k in ("device", "checkpoint_every", "threads", "iterations", "method"):
+    for k in ("device", "checkpoint_every", "threads", "iterations", "method", "validation_every"):
         opts.pop(k)  # these may change between a run and its resume (the rasterisers agree to float tolerance)
     for k, default in _NEW_OPTION_DEFAULTS.items():
         if opts.get(k) == default:
@@ -505,8 +509,17 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
     r_names = reflectance_names_for(data, options.model.reflectance_labels)
     if r_names != data.reflectance_names:
         data = replace(data, reflectance_names=r_names)
-    latent = ()
+    latent, selection = (), None
     if options.model.latent_cloud_cover and "cloud_cover" not in data.shading_names:
+        if options.validation_every:  # how far to trust the learned weather: chosen on validation sessions
+            from ptl_core.splat.select import choose_options
+
+            chosen = choose_options(data, options, progress=progress)
+            if chosen is not None:
+                options, selection = chosen
+                log.info("chose %r on validation sessions %s (PSNR %s)", selection["chosen"],
+                         selection["validation_sessions"],
+                         {k: round(v, 2) for k, v in selection["psnr"].items()})
         data, latent = with_estimated_cloud_cover(data), ("cloud_cover",)
         log.info("no cloud cover recorded: learning one per capture (latent_cloud_cover)")
     if options.threads:
@@ -606,6 +619,7 @@ def fit(data: TrainingSet, options: TrainOptions | None = None, checkpoint: str 
     report.steps_per_second = done / elapsed if elapsed > 0 else float("nan")
     report.final_loss = loss_value
     report.n_reflectance, report.n_shading = model.reflectance.count, model.shading.count
+    report.selection = selection
     if model.latent_dims:  # the season a held-out render's latent is averaged over (training data only)
         model.config.latent_season_width = seasonal_width(data.reflectance_labels[:, 0],
                                                           model.latent_values().detach().cpu().numpy())

@@ -80,3 +80,18 @@ def test_save_load_round_trip(shadow_fit, tmp_path):
     with pytest.raises(ModelFileError, match="junk.pt"):
         load_model(tmp_path / "junk.pt")
 
+
+
+def test_package_relight_is_the_function_whatever_was_imported_first():
+    # A submodule named like a package attribute shadows it once imported; the sweep helpers live in
+    # ``relighting`` so ``from ptl_core.splat import relight`` stays the function.
+    import subprocess
+    import sys
+
+    code = ("import ptl_core.splat.relighting\n"
+            "from ptl_core.splat import relight\n"
+            "import ptl_core.splat as s\n"
+            "assert callable(relight) and relight.__module__ == 'ptl_core.splat.relighting', relight\n"
+            "assert s.relight is relight\n")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr

@@ -1,0 +1,91 @@
+"""Choosing training settings on validation sessions held back from the training set.
+
+Where no weather was recorded, time splatting learns a cloud cover per capture (``ModelOptions.
+latent_cloud_cover``). How far that learned weather should be trusted depends on the scene: on a mountain
+webcam whose snow comes and goes, learning it and letting reflectance follow the season wins; on a city
+webcam whose time stamps are wrong for a third of its frames (``ptl_core.splat.data.daylight_at_night``), a
+weather fixed at its overcast estimate with a steadier reflectance wins (``benchmarks/splat_real.py``).
+No single setting is best on both, so with ``TrainOptions.validation_every`` set (off by default) ``fit``
+chooses between ``WEATHERLESS_CANDIDATES`` where the latent is used: every ``TrainOptions.validation_every``-th training session is held back, each candidate is trained
+on the rest and scored on them (PSNR after a per-channel gain, the benchmark's first metric), and the
+winner is then trained on every session. Held-out sessions a caller scores later are never looked at.
+Measured on the two real webcams (24 and 35 training frames, so 4 and 6 validation frames), the choice went
+the wrong way on both: validation differences of a few tenths of a dB are below what the choice of frames
+moves, which is why it is not the default.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from ptl_core.splat.data import TrainingSet
+from ptl_core.splat.options import TrainOptions
+
+log = logging.getLogger(__name__)
+
+# label -> option changes (flat names) on top of the options given. "as given" first: ties keep it.
+WEATHERLESS_CANDIDATES: dict[str, dict] = {
+    "as given": {},
+    # the overcast index kept as estimated, reflectance held steadier over time, the worst-fitted 5 % of
+    # pixels (people, cars) out of the data term, and more Gaussians for a city's fine detail
+    "steady": {"latent_lr": 0.0, "reflectance_tv": 1.0, "trim_fraction": 0.05, "gaussians": 40000},
+}
+
+MIN_VALIDATION = 3  # fewer validation sessions than this: no choice, the options as given
+
+
+def validation_sessions(sessions: np.ndarray, every: int) -> list[int]:
+    """Every ``every``-th of the sorted ``sessions``, starting in the middle of the first stride (so the
+    first and last sessions, which bound the time range, stay in training)."""
+    ordered = np.sort(np.unique(np.asarray(sessions)))
+    return [int(s) for s in ordered[every // 2::every]] if every > 0 else []
+
+
+def validation_scores(model, validation: TrainingSet) -> list[float]:
+    """PSNR (dB, per-channel gain fitted) of ``model``'s render at each validation capture's labels, its
+    weather unknown (averaged over, as a held-out render's)."""
+    from ptl_core.splat.evaluate import _score, render_like
+
+    return [float(_score(render_like(model, validation, i)["image"], validation.images[i], validation.masks[i],
+                         True, False)["psnr"]) for i in range(len(validation))]
+
+
+def choose_options(data: TrainingSet, options: TrainOptions, candidates: dict[str, dict] | None = None,
+                   progress: bool = False) -> tuple[TrainOptions, dict] | None:
+    """The candidate options that render ``data``'s validation sessions best, and a record of the choice.
+
+    Parameters
+    ----------
+    data : TrainingSet
+        The training set (validation sessions are taken from it).
+    options : TrainOptions
+        The options given; each candidate changes some of them. ``options.validation_every`` sets the
+        validation sessions (``validation_sessions``).
+    candidates : dict, optional
+        Label -> flat option changes; ``WEATHERLESS_CANDIDATES`` by default.
+
+    Returns
+    -------
+    (options, record) or None
+        None where there are fewer than ``MIN_VALIDATION`` validation sessions or one candidate. ``record``
+        holds the validation sessions, each candidate's changes and mean PSNR, and the chosen label.
+    """
+    from ptl_core.splat.train import fit
+
+    candidates = WEATHERLESS_CANDIDATES if candidates is None else candidates
+    held = validation_sessions(data.sessions, options.validation_every)
+    if len(held) < MIN_VALIDATION or len(candidates) < 2:
+        return None
+    train, validation = data.split(held)
+    scores: dict[str, float] = {}
+    for label, change in candidates.items():
+        trial = options.replace(validation_every=0, checkpoint_every=0, **change)
+        model = fit(train, trial, progress=progress)
+        scores[label] = float(np.mean(validation_scores(model, validation)))
+        log.info("validation on sessions %s: %s %.2f dB", held, label, scores[label])
+    chosen = max(scores, key=lambda k: (scores[k], -list(candidates).index(k)))  # ties: the earlier one
+    record = {"validation_sessions": held, "candidates": {k: dict(v) for k, v in candidates.items()},
+              "psnr": scores, "chosen": chosen}
+    return options.replace(**candidates[chosen]), record
