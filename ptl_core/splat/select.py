@@ -1,17 +1,17 @@
 """Choosing training settings on validation sessions held back from the training set.
 
 Where no weather was recorded, time splatting learns a cloud cover per capture (``ModelOptions.
-latent_cloud_cover``). How far that learned weather should be trusted depends on the scene: on a mountain
-webcam whose snow comes and goes, learning it and letting reflectance follow the season wins; on a city
-webcam whose time stamps are wrong for a third of its frames (``ptl_core.splat.data.daylight_at_night``), a
-weather fixed at its overcast estimate with a steadier reflectance wins (``benchmarks/splat_real.py``).
-No single setting is best on both, so with ``TrainOptions.validation_every`` set (off by default) ``fit``
-chooses between ``WEATHERLESS_CANDIDATES`` where the latent is used: every ``TrainOptions.validation_every``-th training session is held back, each candidate is trained
-on the rest and scored on them (PSNR after a per-channel gain, the benchmark's first metric), and the
-winner is then trained on every session. Held-out sessions a caller scores later are never looked at.
-Measured on the two real webcams (24 and 35 training frames, so 4 and 6 validation frames), the choice went
-the wrong way on both: validation differences of a few tenths of a dB are below what the choice of frames
-moves, which is why it is not the default.
+latent_cloud_cover``). How far to trust that learned weather may differ between scenes: on the scored frames
+of ``benchmarks/splat_real.py``, learning it won on a mountain webcam whose snow comes and goes, while on a
+city webcam whose time stamps are wrong for a third of its frames (``ptl_core.splat.data.daylight_at_night``)
+the weather fixed at its overcast estimate, with a steadier reflectance, scored higher. With
+``TrainOptions.validation_every`` set (off by default), ``fit`` chooses between ``WEATHERLESS_CANDIDATES``
+where the latent is used: every n-th training session is held back, each candidate is trained on the rest
+and scored on them (PSNR after a per-channel gain, the benchmark's first metric), and the winner is then
+trained on every session. Held-out sessions a caller scores later are never looked at.
+
+Measured on those two webcams (4 and 6 validation frames), the choice went the wrong way on both: validation
+differences of a few tenths of a dB are below what the choice of frames moves, so it is not the default.
 """
 
 from __future__ import annotations
