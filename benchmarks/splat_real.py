@@ -52,7 +52,7 @@ VARIANTS: dict[str, dict] = {
     # choose between ptl_core.splat.select's candidates on every 6th training session (about 3x the time)
     "validation_choice": {"validation_every": 6},
     # the "steady" candidate of ptl_core.splat.select, always
-    "steady": {**WEATHERLESS_CANDIDATES["steady"], "validation_every": 0},
+    "steady": dict(WEATHERLESS_CANDIDATES["steady"]),
     # shading without the latent cloud cover (the default until it was measured here)
     "no_latent": {"latent_cloud_cover": False},
     # the latent cloud cover left at its overcast-index estimate (not learned)
@@ -128,8 +128,8 @@ def _save(result: dict) -> None:
     write_results(RESULTS, merged)
 
 
-def run_set(name: str, variants: dict[str, dict], result: dict) -> None:
-    """Train every variant on set ``name`` and score it; the results file is rewritten after each."""
+def frames_of(name: str):
+    """(project root, pipeline step seconds, training set, dropped twins) of set ``name``."""
     root, pipeline_seconds = build_project(name)
     data = load_project(root)
     twins = duplicate_frames(data)
@@ -139,6 +139,12 @@ def run_set(name: str, variants: dict[str, dict], result: dict) -> None:
         drop = sorted({s for a, b, _ in twins for s in (a, b)})
         print(f"[{name}] dropping sessions {drop}: near-identical pictures under different times {twins}")
         data = data.subset(np.nonzero(~np.isin(data.sessions, drop))[0])
+    return root, pipeline_seconds, data, twins
+
+
+def run_set(name: str, variants: dict[str, dict], result: dict) -> None:
+    """Train every variant on set ``name`` and score it; the results file is rewritten after each."""
+    root, pipeline_seconds, data, twins = frames_of(name)
     sessions = np.sort(data.sessions)
     held = sessions[HOLDOUT_OFFSET::HOLDOUT_EVERY].tolist()
     tr, te = data.split(held)
@@ -172,12 +178,7 @@ def run_folds(name: str, folds: int, result: dict) -> None:
     """Every one of the ``folds`` hold-out offsets (every ``folds``-th frame from offset 0, 1, ...) with the
     defaults: each frame is scored once, the model and the baselines over all of them. Three to five held-out
     frames per set move a method's mean by tenths of a dB; this says what holds over every frame."""
-    root, _ = build_project(name)
-    data = load_project(root)
-    twins = duplicate_frames(data)
-    if twins:
-        drop = sorted({s for a, b, _ in twins for s in (a, b)})
-        data = data.subset(np.nonzero(~np.isin(data.sessions, drop))[0])
+    _, _, data, _ = frames_of(name)
     sessions = np.sort(data.sessions)
     per_method: dict[str, list[dict]] = {}
     per_fold = []

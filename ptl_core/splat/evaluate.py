@@ -36,7 +36,9 @@ def fit_gain(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> np.ndarra
     return (pred * gain.astype(np.float32)).astype(np.float32)
 
 
-def _score(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, gain: bool, with_lpips: bool) -> dict:
+def score_image(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, gain: bool, with_lpips: bool) -> dict:
+    """PSNR and SSIM (and LPIPS) of linear-light ``pred`` against ``truth`` on ``mask``, in sRGB, after the
+    per-channel gain (``fit_gain``) where ``gain``."""
     if gain:
         pred = fit_gain(pred, truth, mask)
     p = linear_to_srgb(np.clip(pred, 0, 1))
@@ -54,7 +56,7 @@ def oracle_index(train: TrainingSet, truth: np.ndarray, mask: np.ndarray, gain: 
         both = mask & train.masks[j]
         if both.sum() < 16:
             continue
-        value = _score(train.images[j], truth, both, gain, False)["psnr"]
+        value = score_image(train.images[j], truth, both, gain, False)["psnr"]
         if value > best_psnr:
             best, best_psnr = j, value
     return best
@@ -123,7 +125,7 @@ def heldout_scores(model: SplatModel | None, train: TrainingSet, held: TrainingS
         masks["oracle"] = [held.masks[i] & train.masks[j] for i, j in enumerate(picks)]
         out["oracle_sessions"] = [int(train.sessions[j]) for j in picks]
     for name, images in preds.items():
-        rows = [_score(pred, held.images[i], masks[name][i], gain, with_lpips) for i, pred in enumerate(images)]
+        rows = [score_image(pred, held.images[i], masks[name][i], gain, with_lpips) for i, pred in enumerate(images)]
         out[name] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
         if per_image:
             out[name]["per_image"] = rows

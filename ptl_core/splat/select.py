@@ -21,7 +21,9 @@ import logging
 import numpy as np
 
 from ptl_core.splat.data import TrainingSet
+from ptl_core.splat.evaluate import render_like, score_image
 from ptl_core.splat.options import TrainOptions
+from ptl_core.splat.train import fit
 
 log = logging.getLogger(__name__)
 
@@ -46,10 +48,8 @@ def validation_sessions(sessions: np.ndarray, every: int) -> list[int]:
 def validation_scores(model, validation: TrainingSet) -> list[float]:
     """PSNR (dB, per-channel gain fitted) of ``model``'s render at each validation capture's labels, its
     weather unknown (averaged over, as a held-out render's)."""
-    from ptl_core.splat.evaluate import _score, render_like
-
-    return [float(_score(render_like(model, validation, i)["image"], validation.images[i], validation.masks[i],
-                         True, False)["psnr"]) for i in range(len(validation))]
+    return [float(score_image(render_like(model, validation, i)["image"], validation.images[i],
+                              validation.masks[i], True, False)["psnr"]) for i in range(len(validation))]
 
 
 def choose_options(data: TrainingSet, options: TrainOptions, candidates: dict[str, dict] | None = None,
@@ -72,8 +72,6 @@ def choose_options(data: TrainingSet, options: TrainOptions, candidates: dict[st
         None where there are fewer than ``MIN_VALIDATION`` validation sessions or one candidate. ``record``
         holds the validation sessions, each candidate's changes and mean PSNR, and the chosen label.
     """
-    from ptl_core.splat.train import fit
-
     candidates = WEATHERLESS_CANDIDATES if candidates is None else candidates
     held = validation_sessions(data.sessions, options.validation_every)
     if len(held) < MIN_VALIDATION or len(candidates) < 2:
@@ -85,7 +83,7 @@ def choose_options(data: TrainingSet, options: TrainOptions, candidates: dict[st
         model = fit(train, trial, progress=progress)
         scores[label] = float(np.mean(validation_scores(model, validation)))
         log.info("validation on sessions %s: %s %.2f dB", held, label, scores[label])
-    chosen = max(scores, key=lambda k: (scores[k], -list(candidates).index(k)))  # ties: the earlier one
+    chosen = max(scores, key=scores.get)  # ties: the earlier one (max keeps the first)
     record = {"validation_sessions": held, "candidates": {k: dict(v) for k, v in candidates.items()},
               "psnr": scores, "chosen": chosen}
     return options.replace(**candidates[chosen]), record
