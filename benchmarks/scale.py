@@ -257,11 +257,13 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool) -> dict:
                               "pairs_matched": len(fresh), "matched_only_pairs_with_new": bool(only_new),
                               "sessions_before": len(panos) // 2, "panorama_files_rewritten": rewritten,
                               "sessions_restitched": len({f.split("_")[1].split(".")[0] for f in rewritten}),
-                              "sessions_in_table": len(pano_table), "register_summary": rerun}
+                              "sessions_in_table": len(pano_table), "register_summary": rerun,
+                              "accuracy": accuracy(project, photos)}
         print(f"  incremental (+{len(new)} photos, ptl run): {inc['seconds']:.1f} s, extracted {len(added)}, "
               f"matched {len(fresh)} pairs, only new: {res['incremental']['extracted_only_new']} / {only_new}; "
               f"re-stitched {res['incremental']['sessions_restitched']} of {len(pano_table)} sessions; "
-              + "; ".join(rerun))
+              f"{res['incremental']['accuracy']['sessions_within_2px']}/{res['incremental']['accuracy']['sessions']} "
+              "sessions within 2 px; " + "; ".join(rerun))
     return res
 
 

@@ -43,6 +43,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference", metavar="IMAGE", default=GraphOptions.reference,
                         help="reference image (catalog `image` or image_id); default: most central")
     parser.add_argument("--no-refine", action="store_true", help="skip the joint refinement")
+    parser.add_argument("--refine-all", action="store_true",
+                          help="re-run: refine every image jointly, even when only a few were added (by default up "
+                               "to a tenth more images are refined locally: the earlier ones keep their homographies)")
     parser.add_argument("--keep-within", type=non_negative_float, metavar="PX",
                         default=RegistrationOptions.keep_within_px,
                         help="re-run: an image registered before keeps its earlier homography (and its session its "
@@ -77,6 +80,7 @@ def options_from_args(args: argparse.Namespace) -> RegistrationOptions:
         strategy=args.strategy,
         primary_by_centrality=args.primary_by_centrality,
         keep_within_px=args.keep_within,
+        local_refine_fraction=0.0 if args.refine_all else RegistrationOptions.local_refine_fraction,
         out=args.out,
         distributed=cluster_from_args(args),
     )

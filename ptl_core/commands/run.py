@@ -39,6 +39,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weather-file", default=None, help="local meteostat-format hourly CSV")
     p.add_argument("--max-image-size", type=int, default=FeatureOptions.max_image_size,
                    help="registration: longest side for SIFT (default %(default)s)")
+    p.add_argument("--refine-all", action="store_true",
+                     help="re-run: refine every image jointly, even when only a few were added (by default up "
+                          "to a tenth more images are refined locally: the earlier ones keep their homographies)")
     p.add_argument("--keep-within", type=non_negative_float, metavar="PX",
                    default=RegistrationOptions.keep_within_px,
                    help="registration re-run: an image registered before keeps its earlier homography (and its "
@@ -78,7 +81,9 @@ def run(args: argparse.Namespace) -> int:
         args.no_splat = True
     cluster = cluster_from_args(args)
     reg = RegistrationOptions(features=FeatureOptions(max_image_size=args.max_image_size), distributed=cluster,
-                              keep_within_px=args.keep_within)
+                              keep_within_px=args.keep_within,
+                              local_refine_fraction=0.0 if args.refine_all
+                              else RegistrationOptions.local_refine_fraction)
     pipe = Pipeline(
         stitcher=Stitcher(distributed=cluster),
         ingest=IngestOptions(session_gap=args.session_gap, tz=args.tz),

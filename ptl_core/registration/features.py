@@ -67,6 +67,8 @@ class FeatureOptions:
         Most SIFT keypoints kept per image.
     first_octave : int
         SIFT's first octave; COLMAP's default -1 upsamples once. 0 is about 3x faster with half the keypoints.
+    peak_threshold : float
+        SIFT's contrast threshold of a keypoint (COLMAP's default 0.02 / 3); lower keeps fainter ones.
     camera_model : str
         COLMAP camera model given to each image (only used by COLMAP's own E/F checks).
     num_threads : int
@@ -78,6 +80,7 @@ class FeatureOptions:
     max_image_size: int = 1024
     max_features: int = 4096
     first_octave: int = -1
+    peak_threshold: float = 0.02 / 3
     camera_model: str = "SIMPLE_RADIAL"
     num_threads: int = -1
     upright_quality: int = 95
@@ -89,6 +92,7 @@ class FeatureOptions:
         """Raise ValueError naming the first option with a bad value."""
         require(self.max_image_size > 0, self, "max_image_size", "a positive number of pixels")
         require(self.max_features > 0, self, "max_features", "a positive count")
+        require(self.peak_threshold > 0, self, "peak_threshold", "a positive contrast")
         require(1 <= self.upright_quality <= 100, self, "upright_quality", "a JPEG quality 1..100")
 
 
@@ -322,6 +326,7 @@ def colmap_extract(db_path: str | os.PathLike, image_dir: str | os.PathLike, nam
     extraction.num_threads = options.num_threads if num_threads is None else num_threads
     extraction.sift.max_num_features = options.max_features
     extraction.sift.first_octave = options.first_octave
+    extraction.sift.peak_threshold = options.peak_threshold
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = options.camera_model
     pycolmap.extract_features(str(db_path), str(image_dir), image_names=list(names),

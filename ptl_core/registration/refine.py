@@ -173,6 +173,7 @@ class RefineReport:
     seconds: float = 0.0
     status: str = ""
     model: str = "homography"
+    scope: str = "all"  # "local": only images added since an earlier run were solved, the rest held
 
     def finish(self, edges: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], dropped: list, t0: float,
                status: str = "ok") -> None:
@@ -221,7 +222,8 @@ def residual_norms(h: dict[int, np.ndarray], points: dict[tuple[int, int], tuple
 
 def refine_homographies(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[float, float]],
                         points: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]],
-                        options: RefineOptions | None = None) -> tuple[dict[int, np.ndarray], RefineReport]:
+                        options: RefineOptions | None = None, fixed: set[int] | None = None,
+                        ) -> tuple[dict[int, np.ndarray], RefineReport]:
     """Jointly refine homographies to the reference.
 
     Parameters
@@ -235,6 +237,10 @@ def refine_homographies(h: dict[int, np.ndarray], reference: int, sizes: dict[in
     points : dict
         ``(id1, id2) -> (p1, p2)``: verified correspondences of graph edges, OpenCV pixels.
     options : RefineOptions
+    fixed : set of int, optional
+        Images whose homographies stay exactly as given (besides the reference): a local refinement of the
+        others against them, e.g. a few photos added to a registered project. Edges between two fixed images
+        are left out (they constrain nothing that moves).
 
     Returns
     -------
@@ -246,7 +252,9 @@ def refine_homographies(h: dict[int, np.ndarray], reference: int, sizes: dict[in
     rep = RefineReport()
     h = {k: normalize(v) for k, v in h.items()}
     h[reference] = np.eye(3)
-    edges = {e: pq for e, pq in points.items() if e[0] in h and e[1] in h and len(pq[0])}
+    held = {reference} | {k for k in (fixed or ()) if k in h}
+    edges = {e: pq for e, pq in points.items() if e[0] in h and e[1] in h and len(pq[0])
+             and not (e[0] in held and e[1] in held)}
     edges = options.subsample(edges)
     norms = residual_norms(h, edges)
     rep.before_median, rep.before_p95 = residual_stats(norms)
@@ -259,8 +267,8 @@ def refine_homographies(h: dict[int, np.ndarray], reference: int, sizes: dict[in
     # disagrees with the solution, the worst edges go and the round is repeated without them.
     f_first = options.first_scale([norms[e] for e in edges])
     for round_ in range(options.max_rounds):
-        result = _solve(h, reference, sizes, edges, options, f_scale=f_first, loss=options.first_loss)
-        result = _solve(result, reference, sizes, edges, options, f_scale=options.f_scale, loss=options.loss)
+        result = _solve(h, reference, sizes, edges, options, f_first, options.first_loss, held)
+        result = _solve(result, reference, sizes, edges, options, options.f_scale, options.loss, held)
         bad = options.inconsistent_edges(residual_norms(result, edges), round_)
         if not bad:
             break
@@ -283,27 +291,28 @@ def residual_stats(residuals: dict[tuple[int, int], np.ndarray]) -> tuple[float,
 
 def _solve(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[float, float]],
            edges: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], options: RefineOptions,
-           f_scale: float, loss: str) -> dict[int, np.ndarray]:
-    free = sorted(k for k in h if k != reference)
+           f_scale: float, loss: str, held: set[int]) -> dict[int, np.ndarray]:
+    free = sorted(k for k in h if k not in held)
     if not free or not edges:
         return h
-    col = {k: c for c, k in enumerate(free)}
     n_ref = _norm_matrix(*sizes[reference])
     norm = {k: _norm_matrix(*sizes[k]) for k in h}
-    # start: M_i = N_ref H_i N_i^-1, scaled so M[2, 2] == 1
-    m0 = np.empty((len(free), 9))
-    for k in free:
-        m = n_ref @ h[k] @ np.linalg.inv(norm[k])
-        m0[col[k]] = normalize(m).ravel()
-    x0 = m0[:, :8].ravel()
+    # start: M_i = N_ref H_i N_i^-1, scaled so M[2, 2] == 1; held images (the reference's is the identity)
+    # come after the free ones and keep their matrices
+    still = sorted({i for e in edges for i in e} & held)
+    col = {k: c for c, k in enumerate(free + still)}
+    m_all = np.stack([normalize(n_ref @ h[k] @ np.linalg.inv(norm[k])) for k in free + still])
+    x0 = m_all[:len(free)].reshape(-1, 9)[:, :8].ravel()
+    fixed_m = m_all[len(free):]
+    n_free = len(free)
 
     # both directions of every correspondence: p (image a) -> image b and q (image b) -> image a
     src, dst, pts, obs, scale = [], [], [], [], []
     for (a, b), (p, q) in edges.items():
         pa, pb = apply_homography(norm[a], p), apply_homography(norm[b], q)
         for i, j, x, y in ((a, b, pa, pb), (b, a, pb, pa)):
-            src.append(np.full(len(x), col.get(i, -1)))
-            dst.append(np.full(len(x), col.get(j, -1)))
+            src.append(np.full(len(x), col[i]))
+            dst.append(np.full(len(x), col[j]))
             pts.append(x)
             obs.append(y)
             scale.append(np.full(len(x), 1.0 / norm[j][0, 0]))  # back to pixels of the target image
@@ -311,11 +320,10 @@ def _solve(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[floa
     pts, obs = np.concatenate(pts), np.concatenate(obs)
     scale = np.concatenate(scale)[:, None]
     n = len(src)
-    eye = np.eye(3)
 
     def mats(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        full = np.c_[x.reshape(-1, 8), np.ones(len(free))].reshape(-1, 3, 3)
-        full = np.concatenate([full, eye[None]])  # index -1: the reference, fixed at the identity
+        full = np.c_[x.reshape(-1, 8), np.ones(n_free)].reshape(-1, 3, 3)
+        full = np.concatenate([full, fixed_m])
         inv = np.linalg.inv(full)
         return full[src], inv[dst], full, inv
 
@@ -327,11 +335,11 @@ def _solve(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[floa
     # the sparsity pattern never changes: build the CSR structure once, refill its values per call
     rows = np.repeat(np.arange(2 * n), 8).reshape(n, 2, 8)
     par = np.arange(8)[None, None, :]
-    masks = [src >= 0, dst >= 0]
+    masks = [src < n_free, dst < n_free]
     r_all = np.concatenate([rows[m].ravel() for m in masks])
     c_all = np.concatenate([np.broadcast_to(idx[m, None, None] * 8 + par, (int(m.sum()), 2, 8)).ravel()
                             for idx, m in zip((src, dst), masks, strict=True)])
-    shape = (2 * n, 8 * len(free))
+    shape = (2 * n, 8 * n_free)
     pattern = csr_matrix((np.arange(1, len(r_all) + 1, dtype=np.float64), (r_all, c_all)), shape=shape)
     order = pattern.data.astype(np.int64) - 1
     indices, indptr = pattern.indices, pattern.indptr
@@ -350,7 +358,7 @@ def _solve(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[floa
                               ftol=options.tol, xtol=options.tol, gtol=options.tol,
                               tr_options={"maxiter": options.lsmr_maxiter}).x
     out = dict(h)
-    full = np.c_[x_opt.reshape(-1, 8), np.ones(len(free))].reshape(-1, 3, 3)
+    full = np.c_[x_opt.reshape(-1, 8), np.ones(n_free)].reshape(-1, 3, 3)
     inv_ref = np.linalg.inv(n_ref)
     for k in free:
         out[k] = normalize(inv_ref @ full[col[k]] @ norm[k])

@@ -103,6 +103,12 @@ class RegistrationOptions:
         On a re-run, an image registered before whose new homography lands its corners within this many
         reference pixels of the earlier one keeps the earlier one exactly (its session is then not stitched
         again); 0 keeps only identical results.
+    local_refine_fraction : float
+        On a re-run that adds at most this fraction of new images (to the ones registered before, with the
+        same reference), the refinement is local: every earlier image keeps its homography exactly and only
+        the new ones are solved, against the edges that touch them. A photo or a session added to a large
+        project then costs seconds and only its own panorama is stitched again. 0 always refines every image
+        jointly (``--refine-all``).
     """
 
     features: FeatureOptions = field(default_factory=FeatureOptions)
@@ -117,6 +123,7 @@ class RegistrationOptions:
     out: str | os.PathLike | None = None
     distributed: Distributed | None = None
     keep_within_px: float = 0.05
+    local_refine_fraction: float = 0.1
 
     def __post_init__(self) -> None:
         self.validate()
@@ -127,6 +134,7 @@ class RegistrationOptions:
         require(self.session_gap_s > 0, self, "session_gap_s", "a positive number of seconds")
         require(self.min_keypoints >= 0, self, "min_keypoints", "a count >= 0")
         require(self.keep_within_px >= 0, self, "keep_within_px", "a distance >= 0 in pixels")
+        require(self.local_refine_fraction >= 0, self, "local_refine_fraction", "a fraction >= 0")
         for step in (self.features, self.matching, self.pairs, self.graph, self.refine):
             step.validate()
         if self.distributed is not None:
@@ -163,14 +171,19 @@ class RegistrationResult:
         if c.get("pairs_left_out_old"):
             lines.append(f"pairs: {int(c['pairs_left_out_old'])} selected pairs between two photos an earlier run "
                          "matched were left out (that run did not select them)")
-        if "kept_from_before" in c:
+        if c.get("refine_scope") == "local":
+            lines.append(f"re-run: refined locally: {int(c['new_since_before'])} images registered for the first "
+                         f"time were solved against {int(c['kept_from_before'])} earlier ones, which kept their "
+                         "homographies exactly (`ptl register --refine-all` refines every image jointly)")
+        elif "kept_from_before" in c:
             lines.append(f"re-run: {int(c['kept_from_before'])} images kept their earlier homography (moved < "
                          f"{c['keep_within_px']:g} px), {int(c['moved_since_before'])} moved (largest "
                          f"{c['largest_move_px']:.3f} px), {int(c['new_since_before'])} registered for the first "
                          "time")
         if self.refinement is not None and self.refinement.status == "ok":
             r = self.refinement
-            lines.append(f"refinement ({r.model} model): residual median "
+            scope = ", local" if r.scope == "local" else ""
+            lines.append(f"refinement ({r.model} model{scope}): residual median "
                          f"{r.before_median:.3f} -> {r.after_median:.3f} px, "
                          f"p95 {r.before_p95:.3f} -> {r.after_p95:.3f} px over {r.n_points} points on "
                          f"{r.n_edges} edges ({len(r.dropped_edges)} edges dropped as inconsistent)")
@@ -422,11 +435,14 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
     # 7. refinement
     refinement = None
     t = time.perf_counter()
+    held = _local_refinement(graph, tree, before, options)
     if options.refine.enabled and tree.registered.sum() > 1:
         reg_ids = graph.node_ids[tree.registered]
         reg_set = set(reg_ids.tolist())
         e = graph.edges
         use = e["image_id1"].isin(reg_set) & e["image_id2"].isin(reg_set)
+        if held is not None:  # only edges with a new image constrain what moves
+            use &= ~(e["image_id1"].isin(held) & e["image_id2"].isin(held))
         pts = read_inlier_points(project.colmap_db, id_of_name,
                                  zip(e.loc[use, "image_id1"].astype(int), e.loc[use, "image_id2"].astype(int),
                                      strict=True), max_per_pair=options.refine.max_points_per_edge)
@@ -437,7 +453,13 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
             start = _warm_start(start, graph, tree, before.homographies)
         model = options.refine.model
         refined = refinement = None
-        if model in ("auto", "rotation"):
+        if held is not None:
+            # the new images as free homographies against the earlier ones, held exactly (the rotation model's
+            # shared focal would move them all)
+            refined, refinement = refine_homographies(start, tree.reference, sizes, pts, options.refine,
+                                                      fixed=held)
+            refinement.scope = "local"
+        elif model in ("auto", "rotation"):
             refined, refinement = _refine_rotations(start, tree.reference, sizes, pts, cat, options.refine)
             fits = refinement.status == "ok" and refinement.after_median <= options.refine.rotation_max_residual
             if model == "auto" and not fits:
@@ -452,6 +474,9 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
         else:
             refined, refinement = refine_homographies(start, tree.reference, sizes, pts, options.refine)
         refinement.model = "rotation" if isinstance(refinement, RotationRefineReport) else "homography"
+        if held is not None:
+            for i in held & set(refined):  # exactly as before, not a renormalised copy
+                refined[i] = before.homographies[i]
         for i, h in refined.items():
             tree.H[graph.index.get_loc(i)] = h
         if refinement.dropped_edges:
@@ -459,6 +484,8 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
                             ", ".join(f"{a}-{b}" for a, b in refinement.dropped_edges[:10]))
     timings["solve"] = time.perf_counter() - t
     keep = _keep_earlier(cat, graph, tree, before, options.keep_within_px)
+    if keep:
+        keep["refine_scope"] = "local" if held is not None else "all"
 
     # duplicates take their original's result
     for d, orig in dups.items():
@@ -540,6 +567,24 @@ def _keep_earlier(cat: pd.DataFrame, graph: AlignmentGraph, tree: TreeResult, be
             moved += 1
     return {"kept_from_before": kept, "moved_since_before": moved, "new_since_before": new,
             "largest_move_px": largest, "keep_within_px": tol}
+
+
+def _local_refinement(graph: AlignmentGraph, tree: TreeResult, before: PreviousRun,
+                      options: RegistrationOptions) -> set[int] | None:
+    """The earlier images to hold fixed in a local refinement, or None for a joint one of every image.
+
+    Local when this is a re-run in the same frame (same reference, the graph strategy) that registers few new
+    images: at most ``options.local_refine_fraction`` of the earlier ones that are registered again.
+    """
+    if (options.local_refine_fraction <= 0 or options.strategy != "graph" or not before.homographies
+            or before.reference != tree.reference):
+        return None
+    now = {int(i) for i in graph.node_ids[tree.registered]}
+    old = now & set(before.homographies)
+    new = now - old
+    if not old or len(new) > options.local_refine_fraction * len(old):
+        return None
+    return old
 
 
 def _no_pairs() -> pd.DataFrame:

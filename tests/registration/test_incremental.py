@@ -22,7 +22,7 @@ from ptl_core.registration.database import database_images, tried_pairs
 from ptl_core.registration.pairs import pairs_for_sessions
 from ptl_core.stitch import Stitcher, panorama_table
 
-from .test_registration import VIEW_H, VIEW_W, make_timelapse, new_project, small_options
+from .test_registration import VIEW_H, VIEW_W, corner_errors, make_timelapse, new_project, small_options
 
 PAIRS = {"session_window": 1, "secondary_window": 1, "global_primaries": 3}
 
@@ -107,3 +107,45 @@ def test_rerun_is_within_tolerance_of_a_from_scratch_run(runs):
     again = register(runs["project"], options())
     assert again.counts["pairs_matched"] == 0 and again.counts["moved_since_before"] == 0
     assert all(np.array_equal(h2[i], h) for i, h in homographies(again.table).items())
+
+
+@pytest.fixture(scope="module")
+def local_runs(tmp_path_factory, runs):
+    """The same first run, then the re-run with a local refinement (up to all of the earlier count new)."""
+    folder = tmp_path_factory.mktemp("incremental_local") / "images"
+    cat, truth = make_timelapse(folder, n_sessions=7, per_session=3, seed=4)
+    first = cat[cat["session"] < runs["last"]]
+    p = new_project(tmp_path_factory.mktemp("local"), folder, first)
+    r1 = register(p, options())
+    stitcher = Stitcher(max_image_size=VIEW_W)
+    stitcher.run(p, progress=False)
+    p.write("catalog", cat)
+    r2 = register(p, options(local_refine_fraction=1.0))
+    s2 = stitcher.run(p, progress=False)
+    return {"cat": cat, "truth": truth, "r1": r1, "r2": r2, "s2": s2, "project": p}
+
+
+def test_local_refinement_holds_earlier_images_and_restitches_only_the_new_session(local_runs, runs):
+    r1, r2, s2 = local_runs["r1"], local_runs["r2"], local_runs["s2"]
+    h1, h2 = homographies(r1.table), homographies(r2.table)
+    assert r2.counts["refine_scope"] == "local" and r2.refinement.scope == "local"
+    assert r2.counts["kept_from_before"] == len(h1) and r2.counts["moved_since_before"] == 0
+    assert all(np.array_equal(h1[i], h2[i]) for i in h1)  # exactly, not within a tolerance
+    assert "refined locally" in r2.summary() and "--refine-all" in r2.summary()
+    assert sorted(s2.stitched) == [runs["last"]] and len(s2.up_to_date) == runs["last"]
+    # the new photos land where a from-scratch joint refinement puts them, and on the truth
+    new = sorted(set(h2) - set(h1))
+    assert len(new) == 3
+    h0 = homographies(runs["r0"].table)
+    d = corner_distance(np.stack([h2[i] for i in new]), np.stack([h0[i] for i in new]), VIEW_W, VIEW_H)
+    assert d.max() < 1.0, d
+    err = corner_errors(r2.table, local_runs["truth"])
+    assert err.loc[new].max() < 2.0, err.loc[new]
+
+
+def test_refine_all_and_a_large_addition_refine_every_image(local_runs, runs):
+    again = register(local_runs["project"], options(local_refine_fraction=0.0))  # --refine-all
+    assert again.counts["refine_scope"] == "all" and again.refinement.scope == "all"
+    assert "refined locally" not in again.summary()
+    # 3 new images to 18 earlier ones is more than the default fraction allows: a joint refinement
+    assert options().local_refine_fraction < 3 / 18 and runs["r2"].counts["refine_scope"] == "all"
