@@ -396,11 +396,13 @@ def pair_scaling(res: dict, sizes=PAIR_SIZES) -> dict:
 
 
 def keep_sweep(n: int, work: Path, tolerances=(0.05, 0.25, 1.0, 2.0)) -> dict:
-    """The re-run's ``keep_within_px`` against what it stitches again, on the size-``n`` project of a finished run.
+    """The re-run's local refinement, and a joint one's ``keep_within_px``, against what it stitches again, on
+    the size-``n`` project of a finished run.
 
     The project without its last session is registered and stitched (its matches are all in ``colmap.db``
-    already, so registration times here are the graph and the solve only); then, per tolerance, a copy gets the
-    last session back and is registered and stitched again: images kept and moved, sessions stitched again.
+    already, so registration times here are the graph and the solve only); then a copy gets the last session
+    back and is registered (the default: a local refinement) and stitched again, and so, per tolerance, with
+    every image refined jointly (``--refine-all``): images kept and moved, sessions stitched again, accuracy.
     """
     from ptl_core.project import Project
     from ptl_core.registration import RegistrationOptions, register
@@ -419,25 +421,32 @@ def keep_sweep(n: int, work: Path, tolerances=(0.05, 0.25, 1.0, 2.0)) -> dict:
     p.write("catalog", full[full["session"] < last])
     register(p, RegistrationOptions())
     Stitcher().run(p, progress=False)
-    out: dict = {"label": f"re-run with the last session added back, by keep_within_px (N={n}; matches already "
-                          "in the database)", "photos_added": int((full["session"] == last).sum())}
-    for tol in tolerances:
-        d = base / f"keep_{tol:g}"
+    out: dict = {"label": f"re-run with the last session added back: local refinement (the default), then joint "
+                          f"by keep_within_px (N={n}; matches already in the database)",
+                 "photos_added": int((full["session"] == last).sum())}
+    runs = [("local", RegistrationOptions())] + [
+        (f"{tol:g}", RegistrationOptions(keep_within_px=tol, local_refine_fraction=0.0)) for tol in tolerances]
+    for key, options in runs:
+        d = base / f"keep_{key}"
         shutil.copytree(old, d, symlinks=True)
         q = Project(d)
         q.write("catalog", full)
         t = time.perf_counter()
-        r = register(q, RegistrationOptions(keep_within_px=tol))
+        r = register(q, options)
         reg_s = time.perf_counter() - t
         st = Stitcher().run(q, progress=False)
         c = r.counts
-        out[f"{tol:g}"] = {"register_s": reg_s, "solve_s": r.timings["solve"], "kept": c["kept_from_before"],
-                           "moved": c["moved_since_before"], "largest_move_px": c["largest_move_px"],
-                           "sessions_restitched": len(st.stitched), "sessions_up_to_date": len(st.up_to_date),
-                           "stitch_s": st.seconds, "load_average": os.getloadavg()[0]}
-        print(f"  keep_within {tol:g} px: kept {c['kept_from_before']}, moved {c['moved_since_before']} (largest "
+        a = accuracy(d, work / f"n{n}" / "photos")
+        out[key] = {"register_s": reg_s, "solve_s": r.timings["solve"], "refine_scope": c["refine_scope"],
+                    "kept": c["kept_from_before"], "moved": c["moved_since_before"],
+                    "largest_move_px": c["largest_move_px"], "sessions_restitched": len(st.stitched),
+                    "sessions_up_to_date": len(st.up_to_date), "stitch_s": st.seconds, "accuracy": a,
+                    "load_average": os.getloadavg()[0]}
+        what = "local refinement" if key == "local" else f"joint, keep_within {key} px"
+        print(f"  {what}: kept {c['kept_from_before']}, moved {c['moved_since_before']} (largest "
               f"{c['largest_move_px']:.3f} px); stitched {len(st.stitched)} sessions again, "
-              f"{len(st.up_to_date)} up to date; register {reg_s:.1f} s, stitch {st.seconds:.1f} s")
+              f"{len(st.up_to_date)} up to date; register {reg_s:.1f} s, stitch {st.seconds:.1f} s; "
+              f"{a['sessions_within_2px']}/{a['sessions']} sessions within 2 px")
         shutil.rmtree(d)
     shutil.rmtree(base)
     out["machine"] = machine_info()
@@ -454,12 +463,14 @@ def main() -> None:
     ap.add_argument("--no-splat", action="store_true")
     ap.add_argument("--pairs-only", action="store_true",
                     help="only the pair-count pass (pairs_for_sessions on synthetic catalogs, no photos)")
+    ap.add_argument("--keep-tolerances", default="0.05,0.25,1,2",
+                    help="--keep-sweep: the keep_within_px values of the joint re-runs (default %(default)s)")
     ap.add_argument("--keep-sweep", type=int, default=None, metavar="N",
                     help="only the keep_within_px sweep on the finished size-N project under --work")
     args = ap.parse_args()
     if args.keep_sweep is not None:
         print(f"\n=== keep_within_px sweep at N ~ {args.keep_sweep}")
-        sweep = keep_sweep(args.keep_sweep, args.work)
+        sweep = keep_sweep(args.keep_sweep, args.work, tuple(float(t) for t in args.keep_tolerances.split(",")))
         sweeps = {**read_results(OUT).get("keep_sweep", {}), str(args.keep_sweep): sweep}  # other sizes stay
         write_results(OUT, {"keep_sweep": sweeps}, merge=True)
         return

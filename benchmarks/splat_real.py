@@ -174,10 +174,11 @@ def run_set(name: str, variants: dict[str, dict], result: dict) -> None:
         _save(result)
 
 
-def run_folds(name: str, folds: int, result: dict) -> None:
+def run_folds(name: str, folds: int, result: dict, variant: str = "defaults") -> None:
     """Every one of the ``folds`` hold-out offsets (every ``folds``-th frame from offset 0, 1, ...) with the
-    defaults: each frame is scored once, the model and the baselines over all of them. Three to five held-out
-    frames per set move a method's mean by tenths of a dB; this says what holds over every frame."""
+    defaults (or ``variant``'s options, stored under ``folds_<variant>``): each frame is scored once, the model
+    and the baselines over all of them. Three to five held-out frames per set move a method's mean by tenths
+    of a dB; this says what holds over every frame."""
     _, _, data, _ = frames_of(name)
     sessions = np.sort(data.sessions)
     per_method: dict[str, list[dict]] = {}
@@ -186,7 +187,7 @@ def run_folds(name: str, folds: int, result: dict) -> None:
         held = sessions[offset::folds].tolist()
         tr, te = data.split(held)
         t0 = time.perf_counter()
-        model = train.fit(tr, train.TrainOptions())
+        model = train.fit(tr, train.TrainOptions().replace(**VARIANTS[variant]))
         scores = heldout_scores(model, tr, te, with_lpips=True, extended=True, gain=True, per_image=True)
         for method in EXTENDED_METHODS:
             if method in scores:
@@ -194,13 +195,15 @@ def run_folds(name: str, folds: int, result: dict) -> None:
         per_fold.append({"offset": offset, "heldout_sessions": held, "fit_seconds": round(time.perf_counter() - t0, 1),
                          **{m: {k: scores[m][k] for k in ("psnr", "ssim", "lpips")} for m in EXTENDED_METHODS
                             if m in scores}})
-        print(f"[{name}] fold {offset}: " + _line(name, "defaults", scores), flush=True)
+        print(f"[{name}] fold {offset}: " + _line(name, variant, scores), flush=True)
     mean = {m: {k: float(np.mean([r[k] for r in rows])) for k in ("psnr", "ssim", "lpips")}
             for m, rows in per_method.items()}
     baselines = [m for m in mean if m not in ("splat", "oracle")]
     best = {k: (min if k == "lpips" else max)(mean[m][k] for m in baselines) for k in ("psnr", "ssim", "lpips")}
-    result[name] = {"runs": {}, "folds": {
-        "folds": folds, "frames_scored": len(per_method["splat"]), "options": "defaults", "mean": mean,
+    key = "folds" if variant == "defaults" else f"folds_{variant}"
+    result[name] = {"runs": {}, key: {
+        "folds": folds, "frames_scored": len(per_method["splat"]), "options": variant,
+        "changes": VARIANTS[variant], "mean": mean,
         "best_baseline": best, "per_fold": per_fold,
         "splat_ahead_of_every_baseline": {k: (mean["splat"][k] < best[k]) if k == "lpips" else
                                           (mean["splat"][k] > best[k]) for k in best},
@@ -215,7 +218,7 @@ def main() -> None:
     ap.add_argument("--sets", default="chamonix,mexico")
     ap.add_argument("--variants", default="defaults", help=f"comma-separated, of {list(VARIANTS)}")
     ap.add_argument("--folds", type=int, default=0,
-                    help="instead: every hold-out offset of every N-th frame with the defaults (N = 8: each "
+                    help="instead: every hold-out offset of every N-th frame with each variant (N = 8: each "
                          "frame held out once), the means over all frames")
     args = ap.parse_args()
     unknown = [v for v in args.variants.split(",") if v not in VARIANTS]
@@ -230,7 +233,8 @@ def main() -> None:
         if name not in PLACES:
             sys.exit(f"unknown set {name!r}; known: {list(PLACES)}")
         if args.folds:
-            run_folds(name, args.folds, result)
+            for variant in variants:
+                run_folds(name, args.folds, result, variant)
         else:
             run_set(name, variants, result)
 

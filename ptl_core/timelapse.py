@@ -301,6 +301,17 @@ def caption_times(project: Project, panos: pd.DataFrame) -> pd.Series:
     return offsets
 
 
+def over_background_table(background: Sequence[int]) -> np.ndarray:
+    """``table[c, a, v]``: 8-bit sRGB value ``v`` with coverage ``a / 255`` over the background's channel ``c``,
+    composited in linear light (uint8, shape (3, 256, 256)). A frame of one panorama is then three look-ups."""
+    from .images import srgb_to_linear
+
+    bg_lin = srgb_to_linear(np.asarray(background, np.float32) / 255.0)
+    a = (np.arange(256, dtype=np.float32) / 255.0)[:, None]
+    lin = as_linear(np.arange(256, dtype=np.uint8))[None, :]
+    return np.stack([linear_to_srgb8(lin * a + bg_lin[c] * (1 - a)) for c in range(3)])
+
+
 def render_frames(project: Project | str | os.PathLike, panos: pd.DataFrame, plan: FramePlan,
                   size: tuple[int, int], options: TimelapseOptions | None = None) -> Iterator[np.ndarray]:
     """Yield uint8 RGB frames of ``size`` (width, height), streaming panoramas through a small cache."""
@@ -311,27 +322,37 @@ def render_frames(project: Project | str | os.PathLike, panos: pd.DataFrame, pla
     bg = np.asarray(options.background, np.float32) / 255.0
     from .images import srgb_to_linear
     bg_lin = srgb_to_linear(bg)
+    over = over_background_table(options.background).reshape(3, -1)
     for k in range(len(plan)):
         members, weights = plan.members[k], plan.weights[k]
         for i in [i for i in cache if i not in set(members.tolist())]:
             del cache[i]  # frames move forward in time: what left the window is not needed again
-        num = np.zeros((size[1], size[0], 3), np.float32)
-        den = np.zeros((size[1], size[0]), np.float32)
-        for i, w in zip(members.tolist(), weights.tolist(), strict=True):
+        for i in members.tolist():
             if i not in cache:
                 rgb, alpha = read_panorama(project, panos.iloc[i])
-                rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
-                alpha = cv2.resize(alpha, size, interpolation=cv2.INTER_AREA)
-                cache[i] = (as_linear(rgb), alpha.astype(np.float32) / 255.0)
-            lin, a = cache[i]
-            wa = np.float32(w) * a
-            num += lin * wa[..., None]
-            den += wa
-        cov = np.clip(den, 0, 1)[..., None]
-        colour = np.where(den[..., None] > 1e-6, num / np.maximum(den, 1e-6)[..., None], 0.0)
-        # Partially covered pixels fade to the background instead of showing interpolation fringes.
-        colour = colour * cov + bg_lin * (1 - cov)
-        frame = linear_to_srgb8(colour)
+                cache[i] = (cv2.resize(rgb, size, interpolation=cv2.INTER_AREA),
+                            cv2.resize(alpha, size, interpolation=cv2.INTER_AREA))
+        if len(members) == 1 and float(weights[0]) == 1.0:
+            # one panorama at full weight (the default, unsmoothed): the blend below reduces to compositing
+            # over the background, which the table does in 8 bits (measured 7x faster at 1536x1152)
+            rgb, alpha = cache[int(members[0])]
+            at = alpha.astype(np.intp) * 256
+            frame = np.empty_like(rgb)
+            for c in range(3):
+                frame[..., c] = over[c][at + rgb[..., c]]
+        else:
+            num = np.zeros((size[1], size[0], 3), np.float32)
+            den = np.zeros((size[1], size[0]), np.float32)
+            for i, w in zip(members.tolist(), weights.tolist(), strict=True):
+                rgb, alpha = cache[i]
+                wa = np.float32(w) * (alpha.astype(np.float32) / 255.0)
+                num += as_linear(rgb) * wa[..., None]
+                den += wa
+            cov = np.clip(den, 0, 1)[..., None]
+            colour = np.where(den[..., None] > 1e-6, num / np.maximum(den, 1e-6)[..., None], 0.0)
+            # Partially covered pixels fade to the background instead of showing interpolation fringes.
+            colour = colour * cov + bg_lin * (1 - cov)
+            frame = linear_to_srgb8(colour)
         if options.caption:
             t = plan.times[k]
             if offsets is not None:
@@ -354,7 +375,9 @@ def write_video(frames: Iterator[np.ndarray], path: Path, size: tuple[int, int],
     from tqdm.auto import tqdm
 
     codec = VIDEO_SUFFIXES[path.suffix.lower()]
-    params = ["-movflags", "+faststart"] if codec == "libx264" else ["-row-mt", "1"]
+    # x264's veryfast preset: measured 3.7x faster than its default at 1536x1152 (crf 10), 2 % larger, 43.2 dB
+    # against the frames instead of 43.6; encoding was most of the time-lapse stage
+    params = ["-movflags", "+faststart", "-preset", "veryfast"] if codec == "libx264" else ["-row-mt", "1"]
     # ffmpeg's own messages only with --debug: what goes wrong is said once, below, naming the file
     level = "error" if log.isEnabledFor(logging.DEBUG) else "fatal"
     writer = imageio_ffmpeg.write_frames(str(path), size, fps=fps, codec=codec, quality=quality,

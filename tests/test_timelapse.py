@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pandas as pd
 import pytest
@@ -79,6 +80,26 @@ def test_render_frames_blend_in_linear_light(stitched):
         np.testing.assert_allclose(got, expected, rtol=0.02, atol=0.002)
     sharp = list(tl.render_frames(sp.project, panos, tl.plan_frames(panos["time"], smooth=0.0), size))
     np.testing.assert_allclose(srgb8_to_linear(sharp[2])[m].mean(axis=0), means[2], rtol=0.01)
+
+
+def test_one_panorama_frames_by_table_equal_the_general_blend(stitched):
+    # unsmoothed frames (one panorama at weight 1) go through an 8-bit table; the same frames through the
+    # general linear-light blend (a second member at weight 0 forces it) are identical, on a coloured background,
+    # at a smaller size (so edges are partly covered)
+    panos = st.panorama_table(stitched.project)
+    size = (int(panos["width"][0]) // 3, int(panos["height"][0]) // 3)
+    plan = tl.plan_frames(panos["time"], smooth=0.0)
+    assert all(len(m) == 1 for m in plan.members)
+    general = tl.FramePlan(plan.times, [np.r_[m, (m[0] + 1) % len(panos)] for m in plan.members],
+                           [np.r_[w, 0.0] for w in plan.weights])
+    options = tl.TimelapseOptions(background=(40, 90, 200))
+    fast = list(tl.render_frames(stitched.project, panos, plan, size, options))
+    slow = list(tl.render_frames(stitched.project, panos, general, size, options))
+    covered = [cv2.resize(st.read_panorama(stitched.project, r)[1], size, interpolation=cv2.INTER_AREA)
+               for _, r in panos.iterrows()]
+    assert all(((0 < a) & (a < 255)).any() for a in covered)  # partial coverage is part of what is compared
+    for a, b in zip(fast, slow, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_caption_is_drawn(stitched):

@@ -21,9 +21,12 @@ Re-running after adding photos does only the new work (:func:`previous_run`): fe
 matches for the selected pairs with at least one photo that an earlier run did not match (``graph/pairs.json``
 records which, and with which pair settings; pairs between two earlier photos that the earlier run did not
 select stay unmatched, so a shifted global pick does not add old-old pairs), the earlier reference is kept
-(the canvas and every panorama stay in its frame), the refinement starts from the earlier homographies, and an
-earlier image whose refined homography moved less than ``keep_within_px`` at its corners keeps its earlier one
-exactly, so ``ptl stitch`` finds its session up to date.
+(the canvas and every panorama stay in its frame). When the new images are at most ``local_refine_fraction``
+of the earlier ones, the refinement is local: the earlier images keep their homographies exactly and only the
+new ones are solved against the edges that touch them, so only their sessions are stitched again. Otherwise
+every image is refined, starting from the earlier homographies, and an earlier image whose refined homography
+moved less than ``keep_within_px`` at its corners keeps its earlier one exactly, so ``ptl stitch`` finds its
+session up to date.
 """
 
 from __future__ import annotations

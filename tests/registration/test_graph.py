@@ -191,6 +191,32 @@ def _points(truth: dict[int, np.ndarray], a: int, b: int, rng: np.random.Generat
     return p, q
 
 
+def test_refinement_with_fixed_images_moves_only_the_others():
+    # a local refinement: images 0-7 held where an earlier run put them (slightly off the truth), the new
+    # images 8-11 start far off and are solved against them
+    rng = np.random.default_rng(3)
+    n = 12
+    truth = {i: random_h(rng, shift=60) for i in range(n)}
+    truth = {i: np.linalg.inv(truth[0]) @ truth[i] for i in range(n)}
+    edges = [(i, i + 1) for i in range(n - 1)] + [(i, i + 2) for i in range(n - 2)]
+    points = {e: _points(truth, *e, rng) for e in edges}
+    held = set(range(1, 8))
+    start = {}
+    for i in range(n):
+        d = np.eye(3)
+        d[:2, 2] = rng.normal(0, 0.2 if i in held else 8.0, 2)
+        start[i] = d @ truth[i]
+    start[0] = np.eye(3)
+    sizes = {i: (float(W), float(H)) for i in range(n)}
+    refined, rep = refine_homographies(start, 0, sizes, points, RefineOptions(), fixed=held)
+    for i in held:
+        np.testing.assert_allclose(refined[i], start[i] / start[i][2, 2], rtol=0, atol=1e-12)
+    assert max(corner_error(start[i], truth[i]) for i in range(8, n)) > 5
+    assert max(corner_error(refined[i], truth[i]) for i in range(8, n)) < 1.5
+    # edges between two held images are not part of the problem
+    assert rep.n_edges == sum(1 for a, b in edges if not (a in held | {0} and b in held | {0}))
+
+
 def test_refinement_removes_chain_drift_and_ignores_a_wrong_edge():
     rng = np.random.default_rng(8)
     n = 12

@@ -29,6 +29,8 @@ from ptl_core.registration import (
     (lambda: FeatureOptions(max_image_size=0), "FeatureOptions.max_image_size=0"),
     (lambda: RegistrationOptions(strategy="star"), "RegistrationOptions.strategy='star'"),
     (lambda: RegistrationOptions(keep_within_px=-1), "RegistrationOptions.keep_within_px=-1"),
+    (lambda: RegistrationOptions(local_refine_fraction=-0.1), "RegistrationOptions.local_refine_fraction=-0.1"),
+    (lambda: FeatureOptions(peak_threshold=0), "FeatureOptions.peak_threshold=0"),
 ])
 def test_a_bad_value_fails_when_the_options_are_made(make, option):
     with pytest.raises(ValueError, match=option.replace("(", r"\(")):
@@ -75,3 +77,13 @@ def test_keep_within_reaches_the_options_and_rejects_negatives(capsys):
     with pytest.raises(SystemExit):
         build_parser().parse_args(["run", "a", "b", "--keep-within", "-1"])
     assert "--keep-within" in capsys.readouterr().err
+
+
+def test_refine_all_turns_the_local_refinement_off():
+    from ptl_core.cli import build_parser
+    from ptl_core.commands.register import options_from_args
+
+    assert options_from_args(build_parser().parse_args(["register", "proj"])).local_refine_fraction == 0.1
+    args = build_parser().parse_args(["register", "proj", "--refine-all"])
+    assert options_from_args(args).local_refine_fraction == 0.0
+    assert build_parser().parse_args(["run", "a", "b", "--refine-all"]).refine_all
