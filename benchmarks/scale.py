@@ -167,7 +167,7 @@ def accuracy(project: Path, photos: Path) -> dict:
                 err["error"].dropna(), 95)) if err["error"].notna().any() else None}
 
 
-def one_size(n: int, work: Path, incremental: bool, splat: bool) -> dict:
+def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: bool = False) -> dict:
     from ptl_core.synthetic import load_truth
 
     root = work / f"n{n}"
@@ -177,7 +177,12 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool) -> dict:
     print(f"\n=== N ~ {n}: {sessions} sessions")
     if project.exists():
         shutil.rmtree(project)
-    res["synth"] = run_measured(ptl("synth", photos, "--preset", "scale", "--sessions", sessions, "--quiet"))
+    earlier = read_results(OUT).get("sizes", {}).get(str(n), {}).get("synth")
+    if reuse_photos and earlier and (photos / "truth.parquet").exists():
+        # the photos of an earlier run at this N (the generator is deterministic); its synth measurement stays
+        res["synth"] = {**earlier, "reused_by_a_later_run": True}
+    else:
+        res["synth"] = run_measured(ptl("synth", photos, "--preset", "scale", "--sessions", sessions, "--quiet"))
     truth = load_truth(photos)
     last = int(truth["session"].max())
     new = truth.loc[truth["session"] == last, "image"].tolist()
@@ -459,6 +464,8 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path(os.environ.get("TMPDIR", "/tmp")) / "ptl_scale")
     ap.add_argument("--workers-at", type=int, default=None, metavar="N",
                     help="also compare 1 and 2 dask workers at this N (one of --sizes)")
+    ap.add_argument("--reuse-photos", action="store_true",
+                    help="keep the photos an earlier run at the same N generated under --work (not timed again)")
     ap.add_argument("--no-incremental", action="store_true")
     ap.add_argument("--no-splat", action="store_true")
     ap.add_argument("--pairs-only", action="store_true",
@@ -489,7 +496,7 @@ def main() -> None:
         return
     for n in sizes:
         t0 = time.perf_counter()
-        res[str(n)] = one_size(n, args.work, not args.no_incremental, splat)
+        res[str(n)] = one_size(n, args.work, not args.no_incremental, splat, args.reuse_photos)
         res[str(n)]["benchmark_seconds"] = time.perf_counter() - t0
         res[str(n)]["machine"] = machine_info()
         write_results(OUT, {**old, "sizes": res, "growth_exponents": growth(res)})

@@ -232,9 +232,11 @@ class PreviousRun:
     matched: set[int]                      # image_ids whose selected pairs were all matched
     homographies: dict[int, np.ndarray]    # image_id -> image -> reference pixels, registered images only
     reference: int | None                  # the earlier reference image_id
+    refined: bool = False                  # that table's homographies came out of a refinement
 
 
 PAIRS_STATE = "pairs.json"
+REFINED_STATE = "refined.json"  # whether the table at "table" was refined (a local refinement builds on it)
 
 
 def _pair_settings(options: RegistrationOptions) -> dict:
@@ -277,7 +279,13 @@ def previous_run(project: Project, options: RegistrationOptions, cat: pd.DataFra
                 reference = int(hit.iloc[0])
                 homs = {int(i): h.reshape(3, 3) for i, h in zip(ok["image_id"], ok[H_COLS].to_numpy(np.float64),
                                                                strict=True)}
-    return PreviousRun(matched=matched, homographies=homs, reference=reference)
+    refined = False
+    try:
+        meta = json.loads((project.graph_dir / REFINED_STATE).read_text())
+        refined = bool(meta.get("refined")) and meta.get("table") == str(out_path.resolve())
+    except (OSError, ValueError, TypeError, AttributeError):
+        pass
+    return PreviousRun(matched=matched, homographies=homs, reference=reference, refined=refined)
 
 
 def _warm_start(start: dict[int, np.ndarray], graph: AlignmentGraph, tree: TreeResult,
@@ -499,6 +507,8 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
     table = _table(cat, graph, tree, ref_image, notes, problems)
     _write_table(table, out_path)
     _write_graph(project, graph, tree)
+    atomic_write_text(project.graph_dir / REFINED_STATE, json.dumps(
+        {"refined": refinement is not None and refinement.status == "ok", "table": str(out_path.resolve())}) + "\n")
     timings["total"] = time.perf_counter() - t_all
     counts = {"strategy": options.strategy, "pairs_selected": selected_total, "pairs_matched": matched,
               "pairs_fraction": frac, "extracted": len(ext.extracted), "images": len(cat),
@@ -576,16 +586,18 @@ def _local_refinement(graph: AlignmentGraph, tree: TreeResult, before: PreviousR
                       options: RegistrationOptions) -> set[int] | None:
     """The earlier images to hold fixed in a local refinement, or None for a joint one of every image.
 
-    Local when this is a re-run in the same frame (same reference, the graph strategy) that registers few new
-    images: at most ``options.local_refine_fraction`` of the earlier ones that are registered again.
+    Local when this is a re-run in the same frame (same reference, the graph strategy) of a refined earlier
+    table that registers some, but few, new images: at most ``options.local_refine_fraction`` of the earlier
+    ones that are registered again. An earlier unrefined table (``--no-refine``), or a re-run with nothing
+    new, is refined jointly.
     """
     if (options.local_refine_fraction <= 0 or options.strategy != "graph" or not before.homographies
-            or before.reference != tree.reference):
+            or not before.refined or before.reference != tree.reference):
         return None
     now = {int(i) for i in graph.node_ids[tree.registered]}
     old = now & set(before.homographies)
     new = now - old
-    if not old or len(new) > options.local_refine_fraction * len(old):
+    if not old or not new or len(new) > options.local_refine_fraction * len(old):
         return None
     return old
 

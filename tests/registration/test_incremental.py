@@ -149,3 +149,16 @@ def test_refine_all_and_a_large_addition_refine_every_image(local_runs, runs):
     assert "refined locally" not in again.summary()
     # 3 new images to 18 earlier ones is more than the default fraction allows: a joint refinement
     assert options().local_refine_fraction < 3 / 18 and runs["r2"].counts["refine_scope"] == "all"
+
+
+def test_a_rerun_of_an_unrefined_table_or_with_nothing_new_refines_jointly(local_runs):
+    p = local_runs["project"]
+    unrefined = options(local_refine_fraction=1.0)
+    unrefined.refine.enabled = False
+    assert register(p, unrefined).refinement is None
+    # nothing to build a local refinement on: the earlier homographies are the chained ones
+    after = register(p, options(local_refine_fraction=1.0))
+    assert after.counts["refine_scope"] == "all" and after.refinement.status == "ok"
+    assert after.counts["moved_since_before"] > 0
+    again = register(p, options(local_refine_fraction=1.0))  # refined now, but nothing new
+    assert again.counts["refine_scope"] == "all" and again.counts["new_since_before"] == 0
