@@ -591,8 +591,8 @@ def _local_refinement(graph: AlignmentGraph, tree: TreeResult, before: PreviousR
     ones that are registered again. An earlier unrefined table (``--no-refine``), or a re-run with nothing
     new, is refined jointly.
     """
-    if (options.local_refine_fraction <= 0 or options.strategy != "graph" or not before.homographies
-            or not before.refined or before.reference != tree.reference):
+    if (not options.refine.enabled or options.local_refine_fraction <= 0 or options.strategy != "graph"
+            or not before.homographies or not before.refined or before.reference != tree.reference):
         return None
     now = {int(i) for i in graph.node_ids[tree.registered]}
     old = now & set(before.homographies)
