@@ -334,7 +334,7 @@ def render_frames(project: Project | str | os.PathLike, panos: pd.DataFrame, pla
                             cv2.resize(alpha, size, interpolation=cv2.INTER_AREA))
         if len(members) == 1 and float(weights[0]) == 1.0:
             # one panorama at full weight (the default, unsmoothed): the blend below reduces to compositing
-            # over the background, which the table does in 8 bits (measured 7x faster at 1536x1152)
+            # over the background, which the table does in 8 bits (frames measured 3x faster at 1536x1152)
             rgb, alpha = cache[int(members[0])]
             at = alpha.astype(np.intp) * 256
             frame = np.empty_like(rgb)

@@ -43,13 +43,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference", metavar="IMAGE", default=GraphOptions.reference,
                         help="reference image (catalog `image` or image_id); default: most central")
     parser.add_argument("--no-refine", action="store_true", help="skip the joint refinement")
-    parser.add_argument("--refine-all", action="store_true",
-                          help="re-run: refine every image jointly, even when only a few were added (by default up "
-                               "to a tenth more images are refined locally: the earlier ones keep their homographies)")
-    parser.add_argument("--keep-within", type=non_negative_float, metavar="PX",
-                        default=RegistrationOptions.keep_within_px,
-                        help="re-run: an image registered before keeps its earlier homography (and its session its "
-                             "panorama) when the new one moves its corners less than PX pixels (default %(default)s)")
+    add_rerun_arguments(parser)
     parser.add_argument("--refine-model", choices=REFINE_MODELS, default=RefineOptions.model,
                         help="joint refinement as rotations of one camera, free homographies, or auto (default): "
                              "rotations unless they do not fit, then the better of the two")
@@ -68,6 +62,23 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_cluster_arguments(parser)
 
 
+def add_rerun_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of a registration re-run (`ptl register` and `ptl run` share them)."""
+    parser.add_argument("--refine-all", action="store_true",
+                        help="re-run: refine every image jointly, even when only a few were added (by default up "
+                             "to a tenth more images are refined locally: the earlier ones keep their homographies)")
+    parser.add_argument("--keep-within", type=non_negative_float, metavar="PX",
+                        default=RegistrationOptions.keep_within_px,
+                        help="re-run: an image registered before keeps its earlier homography (and its session its "
+                             "panorama) when the new one moves its corners less than PX pixels (default %(default)s)")
+
+
+def rerun_options(args: argparse.Namespace) -> dict:
+    """The RegistrationOptions fields the re-run flags ask for."""
+    return {"keep_within_px": args.keep_within,
+            "local_refine_fraction": 0.0 if args.refine_all else RegistrationOptions.local_refine_fraction}
+
+
 def options_from_args(args: argparse.Namespace) -> RegistrationOptions:
     """The RegistrationOptions the command-line flags ask for."""
     return RegistrationOptions(
@@ -79,8 +90,7 @@ def options_from_args(args: argparse.Namespace) -> RegistrationOptions:
         refine=RefineOptions(enabled=not args.no_refine, model=args.refine_model),
         strategy=args.strategy,
         primary_by_centrality=args.primary_by_centrality,
-        keep_within_px=args.keep_within,
-        local_refine_fraction=0.0 if args.refine_all else RegistrationOptions.local_refine_fraction,
+        **rerun_options(args),
         out=args.out,
         distributed=cluster_from_args(args),
     )

@@ -19,14 +19,15 @@ from pathlib import Path
 from ..distributed import add_arguments as add_cluster_arguments
 from ..distributed import from_args as cluster_from_args
 from ..extras import available, ensure, install_hint
-from ._checks import latitude, longitude, non_negative_float, positive_int
+from ._checks import latitude, longitude, positive_int
 
 
 def configure(p: argparse.ArgumentParser) -> None:
     # the defaults' one source is the options dataclasses (importing them loads pandas/SciPy: `ptl run` only)
     from ..catalog import IngestOptions
     from ..pipeline import SplatStep
-    from ..registration import FeatureOptions, RegistrationOptions
+    from ..registration import FeatureOptions
+    from .register import add_rerun_arguments
 
     p.add_argument("paths", nargs="*", metavar="PATH", help="IMAGES_DIR PROJECT_DIR, or DIR with --demo")
     p.add_argument("--demo", action="store_true", help="generate and use the synthetic demo data")
@@ -39,14 +40,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weather-file", default=None, help="local meteostat-format hourly CSV")
     p.add_argument("--max-image-size", type=int, default=FeatureOptions.max_image_size,
                    help="registration: longest side for SIFT (default %(default)s)")
-    p.add_argument("--refine-all", action="store_true",
-                     help="re-run: refine every image jointly, even when only a few were added (by default up "
-                          "to a tenth more images are refined locally: the earlier ones keep their homographies)")
-    p.add_argument("--keep-within", type=non_negative_float, metavar="PX",
-                   default=RegistrationOptions.keep_within_px,
-                   help="registration re-run: an image registered before keeps its earlier homography (and its "
-                        "session its panorama) when the new one moves its corners less than PX pixels "
-                        "(default %(default)s)")
+    add_rerun_arguments(p)
     p.add_argument("--no-splat", action="store_true", help="skip time splatting")
     p.add_argument("--splat-iterations", type=positive_int, default=SplatStep.iterations,
                    help="time splatting: training steps (default %(default)s)")
@@ -68,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
     from ..registration import FeatureOptions, RegistrationOptions
     from ..stitch import Stitcher
     from .notebooks import QUICKSTART, notebooks_dir
+    from .register import rerun_options
 
     # what the end of the run needs is checked before minutes of work, not after
     if args.lab:
@@ -81,9 +76,7 @@ def run(args: argparse.Namespace) -> int:
         args.no_splat = True
     cluster = cluster_from_args(args)
     reg = RegistrationOptions(features=FeatureOptions(max_image_size=args.max_image_size), distributed=cluster,
-                              keep_within_px=args.keep_within,
-                              local_refine_fraction=0.0 if args.refine_all
-                              else RegistrationOptions.local_refine_fraction)
+                              **rerun_options(args))
     pipe = Pipeline(
         stitcher=Stitcher(distributed=cluster),
         ingest=IngestOptions(session_gap=args.session_gap, tz=args.tz),
