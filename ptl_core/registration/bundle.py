@@ -32,12 +32,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.sparse import csr_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.spatial.transform import Rotation
 
 from ..homography import apply_homography, normalize
 from ..options import require
-from .refine import RefineReport, RobustSolveOptions, residual_stats, sparse_lm
+from .refine import RefineReport, RobustSolveOptions, full_jacobian, residual_stats, sparse_lm
 
 
 @dataclass
@@ -229,7 +229,8 @@ def estimate_focal(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tu
 def refine_rotations(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[float, float]],
                      points: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]],
                      options: RotationRefineOptions | None = None,
-                     focal_guess: dict[int, float] | None = None,
+                     focal_guess: dict[int, float] | None = None, fixed: set[int] | None = None,
+                     focal: float | None = None,
                      ) -> tuple[dict[int, np.ndarray], RotationRefineReport]:
     """Refine homographies to the reference as rotations of one camera: ``H_i = K_ref R_i K_i^-1``.
 
@@ -247,6 +248,12 @@ def refine_rotations(h: dict[int, np.ndarray], reference: int, sizes: dict[int, 
     focal_guess : dict, optional
         image_id -> focal length in pixels (e.g. from EXIF ``focal_35mm``); the start, and with
         ``options.focal_prior_sigma`` a prior. Without it the focal is estimated from ``h``.
+    fixed : set of int, optional
+        Images whose rotations stay as given (besides the reference): a local refinement of the others
+        against them, e.g. a few photos added to a registered project. Edges between two fixed images are
+        left out. Needs ``focal``: their rotations are only defined under the focal they were solved with.
+    focal : float, optional
+        Hold the (shared) focal length at this value instead of solving for it.
 
     Returns
     -------
@@ -260,12 +267,15 @@ def refine_rotations(h: dict[int, np.ndarray], reference: int, sizes: dict[int, 
     missing = [i for i in h if i not in sizes]
     if missing:
         raise ValueError(f"no image size for images {missing[:10]}")
+    if fixed and focal is None:
+        raise ValueError("holding images fixed needs the focal length their rotations were solved with")
+    held = {int(i) for i in (fixed or ()) if i in h} | {reference}
     t0 = time.perf_counter()
     rep = RotationRefineReport()
     h = {int(k): normalize(v) for k, v in h.items()}
     h[reference] = np.eye(3)
     edges = {(int(a), int(b)): (np.asarray(p, float), np.asarray(q, float)) for (a, b), (p, q) in points.items()
-             if a in h and b in h and a != b and len(p)}
+             if a in h and b in h and a != b and len(p) and not (a in held and b in held)}
     edges = options.subsample(edges)
     start_err = transfer_errors(h, edges)
     rep.before_median, rep.before_p95 = residual_stats(start_err)
@@ -278,22 +288,25 @@ def refine_rotations(h: dict[int, np.ndarray], reference: int, sizes: dict[int, 
         rep.finish(edges, dropped, t0, "ok" if options.enabled else "disabled")
         return h, rep
 
-    if focal_guess:
+    if focal is not None:
+        guess, f_start = {}, float(focal)
+    elif focal_guess:
         guess = {i: float(focal_guess[i]) for i in h if i in focal_guess and np.isfinite(focal_guess[i])}
         f_start = float(np.median(list(guess.values()))) if guess else estimate_focal(h, reference, sizes, edges)
     else:
         guess = {}
         f_start = estimate_focal(h, reference, sizes, edges)
-    focal = {i: (f_start if options.shared_focal else guess.get(i, f_start)) for i in h}
+    solve_focal = focal is None
+    focal = {i: (f_start if options.shared_focal or not solve_focal else guess.get(i, f_start)) for i in h}
     rep.focal_start = f_start
     k, r = _rotation_start(h, reference, sizes, focal)
 
     f_first = options.first_scale([start_err[e] for e in edges])
     weak: list[int] = []
     for round_ in range(options.max_rounds):
-        edges, weak = _strong_part(edges, h, reference, options.min_points_per_image)
-        r, focal = _solve(r, focal, reference, sizes, edges, options, f_first, options.first_loss, guess)
-        r, focal = _solve(r, focal, reference, sizes, edges, options, options.f_scale, options.loss, guess)
+        edges, weak = _strong_part(edges, h, held, options.min_points_per_image)
+        for scale, loss in ((f_first, options.first_loss), (options.f_scale, options.loss)):
+            r, focal = _solve(r, focal, held, sizes, edges, options, scale, loss, guess, solve_focal)
         k = {i: camera_matrix(focal[i], *sizes[i]) for i in h}
         bad = options.inconsistent_edges(transfer_errors(_homographies(k, r, reference), edges), round_)
         if not bad:
@@ -313,8 +326,9 @@ def refine_rotations(h: dict[int, np.ndarray], reference: int, sizes: dict[int, 
 
 
 def _strong_part(edges: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], h: dict[int, np.ndarray],
-                 reference: int, min_points: int) -> tuple[dict, list[int]]:
+                 held: set[int], min_points: int) -> tuple[dict, list[int]]:
     """Leave out images with too few correspondences (and their edges), until none is left; return the weak.
+    ``held`` images (the reference, fixed ones) are never left out: they do not move.
 
     One edge with a handful of points fixes a rotation only loosely and its noise goes straight into that
     image; such an image keeps its start instead of being solved for.
@@ -326,32 +340,32 @@ def _strong_part(edges: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], h:
         for (a, b), (p, _) in edges.items():
             count[a] += len(p)
             count[b] += len(p)
-        new = [i for i, c in count.items() if c < min_points and i != reference and i not in weak]
+        new = [i for i, c in count.items() if c < min_points and i not in held and i not in weak]
         if not new:
             return edges, weak
         weak += new
         edges = {e: pq for e, pq in edges.items() if e[0] not in new and e[1] not in new}
 
 
-def _solve(r: dict[int, np.ndarray], focal: dict[int, float], reference: int,
+def _solve(r: dict[int, np.ndarray], focal: dict[int, float], held: set[int],
            sizes: dict[int, tuple[float, float]], edges: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]],
            options: RotationRefineOptions, f_scale: float, loss: str, guess: dict[int, float],
-           ) -> tuple[dict[int, np.ndarray], dict[int, float]]:
-    """One robust least-squares solve over the rotations (and log focals) of the images in ``edges``."""
+           solve_focal: bool = True) -> tuple[dict[int, np.ndarray], dict[int, float]]:
+    """One robust least-squares solve over the rotations (and log focals, with ``solve_focal``) of the images
+    in ``edges``; ``held`` (the reference among them) keep theirs."""
     active = sorted({i for e in edges for i in e})
-    free = [i for i in active if i != reference]
+    free = [i for i in active if i not in held]
     if not free:
         return r, focal
     rcol = {i: 3 * c for c, i in enumerate(free)}
     n_rot = 3 * len(free)
     fimg = [active[0]] if options.shared_focal else active
     fcol = {i: n_rot + (0 if options.shared_focal else c) for c, i in enumerate(active)}
-    n_par = n_rot + len(fimg)
+    n_par = n_rot + (len(fimg) if solve_focal else 0)
     slot = {i: c for c, i in enumerate(active)}
     r0 = np.stack([r[i] for i in active])
     s0 = np.log(np.array([focal[i] for i in active]))
     centre = np.array([[(sizes[i][0] - 1) / 2, (sizes[i][1] - 1) / 2] for i in active])
-    ref_slot = slot.get(reference, -1)
 
     # both directions of every correspondence: p (src image) observed as q in the dst image
     src, dst, pts, obs = [], [], [], []
@@ -366,7 +380,7 @@ def _solve(r: dict[int, np.ndarray], focal: dict[int, float], reference: int,
     n = len(src)
     free_slot = np.array([slot[i] for i in free])
     prior_slots, prior_target = np.zeros(0, int), np.zeros(0)
-    if options.focal_prior_sigma is not None and guess:
+    if options.focal_prior_sigma is not None and guess and solve_focal:
         if options.shared_focal:
             prior_slots, prior_target = np.array([0]), np.log([np.median(list(guess.values()))])
         else:
@@ -378,98 +392,90 @@ def _solve(r: dict[int, np.ndarray], focal: dict[int, float], reference: int,
     def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         w = np.zeros((len(active), 3))
         w[free_slot] = x[:n_rot].reshape(-1, 3)
-        rot = Rotation.from_rotvec(w).as_matrix() @ r0
-        if ref_slot >= 0:
-            rot[ref_slot] = np.eye(3)
-        s = np.full(len(active), x[n_rot]) if options.shared_focal else x[n_rot:]
+        rot = Rotation.from_rotvec(w).as_matrix() @ r0  # held images: w = 0, their start (the reference: I)
+        if not solve_focal:
+            s = s0
+        else:
+            s = np.full(len(active), x[n_rot]) if options.shared_focal else x[n_rot:]
         return w, rot, s
 
-    def model(x: np.ndarray):
+    block = options.points_per_block
+    col_of_slot = np.full(len(active), -1)
+    col_of_slot[free_slot] = [rcol[i] for i in free]
+    fcol_of_slot = np.array([fcol[i] for i in active])
+
+    def model(x: np.ndarray, sl: slice):
         w, rot, s = unpack(x)
         f = np.exp(s)
-        u = np.c_[(pts - centre[src]) / f[src, None], np.ones(n)]
-        v = np.einsum("nij,nj->ni", rot[src], u)
-        wv = np.einsum("nji,nj->ni", rot[dst], v)  # R_dst^T v
-        xy = f[dst, None] * wv[:, :2] / wv[:, 2:] + centre[dst]
+        s_, d_ = src[sl], dst[sl]
+        u = np.c_[(pts[sl] - centre[s_]) / f[s_, None], np.ones(len(s_))]
+        v = np.einsum("nij,nj->ni", rot[s_], u)
+        wv = np.einsum("nji,nj->ni", rot[d_], v)  # R_dst^T v
+        xy = f[d_, None] * wv[:, :2] / wv[:, 2:] + centre[d_]
         return w, rot, f, u, v, wv, xy
 
+    def blocks():  # row blocks of the correspondences: per-point matrices of all of them at once are large
+        return (slice(lo, min(n, lo + block)) for lo in range(0, n, block))
+
     def fun(x: np.ndarray) -> np.ndarray:
-        *_, xy = model(x)
-        res = (xy - obs).ravel()
+        res = np.concatenate([(model(x, sl)[-1] - obs[sl]).ravel() for sl in blocks()])
         if n_prior:
             _, _, s = unpack(x)
             res = np.r_[res, (s[prior_slots] - prior_target) / options.focal_prior_sigma]
         return res
 
-    # the sparsity pattern never changes: build the CSR structure once, refill its values per call
-    src_free = np.isin(src, free_slot)
-    dst_free = np.isin(dst, free_slot)
-    col_of_slot = np.full(len(active), -1)
-    col_of_slot[free_slot] = [rcol[i] for i in free]
-    fcol_of_slot = np.array([fcol[i] for i in active])
-    rows = np.arange(2 * n).reshape(n, 2)
-    blocks_r, blocks_c = [], []
-    for m, sl in ((src_free, src), (dst_free, dst)):
-        rr = np.broadcast_to(rows[m][:, :, None], (int(m.sum()), 2, 3))
-        cc = np.broadcast_to(col_of_slot[sl[m]][:, None, None] + np.arange(3), (int(m.sum()), 2, 3))
-        blocks_r.append(rr.ravel())
-        blocks_c.append(cc.ravel())
-    if options.shared_focal:
-        blocks_r.append(rows.ravel())
-        blocks_c.append(np.full(2 * n, n_rot))
-    else:
-        for sl in (src, dst):
-            blocks_r.append(rows.ravel())
-            blocks_c.append(np.repeat(fcol_of_slot[sl], 2))
-    if n_prior:
-        blocks_r.append(2 * n + np.arange(n_prior))
-        blocks_c.append(fcol_of_slot[prior_slots])
-    r_all, c_all = np.concatenate(blocks_r), np.concatenate(blocks_c)
-    shape = (2 * n + n_prior, n_par)
-    # duplicates (shared focal: src and dst terms) are summed by csr_matrix; keep the first index of each
-    pattern = csr_matrix((np.ones(len(r_all)), (r_all, c_all)), shape=shape)
-    pattern.sum_duplicates()
-    pattern.sort_indices()
-    key_pat = np.repeat(np.arange(shape[0], dtype=np.int64), np.diff(pattern.indptr)) * n_par + pattern.indices
-    key_all = r_all.astype(np.int64) * n_par + c_all
-    where = np.searchsorted(key_pat, key_all)
-
-    def jac(x: np.ndarray) -> csr_matrix:
-        w, rot, f, u, v, wv, _ = model(x)
-        jl = _left_jacobian(w)
-        fd = f[dst]
-        proj = np.zeros((n, 2, 3))
-        proj[:, 0, 0] = proj[:, 1, 1] = fd / wv[:, 2]
-        proj[:, :, 2] = -fd[:, None] * wv[:, :2] / wv[:, 2:] ** 2
-        rdt = np.transpose(rot[dst], (0, 2, 1))
-        # dw/dw_src = -R_dst^T [v]_x J_src,  dw/dw_dst = R_dst^T [v]_x J_dst
-        a = proj @ rdt @ _skew(v)
-        vals = [(-(a[src_free] @ jl[src[src_free]])).ravel(), (a[dst_free] @ jl[dst[dst_free]]).ravel()]
-        # d/ds_src: u moves by -(u0, u1, 0); d/ds_dst: xy - c scales with f
-        du = -np.c_[u[:, :2], np.zeros(n)]
-        d_src = np.einsum("nij,nj->ni", proj @ rdt @ rot[src], du)
-        d_dst = fd[:, None] * wv[:, :2] / wv[:, 2:]
-        if options.shared_focal:
-            vals.append((d_src + d_dst).ravel())
-        else:
-            vals += [d_src.ravel(), d_dst.ravel()]
+    def jac(x: np.ndarray):
+        # the Jacobian in row blocks (see refine.sparse_lm), each built from its own values and indices
+        for sl in blocks():
+            w, rot, f, u, v, wv, _ = model(x, sl)
+            s_, d_ = src[sl], dst[sl]
+            m = len(s_)
+            jl = _left_jacobian(w)
+            fd = f[d_]
+            proj = np.zeros((m, 2, 3))
+            proj[:, 0, 0] = proj[:, 1, 1] = fd / wv[:, 2]
+            proj[:, :, 2] = -fd[:, None] * wv[:, :2] / wv[:, 2:] ** 2
+            rdt = np.transpose(rot[d_], (0, 2, 1))
+            # dw/dw_src = -R_dst^T [v]_x J_src,  dw/dw_dst = R_dst^T [v]_x J_dst
+            a = proj @ rdt @ _skew(v)
+            rows = np.arange(2 * m).reshape(m, 2)
+            r_, c_, v_ = [], [], []
+            for sign, idx in ((-1.0, s_), (1.0, d_)):
+                keep = np.isin(idx, free_slot)
+                k = int(keep.sum())
+                r_.append(np.broadcast_to(rows[keep][:, :, None], (k, 2, 3)).ravel())
+                c_.append(np.broadcast_to(col_of_slot[idx[keep]][:, None, None] + np.arange(3), (k, 2, 3)).ravel())
+                v_.append((sign * (a[keep] @ jl[idx[keep]])).ravel())
+            if solve_focal:
+                # d/ds_src: u moves by -(u0, u1, 0); d/ds_dst: xy - c scales with f
+                du = -np.c_[u[:, :2], np.zeros(m)]
+                d_src = np.einsum("nij,nj->ni", proj @ rdt @ rot[s_], du)
+                d_dst = fd[:, None] * wv[:, :2] / wv[:, 2:]
+                r_ += [rows.ravel(), rows.ravel()]
+                if options.shared_focal:  # one column for both terms (coo -> csr sums the duplicates)
+                    c_ += [np.full(2 * m, n_rot), np.full(2 * m, n_rot)]
+                else:
+                    c_ += [np.repeat(fcol_of_slot[s_], 2), np.repeat(fcol_of_slot[d_], 2)]
+                v_ += [d_src.ravel(), d_dst.ravel()]
+            yield 2 * sl.start, coo_matrix((np.concatenate(v_), (np.concatenate(r_), np.concatenate(c_))),
+                                           shape=(2 * m, n_par)).tocsr()
         if n_prior:
-            vals.append(np.full(n_prior, 1.0 / options.focal_prior_sigma))
-        data = np.bincount(where, np.concatenate(vals), minlength=pattern.nnz)
-        return csr_matrix((data, pattern.indices, pattern.indptr), shape=shape)
+            yield 2 * n, csr_matrix((np.full(n_prior, 1.0 / options.focal_prior_sigma),
+                                     (np.arange(n_prior), fcol_of_slot[prior_slots])), shape=(n_prior, n_par))
 
-    x0 = np.r_[np.zeros(n_rot), s0[:1] if options.shared_focal else s0]
+    x0 = np.r_[np.zeros(n_rot), (s0[:1] if options.shared_focal else s0) if solve_focal else []]
     if options.solver == "direct":
         x_opt = sparse_lm(fun, jac, x0, loss=loss, f_scale=f_scale, max_nfev=options.max_nfev, tol=options.tol)
     else:
-        x_opt = least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", loss=loss, f_scale=f_scale,
-                              x_scale=1.0, max_nfev=options.max_nfev, ftol=options.tol, xtol=options.tol,
-                              gtol=options.tol, tr_options={"atol": options.lsmr_tol, "btol": options.lsmr_tol}).x
+        x_opt = least_squares(fun, x0, jac=full_jacobian(jac), method="trf", tr_solver="lsmr", loss=loss,
+                              f_scale=f_scale, x_scale=1.0, max_nfev=options.max_nfev, ftol=options.tol,
+                              xtol=options.tol, gtol=options.tol,
+                              tr_options={"atol": options.lsmr_tol, "btol": options.lsmr_tol}).x
     _, rot, s = unpack(x_opt)
     r_out, f_out = dict(r), dict(focal)
     for i in active:
         r_out[i] = rot[slot[i]]
-    for i in r:
+    for i in r if solve_focal else ():  # a held focal stays exactly as given
         if options.shared_focal:
             f_out[i] = float(np.exp(s[0]))
         elif i in slot:

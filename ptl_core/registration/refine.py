@@ -28,7 +28,8 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.sparse import csr_matrix
+from scipy.sparse import coo_matrix, csc_matrix, diags, issparse, vstack
+from scipy.sparse.linalg import spsolve
 
 from ..homography import apply_homography, normalize
 from ..options import require
@@ -56,6 +57,10 @@ class RobustSolveOptions:
         Most solve / drop-inconsistent-edges rounds.
     tol : float
         ``least_squares``'s ftol/xtol/gtol.
+    points_per_block : int
+        Correspondences (one direction each) per row block of the Jacobian: the solve builds its normal
+        equations block by block, so memory stays bounded by this, not by the number of points (the whole
+        Jacobian at once took 2.4 GB at 2477 photos, 478k points).
     solver : str
         ``direct`` (default): robust Levenberg-Marquardt on the sparse normal equations, factorised by SuperLU
         (:func:`sparse_lm`), whose cost grows about linearly with the images; ``lsmr``: ``least_squares``'
@@ -73,6 +78,7 @@ class RobustSolveOptions:
     final_edge_error: float = 6.0
     max_rounds: int = 4
     tol: float = 1e-6
+    points_per_block: int = 65_536
     solver: str = "direct"
 
     def __post_init__(self) -> None:
@@ -83,7 +89,8 @@ class RobustSolveOptions:
         for name in ("first_loss", "loss"):
             require(getattr(self, name) in LOSSES, self, name, "one of " + ", ".join(LOSSES))
         require(self.solver in ("direct", "lsmr"), self, "solver", "direct or lsmr")
-        for name in ("max_points_per_edge", "max_points_total", "min_points_per_edge", "max_rounds"):
+        for name in ("max_points_per_edge", "max_points_total", "min_points_per_edge", "max_rounds",
+                     "points_per_block"):
             require(getattr(self, name) >= 1, self, name, "a count >= 1")
         for name in ("f_scale", "max_edge_error", "final_edge_error", "tol"):
             require(getattr(self, name) > 0, self, name, "a positive number")
@@ -321,39 +328,46 @@ def _solve(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[floa
     scale = np.concatenate(scale)[:, None]
     n = len(src)
 
-    def mats(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    block = options.points_per_block
+
+    def mats(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         full = np.c_[x.reshape(-1, 8), np.ones(n_free)].reshape(-1, 3, 3)
         full = np.concatenate([full, fixed_m])
-        inv = np.linalg.inv(full)
-        return full[src], inv[dst], full, inv
+        return full, np.linalg.inv(full)
 
     def fun(x: np.ndarray) -> np.ndarray:
-        m_a, g_b, _, _ = mats(x)
-        z = np.einsum("nij,nj->ni", g_b @ m_a, np.c_[pts, np.ones(n)])
-        return ((z[:, :2] / z[:, 2:] - obs) * scale).ravel()
+        full, inv = mats(x)
+        out = np.empty((n, 2))
+        for lo in range(0, n, block):  # in blocks: per-point 3x3 matrices of every correspondence are large
+            sl = slice(lo, min(n, lo + block))
+            z = np.einsum("nij,nj->ni", inv[dst[sl]] @ full[src[sl]], np.c_[pts[sl], np.ones(len(pts[sl]))])
+            out[sl] = (z[:, :2] / z[:, 2:] - obs[sl]) * scale[sl]
+        return out.ravel()
 
-    # the sparsity pattern never changes: build the CSR structure once, refill its values per call
-    rows = np.repeat(np.arange(2 * n), 8).reshape(n, 2, 8)
     par = np.arange(8)[None, None, :]
-    masks = [src < n_free, dst < n_free]
-    r_all = np.concatenate([rows[m].ravel() for m in masks])
-    c_all = np.concatenate([np.broadcast_to(idx[m, None, None] * 8 + par, (int(m.sum()), 2, 8)).ravel()
-                            for idx, m in zip((src, dst), masks, strict=True)])
-    shape = (2 * n, 8 * n_free)
-    pattern = csr_matrix((np.arange(1, len(r_all) + 1, dtype=np.float64), (r_all, c_all)), shape=shape)
-    order = pattern.data.astype(np.int64) - 1
-    indices, indptr = pattern.indices, pattern.indptr
 
-    def jac(x: np.ndarray) -> csr_matrix:
-        m_a, g_b, _, _ = mats(x)
-        _, ja, jb = _transfer(m_a, g_b, pts)
-        vals = np.concatenate([(jj[m] * scale[m, :, None]).ravel() for jj, m in zip((ja, jb), masks, strict=True)])
-        return csr_matrix((vals[order], indices, indptr), shape=shape)
+    def jac(x: np.ndarray):
+        # row blocks of the Jacobian (see sparse_lm): its values and indices are built per block, never whole
+        full, inv = mats(x)
+        for lo in range(0, n, block):
+            sl = slice(lo, min(n, lo + block))
+            s_, d_, m = src[sl], dst[sl], len(pts[sl])
+            _, ja, jb = _transfer(full[s_], inv[d_], pts[sl])
+            rows = np.arange(2 * m).reshape(m, 2, 1)
+            r_, c_, v_ = [], [], []
+            for jj, idx in ((ja, s_), (jb, d_)):
+                keep = idx < n_free
+                k = int(keep.sum())
+                r_.append(np.broadcast_to(rows[keep], (k, 2, 8)).ravel())
+                c_.append(np.broadcast_to(idx[keep, None, None] * 8 + par, (k, 2, 8)).ravel())
+                v_.append((jj[keep] * scale[sl][keep, :, None]).ravel())
+            yield 2 * lo, coo_matrix((np.concatenate(v_), (np.concatenate(r_), np.concatenate(c_))),
+                                     shape=(2 * m, 8 * n_free)).tocsr()
 
     if options.solver == "direct":
         x_opt = sparse_lm(fun, jac, x0, loss=loss, f_scale=f_scale, max_nfev=options.max_nfev, tol=options.tol)
     else:
-        x_opt = least_squares(fun, x0, jac=jac, method="trf", tr_solver="lsmr", loss=loss,
+        x_opt = least_squares(fun, x0, jac=full_jacobian(jac), method="trf", tr_solver="lsmr", loss=loss,
                               f_scale=f_scale, x_scale=options.x_scale, max_nfev=options.max_nfev,
                               ftol=options.tol, xtol=options.tol, gtol=options.tol,
                               tr_options={"maxiter": options.lsmr_maxiter}).x
@@ -396,6 +410,32 @@ def _loss_cost(loss: str, z: np.ndarray) -> float:
     return float(0.5 * rho.sum())
 
 
+def jacobian_blocks(jac, x: np.ndarray):
+    """``(first_row, csr)`` blocks of ``jac(x)``: a sparse matrix is one block, a generator gives its own."""
+    j = jac(x)
+    if issparse(j):
+        yield 0, j.tocsr()
+    else:
+        yield from j
+
+
+def full_jacobian(jac_blocks):
+    """A ``jac`` for ``least_squares`` from one that yields row blocks: the blocks stacked."""
+    return lambda x: vstack([b for _, b in jac_blocks(x)], format="csr")
+
+
+def normal_equations(jac, x: np.ndarray, w: np.ndarray, r: np.ndarray) -> tuple[csc_matrix, np.ndarray]:
+    """``J^T W J`` and ``J^T W r`` summed block by block, so the whole Jacobian never needs to be in memory."""
+    a, g = None, np.zeros(len(x))
+    for start, jb in jacobian_blocks(jac, x):
+        sl = slice(start, start + jb.shape[0])
+        jw = diags(w[sl]) @ jb
+        g += jw.T @ r[sl]
+        ab = (jb.T @ jw).tocsc()
+        a = ab if a is None else a + ab
+    return a, g
+
+
 def sparse_lm(fun, jac, x0: np.ndarray, loss: str = "linear", f_scale: float = 1.0, max_nfev: int = 100,
               tol: float = 1e-6) -> np.ndarray:
     """Robust Levenberg-Marquardt on the sparse normal equations, solved directly (SuperLU).
@@ -405,23 +445,17 @@ def sparse_lm(fun, jac, x0: np.ndarray, loss: str = "linear", f_scale: float = 1
     pair of images that share an edge (the alignment graph's adjacency), so with the session-banded pair
     selection its factorisation grows about linearly with the images; an iterative inner solver (LSMR) needs
     more iterations the longer the graph's chains are, which is what made large refinements super-linear.
-    Stops when the cost falls by less than ``tol`` relatively, the step is below ``tol`` relative to ``x``, or
-    after ``max_nfev`` evaluations of ``fun``.
+    ``jac(x)`` returns the sparse Jacobian or yields it as ``(first_row, csr)`` row blocks, which bounds the
+    memory: the normal equations are summed block by block. Stops when the cost falls by less than ``tol``
+    relatively, the step is below ``tol`` relative to ``x``, or after ``max_nfev`` evaluations of ``fun``.
     """
-    from scipy.sparse import diags
-    from scipy.sparse.linalg import spsolve
-
     x = np.asarray(x0, dtype=np.float64).copy()
     s2 = float(f_scale) ** 2
     r = fun(x)
     cost = s2 * _loss_cost(loss, r * r / s2)
     lam, nfev = 1e-4, 1
     while nfev < max_nfev:
-        J = jac(x).tocsr()
-        w = _loss_weight(loss, r * r / s2)
-        jw = diags(w) @ J
-        g = jw.T @ r
-        a = (J.T @ jw).tocsc()
+        a, g = normal_equations(jac, x, _loss_weight(loss, r * r / s2), r)
         d = np.maximum(a.diagonal(), 1e-12)
         if np.abs(g).max() <= tol * max(1.0, cost) * 1e-3:
             break
@@ -447,3 +481,5 @@ def sparse_lm(fun, jac, x0: np.ndarray, loss: str = "linear", f_scale: float = 1
         if not improved or done:
             break
     return x
+
+

@@ -233,6 +233,7 @@ class PreviousRun:
     homographies: dict[int, np.ndarray]    # image_id -> image -> reference pixels, registered images only
     reference: int | None                  # the earlier reference image_id
     refined: bool = False                  # that table's homographies came out of a refinement
+    focal: float | None = None             # its shared focal length when that was the rotation model
 
 
 PAIRS_STATE = "pairs.json"
@@ -279,13 +280,15 @@ def previous_run(project: Project, options: RegistrationOptions, cat: pd.DataFra
                 reference = int(hit.iloc[0])
                 homs = {int(i): h.reshape(3, 3) for i, h in zip(ok["image_id"], ok[H_COLS].to_numpy(np.float64),
                                                                strict=True)}
-    refined = False
+    refined, focal = False, None
     try:
         meta = json.loads((project.graph_dir / REFINED_STATE).read_text())
         refined = bool(meta.get("refined")) and meta.get("table") == str(out_path.resolve())
+        if refined and meta.get("model") == "rotation" and meta.get("focal") is not None:
+            focal = float(meta["focal"])
     except (OSError, ValueError, TypeError, AttributeError):
         pass
-    return PreviousRun(matched=matched, homographies=homs, reference=reference, refined=refined)
+    return PreviousRun(matched=matched, homographies=homs, reference=reference, refined=refined, focal=focal)
 
 
 def _warm_start(start: dict[int, np.ndarray], graph: AlignmentGraph, tree: TreeResult,
@@ -465,11 +468,8 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
         model = options.refine.model
         refined = refinement = None
         if held is not None:
-            # the new images as free homographies against the earlier ones, held exactly (the rotation model's
-            # shared focal would move them all)
-            refined, refinement = refine_homographies(start, tree.reference, sizes, pts, options.refine,
-                                                      fixed=held)
-            refinement.scope = "local"
+            refined, refinement = _refine_locally(start, tree.reference, sizes, pts, options.refine, held,
+                                                  before.focal)
         elif model in ("auto", "rotation"):
             refined, refinement = _refine_rotations(start, tree.reference, sizes, pts, cat, options.refine)
             fits = refinement.status == "ok" and refinement.after_median <= options.refine.rotation_max_residual
@@ -508,7 +508,8 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
     _write_table(table, out_path)
     _write_graph(project, graph, tree)
     atomic_write_text(project.graph_dir / REFINED_STATE, json.dumps(
-        {"refined": refinement is not None and refinement.status == "ok", "table": str(out_path.resolve())}) + "\n")
+        {"refined": refinement is not None and refinement.status == "ok", "table": str(out_path.resolve()),
+         **_refined_focal(refinement)}) + "\n")
     timings["total"] = time.perf_counter() - t_all
     counts = {"strategy": options.strategy, "pairs_selected": selected_total, "pairs_matched": matched,
               "pairs_fraction": frac, "extracted": len(ext.extracted), "images": len(cat),
@@ -538,6 +539,39 @@ def _refine_rotations(start: dict[int, np.ndarray], reference: int, sizes: dict[
     # every setting the two models share (point budget, losses, edge dropping, rounds, tolerance)
     opts = RotationRefineOptions(shared_focal=shared, **options.solver_options())
     return refine_rotations(start, reference, sizes, pts, opts, focal_guess=guess or None)
+
+
+def _refine_locally(start: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[float, float]],
+                    pts: dict, options: RefineOptions, held: set[int], focal: float | None):
+    """The new images solved against the earlier ones, which stay exactly where they were.
+
+    When the earlier table came out of the rotation model with one focal length, the new images are solved as
+    rotations under that focal (3 unknowns each: a night session with a few weak edges cannot bend them the
+    way a free homography's 8 can); otherwise, or when rotations fit worse than ``rotation_max_residual``
+    (``auto``), as free homographies.
+    """
+    rot = None
+    if focal is not None and options.model in ("auto", "rotation") and len({sizes[i] for i in start}) == 1:
+        opts = RotationRefineOptions(shared_focal=True, **options.solver_options())
+        rot = refine_rotations(start, reference, sizes, pts, opts, fixed=held, focal=focal)
+        rot[1].scope = "local"
+        if options.model == "rotation" or (rot[1].status == "ok"
+                                           and rot[1].after_median <= options.rotation_max_residual):
+            return rot
+    free = refine_homographies(start, reference, sizes, pts, options, fixed=held)
+    free[1].scope = "local"
+    if rot is not None and rot[1].status == "ok" and not rot[1].after_median > free[1].after_median:
+        return rot
+    return free
+
+
+def _refined_focal(refinement: RefineReport | None) -> dict:
+    """What ``refined.json`` records of the rotation model: the model and its one focal length (a local
+    refinement's is the earlier one it held), so that a later local refinement solves rotations too."""
+    if not isinstance(refinement, RotationRefineReport) or refinement.status != "ok":
+        return {}
+    focals = set(refinement.focal.values())
+    return {"model": "rotation", "focal": focals.pop()} if len(focals) == 1 else {}
 
 
 def _tried(project: Project, names: pd.Series, pairs: np.ndarray) -> np.ndarray:

@@ -261,3 +261,39 @@ def test_sparse_lm_matches_least_squares_with_a_robust_loss():
                             xtol=1e-12, ftol=1e-12, gtol=1e-12).x
         got = sparse_lm(fun, jac, np.array([1.0, 1.0, 0.0]), loss=loss, f_scale=0.05, tol=1e-12)
         np.testing.assert_allclose(got, ref, atol=1e-5, err_msg=loss)
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_blocks_of_the_jacobian_give_the_same_solve(shared):
+    """The normal equations summed over row blocks (bounded memory) equal those of the whole Jacobian."""
+    from ptl_core.registration.refine import RefineOptions, refine_homographies
+
+    h_true, h_start, sizes, points = rotation_problem(9, points_per_edge=40, seed=12)
+    guess = dict.fromkeys(h_start, 470.0)
+    out = {b: refine_rotations(h_start, 0, sizes, points, RotationRefineOptions(
+        shared_focal=shared, focal_prior_sigma=0.1, points_per_block=b), focal_guess=guess)[0]
+        for b in (7, 10**7)}  # 7: many blocks, a block boundary inside an edge; 10**7: one block
+    assert corner_errors(out[7], out[10**7], sizes).max() < 1e-6
+    assert corner_errors(out[7], h_true, sizes).median() < 0.5
+    free = {b: refine_homographies(h_start, 0, sizes, points, RefineOptions(points_per_block=b))[0]
+            for b in (7, 10**7)}
+    assert corner_errors(free[7], free[10**7], sizes).max() < 1e-6
+
+
+def test_local_solve_holds_earlier_rotations_and_focal():
+    """New images solved as rotations against held ones under the earlier focal; the held ones do not move."""
+    h_true, h_start, sizes, points = rotation_problem(12, seed=13)
+    new = {10, 11}
+    start = {i: (h_start[i] if i in new else h_true[i]) for i in h_true}
+    held = set(h_true) - new - {0}
+    with pytest.raises(ValueError, match="focal"):
+        refine_rotations(start, 0, sizes, points, RotationRefineOptions(), fixed=held)
+    refined, rep = refine_rotations(start, 0, sizes, points, RotationRefineOptions(), fixed=held, focal=460.0)
+    before = corner_errors(start, h_true, sizes)
+    err = corner_errors(refined, h_true, sizes)
+    assert before[sorted(new)].min() > 5.0  # the start of the new ones is far off
+    assert err[sorted(new)].max() < 0.5
+    assert err[sorted(held)].max() < 1e-6
+    assert set(rep.focal.values()) == {460.0}
+    # only edges with a new image were used
+    assert rep.n_edges == sum(1 for e in points if set(e) & new)

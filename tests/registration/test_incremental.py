@@ -10,6 +10,7 @@ matched the left-out pairs has those extra edges: measured here up to 0.23 px ap
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import numpy as np
@@ -131,6 +132,9 @@ def test_local_refinement_holds_earlier_images_and_restitches_only_the_new_sessi
     assert r2.counts["refine_scope"] == "local" and r2.refinement.scope == "local"
     assert r2.counts["kept_from_before"] == len(h1) and r2.counts["moved_since_before"] == 0
     assert all(np.array_equal(h1[i], h2[i]) for i in h1)  # exactly, not within a tolerance
+    # this scene is fitted by free homographies (not rotations): so are the new photos, and no focal is recorded
+    assert r1.refinement.model == r2.refinement.model == "homography"
+    assert "focal" not in json.loads((local_runs["project"].graph_dir / "refined.json").read_text())
     assert "refined locally" in r2.summary() and "--refine-all" in r2.summary()
     assert sorted(s2.stitched) == [runs["last"]] and len(s2.up_to_date) == runs["last"]
     # the new photos land where a from-scratch joint refinement puts them, and on the truth
@@ -162,3 +166,36 @@ def test_a_rerun_of_an_unrefined_table_or_with_nothing_new_refines_jointly(local
     assert after.counts["moved_since_before"] > 0
     again = register(p, options(local_refine_fraction=1.0))  # refined now, but nothing new
     assert again.counts["refine_scope"] == "all" and again.counts["new_since_before"] == 0
+
+
+def test_local_refinement_of_a_rotation_table_solves_rotations_under_its_focal(tiny_synth, tmp_path):
+    """A turning camera (the synthetic street): the new session's photos are rotations under the earlier focal."""
+    from ptl_core import synthetic
+    from ptl_core.catalog import ingest
+    from ptl_core.project import Project
+    from ptl_core.registration import RegistrationOptions
+    from ptl_core.synthetic.truth import registration_errors
+
+    ingest(tiny_synth / "images", tmp_path / "p")
+    p = Project(tmp_path / "p")
+    cat = p.read("catalog")
+    last = int(cat["session"].max())
+    p.write("catalog", cat[cat["session"] < last])
+    opts = RegistrationOptions(local_refine_fraction=1.0)
+    opts.features.max_image_size = 320
+    r1 = register(p, opts)
+    assert r1.refinement.model == "rotation" and r1.refinement.scope == "all"
+    state = json.loads((p.graph_dir / "refined.json").read_text())
+    focal = next(iter(r1.refinement.focal.values()))
+    assert state["model"] == "rotation" and state["focal"] == focal
+    p.write("catalog", cat)
+    r2 = register(p, opts)
+    assert r2.counts["refine_scope"] == "local" and r2.refinement.model == "rotation"
+    assert set(r2.refinement.focal.values()) == {focal}  # held, not solved again
+    h1, h2 = homographies(r1.table), homographies(r2.table)
+    assert all(np.array_equal(h1[i], h2[i]) for i in h1)
+    new = sorted(set(h2) - set(h1))
+    assert len(new) == int((cat["session"] == last).sum())
+    err = registration_errors(r2.table, synthetic.load_truth(tiny_synth), cat).set_index("image_id")["error"]
+    assert err.loc[new].max() < 1.5, err.loc[new]
+    assert json.loads((p.graph_dir / "refined.json").read_text())["focal"] == focal
