@@ -15,6 +15,7 @@ Layout (names are contracts)::
       colmap.db  pairs.txt  colmap_images/   features and matches (ptl_core.registration.features)
       registration.parquet  graph/           registration (ptl_core.registration)
       panoramas/  panoramas.parquet  thumbnails/
+      timelapse_parts/      encoded stretches of time-lapse videos, reused by a re-run (ptl_core.timelapse)
       splat/                time-splatting checkpoints, model and browser export
 
 Writing steps hold a lock (``Project.lock``, the ``filelock`` package: portable, and released by the system when a
@@ -363,6 +364,7 @@ class Project:
     graph_dir = _in_root("graph", "the alignment graph's arrays and its refinement state")
     panoramas_dir = _in_root("panoramas", "one panorama (and alpha) per session")
     thumbnails_dir = _in_root("thumbnails", "cached thumbnails for the widgets")
+    timelapse_parts_dir = _in_root("timelapse_parts", "encoded stretches of time-lapse videos, reused by re-runs")
     splat_dir = _in_root("splat", "the time-splatting model and its exports")
 
     # -- tables ---------------------------------------------------------------------

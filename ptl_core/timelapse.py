@@ -12,6 +12,11 @@ binary shipped with ``imageio-ffmpeg`` (memory stays flat however long the video
 written with Pillow, which keeps the (paletted) frames in memory, so keep those small. The output is written to a
 temporary file and renamed when complete.
 
+A video is encoded in stretches of ``segment_frames`` frames, each kept in the project's ``timelapse_parts/``
+under a key of everything that decides its pixels (the frames' times, members and weights, each panorama file's
+size and modification time, the size, codec, quality, caption and background), and joined by a stream copy. A
+re-run encodes only the stretches whose key changed: after one session is added at the end, the last one.
+
 Only the panoramas inside the current Gaussian window are held in memory, already scaled to the output size.
 Selections use ``ptl_core.filters`` (``sample_table`` + ``select_sessions``): ``where`` is the same pandas
 expression the widgets produce; ``build_where`` turns the convenience options (sunny, cloud cover, sun altitude,
@@ -20,9 +25,12 @@ time-of-day and day-of-year windows, tags) into such an expression.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import math
 import os
+import subprocess
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -238,6 +246,9 @@ class TimelapseOptions:
         Video quality 0..10 (imageio-ffmpeg scale), or GIF/WebP quality.
     background : (r, g, b)
         Colour (uint8) where no panorama covers the frame.
+    segment_frames : int
+        Videos only: frames per separately encoded stretch, reused by a re-run whose frames there are the same
+        (module docstring); 0 encodes the whole video in one go and keeps no parts.
     """
 
     fps: float = 10.0
@@ -250,6 +261,7 @@ class TimelapseOptions:
     max_members: int = 32
     quality: int = 8
     background: tuple[int, int, int] = (0, 0, 0)
+    segment_frames: int = 120
 
     def __post_init__(self) -> None:
         self.validate()
@@ -266,6 +278,8 @@ class TimelapseOptions:
                 "a width >= 0 (sessions) or a duration such as 3D")
         require(0 <= self.quality <= 10, self, "quality", "0..10")
         require(self.max_members >= 1, self, "max_members", "at least 1")
+        require(isinstance(self.segment_frames, int) and self.segment_frames >= 0, self, "segment_frames",
+                "a count of frames >= 0")
 
 
 def output_size(canvas_w: int, canvas_h: int, width: int | None, even: bool) -> tuple[int, int]:
@@ -313,17 +327,23 @@ def over_background_table(background: Sequence[int]) -> np.ndarray:
 
 
 def render_frames(project: Project | str | os.PathLike, panos: pd.DataFrame, plan: FramePlan,
-                  size: tuple[int, int], options: TimelapseOptions | None = None) -> Iterator[np.ndarray]:
-    """Yield uint8 RGB frames of ``size`` (width, height), streaming panoramas through a small cache."""
+                  size: tuple[int, int], options: TimelapseOptions | None = None, frames: range | None = None,
+                  offsets: pd.Series | None = None) -> Iterator[np.ndarray]:
+    """Yield uint8 RGB frames of ``size`` (width, height), streaming panoramas through a small cache.
+
+    ``frames``: only these frame indices of ``plan`` (all by default); ``offsets``: the captions' local-time
+    offsets per panorama, when the caller has them already (:func:`caption_times`).
+    """
     project = as_project(project)
     options = options or TimelapseOptions()
-    offsets = caption_times(project, panos) if options.caption and options.local_time else None
+    if offsets is None and options.caption and options.local_time:
+        offsets = caption_times(project, panos)
     cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     bg = np.asarray(options.background, np.float32) / 255.0
     from .images import srgb_to_linear
     bg_lin = srgb_to_linear(bg)
     over = over_background_table(options.background).reshape(3, -1)
-    for k in range(len(plan)):
+    for k in range(len(plan)) if frames is None else frames:
         members, weights = plan.members[k], plan.weights[k]
         for i in [i for i in cache if i not in set(members.tolist())]:
             del cache[i]  # frames move forward in time: what left the window is not needed again
@@ -355,7 +375,7 @@ def render_frames(project: Project | str | os.PathLike, panos: pd.DataFrame, pla
             frame = linear_to_srgb8(colour)
         if options.caption:
             t = plan.times[k]
-            if offsets is not None:
+            if offsets is not None and options.local_time:
                 near = members[int(np.argmax(weights))]
                 t = t + pd.Timedelta(minutes=float(offsets.iloc[near]))
                 text = t.tz_localize(None).strftime(options.caption)
@@ -422,6 +442,101 @@ def write_animation(frames: Iterator[np.ndarray], path: Path, fps: float, qualit
     return len(ims)
 
 
+def segment_keys(project: Project, panos: pd.DataFrame, plan: FramePlan, size: tuple[int, int],
+                 options: TimelapseOptions, suffix: str, offsets: pd.Series | None) -> list[tuple[range, str]]:
+    """Per stretch of ``options.segment_frames`` frames: its frame indices and the key of all that decides its
+    pixels and encoding (module docstring). A panorama file counts by its size and modification time: the
+    stitcher replaces a file only when it writes a new panorama."""
+    head = json.dumps({"v": 1, "size": list(size), "fps": float(options.fps), "quality": int(options.quality),
+                       "suffix": suffix, "caption": options.caption, "local_time": bool(options.local_time),
+                       "background": [int(c) for c in options.background]})
+    stamps: dict[int, str] = {}
+
+    def stamp(i: int) -> str:
+        if i not in stamps:
+            row = panos.iloc[i]
+            parts = []
+            for key in ("file", "alpha_file"):
+                st = (project.root / row[key]).stat()
+                parts.append(f"{row[key]}|{st.st_size}|{st.st_mtime_ns}")
+            if offsets is not None:
+                parts.append(repr(float(offsets.iloc[i])))
+            stamps[i] = "|".join(parts)
+        return stamps[i]
+
+    out = []
+    step = options.segment_frames
+    for a in range(0, len(plan), step):
+        frames = range(a, min(len(plan), a + step))
+        h = hashlib.sha1(head.encode())
+        for k in frames:
+            h.update(str(plan.times[k]).encode())
+            for i, w in zip(plan.members[k].tolist(), plan.weights[k].tolist(), strict=True):
+                h.update(f";{stamp(int(i))}|{float(w)!r}".encode())
+        out.append((frames, h.hexdigest()[:24]))
+    return out
+
+
+def concat_videos(parts: Sequence[Path], out: Path) -> None:
+    """Join videos encoded with the same settings into ``out`` by a stream copy (ffmpeg's concat demuxer)."""
+    import imageio_ffmpeg
+
+    listing = out.with_name(out.name + ".parts.txt")
+    listing.write_text("".join(f"file '{p.resolve().as_posix()}'\n" for p in parts))
+    params = ["-movflags", "+faststart"] if out.suffix.lower() == ".mp4" else []
+    cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-v", "error", "-f", "concat", "-safe", "0", "-i", str(listing),
+           "-c", "copy", *params, "-f", out.suffix.lower().lstrip("."), str(out)]
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True)
+    finally:
+        listing.unlink(missing_ok=True)
+    if r.returncode != 0:
+        last = (r.stderr.strip().splitlines() or ["no message"])[-1]
+        raise TimelapseError(f"ffmpeg could not join the {len(parts)} encoded parts ({last})")
+
+
+def parts_folder(project: Project, out: str | os.PathLike) -> Path:
+    """Where the encoded parts of the video ``out`` are kept: one folder per output file, so two videos of one
+    project (all sessions, sunny ones only) keep their own."""
+    return project.timelapse_parts_dir / hashlib.sha1(str(Path(out).resolve()).encode()).hexdigest()[:12]
+
+
+def write_segmented_video(project: Project, panos: pd.DataFrame, plan: FramePlan, size: tuple[int, int],
+                          options: TimelapseOptions, out: Path, tmp: Path, progress: bool = True) -> tuple[int, int]:
+    """Encode the stretches of the video that no earlier run left in ``timelapse_parts/``, join all of them into
+    ``tmp``, and drop the parts of this output that it no longer uses; returns (frames, frames encoded now)."""
+    import imageio_ffmpeg
+    from tqdm.auto import tqdm
+
+    suffix = out.suffix.lower()
+    offsets = caption_times(project, panos) if options.caption and options.local_time else None
+    keys = segment_keys(project, panos, plan, size, options, suffix, offsets)
+    folder = parts_folder(project, out)
+    folder.mkdir(parents=True, exist_ok=True)
+    todo = [(frames, key) for frames, key in keys if not (folder / f"{key}{suffix}").exists()]
+    encoded = 0
+    with tqdm(total=sum(len(f) for f, _ in todo), desc="time-lapse", unit="frame", disable=not progress) as bar:
+        for frames, key in todo:
+            with atomic_path(folder / f"{key}{suffix}", suffix=suffix) as part:
+                write_video(render_frames(project, panos, plan, size, options, frames, offsets), part, size,
+                            options.fps, options.quality, len(frames), progress=False)
+            encoded += len(frames)
+            bar.update(len(frames))
+    parts = [folder / f"{key}{suffix}" for _, key in keys]
+    concat_videos(parts, tmp)
+    try:
+        readable = imageio_ffmpeg.count_frames_and_secs(str(tmp))[0]
+    except (RuntimeError, OSError):
+        readable = 0
+    if readable != len(plan):
+        raise TimelapseError(f"the joined video holds {readable} of {len(plan)} frames")
+    keep = {p.name for p in parts}
+    for old in folder.iterdir():
+        if old.name not in keep and not old.name.startswith("."):
+            old.unlink(missing_ok=True)
+    return len(plan), encoded
+
+
 @dataclass
 class TimelapseReport:
     path: Path
@@ -429,10 +544,14 @@ class TimelapseReport:
     panoramas: int
     size: tuple[int, int]
     sessions: list[int]
+    encoded: int | None = None  # frames rendered and encoded by this run (None: all of them)
 
     def summary(self) -> str:
-        return (f"wrote {self.path}: {self.frames} frames at {self.size[0]}x{self.size[1]} from "
+        text = (f"wrote {self.path}: {self.frames} frames at {self.size[0]}x{self.size[1]} from "
                 f"{self.panoramas} panorama(s)")
+        if self.encoded is not None and self.encoded < self.frames:
+            text += f"; {self.encoded} encoded now, {self.frames - self.encoded} reused from an earlier run"
+        return text
 
 
 def make_timelapse(project: Project | str | os.PathLike, out: str | os.PathLike,
@@ -465,13 +584,17 @@ def make_timelapse(project: Project | str | os.PathLike, out: str | os.PathLike,
     plan = plan_frames(panos["time"], options.spacing, options.n_frames, options.smooth, options.max_members)
     cw, ch = int(panos["width"].iloc[0]), int(panos["height"].iloc[0])
     size = output_size(cw, ch, options.width, even=suffix in VIDEO_SUFFIXES)
-    frames = render_frames(project, panos, plan, size, options)
+    encoded = None
     try:
         with atomic_path(out, suffix=suffix) as tmp:
-            if suffix in VIDEO_SUFFIXES:
-                n = write_video(frames, tmp, size, options.fps, options.quality, len(plan), progress)
+            if suffix in VIDEO_SUFFIXES and options.segment_frames:
+                n, encoded = write_segmented_video(project, panos, plan, size, options, out, tmp, progress)
+            elif suffix in VIDEO_SUFFIXES:
+                n = write_video(render_frames(project, panos, plan, size, options), tmp, size, options.fps,
+                                options.quality, len(plan), progress)
             else:
-                n = write_animation(frames, tmp, options.fps, options.quality, len(plan), progress)
+                n = write_animation(render_frames(project, panos, plan, size, options), tmp, options.fps,
+                                    options.quality, len(plan), progress)
     except TimelapseError as exc:
         raise TimelapseError(f"{out}: {exc}") from exc
-    return TimelapseReport(out, n, len(panos), size, [int(s) for s in panos["session"]])
+    return TimelapseReport(out, n, len(panos), size, [int(s) for s in panos["session"]], encoded)

@@ -38,6 +38,7 @@ def test_force_keeps_the_earlier_panorama_of_a_session_that_fails_now(stitched):
     (["--fps", "nan"], "argument --fps: expected a positive number"),
     (["--width", "3"], "argument --width: expected a frame width in pixels of at least 16"),
     (["--even", "0"], "argument --even: expected a whole number >= 1"),
+    (["--segment-frames", "-1"], "argument --segment-frames: expected a number of frames of at least 0"),
 ])
 def test_timelapse_options_are_checked(stitched, tmp_path, capsys, argv, message):
     with pytest.raises(SystemExit) as exc:

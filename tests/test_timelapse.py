@@ -136,6 +136,41 @@ def test_video_has_expected_frames_and_size(stitched, tmp_path, suffix):
     assert mid[0] > mid[2] + 20
 
 
+def _decoded(path):
+    import av
+
+    with av.open(str(path)) as c:
+        return [f.to_ndarray(format="rgb24") for f in c.decode(c.streams.video[0])]
+
+
+@pytest.mark.parametrize("suffix", [".mp4", ".webm"])
+def test_a_rerun_encodes_only_the_parts_that_changed(stitched, tmp_path, suffix):
+    """One session added at the end: only the last part is encoded again; the joined video matches one encoded
+    in one go; an unchanged re-run encodes nothing; a panorama written again re-encodes its part."""
+    out = tmp_path / f"parts{suffix}"
+    opts = tl.TimelapseOptions(fps=4, width=64, segment_frames=2, caption="%d %b")
+    first = tl.make_timelapse(stitched.project, out, opts, where="session < 4", progress=False)
+    assert first.frames == 4 and first.encoded == 4
+    full = tl.make_timelapse(stitched.project, out, opts, progress=False)
+    assert full.frames == 5 and full.encoded == 1 and "1 encoded now, 4 reused" in full.summary()
+    # 3 parts of 2, 2 and 1 frames: the first run's last part (frames 2-3) is kept, nothing else of it was
+    assert len(list(tl.parts_folder(stitched.project, out).iterdir())) == 3
+    got = _decoded(out)
+    whole = _decoded(tl.make_timelapse(stitched.project, tmp_path / f"whole{suffix}",
+                                       tl.TimelapseOptions(fps=4, width=64, segment_frames=0, caption="%d %b"),
+                                       progress=False).path)
+    assert len(got) == len(whole) == 5
+    # the same frames up to the codec (two lossy encodes of a tiny frame: measured up to 4 levels apart with
+    # VP9); sessions' tints differ by 50 levels or more, so a frame out of place or missing shows
+    diffs = [np.abs(a.astype(int) - b.astype(int)).mean() for a, b in zip(got, whole, strict=True)]
+    assert max(diffs) < 8.0, diffs
+    assert tl.make_timelapse(stitched.project, out, opts, progress=False).encoded == 0
+    panos = st.panorama_table(stitched.project)
+    pano = stitched.project.root / panos["file"].iloc[2]
+    pano.write_bytes(pano.read_bytes())  # written again (a re-stitch): new modification time
+    assert tl.make_timelapse(stitched.project, out, opts, progress=False).encoded == 2  # frames 2-3
+
+
 @pytest.mark.parametrize("suffix", [".gif", ".webp"])
 def test_animation_has_expected_frames(stitched, tmp_path, suffix):
     out = tmp_path / f"lapse{suffix}"
@@ -203,7 +238,8 @@ def test_cli_timelapse(stitched, tmp_path, capsys):
         assert im.n_frames == 3
 
 
-def test_full_disk_while_writing_leaves_nothing_behind(stitched, tmp_path, monkeypatch):
+@pytest.mark.parametrize("segment_frames", [0, 120])
+def test_full_disk_while_writing_leaves_nothing_behind(stitched, tmp_path, monkeypatch, segment_frames):
     import errno
 
     real = tl.write_video
@@ -215,6 +251,12 @@ def test_full_disk_while_writing_leaves_nothing_behind(stitched, tmp_path, monke
 
     monkeypatch.setattr(tl, "write_video", failing)
     out = tmp_path / "full.mp4"
-    with pytest.raises(OSError, match="no space left on device while writing .*full.mp4"):
-        tl.make_timelapse(stitched.project, out, progress=False)
+    # in one go the video itself fills the disk; in parts, the part being encoded (named, in the project)
+    where = "full.mp4" if segment_frames == 0 else "timelapse_parts/.*\\.mp4"
+    parts = stitched.project.timelapse_parts_dir
+    before = sorted(parts.rglob("*")) if parts.exists() else []  # complete parts of earlier tests
+    with pytest.raises(OSError, match=f"no space left on device while writing .*{where}"):
+        tl.make_timelapse(stitched.project, out, tl.TimelapseOptions(segment_frames=segment_frames),
+                          progress=False)
     assert list(tmp_path.iterdir()) == []  # neither the target nor the temporary file
+    assert [f for f in parts.rglob("*") if f not in before and f.is_file()] == []  # no half-written part

@@ -47,6 +47,10 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="draw the date/time (strftime FORMAT, default %%Y-%%m-%%d %%H:%%M)")
     p.add_argument("--utc", action="store_true", help="caption in UTC instead of local time")
     p.add_argument("--quality", type=int, default=TimelapseOptions.quality, help="0..10 (default %(default)s)")
+    p.add_argument("--segment-frames", type=at_least(0, "a number of frames"),
+                   default=TimelapseOptions.segment_frames, metavar="N",
+                   help="videos: encode in parts of N frames kept in PROJECT/timelapse_parts/, so a re-run encodes "
+                        "only the parts that changed (default %(default)s; 0: in one go, no parts kept)")
     g = p.add_argument_group("selection")
     g.add_argument("--where", default=None, metavar="EXPR", help="filter expression (ptl_core.filters)")
     g.add_argument("--sunny", action="store_true", help="sun up and cloud cover <= 25%%")
@@ -67,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
                         hours=args.hours, days=args.days, tags=args.tag, exclude_tags=args.not_tag)
     opts = TimelapseOptions(fps=args.fps, width=args.width, spacing="even" if args.even else "session",
                             n_frames=args.even, smooth=args.smooth, caption=args.caption,
-                            local_time=not args.utc, quality=args.quality)
+                            local_time=not args.utc, quality=args.quality, segment_frames=args.segment_frames)
     report = make_timelapse(Project(args.project_dir), args.out, opts, where=where, progress=not args.quiet)
     if where:
         print(f"selection: {where}")

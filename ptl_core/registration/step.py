@@ -23,7 +23,9 @@ records which, and with which pair settings; pairs between two earlier photos th
 select stay unmatched, so a shifted global pick does not add old-old pairs), the earlier reference is kept
 (the canvas and every panorama stay in its frame). When the new images are at most ``local_refine_fraction``
 of the earlier ones, the refinement is local: the earlier images keep their homographies exactly and only the
-new ones are solved against the edges that touch them, so only their sessions are stitched again. Otherwise
+new ones are solved against the edges that touch them (as rotations under the earlier focal when the earlier
+table came out of the rotation model, ``graph/refined.json`` records it), so only their sessions are stitched
+again. Otherwise
 every image is refined, starting from the earlier homographies, and an earlier image whose refined homography
 moved less than ``keep_within_px`` at its corners keeps its earlier one exactly, so ``ptl stitch`` finds its
 session up to date.
