@@ -388,6 +388,20 @@ def render_frames(project: Project | str | os.PathLike, panos: pd.DataFrame, pla
 # ---------------------------------------------------------------------------------------------
 # writers
 
+def count_video_frames(path: Path) -> int:
+    """Frames in the video file ``path`` (0 when ffmpeg cannot read it), by a stream copy to nowhere: no decoding
+    (imageio-ffmpeg's ``count_frames_and_secs`` decodes every frame: 10.6 s for a 714-frame 1536x1152 video)."""
+    import re
+
+    import imageio_ffmpeg
+
+    cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-nostdin", "-i", str(path), "-map", "0:v:0", "-c", "copy", "-f", "null",
+           "-"]
+    r = subprocess.run(cmd, capture_output=True, text=True, errors="replace")
+    counts = re.findall(r"frame=\s*(\d+)", r.stderr)
+    return int(counts[-1]) if r.returncode == 0 and counts else 0
+
+
 def write_video(frames: Iterator[np.ndarray], path: Path, size: tuple[int, int], fps: float, quality: int = 8,
                 total: int | None = None, progress: bool = True) -> int:
     """Stream frames into an MP4 (H.264) or WebM (VP9) file with the ffmpeg of imageio-ffmpeg; returns the count."""
@@ -415,11 +429,8 @@ def write_video(frames: Iterator[np.ndarray], path: Path, size: tuple[int, int],
     finally:
         writer.close()
     # imageio-ffmpeg does not look at ffmpeg's exit status: a video whose trailer could not be written (a full
-    # disk) would pass as finished. Count what the file holds (a stream copy, no decoding).
-    try:
-        readable = imageio_ffmpeg.count_frames_and_secs(str(path))[0]
-    except (RuntimeError, OSError):
-        readable = 0
+    # disk) would pass as finished. Count what the file holds.
+    readable = count_video_frames(path)
     if readable != n:
         raise TimelapseError(f"ffmpeg could not finish the video ({readable} of {n} frames readable)")
     return n
@@ -505,7 +516,6 @@ def write_segmented_video(project: Project, panos: pd.DataFrame, plan: FramePlan
                           options: TimelapseOptions, out: Path, tmp: Path, progress: bool = True) -> tuple[int, int]:
     """Encode the stretches of the video that no earlier run left in ``timelapse_parts/``, join all of them into
     ``tmp``, and drop the parts of this output that it no longer uses; returns (frames, frames encoded now)."""
-    import imageio_ffmpeg
     from tqdm.auto import tqdm
 
     suffix = out.suffix.lower()
@@ -524,10 +534,7 @@ def write_segmented_video(project: Project, panos: pd.DataFrame, plan: FramePlan
             bar.update(len(frames))
     parts = [folder / f"{key}{suffix}" for _, key in keys]
     concat_videos(parts, tmp)
-    try:
-        readable = imageio_ffmpeg.count_frames_and_secs(str(tmp))[0]
-    except (RuntimeError, OSError):
-        readable = 0
+    readable = count_video_frames(tmp)
     if readable != len(plan):
         raise TimelapseError(f"the joined video holds {readable} of {len(plan)} frames")
     keep = {p.name for p in parts}
