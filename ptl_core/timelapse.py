@@ -493,7 +493,9 @@ def concat_videos(parts: Sequence[Path], out: Path) -> None:
     import imageio_ffmpeg
 
     listing = out.with_name(out.name + ".parts.txt")
-    listing.write_text("".join(f"file '{p.resolve().as_posix()}'\n" for p in parts))
+    # the concat demuxer's quoting: a quote inside a quoted path is written as '\''
+    quoted = (p.resolve().as_posix().replace("'", "'\\''") for p in parts)
+    listing.write_text("".join(f"file '{q}'\n" for q in quoted))
     params = ["-movflags", "+faststart"] if out.suffix.lower() == ".mp4" else []
     cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-v", "error", "-f", "concat", "-safe", "0", "-i", str(listing),
            "-c", "copy", *params, "-f", out.suffix.lower().lstrip("."), str(out)]

@@ -260,3 +260,30 @@ def test_full_disk_while_writing_leaves_nothing_behind(stitched, tmp_path, monke
                           progress=False)
     assert list(tmp_path.iterdir()) == []  # neither the target nor the temporary file
     assert [f for f in parts.rglob("*") if f not in before and f.is_file()] == []  # no half-written part
+
+
+def test_parts_are_joined_from_a_folder_with_a_quote_in_its_name(tmp_path):
+    folder = tmp_path / "it's here"
+    folder.mkdir()
+    frames = [np.full((32, 48, 3), v, np.uint8) for v in (20, 120, 220)]
+    parts = []
+    for k, chunk in enumerate((frames[:2], frames[2:])):
+        parts.append(folder / f"part{k}.mp4")
+        assert tl.write_video(iter(chunk), parts[-1], (48, 32), fps=5, progress=False) == len(chunk)
+    out = folder / "joined.mp4"
+    tl.concat_videos(parts, out)
+    assert tl.count_video_frames(out) == 3
+    got = _decoded(out)
+    np.testing.assert_allclose([f.mean() for f in got], [20, 120, 220], atol=8)  # all three, in order
+    assert not list(folder.glob("*.txt"))  # the listing is gone
+    bad = folder / "bad.mp4"
+    bad.write_bytes(b"not a video")
+    assert tl.count_video_frames(bad) == 0
+    # a part that is not a video: ffmpeg says so (an error) or skips it, and the joined video's frame count,
+    # which write_segmented_video checks, is short
+    try:
+        tl.concat_videos([parts[0], bad], folder / "short.mp4")
+        n = tl.count_video_frames(folder / "short.mp4")
+    except tl.TimelapseError:
+        n = None
+    assert n != 3
