@@ -167,7 +167,8 @@ def accuracy(project: Path, photos: Path) -> dict:
                 err["error"].dropna(), 95)) if err["error"].notna().any() else None}
 
 
-def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: bool = False) -> dict:
+def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: bool = False,
+             synth_workers: int = 1) -> dict:
     from ptl_core.synthetic import load_truth
 
     root = work / f"n{n}"
@@ -182,7 +183,9 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: b
         # the photos of an earlier run at this N (the generator is deterministic); its synth measurement stays
         res["synth"] = {**earlier, "reused_by_a_later_run": True}
     else:
-        res["synth"] = run_measured(ptl("synth", photos, "--preset", "scale", "--sessions", sessions, "--quiet"))
+        res["synth"] = run_measured(ptl("synth", photos, "--preset", "scale", "--sessions", sessions, "--quiet",
+                                        "--workers", synth_workers))
+        res["synth"]["workers"] = synth_workers
     truth = load_truth(photos)
     last = int(truth["session"].max())
     new = truth.loc[truth["session"] == last, "image"].tolist()
@@ -464,6 +467,8 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path(os.environ.get("TMPDIR", "/tmp")) / "ptl_scale")
     ap.add_argument("--workers-at", type=int, default=None, metavar="N",
                     help="also compare 1 and 2 dask workers at this N (one of --sizes)")
+    ap.add_argument("--synth-workers", type=int, default=1,
+                    help="processes of `ptl synth` (the photos are the same; its peak sums their RSS)")
     ap.add_argument("--reuse-photos", action="store_true",
                     help="keep the photos an earlier run at the same N generated under --work (not timed again)")
     ap.add_argument("--no-incremental", action="store_true")
@@ -496,7 +501,7 @@ def main() -> None:
         return
     for n in sizes:
         t0 = time.perf_counter()
-        res[str(n)] = one_size(n, args.work, not args.no_incremental, splat, args.reuse_photos)
+        res[str(n)] = one_size(n, args.work, not args.no_incremental, splat, args.reuse_photos, args.synth_workers)
         res[str(n)]["benchmark_seconds"] = time.perf_counter() - t0
         res[str(n)]["machine"] = machine_info()
         write_results(OUT, {**old, "sizes": res, "growth_exponents": growth(res)})

@@ -58,8 +58,10 @@ def test_files_and_columns(small, truth):
     assert truth["session"].nunique() == SMALL["n_sessions"]
 
 
-def test_deterministic_for_a_seed(small, truth, tmp_path):
-    again = synthetic.generate(tmp_path / "again", **SMALL)
+@pytest.mark.parametrize("workers", [1, 2])
+def test_deterministic_for_a_seed(small, truth, tmp_path, workers):
+    # two processes write the same bytes as one: every draw belongs to its session or photo
+    again = synthetic.generate(tmp_path / "again", workers=workers, **SMALL)
     pd.testing.assert_frame_equal(synthetic.load_truth(again), truth)
     for name in truth["image"]:
         assert (again / "images" / name).read_bytes() == (small / "images" / name).read_bytes(), name

@@ -15,6 +15,7 @@ import re
 import time
 
 from ..synthetic import PRESETS, generate, load_truth
+from ._checks import at_least
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -33,6 +34,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--k1", type=float, default=None, help="radial lens distortion (default 0)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace a data set made with other options (only its own files are removed)")
+    p.add_argument("--workers", type=at_least(1, "a number of processes"), default=1, metavar="N",
+                   help="processes that render and write the sessions (default 1; the files are the same)")
     p.add_argument("--quiet", action="store_true", help="print only the summary")
 
 
@@ -48,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         overrides["k1"] = args.k1
     t0 = time.perf_counter()
     out = generate(args.out_dir, args.preset, overwrite=args.overwrite,
-                   progress=None if args.quiet else print, **overrides)
+                   progress=None if args.quiet else print, workers=args.workers, **overrides)
     truth = load_truth(out)
     took = time.perf_counter() - t0
     print(f"{out}: {len(truth)} photos in {truth['session'].nunique()} sessions "

@@ -13,6 +13,10 @@ its photos share that light, the session's cloud cover, exposure and white balan
 
 ``scene.json`` is written first with ``"complete": false`` and rewritten with ``true`` at the end, so an
 interrupted run is recognised and redone, and a finished folder with the same options is reused as is.
+
+With ``workers > 1`` the sessions are rendered and written by that many processes (forked where the system can, so
+they share the scene; otherwise each builds it once). Every random draw is tied to its session or photo, so the
+files are byte for byte those of one process.
 """
 
 from __future__ import annotations
@@ -20,9 +24,11 @@ from __future__ import annotations
 import dataclasses
 import gzip
 import json
+import multiprocessing as mp
 import os
 import time as _time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +42,7 @@ from .config import SynthConfig, preset
 from .scene import Scene
 from .schedule import capture_times, cloud_at, hourly_weather, snow_days
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: parked cars' normals no longer come from an earlier render's cars
 NIGHT_ALTITUDE = -6.0  # below civil twilight
 OUTPUT_NAMES = ("images", "truth.parquet", "scene.json", "weather_hourly.csv.gz")
 
@@ -77,7 +83,9 @@ def _check_folder(out: Path, cfg: SynthConfig, overwrite: bool) -> tuple[bool, l
                                   f"{foreign[0].name}); they would mix into the data set, so nothing was written")
         return False, []
     wanted = json.loads(json.dumps(cfg.to_dict()))  # tuples as JSON lists, like the stored config
-    same = (meta.get("config") == wanted and meta.get("version") == GENERATOR_VERSION
+    # a finished set of an older generator version is kept: its photos and truth agree with each other
+    version = meta.get("version")
+    same = (meta.get("config") == wanted and isinstance(version, int) and version <= GENERATOR_VERSION
             and meta.get("complete") is True)
     old = []
     truth_path = out / "truth.parquet"
@@ -171,8 +179,37 @@ def _scene_meta(cfg: SynthConfig, scene: Scene, complete: bool, n_images: int, n
     }
 
 
+# what each worker process renders from: set before a forked pool starts (inherited), or by _init_worker
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(cfg: SynthConfig, images_dir: Path) -> None:
+    if not _WORKER:  # a spawned process: build what a forked one inherits
+        shots, scene, _ = plan(cfg)
+        _WORKER.update(cfg=cfg, shots=shots, scene=scene, images_dir=images_dir,
+                       vignette=camera.vignetting_map(cfg.width, cfg.height, cfg.vignetting))
+
+
+def _write_session(session: int, swing: float, wb: np.ndarray) -> tuple[int, int, float]:
+    """Render one session and write its photos; returns (session, photos, exposure)."""
+    cfg, scene, shots = _WORKER["cfg"], _WORKER["scene"], _WORKER["shots"]
+    grp = shots[shots["session"] == session]
+    first = grp.iloc[0]
+    clean = scene.render(first["time"], first["sun_azimuth"], first["sun_altitude"], first["cloud_cover"])
+    views = [camera.view(clean["image"], truth_homography(row), scene.K, cfg.k1, cfg.width, cfg.height)
+             for _, row in grp.iterrows()]
+    e = camera.auto_exposure(views[0], swing)
+    for (i, row), lin in zip(grp.iterrows(), views, strict=True):
+        noise_rng = np.random.default_rng([cfg.seed, 5, int(i)])
+        rgb = camera.develop(lin, e, wb, _WORKER["vignette"], cfg.noise, noise_rng)
+        local = row["time"].tz_convert(cfg.tz)
+        exif = camera.exif_for(local, cfg.lat, cfg.lon, cfg.alt, cfg.focal_35mm)
+        atomic_write_bytes(_WORKER["images_dir"] / row["image"], camera.jpeg_bytes(rgb, exif, cfg.jpeg_quality))
+    return int(session), len(grp), e
+
+
 def generate(out_dir: str | os.PathLike, config: SynthConfig | str | None = None, *, overwrite: bool = False,
-             progress: Callable[[str], None] | None = None, **overrides: Any) -> Path:
+             progress: Callable[[str], None] | None = None, workers: int = 1, **overrides: Any) -> Path:
     """Write the synthetic pocket time-lapse to ``out_dir`` and return ``out_dir``.
 
     Parameters
@@ -186,9 +223,13 @@ def generate(out_dir: str | os.PathLike, config: SynthConfig | str | None = None
         non-empty folder that holds no data set.
     progress : callable, optional
         Called with a short message after each session.
+    workers : int
+        Processes that render and write sessions (module docstring); 1: this process alone.
     **overrides
         Fields of ``SynthConfig`` to change, e.g. ``n_sessions=8, width=320, height=240``.
     """
+    if int(workers) < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
     cfg = _resolve(config, overrides)
     out = Path(out_dir).expanduser()
     reuse, old = _check_folder(out, cfg, overwrite)
@@ -204,28 +245,38 @@ def generate(out_dir: str | os.PathLike, config: SynthConfig | str | None = None
     images_dir = out / "images"
     images_dir.mkdir(exist_ok=True)
 
-    vignette = camera.vignetting_map(cfg.width, cfg.height, cfg.vignetting)
+    # the camera's draws per session (exposure error, white balance), in session order as one process makes them
     rng_cam = np.random.default_rng([cfg.seed, 4])
-    exposure = np.zeros(len(shots))
-    wb = np.ones((len(shots), 3))
-    for s, grp in shots.groupby("session", sort=True):
-        first = grp.iloc[0]
-        clean = scene.render(first["time"], first["sun_azimuth"], first["sun_altitude"], first["cloud_cover"])
-        views = [camera.view(clean["image"], truth_homography(row), scene.K, cfg.k1, cfg.width, cfg.height)
-                 for _, row in grp.iterrows()]
+    sessions = sorted(int(x) for x in shots["session"].unique())
+    draws = {}
+    for s in sessions:
         swing = float(rng_cam.uniform(*cfg.exposure_swing_ev)) if cfg.exposure_swing_ev[1] > \
             cfg.exposure_swing_ev[0] else float(cfg.exposure_swing_ev[0])
-        e = camera.auto_exposure(views[0], swing)
-        w = np.array([np.exp(rng_cam.normal(0, 0.07)), 1.0, np.exp(rng_cam.normal(0, 0.07))])
-        for (i, row), lin in zip(grp.iterrows(), views, strict=True):
-            noise_rng = np.random.default_rng([cfg.seed, 5, int(i)])
-            rgb = camera.develop(lin, e, w, vignette, cfg.noise, noise_rng)
-            local = row["time"].tz_convert(cfg.tz)
-            exif = camera.exif_for(local, cfg.lat, cfg.lon, cfg.alt, cfg.focal_35mm)
-            atomic_write_bytes(images_dir / row["image"], camera.jpeg_bytes(rgb, exif, cfg.jpeg_quality))
-            exposure[i], wb[i] = e, w
+        draws[s] = (swing, np.array([np.exp(rng_cam.normal(0, 0.07)), 1.0, np.exp(rng_cam.normal(0, 0.07))]))
+    exposure = np.zeros(len(shots))
+    wb = np.ones((len(shots), 3))
+    _WORKER.clear()
+    _WORKER.update(cfg=cfg, shots=shots, scene=scene, images_dir=images_dir,
+                   vignette=camera.vignetting_map(cfg.width, cfg.height, cfg.vignetting))
+
+    def done(s: int, n: int, e: float) -> None:
+        rows = (shots["session"] == s).to_numpy()
+        exposure[rows], wb[rows] = e, draws[s][1]
         if progress:
-            progress(f"session {s + 1}/{n_sessions}: {len(grp)} photos")
+            progress(f"session {s + 1}/{n_sessions}: {n} photos")
+
+    try:
+        if workers == 1:
+            for s in sessions:
+                done(*_write_session(s, *draws[s]))
+        else:
+            ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+            with ProcessPoolExecutor(int(workers), mp_context=ctx, initializer=_init_worker,
+                                     initargs=(cfg, images_dir)) as pool:
+                for f in as_completed([pool.submit(_write_session, s, *draws[s]) for s in sessions]):
+                    done(*f.result())
+    finally:
+        _WORKER.clear()
     shots["exposure"] = exposure
     shots["wb_r"], shots["wb_g"], shots["wb_b"] = wb[:, 0], wb[:, 1], wb[:, 2]
 

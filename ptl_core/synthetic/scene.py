@@ -598,8 +598,10 @@ class Scene:
             sky_refl = (grey - self.sky_blue) * cloudy
             sky_refl += self.sky_blue
             np.copyto(refl[sr], sky_refl, where=(sky[sr] > 0.5)[..., None])
+        # what the height field depends on: the normals are cached under it
+        relief_key = (floors if self.site_visible else 0, tuple(c[:4] for c in cars))
         return {"reflectance": refl, "relief": relief, "sky": sky, "ground": ground,
-                "snow": np.float32(snow), "floors": floors if self.site_visible else 0}
+                "snow": np.float32(snow), "floors": floors if self.site_visible else 0, "relief_key": relief_key}
 
     # -- light -------------------------------------------------------------------------------------------
     def shading(self, surfaces: dict, sun_azimuth: float, sun_altitude: float, cloud_cover: float) -> np.ndarray:
@@ -625,7 +627,7 @@ class Scene:
         soft = (0.8 + 9.0 * c) * s
         if sun > 1e-4 and L[2] > 0:
             fr = self.facade_rows
-            nx, ny, nz = self._normals(relief, surfaces.get("floors", 0))
+            nx, ny, nz = self._normals(relief, surfaces.get("relief_key", surfaces.get("floors", 0)))
             lam_f = nx[fr] * np.float32(L[0])
             lam_f += ny[fr] * np.float32(L[1])
             lam_f += nz[fr] * np.float32(L[2])
@@ -655,17 +657,19 @@ class Scene:
         np.copyto(shade[sr], np.float32(sky_lum), where=sky[sr] > 0.5)
         return shade[..., None]
 
-    def _normals(self, relief: np.ndarray, floors: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Unit normals (x, y, z towards the camera) of the height field; cached per construction stage."""
+    def _normals(self, relief: np.ndarray, key) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Unit normals (x, y, z towards the camera) of the height field, cached under ``key``: what the height
+        field depends on (construction stage and parked cars; keyed by the stage alone, cars of an earlier
+        render were lit on later ones, and the result depended on what was rendered before)."""
         cache = self.__dict__.setdefault("_normal_cache", {})
-        if floors not in cache:
+        if key not in cache:
             gy, gx = np.gradient(relief)
             inv = 1.0 / np.sqrt(gx * gx + gy * gy + 1.0)
-            cache[floors] = ((-gx * inv).astype(np.float32), (-gy * inv).astype(np.float32),
+            cache[key] = ((-gx * inv).astype(np.float32), (-gy * inv).astype(np.float32),
                              inv.astype(np.float32))
             if len(cache) > 3:  # the stages come in time order in a run; keep memory bounded
                 cache.pop(next(iter(cache)))
-        return cache[floors]
+        return cache[key]
 
     def render(self, time, sun_azimuth: float, sun_altitude: float, cloud_cover: float) -> dict[str, np.ndarray]:
         """The clean canvas for a set of labels.
