@@ -265,6 +265,24 @@ def test_folder_rules(small, tmp_path):
         synthetic.generate(tmp_path / "x", "nope")
 
 
+def test_a_finished_set_of_an_older_generator_is_reused_and_a_newer_one_refused(tmp_path):
+    import json
+
+    out = synthetic.generate(tmp_path / "old", n_sessions=2, width=160, height=120, seed=1)
+    meta = json.loads((out / "scene.json").read_text())
+    for version, reused in ((synthetic.GENERATOR_VERSION - 1, True), (synthetic.GENERATOR_VERSION + 1, False)):
+        (out / "scene.json").write_text(json.dumps({**meta, "version": version}))
+        before = (out / "truth.parquet").stat().st_mtime_ns
+        if reused:  # its photos and truth agree with each other: kept as they are
+            synthetic.generate(out, n_sessions=2, width=160, height=120, seed=1)
+            assert (out / "truth.parquet").stat().st_mtime_ns == before
+        else:
+            with pytest.raises(FileExistsError, match="generator version"):
+                synthetic.generate(out, n_sessions=2, width=160, height=120, seed=1)
+    with pytest.raises(ValueError, match="workers"):
+        synthetic.generate(tmp_path / "w", n_sessions=2, workers=0)
+
+
 def test_overwrite_replaces_only_its_own_files(tmp_path):
     out = synthetic.generate(tmp_path / "d", n_sessions=2, width=160, height=120, seed=1)
     (out / "mine.txt").write_text("keep")
@@ -299,7 +317,8 @@ def test_lens_distortion_k1(tmp_path):
 def test_cli(tmp_path, capsys):
     from ptl_core.cli import main
 
-    rc = main(["synth", str(tmp_path / "c"), "--sessions", "3", "--size", "160x120", "--seed", "5", "--quiet"])
+    rc = main(["synth", str(tmp_path / "c"), "--sessions", "3", "--size", "160x120", "--seed", "5", "--quiet",
+               "--workers", "2"])
     assert rc == 0
     out = capsys.readouterr().out
     assert "photos in 3 sessions" in out and " s" in out
@@ -307,6 +326,9 @@ def test_cli(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["synth", str(tmp_path / "c"), "--size", "12x"])
     assert "640x480" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["synth", str(tmp_path / "c"), "--workers", "0"])
+    assert "argument --workers" in capsys.readouterr().err
 
 
 def test_presets():
