@@ -212,7 +212,9 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: b
     stages["refinement"] = {"seconds": rep2["timings"]["solve"], "peak_rss_mb": g["peak_rss_mb"],
                             "process_seconds": g["seconds"], **(rep2["refinement"] or {})}
     stages["stitching"] = run_measured(ptl("stitch", project, "--quiet"))
-    stages["timelapse"] = run_measured(ptl("timelapse", project, "--out", project / "timelapse.mp4"))
+    # the options of `ptl run`'s time-lapse (a caption), so that the incremental `ptl run` below finds its parts
+    stages["timelapse"] = run_measured(ptl("timelapse", project, "--out", project / "timelapse.mp4", "--caption",
+                                           "%Y-%m-%d %H:%M"))
     if splat:
         stages["splat"] = run_measured(ptl("splat", "train", project, "--iterations", SPLAT_STEPS, "--size", 128,
                                            "--gaussians", 2000))
