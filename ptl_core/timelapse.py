@@ -30,6 +30,7 @@ import json
 import logging
 import math
 import os
+import re
 import subprocess
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -391,8 +392,6 @@ def render_frames(project: Project | str | os.PathLike, panos: pd.DataFrame, pla
 def count_video_frames(path: Path) -> int:
     """Frames in the video file ``path`` (0 when ffmpeg cannot read it), by a stream copy to nowhere: no decoding
     (imageio-ffmpeg's ``count_frames_and_secs`` decodes every frame: 10.6 s for a 714-frame 1536x1152 video)."""
-    import re
-
     import imageio_ffmpeg
 
     cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-nostdin", "-i", str(path), "-map", "0:v:0", "-c", "copy", "-f", "null",

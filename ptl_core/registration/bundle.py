@@ -37,7 +37,7 @@ from scipy.spatial.transform import Rotation
 
 from ..homography import apply_homography, normalize
 from ..options import require
-from .refine import RefineReport, RobustSolveOptions, full_jacobian, residual_stats, sparse_lm
+from .refine import RefineReport, RobustSolveOptions, full_jacobian, residual_stats, row_blocks, sparse_lm
 
 
 @dataclass
@@ -399,7 +399,6 @@ def _solve(r: dict[int, np.ndarray], focal: dict[int, float], held: set[int],
             s = np.full(len(active), x[n_rot]) if options.shared_focal else x[n_rot:]
         return w, rot, s
 
-    block = options.points_per_block
     col_of_slot = np.full(len(active), -1)
     col_of_slot[free_slot] = [rcol[i] for i in free]
     fcol_of_slot = np.array([fcol[i] for i in active])
@@ -414,11 +413,9 @@ def _solve(r: dict[int, np.ndarray], focal: dict[int, float], held: set[int],
         xy = f[d_, None] * wv[:, :2] / wv[:, 2:] + centre[d_]
         return w, rot, f, u, v, wv, xy
 
-    def blocks():  # row blocks of the correspondences: per-point matrices of all of them at once are large
-        return (slice(lo, min(n, lo + block)) for lo in range(0, n, block))
-
     def fun(x: np.ndarray) -> np.ndarray:
-        res = np.concatenate([(model(x, sl)[-1] - obs[sl]).ravel() for sl in blocks()])
+        res = np.concatenate([(model(x, sl)[-1] - obs[sl]).ravel()
+                              for sl in row_blocks(n, options.points_per_block)])
         if n_prior:
             _, _, s = unpack(x)
             res = np.r_[res, (s[prior_slots] - prior_target) / options.focal_prior_sigma]
@@ -426,7 +423,7 @@ def _solve(r: dict[int, np.ndarray], focal: dict[int, float], held: set[int],
 
     def jac(x: np.ndarray):
         # the Jacobian in row blocks (see refine.sparse_lm), each built from its own values and indices
-        for sl in blocks():
+        for sl in row_blocks(n, options.points_per_block):
             w, rot, f, u, v, wv, _ = model(x, sl)
             s_, d_ = src[sl], dst[sl]
             m = len(s_)

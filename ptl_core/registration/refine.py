@@ -24,6 +24,7 @@ worst) are left out and the rest solved again at the final loss scale. Left-out 
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -328,8 +329,6 @@ def _solve(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[floa
     scale = np.concatenate(scale)[:, None]
     n = len(src)
 
-    block = options.points_per_block
-
     def mats(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         full = np.c_[x.reshape(-1, 8), np.ones(n_free)].reshape(-1, 3, 3)
         full = np.concatenate([full, fixed_m])
@@ -338,8 +337,7 @@ def _solve(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[floa
     def fun(x: np.ndarray) -> np.ndarray:
         full, inv = mats(x)
         out = np.empty((n, 2))
-        for lo in range(0, n, block):  # in blocks: per-point 3x3 matrices of every correspondence are large
-            sl = slice(lo, min(n, lo + block))
+        for sl in row_blocks(n, options.points_per_block):
             z = np.einsum("nij,nj->ni", inv[dst[sl]] @ full[src[sl]], np.c_[pts[sl], np.ones(len(pts[sl]))])
             out[sl] = (z[:, :2] / z[:, 2:] - obs[sl]) * scale[sl]
         return out.ravel()
@@ -349,8 +347,7 @@ def _solve(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[floa
     def jac(x: np.ndarray):
         # row blocks of the Jacobian (see sparse_lm): its values and indices are built per block, never whole
         full, inv = mats(x)
-        for lo in range(0, n, block):
-            sl = slice(lo, min(n, lo + block))
+        for sl in row_blocks(n, options.points_per_block):
             s_, d_, m = src[sl], dst[sl], len(pts[sl])
             _, ja, jb = _transfer(full[s_], inv[d_], pts[sl])
             rows = np.arange(2 * m).reshape(m, 2, 1)
@@ -361,8 +358,8 @@ def _solve(h: dict[int, np.ndarray], reference: int, sizes: dict[int, tuple[floa
                 r_.append(np.broadcast_to(rows[keep], (k, 2, 8)).ravel())
                 c_.append(np.broadcast_to(idx[keep, None, None] * 8 + par, (k, 2, 8)).ravel())
                 v_.append((jj[keep] * scale[sl][keep, :, None]).ravel())
-            yield 2 * lo, coo_matrix((np.concatenate(v_), (np.concatenate(r_), np.concatenate(c_))),
-                                     shape=(2 * m, 8 * n_free)).tocsr()
+            yield 2 * sl.start, coo_matrix((np.concatenate(v_), (np.concatenate(r_), np.concatenate(c_))),
+                                           shape=(2 * m, 8 * n_free)).tocsr()
 
     if options.solver == "direct":
         x_opt = sparse_lm(fun, jac, x0, loss=loss, f_scale=f_scale, max_nfev=options.max_nfev, tol=options.tol)
@@ -408,6 +405,11 @@ def _loss_cost(loss: str, z: np.ndarray) -> float:
     else:
         raise ValueError(f"unknown loss {loss!r}")
     return float(0.5 * rho.sum())
+
+
+def row_blocks(n: int, size: int) -> Iterator[slice]:
+    """Slices of ``size`` correspondences over ``n``: per-point 3x3 matrices of all of them at once are large."""
+    return (slice(lo, min(n, lo + size)) for lo in range(0, n, size))
 
 
 def jacobian_blocks(jac, x: np.ndarray):
@@ -481,5 +483,3 @@ def sparse_lm(fun, jac, x0: np.ndarray, loss: str = "linear", f_scale: float = 1
         if not improved or done:
             break
     return x
-
-

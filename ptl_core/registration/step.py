@@ -25,10 +25,9 @@ select stay unmatched, so a shifted global pick does not add old-old pairs), the
 of the earlier ones, the refinement is local: the earlier images keep their homographies exactly and only the
 new ones are solved against the edges that touch them (as rotations under the earlier focal when the earlier
 table came out of the rotation model, ``graph/refined.json`` records it), so only their sessions are stitched
-again. Otherwise
-every image is refined, starting from the earlier homographies, and an earlier image whose refined homography
-moved less than ``keep_within_px`` at its corners keeps its earlier one exactly, so ``ptl stitch`` finds its
-session up to date.
+again. Otherwise every image is refined, starting from the earlier homographies, and an earlier image whose
+refined homography moved less than ``keep_within_px`` at its corners keeps its earlier one exactly, so
+``ptl stitch`` finds its session up to date.
 """
 
 from __future__ import annotations

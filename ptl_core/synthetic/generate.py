@@ -183,11 +183,16 @@ def _scene_meta(cfg: SynthConfig, scene: Scene, complete: bool, n_images: int, n
 _WORKER: dict[str, Any] = {}
 
 
+def _set_worker(cfg: SynthConfig, shots: pd.DataFrame, scene: Scene, images_dir: Path) -> None:
+    _WORKER.clear()
+    _WORKER.update(cfg=cfg, shots=shots, scene=scene, images_dir=images_dir,
+                   vignette=camera.vignetting_map(cfg.width, cfg.height, cfg.vignetting))
+
+
 def _init_worker(cfg: SynthConfig, images_dir: Path) -> None:
     if not _WORKER:  # a spawned process: build what a forked one inherits
         shots, scene, _ = plan(cfg)
-        _WORKER.update(cfg=cfg, shots=shots, scene=scene, images_dir=images_dir,
-                       vignette=camera.vignetting_map(cfg.width, cfg.height, cfg.vignetting))
+        _set_worker(cfg, shots, scene, images_dir)
 
 
 def _write_session(session: int, swing: float, wb: np.ndarray) -> tuple[int, int, float]:
@@ -255,9 +260,7 @@ def generate(out_dir: str | os.PathLike, config: SynthConfig | str | None = None
         draws[s] = (swing, np.array([np.exp(rng_cam.normal(0, 0.07)), 1.0, np.exp(rng_cam.normal(0, 0.07))]))
     exposure = np.zeros(len(shots))
     wb = np.ones((len(shots), 3))
-    _WORKER.clear()
-    _WORKER.update(cfg=cfg, shots=shots, scene=scene, images_dir=images_dir,
-                   vignette=camera.vignetting_map(cfg.width, cfg.height, cfg.vignetting))
+    _set_worker(cfg, shots, scene, images_dir)
 
     def done(s: int, n: int, e: float) -> None:
         rows = (shots["session"] == s).to_numpy()
