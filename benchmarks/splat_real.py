@@ -19,11 +19,18 @@ sun altitude), label-kNN, temporal low-pass, Weiss and the oracle (``evaluate.he
 per-channel gain fitted to each prediction (``gain=True``). ``--variants a,b`` runs only those and merges
 them into the results file's earlier runs. ``--folds 8`` repeats the defaults for each of the 8 offsets
 (every frame held out once, the first and last included) and records the means over all frames ("folds").
+Beside the model's own renders, each run scores them corrected by the training captures' residuals
+(``splat_residual``, ``ptl_core.splat.residual``: regression kriging, beyond the paper).
+``--model-cache DIR`` keeps each fitted model there under its set, options and held-out sessions and reuses
+it when all three match (training is deterministic: the same commit's training code gives the same model;
+the results file records which runs reused one).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import os
 import subprocess
 import sys
@@ -36,7 +43,8 @@ from _common import REPO, RESULTS_DIR, machine_info, read_results, write_results
 
 from ptl_core.splat import train
 from ptl_core.splat.data import load_project
-from ptl_core.splat.evaluate import EXTENDED_METHODS, heldout_scores
+from ptl_core.splat.evaluate import EXTENDED_METHODS, RESIDUAL_METHOD, heldout_scores
+from ptl_core.splat.model import load_model, save_model
 from ptl_core.splat.select import WEATHERLESS_CANDIDATES
 
 RESULTS = RESULTS_DIR / "splat_real.json"
@@ -44,6 +52,8 @@ DATA = REPO.parent / "shared" / "data" / "webcam_timelapse"
 CACHE = Path(__file__).resolve().parent / ".cache"
 PLACES = {"chamonix": (45.92, 6.87), "mexico": (19.43, -99.13)}  # the data README's approximate places
 HOLDOUT_EVERY, HOLDOUT_OFFSET = 8, 4
+SCORED = (*EXTENDED_METHODS, RESIDUAL_METHOD)  # what a run reports
+MODEL_CACHE: Path | None = None  # --model-cache
 CUDA_NOTE = "no GPU lent to this task (device status: not drawn)"
 
 # Option changes measured against the defaults (flat names, as ``TrainOptions.replace`` takes them).
@@ -112,7 +122,7 @@ def duplicate_frames(data, min_psnr: float = 45.0) -> list[tuple[int, int, float
 
 def _line(name: str, label: str, s: dict) -> str:
     cols = " | ".join(f"{m} {s[m]['psnr']:.2f}/{s[m]['ssim']:.3f}/{s[m]['lpips']:.3f}"
-                      for m in EXTENDED_METHODS if m in s)
+                      for m in SCORED if m in s)
     return f"[{name}] {label}: PSNR/SSIM/LPIPS {cols}"
 
 
@@ -142,6 +152,29 @@ def frames_of(name: str):
     return root, pipeline_seconds, data, twins
 
 
+def fitted(name: str, tr, held: list[int], change: dict) -> tuple[object, dict]:
+    """(model, {fit_seconds, steps_per_second, selection, model_reused}) for set ``name`` trained on ``tr``
+    with option ``change``; from ``MODEL_CACHE`` where a model of the same set, options and held-out sessions
+    is there (its ``.json`` holds that key and what the training reported)."""
+    key = {"set": name, "options": change, "held": held}
+    digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    path = MODEL_CACHE / f"{name}-{digest}.pt" if MODEL_CACHE else None
+    side = path.with_suffix(".json") if path else None
+    if path is not None and path.exists() and side.exists():
+        meta = json.loads(side.read_text())
+        if meta.get("key") == json.loads(json.dumps(key)):
+            return load_model(path), {**meta["report"], "model_reused": True}
+    t0 = time.perf_counter()
+    model = train.fit(tr, train.TrainOptions().replace(**change))
+    report = {"fit_seconds": round(time.perf_counter() - t0, 1),
+              "steps_per_second": model.report.steps_per_second, "selection": model.report.selection}
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        save_model(model, path)
+        side.write_text(json.dumps({"key": key, "report": report}, indent=1))
+    return model, {**report, "model_reused": False}
+
+
 def run_set(name: str, variants: dict[str, dict], result: dict) -> None:
     """Train every variant on set ``name`` and score it; the results file is rewritten after each."""
     root, pipeline_seconds, data, twins = frames_of(name)
@@ -160,17 +193,13 @@ def run_set(name: str, variants: dict[str, dict], result: dict) -> None:
     if pipeline_seconds:
         out["pipeline_seconds"] = pipeline_seconds
     for label, change in variants.items():
-        opts = train.TrainOptions().replace(**change)
-        t0 = time.perf_counter()
-        model = train.fit(tr, opts)
-        fit_s = time.perf_counter() - t0
-        scores = heldout_scores(model, tr, te, with_lpips=True, extended=True, gain=True, per_image=True)
-        out["runs"][label] = {"options_changed": change, "fit_seconds": round(fit_s, 1),
-                              "steps_per_second": model.report.steps_per_second,
-                              "load_average": os.getloadavg()[0],
-                              "gaussians": model.reflectance.count + model.shading.count,
-                              "selection": model.report.selection, "heldout": scores}
-        print(_line(name, label, scores) + f"  (fit {fit_s:.0f} s)", flush=True)
+        model, report = fitted(name, tr, held, change)
+        scores = heldout_scores(model, tr, te, with_lpips=True, extended=True, gain=True, per_image=True,
+                                residual=True)
+        out["runs"][label] = {"options_changed": change, **report, "load_average": os.getloadavg()[0],
+                              "gaussians": model.reflectance.count + model.shading.count, "heldout": scores}
+        print(_line(name, label, scores) + f"  (fit {report['fit_seconds']:.0f} s"
+              + (", model reused)" if report["model_reused"] else ")"), flush=True)
         _save(result)
 
 
@@ -186,28 +215,34 @@ def run_folds(name: str, folds: int, result: dict, variant: str = "defaults") ->
     for offset in range(folds):
         held = sessions[offset::folds].tolist()
         tr, te = data.split(held)
-        t0 = time.perf_counter()
-        model = train.fit(tr, train.TrainOptions().replace(**VARIANTS[variant]))
-        scores = heldout_scores(model, tr, te, with_lpips=True, extended=True, gain=True, per_image=True)
-        for method in EXTENDED_METHODS:
+        model, report = fitted(name, tr, held, VARIANTS[variant])
+        scores = heldout_scores(model, tr, te, with_lpips=True, extended=True, gain=True, per_image=True,
+                                residual=True)
+        for method in SCORED:
             if method in scores:
                 per_method.setdefault(method, []).extend(scores[method]["per_image"])
-        per_fold.append({"offset": offset, "heldout_sessions": held, "fit_seconds": round(time.perf_counter() - t0, 1),
-                         **{m: {k: scores[m][k] for k in ("psnr", "ssim", "lpips")} for m in EXTENDED_METHODS
+        per_fold.append({"offset": offset, "heldout_sessions": held, "fit_seconds": report["fit_seconds"],
+                         "model_reused": report["model_reused"], "residual_k": scores.get("residual_k"),
+                         **{m: {k: scores[m][k] for k in ("psnr", "ssim", "lpips")} for m in SCORED
                             if m in scores}})
         print(f"[{name}] fold {offset}: " + _line(name, variant, scores), flush=True)
     mean = {m: {k: float(np.mean([r[k] for r in rows])) for k in ("psnr", "ssim", "lpips")}
             for m, rows in per_method.items()}
-    baselines = [m for m in mean if m not in ("splat", "oracle")]
+    baselines = [m for m in mean if m not in ("splat", RESIDUAL_METHOD, "oracle")]
     best = {k: (min if k == "lpips" else max)(mean[m][k] for m in baselines) for k in ("psnr", "ssim", "lpips")}
     key = "folds" if variant == "defaults" else f"folds_{variant}"
+
+    def ahead(method: str) -> dict:
+        return {k: (mean[method][k] < best[k]) if k == "lpips" else (mean[method][k] > best[k]) for k in best}
+
     result[name] = {"runs": {}, key: {
         "folds": folds, "frames_scored": len(per_method["splat"]), "options": variant,
         "changes": VARIANTS[variant], "mean": mean,
         "best_baseline": best, "per_fold": per_fold,
-        "splat_ahead_of_every_baseline": {k: (mean["splat"][k] < best[k]) if k == "lpips" else
-                                          (mean["splat"][k] > best[k]) for k in best},
-        "splat_ahead_of_oracle_psnr": mean["splat"]["psnr"] > mean["oracle"]["psnr"]}}
+        "splat_ahead_of_every_baseline": ahead("splat"),
+        "splat_ahead_of_oracle_psnr": mean["splat"]["psnr"] > mean["oracle"]["psnr"],
+        "splat_residual_ahead_of_every_baseline": ahead(RESIDUAL_METHOD),
+        "splat_residual_ahead_of_oracle_psnr": mean[RESIDUAL_METHOD]["psnr"] > mean["oracle"]["psnr"]}}
     print(f"[{name}] all {folds} folds, {len(per_method['splat'])} frames: " + " | ".join(
         f"{m} {v['psnr']:.2f}/{v['ssim']:.3f}/{v['lpips']:.3f}" for m, v in mean.items()), flush=True)
     _save(result)
@@ -220,7 +255,11 @@ def main() -> None:
     ap.add_argument("--folds", type=int, default=0,
                     help="instead: every hold-out offset of every N-th frame with each variant (N = 8: each "
                          "frame held out once), the means over all frames")
+    ap.add_argument("--model-cache", type=Path, default=None, metavar="DIR",
+                    help="keep fitted models in DIR and reuse one of the same set, options and held-out sessions")
     args = ap.parse_args()
+    global MODEL_CACHE
+    MODEL_CACHE = args.model_cache
     unknown = [v for v in args.variants.split(",") if v not in VARIANTS]
     if unknown:
         sys.exit(f"unknown variant(s) {unknown}; known: {list(VARIANTS)}")

@@ -21,9 +21,12 @@ from ptl_core.images import linear_to_srgb
 from ptl_core.splat import baselines
 from ptl_core.splat.data import TrainingSet, normalise_labels
 from ptl_core.splat.model import SplatModel
+from ptl_core.splat.residual import ResidualCorrection
 from ptl_core.splat.train import TrainOptions, fit
 
 METHODS = ("splat", "nearest_time", "lowpass_time", "nearest_labels")
+# ``splat_residual``: the model's render corrected by its training captures' residuals (``residual``).
+RESIDUAL_METHOD = "splat_residual"
 # ``oracle``: per held-out image the single training image that scores best against it (PSNR, after the
 # gain where fitted), picked knowing the answer: the ceiling of every method that returns one capture.
 EXTENDED_METHODS = (*METHODS, "label_knn", "weiss", "oracle")
@@ -82,15 +85,20 @@ def with_unknown_latents(model: SplatModel, rows: pd.DataFrame) -> pd.DataFrame:
 
 
 def heldout_predictions(model: SplatModel | None, train: TrainingSet, held: TrainingSet,
-                        lowpass_width: float, knn: int | None = None) -> dict[str, list[np.ndarray]]:
+                        lowpass_width: float, knn: int | None = None,
+                        residual: ResidualCorrection | None = None) -> dict[str, list[np.ndarray]]:
     """Linear-light predictions of every held-out image by each method (with ``knn``, the ``k`` of
-    label-kNN and Weiss, those two as well)."""
-    preds = {m: [] for m in METHODS + (("label_knn", "weiss") if knn else ())}
+    label-kNN and Weiss, those two as well; with ``residual``, the model's render corrected by it as
+    ``splat_residual``)."""
+    preds = {m: [] for m in METHODS + (("label_knn", "weiss") if knn else ()) + ((RESIDUAL_METHOD,) if residual
+                                                                               else ())}
     intrinsic = baselines.weiss_intrinsic(train.images, train.masks) if knn else None
     for i in range(len(held)):
         t = float(held.reflectance_labels[i, 0])
         if model is not None:
             preds["splat"].append(render_like(model, held, i)["image"])
+            if residual is not None:
+                preds[RESIDUAL_METHOD].append(residual.apply(preds["splat"][-1], held.shading_labels[i]))
         preds["nearest_time"].append(baselines.nearest_in_time(train, t))
         preds["lowpass_time"].append(baselines.temporal_lowpass(train, t, lowpass_width))
         preds["nearest_labels"].append(baselines.nearest_in_labels(train, held.shading_labels[i]))
@@ -102,13 +110,15 @@ def heldout_predictions(model: SplatModel | None, train: TrainingSet, held: Trai
 
 def heldout_scores(model: SplatModel | None, train: TrainingSet, held: TrainingSet, with_lpips: bool = False,
                    lowpass_width: float | None = None, extended: bool = False, gain: bool = False,
-                   per_image: bool = False) -> dict:
+                   per_image: bool = False, residual: bool = False) -> dict:
     """Mean PSNR / SSIM (/ LPIPS) over the held-out images for each method, plus the tuned low-pass width.
 
     ``extended``: label-kNN (``k`` tuned by leave-one-out on ``train``), Weiss and the oracle too (its
     training image per held-out one under ``oracle_index``); ``gain``: a per-channel gain fitted to each
     prediction first (see the module docstring); ``per_image``: every image's scores too (``per_image``
-    under each method). Masks: the held-out image's; the oracle's is where it and its capture both cover.
+    under each method); ``residual``: the model corrected by its training captures' residuals too
+    (``splat_residual``, ``ptl_core.splat.residual``; its ``k`` as ``residual_k``). Masks: the held-out
+    image's; the oracle's is where it and its capture both cover.
     """
     if lowpass_width is None:
         lowpass_width, _ = baselines.tune_lowpass_width(train)
@@ -117,7 +127,11 @@ def heldout_scores(model: SplatModel | None, train: TrainingSet, held: TrainingS
     if extended:
         knn, _ = baselines.tune_knn(train)
         out["knn"] = knn
-    preds = heldout_predictions(model, train, held, lowpass_width, knn)
+    correction = None
+    if residual and model is not None:
+        correction = ResidualCorrection.fit(model, train)
+        out["residual_k"] = correction.k
+    preds = heldout_predictions(model, train, held, lowpass_width, knn, correction)
     masks = {name: [held.masks[i] for i in range(len(held))] for name in preds}
     if extended:
         picks = [oracle_index(train, held.images[i], held.masks[i], gain) for i in range(len(held))]

@@ -1,0 +1,60 @@
+"""The model's render corrected by its training captures' residuals (regression kriging)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ptl_core.splat.data import moving_shadow_scene
+from ptl_core.splat.evaluate import fit_gain
+from ptl_core.splat.residual import capture_residuals, correct, tune_residual_k
+
+
+def _scene():
+    data, _, _ = moving_shadow_scene(n_images=10, height=16, width=24, seed=3)
+    data.images = np.clip(data.images, 0.05, None)  # away from the log's floor, so the check can be tight
+    data.masks[:] = True  # a fixed camera: every capture covers the canvas
+    return data.split([4])
+
+
+def test_a_miss_shared_by_every_capture_is_put_back():
+    tr, te = _scene()
+    patch = np.zeros(tr.images.shape[1:3], bool)
+    patch[4:10, 6:15] = True
+    dim = np.where(patch[..., None], 0.5, 1.0).astype(np.float32)  # the "model" misses a bright patch
+    renders = tr.images * dim
+    residuals = capture_residuals(renders, tr)
+    # outside the patch only each capture's exposure is left, one value per capture and channel
+    assert np.allclose(residuals[:, ~patch], residuals[:, ~patch].mean(1, keepdims=True), atol=2e-3)
+    k, scores = tune_residual_k(renders, residuals, tr)
+    assert k in scores and all(np.isfinite(list(scores.values())))
+    fixed = correct(te.images[0] * dim, residuals, tr, te.shading_labels[0], k)
+    m = te.masks[0]
+    err_before = np.abs(fit_gain(te.images[0] * dim, te.images[0], m) - te.images[0])[m].max()
+    err_after = np.abs(fit_gain(fixed, te.images[0], m) - te.images[0])[m].max()
+    assert err_after < 2e-3 < err_before
+
+
+def test_exact_renders_leave_nothing_to_correct():
+    tr, te = _scene()
+    # exposure alone is not a residual (up to the log's floor, eps / 0.05 at most)
+    assert np.abs(capture_residuals(tr.images * np.float32(1.7), tr)).max() < 0.01
+    residuals = capture_residuals(tr.images.copy(), tr)
+    assert np.abs(residuals).max() < 1e-5
+    out = correct(te.images[0], residuals, tr, te.shading_labels[0], 3)
+    assert np.allclose(out, te.images[0], atol=1e-5)
+
+
+def test_heldout_scores_report_the_corrected_model():
+    from ptl_core.splat import train
+    from ptl_core.splat.evaluate import RESIDUAL_METHOD, heldout_scores
+    from ptl_core.splat.options import DensifyOptions
+    from ptl_core.splat.residual import RESIDUAL_KS
+
+    data, _, _ = moving_shadow_scene(n_images=10, height=16, width=24, seed=3)
+    tr, te = data.split([2, 6])
+    model = train.fit(tr, train.TrainOptions(gaussians=300, iterations=60, long_side=24,
+                                             densify=DensifyOptions(every=0), checkpoint_every=0))
+    scores = heldout_scores(model, tr, te, residual=True)
+    assert scores["residual_k"] in RESIDUAL_KS
+    assert np.isfinite(scores[RESIDUAL_METHOD]["psnr"]) and np.isfinite(scores["splat"]["psnr"])
+    assert RESIDUAL_METHOD not in heldout_scores(model, tr, te)
