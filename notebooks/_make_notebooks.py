@@ -600,12 +600,17 @@ if report.losses:
 Each held-out session is rendered at its own labels and predicted by the baselines from the training
 sessions only: the nearest capture in time, a temporal low-pass (its width tuned by leave-one-out on the
 training sessions), and the nearest capture in label space. PSNR and SSIM over covered pixels, sRGB.
+`splat_residual` is the model's render corrected by what it gets wrong at the training sessions nearest in
+the labels (regression kriging, `ptl_core.splat.residual`; beyond the paper): what no label explains, such
+as one day's haze, comes back from the captures that share it.
 """),
     code('''
 from ptl_core.images import linear_to_srgb
 from ptl_core.splat.evaluate import heldout_predictions, heldout_scores
+from ptl_core.splat.residual import ResidualCorrection
 
-scores = heldout_scores(model, train, held)
+scores = heldout_scores(model, train, held, residual=True)
+residual_k = scores.pop("residual_k", None)
 width = scores.pop("lowpass_width", None) if isinstance(scores.get("lowpass_width"), float) else None
 table = pd.DataFrame({k: v for k, v in scores.items() if isinstance(v, dict)}).T
 print(f"low-pass width (normalised time): {width}")
@@ -615,7 +620,8 @@ fig = px.bar(table.reset_index(names="method"), x="method", y="psnr", height=300
 fig.show()
 '''),
     code('''
-predictions = heldout_predictions(model, train, held, lowpass_width=width or 0.05)
+predictions = heldout_predictions(model, train, held, lowpass_width=width or 0.05,
+                                  residual=ResidualCorrection.fit(model, train))
 for i in range(len(held)):
     names = ["truth", *predictions]
     pics = [held.images[i]] + [predictions[n][i] for n in predictions]

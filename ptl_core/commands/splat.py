@@ -215,7 +215,7 @@ def _train(args) -> int:
     print(result.summary())
     scores = result.heldout_scores
     if scores is not None:
-        for name in evaluate.METHODS:
+        for name in (*evaluate.METHODS, evaluate.RESIDUAL_METHOD):
             if name in scores:
                 print(f"held-out {name:15s} PSNR {scores[name]['psnr']:.2f} dB  SSIM {scores[name]['ssim']:.3f}")
     print(f"wrote {result.model_path}, {result.export_dir}, {result.report_path}")

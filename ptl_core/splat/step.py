@@ -108,7 +108,7 @@ def train_project(project: Project | str | Path, options: TrainOptions | None = 
     report = {"train": asdict(model.report), "options": options.flat(), "holdout": holdout,
               "training_sessions": tr.sessions.tolist()}
     if held is not None and len(held):
-        report["heldout_scores"] = evaluate.heldout_scores(model.cpu(), tr, held)
+        report["heldout_scores"] = evaluate.heldout_scores(model.cpu(), tr, held, residual=True)
     report_path = project.splat_dir / "report.json"
     atomic_write_json(report_path, report)
     if ckpt.exists():
