@@ -103,6 +103,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     r.add_argument("--out", type=Path, required=True, metavar="FILE.png")
     r.add_argument("--part", choices=("image", "reflectance", "shading"), default="image")
     r.add_argument("--size", type=int, default=None, help="longer side in px (the canvas size)")
+    r.add_argument("--residuals", action="store_true",
+                   help="correct the image by the training sessions' residuals nearest in the labels (regression "
+                        "kriging, ptl_core.splat.residual): renders at the training size")
 
     rl = sub.add_parser("relight", help="reflectance of one session x shading of another")
     rl.add_argument("project", type=Path, metavar="PROJECT_DIR")
@@ -163,6 +166,35 @@ def _normalised(model, row: pd.DataFrame, which: str) -> np.ndarray:
     if bad:
         raise ValueError(f"session {int(row['session'].iloc[0])}: labels {bad} are missing")
     return vals
+
+
+def _render_with_residuals(project, model, session: int) -> np.ndarray:
+    """The model's image at ``session``'s labels (weather unknown) corrected by the residuals of the sessions
+    it was trained on (``residual.ResidualCorrection``), at the training size; linear (H, W, 3)."""
+    import json
+
+    from ptl_core.splat.data import load_project, normalise_labels
+    from ptl_core.splat.residual import ResidualCorrection
+
+    report_path = project.splat_dir / "report.json"
+    if not report_path.exists():
+        raise ValueError(f"{report_path}: not found; --residuals needs the training report (`ptl splat train`)")
+    report = json.loads(report_path.read_text())
+    data = load_project(project, long_side=int(report["options"]["long_side"]))
+    train = data.subset(np.nonzero(np.isin(data.sessions, report["training_sessions"]))[0])
+    if len(train) < 2:
+        raise ValueError(f"{report_path}: fewer than 2 of its training sessions are stitched now")
+    correction = ResidualCorrection.fit(model, train)
+    row = _session_row(project, session)
+    import torch
+
+    with torch.no_grad():
+        out = model.render(_normalised(model, row, "reflectance"), _normalised(model, row, "shading"),
+                           long_side=max(train.images.shape[1:3]))
+    query = normalise_labels(row, train.shading_names)[0]
+    if not np.isfinite(query).all():
+        raise ValueError(f"session {session}: labels {list(train.shading_names)} are not all known")
+    return correction.apply(out["image"].permute(1, 2, 0).numpy(), query)
 
 
 def _write_png(path: Path, linear: np.ndarray) -> None:
@@ -246,6 +278,12 @@ def run(args) -> int:
         print(f"wrote {out} and {out.with_name('splat.bin')}")
         return 0
     model = _model(project)
+    if args.splat_command == "render" and args.residuals:
+        if args.part != "image" or args.size is not None:
+            raise ValueError("--residuals corrects the image at the training size: drop --part and --size")
+        _write_png(args.out, _render_with_residuals(project, model, args.like))
+        print(f"wrote {args.out} (image like session {args.like}, corrected by the training sessions' residuals)")
+        return 0
     if args.splat_command == "render":
         row = _session_row(project, args.like)
         with torch.no_grad():

@@ -37,6 +37,15 @@ def test_train_holds_out_sessions_then_render_and_export(project, tmp_path, caps
         assert img.std() > 0
     assert main(["splat", "render", str(project.root), "--like", "99", "--out", str(tmp_path / "x.png")]) == 1
     assert "no session 99" in capsys.readouterr().err
+    # a held-out session corrected by the training sessions' residuals, at the training size
+    fixed = tmp_path / "fixed.png"
+    assert main(["splat", "render", str(project.root), "--like", "2", "--out", str(fixed), "--residuals"]) == 0
+    assert "residuals" in capsys.readouterr().out
+    corrected, plain = (cv2.imread(str(p), cv2.IMREAD_UNCHANGED).astype(float) for p in (fixed, tmp_path / "image.png"))
+    assert corrected.shape == plain.shape and np.abs(corrected - plain).mean() > 0.5
+    assert main(["splat", "render", str(project.root), "--like", "2", "--out", str(fixed), "--residuals",
+                 "--part", "shading"]) == 1
+    assert "drop --part" in capsys.readouterr().err
 
 
 def test_missing_device_and_foreign_model_are_one_line_errors(project, tmp_path, capsys):
