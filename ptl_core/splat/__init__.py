@@ -5,7 +5,8 @@ additive rasterisers + dense reference; ``compiled``: the C++ one), ``data`` (tr
 a synthetic scene), ``options`` (``TrainOptions`` and its model / optimiser / prior / densification groups),
 ``train`` (initialisation, loss, the training loop, checkpoints), ``densify`` (pruning and splitting),
 ``step`` (training a project folder: ``train_project``), ``baselines`` (nearest/low-pass/label-NN
-reconstructions, Weiss intrinsic images), ``evaluate`` (held-out and intrinsic scores), ``relighting``
+reconstructions, Weiss intrinsic images), ``evaluate`` (held-out and intrinsic scores), ``residual`` (a
+render corrected by the training captures' residuals: regression kriging), ``relighting``
 (relighting, day/year sweeps, video) and ``export`` (the browser format).
 
 Typical use::
