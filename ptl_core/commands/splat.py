@@ -173,6 +173,8 @@ def _render_with_residuals(project, model, session: int) -> np.ndarray:
     it was trained on (``residual.ResidualCorrection``), at the training size; linear (H, W, 3)."""
     import json
 
+    import torch
+
     from ptl_core.splat.data import load_project, normalise_labels
     from ptl_core.splat.residual import ResidualCorrection
 
@@ -186,8 +188,6 @@ def _render_with_residuals(project, model, session: int) -> np.ndarray:
         raise ValueError(f"{report_path}: fewer than 2 of its training sessions are stitched now")
     correction = ResidualCorrection.fit(model, train)
     row = _session_row(project, session)
-    import torch
-
     with torch.no_grad():
         out = model.render(_normalised(model, row, "reflectance"), _normalised(model, row, "shading"),
                            long_side=max(train.images.shape[1:3]))
