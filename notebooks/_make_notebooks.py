@@ -609,7 +609,8 @@ from ptl_core.images import linear_to_srgb
 from ptl_core.splat.evaluate import heldout_predictions, heldout_scores
 from ptl_core.splat.residual import ResidualCorrection
 
-scores = heldout_scores(model, train, held, residual=True)
+correction = ResidualCorrection.fit(model, train)  # the training sessions' residuals, once
+scores = heldout_scores(model, train, held, residual=correction)
 residual_k = scores.pop("residual_k", None)
 width = scores.pop("lowpass_width", None) if isinstance(scores.get("lowpass_width"), float) else None
 table = pd.DataFrame({k: v for k, v in scores.items() if isinstance(v, dict)}).T
@@ -620,8 +621,7 @@ fig = px.bar(table.reset_index(names="method"), x="method", y="psnr", height=300
 fig.show()
 '''),
     code('''
-predictions = heldout_predictions(model, train, held, lowpass_width=width or 0.05,
-                                  residual=ResidualCorrection.fit(model, train))
+predictions = heldout_predictions(model, train, held, lowpass_width=width or 0.05, residual=correction)
 for i in range(len(held)):
     names = ["truth", *predictions]
     pics = [held.images[i]] + [predictions[n][i] for n in predictions]

@@ -12,6 +12,8 @@ everywhere and inside cast shadows, next to Weiss (2001) computed on the same tr
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import pandas as pd
 import torch
@@ -21,8 +23,10 @@ from ptl_core.images import linear_to_srgb
 from ptl_core.splat import baselines
 from ptl_core.splat.data import TrainingSet, normalise_labels
 from ptl_core.splat.model import SplatModel
-from ptl_core.splat.residual import ResidualCorrection
 from ptl_core.splat.train import TrainOptions, fit
+
+if TYPE_CHECKING:  # residual builds on this module (render_like, fit_gain)
+    from ptl_core.splat.residual import ResidualCorrection
 
 METHODS = ("splat", "nearest_time", "lowpass_time", "nearest_labels")
 # ``splat_residual``: the model's render corrected by its training captures' residuals (``residual``).
@@ -110,14 +114,15 @@ def heldout_predictions(model: SplatModel | None, train: TrainingSet, held: Trai
 
 def heldout_scores(model: SplatModel | None, train: TrainingSet, held: TrainingSet, with_lpips: bool = False,
                    lowpass_width: float | None = None, extended: bool = False, gain: bool = False,
-                   per_image: bool = False, residual: bool = False) -> dict:
+                   per_image: bool = False, residual: bool | ResidualCorrection = False) -> dict:
     """Mean PSNR / SSIM (/ LPIPS) over the held-out images for each method, plus the tuned low-pass width.
 
     ``extended``: label-kNN (``k`` tuned by leave-one-out on ``train``), Weiss and the oracle too (its
     training image per held-out one under ``oracle_index``); ``gain``: a per-channel gain fitted to each
     prediction first (see the module docstring); ``per_image``: every image's scores too (``per_image``
     under each method); ``residual``: the model corrected by its training captures' residuals too
-    (``splat_residual``, ``ptl_core.splat.residual``; its ``k`` as ``residual_k``). Masks: the held-out
+    (``splat_residual``, ``ptl_core.splat.residual``; its ``k`` as ``residual_k``; True fits the correction,
+    a ``ResidualCorrection`` already fitted to ``model`` and ``train`` is used as it is). Masks: the held-out
     image's; the oracle's is where it and its capture both cover.
     """
     if lowpass_width is None:
@@ -128,8 +133,10 @@ def heldout_scores(model: SplatModel | None, train: TrainingSet, held: TrainingS
         knn, _ = baselines.tune_knn(train)
         out["knn"] = knn
     correction = None
-    if residual and model is not None:
-        correction = ResidualCorrection.fit(model, train)
+    if residual is not False and model is not None:
+        from ptl_core.splat.residual import ResidualCorrection
+
+        correction = ResidualCorrection.fit(model, train) if residual is True else residual
         out["residual_k"] = correction.k
     preds = heldout_predictions(model, train, held, lowpass_width, knn, correction)
     masks = {name: [held.masks[i] for i in range(len(held))] for name in preds}

@@ -32,15 +32,10 @@ import numpy as np
 
 from ptl_core.splat import baselines
 from ptl_core.splat.data import TrainingSet
+from ptl_core.splat.evaluate import fit_gain, render_like
 
 EPS = 1e-3  # linear light; keeps log() finite in black pixels
 RESIDUAL_KS = (1, 2, 3, 5, 8, 13)
-
-
-def channel_gain(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """The per-channel gain (3,) that best maps ``pred`` onto ``truth`` on ``mask`` (least squares)."""
-    p, t = pred[mask].astype(np.float64), truth[mask].astype(np.float64)
-    return ((p * t).sum(0) / np.maximum((p * p).sum(0), 1e-12)).astype(np.float32)
 
 
 def capture_residuals(renders: np.ndarray, train: TrainingSet) -> np.ndarray:
@@ -78,7 +73,7 @@ def tune_residual_k(renders: np.ndarray, residuals: np.ndarray, train: TrainingS
             if m.sum() < 16:
                 continue
             pred = correct(renders[j], residuals, train, train.shading_labels[j], k, exclude=j)
-            pred = pred * channel_gain(pred, train.images[j], m)
+            pred = fit_gain(pred, train.images[j], m)
             errs.append(float(((pred[m] - train.images[j][m]) ** 2).mean()))
         scores[int(k)] = float(np.mean(errs)) if errs else float("inf")
     return min(scores, key=scores.get), scores
@@ -97,8 +92,6 @@ class ResidualCorrection:
     def fit(cls, model, train: TrainingSet, ks: Sequence[int] = RESIDUAL_KS) -> ResidualCorrection:
         """Render ``model`` at every training capture's labels (weather unknown), take the residuals and
         choose ``k`` by leave-one-out. Costs one render per capture (and per latent sample)."""
-        from ptl_core.splat.evaluate import render_like
-
         renders = np.stack([render_like(model, train, j)["image"] for j in range(len(train))])
         residuals = capture_residuals(renders, train)
         k, scores = tune_residual_k(renders, residuals, train, ks)
