@@ -277,6 +277,155 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: b
     return res
 
 
+WIDGET_ROOTS = {
+    "explorer": ".ptl-explorer[data-rendered='1']",
+    "labeltool": ".ptl-labeltool[data-rendered='1']",
+    "graph": ".ptl-graph canvas[data-frames]",
+    "app": ".ptl-app[data-rendered='1'] .ptl-graph canvas[data-frames]",
+}
+EXPLORER_PANEL = ".ptl-explorer .ptl-scatter[data-x='day_of_year'][data-y='time_of_day']"
+BRUSH_BOXES = [(45, 14.5, 185, 5.5), (95, 20.5, 305, 2.5), (5, 23.5, 355, 0.5)]
+# started before the cell runs: the page-clock ms until every tile the grid has put in the page shows its
+# thumbnail (or says it has none), in window.__ptlThumbs = [ms, tiles]
+WATCH_THUMBS = """([sel, timeout]) => {
+  const t0 = performance.now();
+  window.__ptlThumbs = null;
+  const check = () => {
+    const root = document.querySelector(sel);
+    const tiles = root ? root.querySelectorAll('.ptl-tile').length : 0;
+    const done = root ? root.querySelectorAll("img[data-loaded='1'], [data-missing='1']").length : 0;
+    if (tiles > 0 && done >= tiles) { window.__ptlThumbs = [performance.now() - t0, tiles]; return; }
+    if (performance.now() - t0 > timeout) { window.__ptlThumbs = [null, tiles]; return; }
+    requestAnimationFrame(check);
+  };
+  check();
+}"""
+
+
+def widgets_on_project(ctx, project: Path, repeats: int = 3) -> dict:
+    """First render (page clock, from Lab's run-cell command) of the explorer, the label tool (and until its
+    thumbnails in view are shown, made from the photos), the graph view and the App on a finished scale
+    project, cold: its cached graph layout and thumbnails removed first, so the first build computes them as a
+    user's first one does. Also the explorer's brush-to-kernel latency and, for the graph view, the first
+    build's Python seconds with the layout."""
+    from harness import panel_point, real_errors
+
+    from ptl_core.project import Project
+
+    proj = Project(project)
+    (proj.graph_dir / "layout.parquet").unlink(missing_ok=True)
+    shutil.rmtree(proj.thumbnails_dir, ignore_errors=True)
+    n = len(proj.read("catalog"))
+    out: dict = {"photos": n, "sessions": int(proj.read("catalog")["session"].nunique())}
+    root = str(project)
+
+    nb = ctx.lab.open_notebook(["import time\nfrom ptl_widgets import SampleExplorer",
+                                f"_t = time.time(); ex = SampleExplorer({root!r}); _py = time.time() - _t\nex"],
+                               name=f"scale_explorer_{n}.ipynb")
+    nb.run_cell(0)
+    first = nb.run_cell(1, wait_for=WIDGET_ROOTS["explorer"], timeout_s=600)
+    page = nb.page
+    nb.execute("_sel_times = []\nex.observe(lambda c: _sel_times.append(time.time()), 'selected_ids')")
+    brush = []
+    for k, (x0, y0, x1, y1) in enumerate(BRUSH_BOXES[:max(1, repeats)]):
+        ax, ay = panel_point(page, EXPLORER_PANEL, x0, y0)
+        bx, by = panel_point(page, EXPLORER_PANEL, x1, y1)
+        page.mouse.move(ax, ay)
+        page.mouse.down()
+        page.mouse.move(bx, by, steps=4)
+        t0 = time.time()
+        page.mouse.up()
+        stamps = nb.wait_for(f"len(_sel_times) > {k} and _sel_times", timeout_s=300, interval_s=0.02)
+        brush.append((stamps[k] - t0) * 1000)
+    out["explorer"] = {"first_render_ms": round(first, 1), "python_build_s": round(nb.eval("_py"), 2),
+                       "brush_to_python_ms": round(float(np.median(brush)), 1),
+                       "brush_to_python_all_ms": [round(v, 1) for v in brush],
+                       "selected_after_last_brush": int(nb.eval("len(ex.selected_ids)")),
+                       "console_errors": real_errors(nb.console_errors)}
+    ctx.lab.close()
+
+    nb = ctx.lab.open_notebook(["import time\nfrom ptl_widgets import LabelTool",
+                                f"_t = time.time(); tool = LabelTool({root!r}); _py = time.time() - _t\ntool"],
+                               name=f"scale_labeltool_{n}.ipynb")
+    nb.run_cell(0)
+    nb.page.evaluate(WATCH_THUMBS, [".ptl-labeltool", 600_000])
+    first = nb.run_cell(1, wait_for=WIDGET_ROOTS["labeltool"], timeout_s=600)
+    thumbs_ms, tiles = nb.page.wait_for_function("() => window.__ptlThumbs", timeout=600_000).json_value()
+    out["labeltool"] = {"first_render_ms": round(first, 1), "python_build_s": round(nb.eval("_py"), 2),
+                        "tiles_in_page": tiles,
+                        "thumbnails_in_view_shown_ms": None if thumbs_ms is None else round(thumbs_ms, 1),
+                        "thumbnails_made": len(list(proj.thumbnails_dir.rglob("*.jpg"))),
+                        "console_errors": real_errors(nb.console_errors)}
+    ctx.lab.close()
+
+    nb = ctx.lab.open_notebook(["import time\nfrom ptl_widgets.graphview import AlignmentGraphView",
+                                f"_t = time.time(); view = AlignmentGraphView({root!r}); _py = time.time() - _t\n"
+                                "view"], name=f"scale_graph_{n}.ipynb")
+    nb.run_cell(0)
+    first = nb.run_cell(1, wait_for=WIDGET_ROOTS["graph"], timeout_s=900)
+    py_first = nb.eval("_py")
+    warm = nb.eval(f"(lambda t: (AlignmentGraphView({root!r}), time.time() - t)[1])(time.time())", timeout_s=900)
+    edges = nb.eval("len(view.edge_in_tree)")  # uint8 a verified edge
+    out["graph"] = {"first_render_ms": round(first, 1), "python_build_s_with_layout": round(py_first, 2),
+                    "python_build_s_layout_cached": round(warm, 2), "edges": edges,
+                    "js_render_ms": round(float(nb.wait_for("view.render_ms", timeout_s=120)), 1),
+                    "console_errors": real_errors(nb.console_errors)}
+    ctx.lab.close()
+
+    nb = ctx.lab.open_notebook(["import time\nfrom ptl_widgets import App",
+                                f"_t = time.time(); app = App({root!r}); _py = time.time() - _t\napp"],
+                               name=f"scale_app_{n}.ipynb")
+    nb.run_cell(0)
+    first = nb.run_cell(1, wait_for=WIDGET_ROOTS["app"], timeout_s=900)
+    out["app"] = {"first_render_ms": round(first, 1), "python_build_s": round(nb.eval("_py"), 2),
+                  "console_errors": real_errors(nb.console_errors)}
+    ctx.lab.close()
+    return out
+
+
+def record_widgets(measured: dict) -> None:
+    """Merge widget timings into scale.json: each size's ``widgets`` and their growth exponents over N."""
+    res = read_results(OUT)
+    sizes = res.setdefault("sizes", {})
+    for n, r in measured.items():
+        sizes.setdefault(n, {})["widgets"] = r
+    pts = sorted((v["widgets"]["photos"], v["widgets"]) for v in sizes.values() if "widgets" in v)
+    if len(pts) >= 2:
+        x = np.log([p for p, _ in pts])
+        res["widget_growth_exponents"] = {
+            w: float(np.polyfit(x, np.log([max(r[w]["first_render_ms"], 1e-3) for _, r in pts]), 1)[0])
+            for w in ("explorer", "labeltool", "graph", "app")}
+        print("  widget first-render growth (ms ~ N^e):",
+              json.dumps({k: round(v, 2) for k, v in res["widget_growth_exponents"].items()}))
+    write_results(OUT, res)
+
+
+def widgets_stage(sizes: list[int], work: Path, repeats: int = 3) -> dict:
+    """``widgets_on_project`` for each finished size-N project under ``work``, in one lab and browser."""
+    from widgets import bench_context, chromium_version
+
+    out: dict = {}
+    with bench_context(sizes, repeats, None, "ptl-scale-widgets-") as ctx:
+        for n in sizes:
+            project = work / f"n{n}" / "project"
+            if not (project / "registration.parquet").exists():
+                print(f"  widgets at N ~ {n}: skipped, no finished project at {project}")
+                continue
+            t0 = time.perf_counter()
+            r = widgets_on_project(ctx, project, repeats)
+            r["seconds"] = round(time.perf_counter() - t0, 1)
+            r["machine"] = machine_info(browser=chromium_version())
+            out[str(n)] = r
+            lt = r["labeltool"]
+            print(f"  widgets at {r['photos']} photos: explorer {r['explorer']['first_render_ms']:.0f} ms "
+                  f"(brush {r['explorer']['brush_to_python_ms']:.0f} ms), label tool {lt['first_render_ms']:.0f} "
+                  f"ms ({lt['thumbnails_in_view_shown_ms']} ms with its {lt['tiles_in_page']} thumbnails), graph "
+                  f"{r['graph']['first_render_ms']:.0f} ms (Python {r['graph']['python_build_s_with_layout']:.1f} s "
+                  f"with the layout), app "
+                  f"{r['app']['first_render_ms']:.0f} ms", flush=True)
+    return out
+
+
 def workers_compare(n: int, work: Path) -> dict:
     """Extraction + matching from an empty database: one process, 1 dask worker, 2 dask workers."""
     src = work / f"n{n}" / "project"
@@ -479,6 +628,10 @@ def main() -> None:
                     help="only the pair-count pass (pairs_for_sessions on synthetic catalogs, no photos)")
     ap.add_argument("--keep-tolerances", default="0.05,0.25,1,2",
                     help="--keep-sweep: the keep_within_px values of the joint re-runs (default %(default)s)")
+    ap.add_argument("--widgets", action="store_true",
+                    help="also time the widgets' first render in JupyterLab + Chromium on each size's project")
+    ap.add_argument("--widgets-only", action="store_true",
+                    help="only the widget timings, on the finished projects of --sizes under --work")
     ap.add_argument("--keep-sweep", type=int, default=None, metavar="N",
                     help="only the keep_within_px sweep on the finished size-N project under --work")
     args = ap.parse_args()
@@ -489,6 +642,10 @@ def main() -> None:
         write_results(OUT, {"keep_sweep": sweeps}, merge=True)
         return
     sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
+    if args.widgets_only:
+        print("\n=== widgets on the finished projects")
+        record_widgets(widgets_stage(sizes, args.work))
+        return
     try:
         import torch  # noqa: F401
         splat = not args.no_splat
@@ -518,6 +675,11 @@ def main() -> None:
         print(f"  projection (not run): 100k photos on 16 nodes x 16 cores: cluster {p['cluster_wall_s'] / 60:.1f} "
               f"min, driver merge {p['driver_merge_s'] / 60:.1f} min, {p['bytes_moved_total_gb']:.0f} GB through "
               f"the driver, {p['tasks']} tasks")
+    if args.widgets:
+        print("\n=== widgets on the finished projects")
+        write_results(OUT, result)
+        record_widgets(widgets_stage(sizes, args.work))
+        result = read_results(OUT)
     print("\ngrowth exponents (time ~ N^e):", json.dumps({k: round(v, 2) for k, v in
                                                         result["growth_exponents"].items()}))
     write_results(OUT, result)
