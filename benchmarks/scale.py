@@ -372,6 +372,7 @@ def widgets_on_project(ctx, project: Path, repeats: int = 3) -> dict:
                     "console_errors": real_errors(nb.console_errors)}
     ctx.lab.close()
 
+    (proj.graph_dir / "layout.parquet").unlink(missing_ok=True)  # the App's first build computes it too
     nb = ctx.lab.open_notebook(["import time\nfrom ptl_widgets import App",
                                 f"_t = time.time(); app = App({root!r}); _py = time.time() - _t\napp"],
                                name=f"scale_app_{n}.ipynb")

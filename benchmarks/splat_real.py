@@ -21,6 +21,9 @@ them into the results file's earlier runs. ``--folds 8`` repeats the defaults fo
 (every frame held out once, the first and last included) and records the means over all frames ("folds").
 Beside the model's own renders, each run scores them corrected by the training captures' residuals
 (``splat_residual``, ``ptl_core.splat.residual``: regression kriging, beyond the paper).
+``--oracle-gap`` (no model) records on the folds' splits where the oracle's frame ranks among the training
+frames by distance in the labels and in time, and the best PSNR among the ``k`` label-nearest frames: how
+far the labels can lead toward the oracle ("oracle_gap").
 ``--model-cache DIR`` keeps each fitted model there under its set, options and held-out sessions and reuses
 it when all three match (training is deterministic: the same commit's training code gives the same model;
 the results file records which runs reused one).
@@ -248,6 +251,62 @@ def run_folds(name: str, folds: int, result: dict, variant: str = "defaults") ->
     _save(result)
 
 
+def oracle_gap(name: str, folds: int, result: dict) -> None:
+    """Why the oracle is out of reach of what the labels can say (no model: the frames alone).
+
+    On the folds' splits, per held-out frame: every training frame's PSNR against it (after the gain, on the
+    pixels both cover), the oracle's (the best one), the rank of the oracle's frame among the training frames
+    by distance in the shading labels (1: the nearest, as nearest-in-sun picks) and in time, the best PSNR of
+    the ``k`` frames nearest in the labels (what a method choosing among them could reach at best), and the
+    rank correlation of label distance with PSNR (near 0: the labels do not tell which frame looks alike)."""
+    from scipy.stats import spearmanr
+
+    from ptl_core.splat.baselines import label_distance
+    from ptl_core.splat.data import label_spec
+    from ptl_core.splat.evaluate import score_image
+
+    _, _, data, _ = frames_of(name)
+    sessions = np.sort(data.sessions)
+    ks = (1, 3, 5, 10)
+    rows = []
+    for offset in range(folds):
+        tr, te = data.split(sessions[offset::folds].tolist())
+        periodic = label_spec(tr.shading_names).periodic
+        t_col = list(tr.shading_names).index("t")
+        for i in range(len(te)):
+            psnr = np.full(len(tr), -np.inf)
+            for j in range(len(tr)):
+                both = te.masks[i] & tr.masks[j]
+                if both.sum() >= 16:
+                    psnr[j] = score_image(tr.images[j], te.images[i], both, True, False)["psnr"]
+            dist = label_distance(tr.shading_labels, te.shading_labels[i], periodic)
+            by_label = np.argsort(dist, kind="stable")
+            by_time = np.argsort(np.abs(tr.shading_labels[:, t_col] - te.shading_labels[i, t_col]), kind="stable")
+            best = int(np.argmax(psnr))
+            ok = np.isfinite(psnr)
+            rows.append({"session": int(te.sessions[i]), "oracle_psnr": float(psnr[best]),
+                         "oracle_rank_in_labels": int(np.nonzero(by_label == best)[0][0]) + 1,
+                         "oracle_rank_in_time": int(np.nonzero(by_time == best)[0][0]) + 1,
+                         "training_frames": len(tr),
+                         **{f"best_of_{k}_nearest_psnr": float(psnr[by_label[:k]].max()) for k in ks},
+                         "median_frame_psnr": float(np.median(psnr[ok])),
+                         "spearman_label_distance_psnr": float(spearmanr(dist[ok], psnr[ok]).statistic)})
+    summary = {"frames": len(rows),
+               "oracle_rank_in_labels_median": float(np.median([r["oracle_rank_in_labels"] for r in rows])),
+               "oracle_rank_in_time_median": float(np.median([r["oracle_rank_in_time"] for r in rows])),
+               "training_frames_median": float(np.median([r["training_frames"] for r in rows])),
+               "oracle_psnr": float(np.mean([r["oracle_psnr"] for r in rows])),
+               **{f"best_of_{k}_nearest_psnr": float(np.mean([r[f"best_of_{k}_nearest_psnr"] for r in rows]))
+                  for k in ks},
+               "median_frame_psnr": float(np.mean([r["median_frame_psnr"] for r in rows])),
+               "spearman_label_distance_psnr_mean": float(np.mean([r["spearman_label_distance_psnr"]
+                                                                   for r in rows]))}
+    result[name] = {"runs": {}, "oracle_gap": {"folds": folds, "summary": summary, "per_frame": rows}}
+    print(f"[{name}] oracle gap over {len(rows)} frames: " + ", ".join(
+        f"{k} {v:.2f}" for k, v in summary.items() if k != "frames"), flush=True)
+    _save(result)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sets", default="chamonix,mexico")
@@ -255,6 +314,9 @@ def main() -> None:
     ap.add_argument("--folds", type=int, default=0,
                     help="instead: every hold-out offset of every N-th frame with each variant (N = 8: each "
                          "frame held out once), the means over all frames")
+    ap.add_argument("--oracle-gap", action="store_true",
+                    help="instead: on the --folds splits (8 if not given), where the oracle's frame ranks in the "
+                         "labels and what choosing among the label-nearest frames could reach (no model)")
     ap.add_argument("--model-cache", type=Path, default=None, metavar="DIR",
                     help="keep fitted models in DIR and reuse one of the same set, options and held-out sessions")
     args = ap.parse_args()
@@ -271,7 +333,9 @@ def main() -> None:
     for name in args.sets.split(","):
         if name not in PLACES:
             sys.exit(f"unknown set {name!r}; known: {list(PLACES)}")
-        if args.folds:
+        if args.oracle_gap:
+            oracle_gap(name, args.folds or HOLDOUT_EVERY, result)
+        elif args.folds:
             for variant in variants:
                 run_folds(name, args.folds, result, variant)
         else:

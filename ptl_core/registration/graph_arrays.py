@@ -424,18 +424,22 @@ class ForceLayout:
                 d = xy[pairs[:, 0]] - xy[pairs[:, 1]]
                 dist2 = np.maximum((d * d).sum(1), 1e-6)
                 f = d / dist2[:, None]  # FR repulsion k^2/d along the unit vector, k = 1
-                np.add.at(disp, pairs[:, 0], f)
-                np.add.at(disp, pairs[:, 1], -f)
+                disp += _scatter_sum(pairs[:, 0], f, n) - _scatter_sum(pairs[:, 1], f, n)
             if len(es):
                 d = xy[es] - xy[ed]
                 dist = np.sqrt(np.maximum((d * d).sum(1), 1e-12))
                 f = d * dist[:, None]  # FR attraction d^2/k along the unit vector
-                np.add.at(disp, es, -f)
-                np.add.at(disp, ed, f)
+                disp += _scatter_sum(ed, f, n) - _scatter_sum(es, f, n)
             length = np.sqrt(np.maximum((disp * disp).sum(1), 1e-12))
             xy += disp / length[:, None] * np.minimum(length, temperature)[:, None]
             temperature -= cool
         return xy - xy.mean(0) if centre else xy
+
+
+def _scatter_sum(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """(n, 2) sums of the rows of ``values`` by ``index`` (``np.add.at``'s result, several times faster)."""
+    return np.stack([np.bincount(index, weights=values[:, 0], minlength=n),
+                     np.bincount(index, weights=values[:, 1], minlength=n)], axis=1)
 
 
 def _spectral_start(n: int, src: np.ndarray, dst: np.ndarray) -> np.ndarray | None:
