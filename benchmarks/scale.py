@@ -4,6 +4,7 @@ growth exponents over N, an incremental re-run, 1 vs 2 dask workers and a projec
     PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --sizes 250,1000 [--workers-at 250] [--no-incremental]
     PYTHONPATH=. python3 benchmarks/scale.py --pairs-only      # the pair-count pass alone, seconds
     PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --keep-sweep 250   # after a run at 250: keep_within_px
+    PYTHONPATH=. python3 benchmarks/scale.py --widgets-only --sizes 250,1000,2500   # after runs at those sizes
 
 For each N the synthetic generator (preset ``scale``: the demo street at the paper's working size, 1024x768)
 writes about N photos (N / 3.5 sessions: a primary and 1-4 secondaries each). The last session is held back;
@@ -21,6 +22,12 @@ folder and ``ptl run`` again, timed, with a check that only its photos were extr
 them matched. With ``--workers-at N``: extraction plus matching of that project again from an empty database in
 one process, on 1 dask worker and on 2 (speed-up, overhead per task, bytes through the driver), and from those
 per-task costs a labelled projection for a 100k-photo project on a 16-node cluster.
+
+With ``--widgets`` (after the sizes) or ``--widgets-only`` (on the finished projects under ``--work``): in a real
+JupyterLab and headless Chromium (needs /usr/bin/chromium, playwright and the built JS), each size's first render
+of the explorer (and its brush-to-kernel latency), the label tool (and until its thumbnails in view are shown),
+the alignment-graph view and the App, with the cached layout and thumbnails removed first (``widgets`` per size,
+``widget_growth_exponents``).
 
 First, with no photos at all, a pass over synthetic catalogs of 250 to 100,000 photos times
 ``pairs_for_sessions`` alone and records pairs per photo (``pair_scaling``), with the matching time those pairs
