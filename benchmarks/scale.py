@@ -292,6 +292,30 @@ WIDGET_ROOTS = {
 }
 EXPLORER_PANEL = ".ptl-explorer .ptl-scatter[data-x='day_of_year'][data-y='time_of_day']"
 BRUSH_BOXES = [(45, 14.5, 185, 5.5), (95, 20.5, 305, 2.5), (5, 23.5, 355, 0.5)]
+APP_PANEL = ".ptl-app .ptl-scatter[data-x='day_of_year'][data-y='time_of_day']"
+APP_MARK = """() => {
+  window.__ptlBrushT0 = performance.now();
+  window.__ptlFrames0 = Number(document.querySelector('.ptl-app .ptl-graph canvas').dataset.frames || 0);
+}"""
+# after a brush in the App's explorer: the page-clock ms until the grid, the graph and the scrubber's step list
+# show the explorer's new selection count, and until the graph's next WebGL frame; and that count
+APP_WAIT = """([prev]) => new Promise((resolve) => {
+  const q = (s) => document.querySelector(s);
+  let views = null, count = null;
+  const check = () => {
+    const now = performance.now() - window.__ptlBrushT0;
+    const e = q('.ptl-app .ptl-explorer')?.dataset.selected;
+    if (views === null && e && e !== prev && q('.ptl-app .ptl-labeltool')?.dataset.selected === e
+        && q('.ptl-app .ptl-graph')?.dataset.highlighted === e && q('.ptl-app .ptl-scrub')?.dataset.selected === e) {
+      views = now; count = e;
+    }
+    const frames = Number(q('.ptl-app .ptl-graph canvas').dataset.frames || 0);
+    if (views !== null && frames > window.__ptlFrames0) return resolve([views, now, count]);
+    if (now > 120000) return resolve([views, null, count ?? e]);
+    requestAnimationFrame(check);
+  };
+  check();
+})"""
 # started before the cell runs: the page-clock ms until every tile the grid has put in the page shows its
 # thumbnail (or says it has none), in window.__ptlThumbs = [ms, tiles]
 WATCH_THUMBS = """([sel, timeout]) => {
@@ -313,8 +337,9 @@ def widgets_on_project(ctx, project: Path, repeats: int = 3) -> dict:
     """First render (page clock, from Lab's run-cell command) of the explorer, the label tool (and until its
     thumbnails in view are shown, made from the photos), the graph view and the App on a finished scale
     project, cold: its cached graph layout and thumbnails removed first, so the first build computes them as a
-    user's first one does. Also the explorer's brush-to-kernel latency and, for the graph view, the first
-    build's Python seconds with the layout."""
+    user's first one does. Also the explorer's brush-to-kernel latency, the App's brush-to-every-view latency
+    (the grid, the graph and the scrubber's step list showing the explorer's new selection, and the graph's next
+    WebGL frame; page clock) and, for the graph view, the first build's Python seconds with the layout."""
     from harness import panel_point, real_errors
 
     from ptl_core.project import Project
@@ -385,8 +410,29 @@ def widgets_on_project(ctx, project: Path, repeats: int = 3) -> dict:
                                name=f"scale_app_{n}.ipynb")
     nb.run_cell(0)
     first = nb.run_cell(1, wait_for=WIDGET_ROOTS["app"], timeout_s=900)
+    page = nb.page
+    page.wait_for_timeout(1000)
+    views, frames, counts = [], [], []
+    for x0, y0, x1, y1 in BRUSH_BOXES[:max(1, repeats)]:
+        ax, ay = panel_point(page, APP_PANEL, x0, y0)
+        bx, by = panel_point(page, APP_PANEL, x1, y1)
+        page.mouse.move(ax, ay)
+        page.mouse.down()
+        page.mouse.move(bx, by, steps=4)
+        page.evaluate(APP_MARK)
+        page.mouse.up()
+        v, f, c = page.evaluate(APP_WAIT, [counts[-1] if counts else ""])
+        views.append(v)
+        frames.append(f)
+        counts.append(c)
+        page.wait_for_timeout(500)
+    ok = [v for v in views if v is not None]
+    okf = [f for f in frames if f is not None]
     out["app"] = {"first_render_ms": round(first, 1), "python_build_s": round(nb.eval("_py"), 2),
-                  "console_errors": real_errors(nb.console_errors)}
+                  "brush_to_views_ms": round(float(np.median(ok)), 1) if ok else None,
+                  "brush_to_graph_frame_ms": round(float(np.median(okf)), 1) if okf else None,
+                  "brush_to_views_all_ms": [None if v is None else round(v, 1) for v in views],
+                  "selected_per_brush": counts, "console_errors": real_errors(nb.console_errors)}
     ctx.lab.close()
     return out
 
@@ -430,7 +476,8 @@ def widgets_stage(sizes: list[int], work: Path, repeats: int = 3) -> dict:
                   f"ms ({lt['thumbnails_in_view_shown_ms']} ms with its {lt['tiles_in_page']} thumbnails), graph "
                   f"{r['graph']['first_render_ms']:.0f} ms (Python {r['graph']['python_build_s_with_layout']:.1f} s "
                   f"with the layout), app "
-                  f"{r['app']['first_render_ms']:.0f} ms", flush=True)
+                  f"{r['app']['first_render_ms']:.0f} ms (brush to every view {r['app']['brush_to_views_ms']} ms)",
+                  flush=True)
     return out
 
 
