@@ -18,7 +18,8 @@ sun altitude), label-kNN, temporal low-pass, Weiss and the oracle (``evaluate.he
 ``extended=True``): PSNR, SSIM and LPIPS (stlpips, offline) on the pixels both cover, sRGB, after a
 per-channel gain fitted to each prediction (``gain=True``). ``--variants a,b`` runs only those and merges
 them into the results file's earlier runs. ``--folds 8`` repeats the defaults for each of the 8 offsets
-(every frame held out once, the first and last included) and records the means over all frames ("folds").
+(every frame held out once, the first and last included) and records the means over all frames ("folds"),
+with the frame-by-frame differences to each baseline (mean, standard error, frames better: "paired_vs_baselines").
 Beside the model's own renders, each run scores them corrected by the training captures' residuals
 (``splat_residual``, ``ptl_core.splat.residual``: regression kriging, beyond the paper).
 ``--oracle-gap`` (no model) records on the folds' splits where the oracle's frame ranks among the training
@@ -238,8 +239,22 @@ def run_folds(name: str, folds: int, result: dict, variant: str = "defaults") ->
     def ahead(method: str) -> dict:
         return {k: (mean[method][k] < best[k]) if k == "lpips" else (mean[method][k] > best[k]) for k in best}
 
+    def paired(method: str) -> dict:
+        """Per baseline and metric: the mean frame-by-frame difference (better > 0, LPIPS sign flipped), its
+        standard error, and on how many frames ``method`` is better: what a mean's lead is worth."""
+        out = {}
+        for b in baselines:
+            out[b] = {}
+            for k in ("psnr", "ssim", "lpips"):
+                d = np.array([r[k] - q[k] for r, q in zip(per_method[method], per_method[b], strict=True)])
+                d = -d if k == "lpips" else d
+                out[b][k] = {"mean": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(len(d))),
+                             "frames_better": int((d > 0).sum())}
+        return out
+
     result[name] = {"runs": {}, key: {
         "folds": folds, "frames_scored": len(per_method["splat"]), "options": variant,
+        "paired_vs_baselines": {m: paired(m) for m in ("splat", RESIDUAL_METHOD) if m in per_method},
         "changes": VARIANTS[variant], "mean": mean,
         "best_baseline": best, "per_fold": per_fold,
         "splat_ahead_of_every_baseline": ahead("splat"),
