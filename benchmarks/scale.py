@@ -4,6 +4,7 @@ growth exponents over N, an incremental re-run, 1 vs 2 dask workers and a projec
     PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --sizes 250,1000 [--workers-at 250] [--no-incremental]
     PYTHONPATH=. python3 benchmarks/scale.py --pairs-only      # the pair-count pass alone, seconds
     PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --keep-sweep 250   # after a run at 250: keep_within_px
+    PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --pair-sweep 2500   # fewer pairs against accuracy
     PYTHONPATH=. python3 benchmarks/scale.py --widgets-only --sizes 250,1000,2500   # after runs at those sizes
 
 For each N the synthetic generator (preset ``scale``: the demo street at the paper's working size, 1024x768)
@@ -609,6 +610,74 @@ def pair_scaling(res: dict, sizes=PAIR_SIZES) -> dict:
             "sizes": rows, "machine": machine_info()}
 
 
+def pair_sweep(n: int, work: Path, settings: list[tuple[int, int, int]]) -> dict:
+    """Fewer pairs against accuracy, on the size-``n`` project of a finished run (its matches in ``colmap.db``).
+
+    Per (session_window, secondary_window, global_primaries): a copy of the project whose database keeps the
+    matches of only the pairs those settings select (with the primaries the finished run chose by centrality),
+    registered from scratch with them (a pair they select that the default did not is matched now, timed);
+    pairs per photo, the registration's seconds, sessions within 2 px, and the matching those pairs would take
+    at 10k photos at the finished run's seconds per pair (projected, not run).
+    """
+    import sqlite3
+
+    import pycolmap
+
+    from ptl_core.project import Project
+    from ptl_core.registration import RegistrationOptions, register
+    from ptl_core.registration.database import database_images
+    from ptl_core.registration.pairs import PairOptions, pairs_for_sessions
+
+    src = work / f"n{n}" / "project"
+    photos = work / f"n{n}" / "photos"
+    base = work / f"n{n}" / "pair_sweep"
+    shutil.rmtree(base, ignore_errors=True)
+    skip = shutil.ignore_patterns("panoramas", "panoramas.parquet", "registration.parquet", "timelapse*",
+                                  "splat", "thumbnails", "pairs.json", "refined.json", "layout.parquet")
+    proj = Project(src)
+    reg = proj.read("registration")
+    cat = proj.read("catalog").drop(columns="is_primary").merge(reg[["image_id", "is_primary"]], on="image_id")
+    # the database names its images <image_id>.<ext> (features.NAMING); its own ids differ
+    colmap_id = {int(name.split(".")[0]): int(i) for name, i in database_images(src / "colmap.db").items()}
+    size = read_results(OUT).get("sizes", {}).get(str(n), {})
+    s_per_pair = size["stages"]["matching"]["seconds"] / size["pairs_selected"]
+    out: dict = {"label": f"fewer pairs against accuracy at N={n}: the database pruned to the pairs each setting "
+                          "selects, registered from scratch", "photos": len(cat),
+                 "matching_s_per_pair": s_per_pair}
+    for sw, sec, gp in settings:
+        key = f"{sw},{sec},{gp}"
+        pairs = pairs_for_sessions(cat, sw, sec, gp)
+        keep = {pycolmap.image_pair_to_pair_id(*sorted((colmap_id[int(a)], colmap_id[int(b)])))
+                for a, b in pairs if int(a) in colmap_id and int(b) in colmap_id}
+        d = base / key.replace(",", "_")
+        shutil.copytree(src, d, ignore=skip)
+        with sqlite3.connect(d / "colmap.db") as con:
+            con.execute("CREATE TEMP TABLE keep (pair_id INTEGER PRIMARY KEY)")
+            con.executemany("INSERT INTO keep VALUES (?)", ((int(k),) for k in keep))
+            for table in ("matches", "two_view_geometries"):
+                con.execute(f"DELETE FROM {table} WHERE pair_id NOT IN (SELECT pair_id FROM keep)")
+        q = Project(d)
+        options = RegistrationOptions(pairs=PairOptions(session_window=sw, secondary_window=sec,
+                                                        global_primaries=gp))
+        t = time.perf_counter()
+        r = register(q, options)
+        seconds = time.perf_counter() - t
+        a = accuracy(d, photos)
+        per_photo = len(pairs) / len(cat)
+        out[key] = {"pairs": len(pairs), "pairs_per_photo": per_photo, "pairs_matched_now": r.counts["pairs_matched"],
+                    "register_s": seconds, "timings": r.timings, "accuracy": a,
+                    "matching_10k_projected_min": per_photo * 10_000 * s_per_pair / 60,
+                    "load_average": os.getloadavg()[0]}
+        print(f"  session_window {sw}, secondary_window {sec}, global_primaries {gp}: {len(pairs)} pairs "
+              f"({per_photo:.1f} a photo, {r.counts['pairs_matched']} matched now); register {seconds:.0f} s; "
+              f"{a['sessions_within_2px']}/{a['sessions']} sessions within 2 px (median {a['median_error_px']:.2f} "
+              f"px); matching at 10k {out[key]['matching_10k_projected_min']:.0f} min projected", flush=True)
+        shutil.rmtree(d)
+    shutil.rmtree(base)
+    out["machine"] = machine_info()
+    return out
+
+
 def keep_sweep(n: int, work: Path, tolerances=(0.05, 0.25, 1.0, 2.0)) -> dict:
     """The re-run's local refinement, and a joint one's ``keep_within_px``, against what it stitches again, on
     the size-``n`` project of a finished run.
@@ -687,9 +756,20 @@ def main() -> None:
                     help="also time the widgets' first render in JupyterLab + Chromium on each size's project")
     ap.add_argument("--widgets-only", action="store_true",
                     help="only the widget timings, on the finished projects of --sizes under --work")
+    ap.add_argument("--pair-sweep", type=int, default=None, metavar="N",
+                    help="only the pair-selection sweep on the finished size-N project under --work")
+    ap.add_argument("--pair-settings", default="20,4,25;10,2,25;10,2,10;5,1,10",
+                    help="--pair-sweep: session_window,secondary_window,global_primaries;... (default %(default)s)")
     ap.add_argument("--keep-sweep", type=int, default=None, metavar="N",
                     help="only the keep_within_px sweep on the finished size-N project under --work")
     args = ap.parse_args()
+    if args.pair_sweep is not None:
+        print(f"\n=== pair-selection sweep at N ~ {args.pair_sweep}")
+        settings = [tuple(int(v) for v in t.split(",")) for t in args.pair_settings.split(";")]
+        sweep = pair_sweep(args.pair_sweep, args.work, settings)
+        write_results(OUT, {"pair_sweep": {**read_results(OUT).get("pair_sweep", {}), str(args.pair_sweep): sweep}},
+                      merge=True)
+        return
     if args.keep_sweep is not None:
         print(f"\n=== keep_within_px sweep at N ~ {args.keep_sweep}")
         sweep = keep_sweep(args.keep_sweep, args.work, tuple(float(t) for t in args.keep_tolerances.split(",")))
