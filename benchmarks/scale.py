@@ -5,6 +5,7 @@ growth exponents over N, an incremental re-run, 1 vs 2 dask workers and a projec
     PYTHONPATH=. python3 benchmarks/scale.py --pairs-only      # the pair-count pass alone, seconds
     PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --keep-sweep 250   # after a run at 250: keep_within_px
     PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --pair-sweep 2500   # fewer pairs against accuracy
+    PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --feature-sweep 1000   # SIFT on fewer pixels
     PYTHONPATH=. python3 benchmarks/scale.py --widgets-only --sizes 250,1000,2500   # after runs at those sizes
 
 For each N the synthetic generator (preset ``scale``: the demo street at the paper's working size, 1024x768)
@@ -678,6 +679,61 @@ def pair_sweep(n: int, work: Path, settings: list[tuple[int, int, int]]) -> dict
     return out
 
 
+def feature_sweep(n: int, work: Path, sizes: list[int], pairs: tuple[int, int, int]) -> dict:
+    """Fewer pixels for SIFT against accuracy, on the size-``n`` project of a finished run.
+
+    Per ``max_image_size``: a copy of the project with an empty database, features extracted at that size
+    (timed), then registered with the pair settings ``pairs`` (session_window, secondary_window,
+    global_primaries), its matching timed; sessions within 2 px, and both stages projected to 10k photos
+    from their seconds per photo.
+    """
+    from ptl_core.project import Project
+    from ptl_core.registration import FeatureOptions, RegistrationOptions, register
+    from ptl_core.registration.database import keypoint_counts
+    from ptl_core.registration.features import extract_features
+    from ptl_core.registration.pairs import PairOptions
+
+    src = work / f"n{n}" / "project"
+    photos = work / f"n{n}" / "photos"
+    base = work / f"n{n}" / "feature_sweep"
+    shutil.rmtree(base, ignore_errors=True)
+    skip = shutil.ignore_patterns("colmap.db*", "panoramas", "panoramas.parquet", "registration.parquet",
+                                  "timelapse*", "splat", "thumbnails", "pairs.json", "refined.json", "layout.parquet")
+    sw, sec, gp = pairs
+    out: dict = {"label": f"SIFT at max_image_size px against accuracy at N={n} (a fresh database each), pairs "
+                          f"session_window {sw}, secondary_window {sec}, global_primaries {gp}"}
+    for size in sizes:
+        d = base / f"size_{size}"
+        shutil.copytree(src, d, ignore=skip)
+        q = Project(d)
+        cat = q.read("catalog")
+        t = time.perf_counter()
+        rep = extract_features(q, cat, FeatureOptions(max_image_size=size))
+        extract_s = time.perf_counter() - t
+        kp = np.array(list(keypoint_counts(q.colmap_db).values()))
+        options = RegistrationOptions(features=FeatureOptions(max_image_size=size),
+                                      pairs=PairOptions(session_window=sw, secondary_window=sec, global_primaries=gp))
+        t = time.perf_counter()
+        r = register(q, options)
+        register_s = time.perf_counter() - t
+        a = accuracy(d, photos)
+        out[str(size)] = {"photos": len(cat), "extracted": len(rep.extracted), "extract_s": extract_s,
+                          "keypoints_median": float(np.median(kp)), "register_s": register_s,
+                          "timings": r.timings, "pairs_selected": r.counts["pairs_selected"], "accuracy": a,
+                          "features_10k_projected_min": extract_s / len(cat) * 10_000 / 60,
+                          "matching_10k_projected_min": r.timings["match"] / len(cat) * 10_000 / 60,
+                          "load_average": os.getloadavg()[0]}
+        print(f"  max_image_size {size}: extraction {extract_s:.0f} s ({np.median(kp):.0f} keypoints a photo), "
+              f"matching {r.timings['match']:.0f} s, register {register_s:.0f} s; {a['sessions_within_2px']}/"
+              f"{a['sessions']} sessions within 2 px (median {a['median_error_px']:.2f} px); at 10k: features "
+              f"{out[str(size)]['features_10k_projected_min']:.0f} min, matching "
+              f"{out[str(size)]['matching_10k_projected_min']:.0f} min", flush=True)
+        shutil.rmtree(d)
+    shutil.rmtree(base)
+    out["machine"] = machine_info()
+    return out
+
+
 def keep_sweep(n: int, work: Path, tolerances=(0.05, 0.25, 1.0, 2.0)) -> dict:
     """The re-run's local refinement, and a joint one's ``keep_within_px``, against what it stitches again, on
     the size-``n`` project of a finished run.
@@ -760,9 +816,22 @@ def main() -> None:
                     help="only the pair-selection sweep on the finished size-N project under --work")
     ap.add_argument("--pair-settings", default="20,4,25;10,2,25;10,2,10;5,1,10",
                     help="--pair-sweep: session_window,secondary_window,global_primaries;... (default %(default)s)")
+    ap.add_argument("--feature-sweep", type=int, default=None, metavar="N",
+                    help="only the SIFT image-size sweep on the finished size-N project under --work")
+    ap.add_argument("--feature-sizes", default="1024,768",
+                    help="--feature-sweep: max_image_size values (default %(default)s)")
+    ap.add_argument("--feature-pairs", default="10,2,10",
+                    help="--feature-sweep: the pair settings of its registrations (default %(default)s)")
     ap.add_argument("--keep-sweep", type=int, default=None, metavar="N",
                     help="only the keep_within_px sweep on the finished size-N project under --work")
     args = ap.parse_args()
+    if args.feature_sweep is not None:
+        print(f"\n=== SIFT image-size sweep at N ~ {args.feature_sweep}")
+        sweep = feature_sweep(args.feature_sweep, args.work, [int(v) for v in args.feature_sizes.split(",")],
+                              tuple(int(v) for v in args.feature_pairs.split(",")))
+        write_results(OUT, {"feature_sweep": {**read_results(OUT).get("feature_sweep", {}),
+                                              str(args.feature_sweep): sweep}}, merge=True)
+        return
     if args.pair_sweep is not None:
         print(f"\n=== pair-selection sweep at N ~ {args.pair_sweep}")
         settings = [tuple(int(v) for v in t.split(",")) for t in args.pair_settings.split(";")]
