@@ -293,12 +293,7 @@ WIDGET_ROOTS = {
     "app": ".ptl-app[data-rendered='1'] .ptl-graph canvas[data-frames]",
 }
 EXPLORER_PANEL = ".ptl-explorer .ptl-scatter[data-x='day_of_year'][data-y='time_of_day']"
-BRUSH_BOXES = [(45, 14.5, 185, 5.5), (95, 20.5, 305, 2.5), (5, 23.5, 355, 0.5)]
 APP_PANEL = ".ptl-app .ptl-scatter[data-x='day_of_year'][data-y='time_of_day']"
-APP_MARK = """() => {
-  window.__ptlBrushT0 = performance.now();
-  window.__ptlFrames0 = Number(document.querySelector('.ptl-app .ptl-graph canvas').dataset.frames || 0);
-}"""
 # after a brush in the App's explorer: the page-clock ms until the grid, the graph and the scrubber's step list
 # show the explorer's new selection count, and until the graph's next WebGL frame; and that count
 APP_WAIT = """([prev]) => new Promise((resolve) => {
@@ -342,7 +337,9 @@ def widgets_on_project(ctx, project: Path, repeats: int = 3) -> dict:
     user's first one does. Also the explorer's brush-to-kernel latency, the App's brush-to-every-view latency
     (the grid, the graph and the scrubber's step list showing the explorer's new selection, and the graph's next
     WebGL frame; page clock) and, for the graph view, the first build's Python seconds with the layout."""
+    from app import MARK as APP_MARK  # the brush's start on the page clock and the graph's frame count then
     from harness import panel_point, real_errors
+    from widgets import BRUSH_BOXES, brush_to_kernel_ms
 
     from ptl_core.project import Project
 
@@ -358,19 +355,8 @@ def widgets_on_project(ctx, project: Path, repeats: int = 3) -> dict:
                                name=f"scale_explorer_{n}.ipynb")
     nb.run_cell(0)
     first = nb.run_cell(1, wait_for=WIDGET_ROOTS["explorer"], timeout_s=600)
-    page = nb.page
     nb.execute("_sel_times = []\nex.observe(lambda c: _sel_times.append(time.time()), 'selected_ids')")
-    brush = []
-    for k, (x0, y0, x1, y1) in enumerate(BRUSH_BOXES[:max(1, repeats)]):
-        ax, ay = panel_point(page, EXPLORER_PANEL, x0, y0)
-        bx, by = panel_point(page, EXPLORER_PANEL, x1, y1)
-        page.mouse.move(ax, ay)
-        page.mouse.down()
-        page.mouse.move(bx, by, steps=4)
-        t0 = time.time()
-        page.mouse.up()
-        stamps = nb.wait_for(f"len(_sel_times) > {k} and _sel_times", timeout_s=300, interval_s=0.02)
-        brush.append((stamps[k] - t0) * 1000)
+    brush = brush_to_kernel_ms(nb, EXPLORER_PANEL, BRUSH_BOXES[:max(1, repeats)], timeout_s=300)
     out["explorer"] = {"first_render_ms": round(first, 1), "python_build_s": round(nb.eval("_py"), 2),
                        "brush_to_python_ms": round(float(np.median(brush)), 1),
                        "brush_to_python_all_ms": [round(v, 1) for v in brush],

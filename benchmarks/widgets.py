@@ -45,6 +45,7 @@ from harness import CHROMIUM, CHROMIUM_ARGS, LabSession, panel_point, real_error
 
 ROOT = ".ptl-explorer[data-rendered='1']"
 DAY_TOD = ".ptl-scatter[data-x='day_of_year'][data-y='time_of_day']"
+BRUSH_BOXES = [(45, 14.5, 185, 5.5), (95, 20.5, 305, 2.5), (5, 23.5, 355, 0.5)]  # day of year, hour
 
 
 @dataclass
@@ -78,6 +79,24 @@ def bench_context(sizes: list[int], repeats: int, keep: Path | None, prefix: str
             stop_lab(server)
 
 
+def brush_to_kernel_ms(nb, panel: str, boxes, timeout_s: float = 120) -> list[float]:
+    """Drag each (x0, y0, x1, y1) box (data units) over the scatter ``panel``; per box, the ms from the mouse
+    button going up to the kernel's ``_sel_times`` list (appended to by a ``selected_ids`` observer the
+    caller installed) growing (wall clock shared by this process and the kernel)."""
+    page, out = nb.page, []
+    for k, (x0, y0, x1, y1) in enumerate(boxes):
+        ax, ay = panel_point(page, panel, x0, y0)
+        bx, by = panel_point(page, panel, x1, y1)
+        page.mouse.move(ax, ay)
+        page.mouse.down()
+        page.mouse.move(bx, by, steps=4)
+        t0 = time.time()
+        page.mouse.up()
+        stamps = nb.wait_for(f"len(_sel_times) > {k} and _sel_times", timeout_s=timeout_s, interval_s=0.02)
+        out.append((stamps[k] - t0) * 1000)
+    return out
+
+
 def measure_explorer(ctx: BenchContext, n: int) -> dict:
     nb = ctx.lab.open_notebook([
         "from ptl_widgets import SampleExplorer",
@@ -97,18 +116,8 @@ def measure_explorer(ctx: BenchContext, n: int) -> dict:
     drawn = int(page.locator(DAY_TOD).get_attribute("data-drawn"))
     nb.execute("_sel_times = []\nex.observe(lambda c: _sel_times.append(time.time()), 'selected_ids')")
 
-    brush_ms = []
-    boxes = [(45, 14.5, 185, 5.5), (95, 20.5, 305, 2.5), (5, 23.5, 355, 0.5)][: max(1, ctx.repeats)]
-    for k, (x0, y0, x1, y1) in enumerate(boxes):
-        ax, ay = panel_point(page, DAY_TOD, x0, y0)
-        bx, by = panel_point(page, DAY_TOD, x1, y1)
-        page.mouse.move(ax, ay)
-        page.mouse.down()
-        page.mouse.move(bx, by, steps=4)
-        t0 = time.time()
-        page.mouse.up()
-        stamps = nb.wait_for(f"len(_sel_times) > {k} and _sel_times", timeout_s=120, interval_s=0.02)
-        brush_ms.append((stamps[k] - t0) * 1000)
+    boxes = BRUSH_BOXES[: max(1, ctx.repeats)]
+    brush_ms = brush_to_kernel_ms(nb, DAY_TOD, boxes)
     redraw_ms = float(root.get_attribute("data-draw-ms"))  # the redraw of every view after the last brush
     x0, y0, x1, y1 = boxes[-1]
     expected = nb.eval(f"int(((df.day_of_year >= {x0}) & (df.day_of_year <= {x1}) & (df.time_of_day >= {y1}) "
