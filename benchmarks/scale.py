@@ -336,10 +336,12 @@ def widgets_on_project(ctx, project: Path, repeats: int = 3) -> dict:
     project, cold: its cached graph layout and thumbnails removed first, so the first build computes them as a
     user's first one does. Also the explorer's brush-to-kernel latency, the App's brush-to-every-view latency
     (the grid, the graph and the scrubber's step list showing the explorer's new selection, and the graph's next
-    WebGL frame; page clock) and, for the graph view, the first build's Python seconds with the layout."""
+    WebGL frame; page clock) and, for the graph view, the first build's Python seconds with the layout and a
+    zoom step's redraw (in full, and at the level of detail it draws while the user pans)."""
     from app import MARK as APP_MARK  # the brush's start on the page clock and the graph's frame count then
     from harness import panel_point, real_errors
     from widgets import BRUSH_BOXES, brush_to_kernel_ms
+    from widgets_ii import graph_redraw_ms
 
     from ptl_core.project import Project
 
@@ -386,8 +388,11 @@ def widgets_on_project(ctx, project: Path, repeats: int = 3) -> dict:
     py_first = nb.eval("_py")
     warm = nb.eval(f"(lambda t: (AlignmentGraphView({root!r}), time.time() - t)[1])(time.time())", timeout_s=900)
     edges = nb.eval("len(view.edge_in_tree)")  # uint8 a verified edge
+    redraw, redraw_lod = graph_redraw_ms(nb.page, max(3, repeats))
     out["graph"] = {"first_render_ms": round(first, 1), "python_build_s_with_layout": round(py_first, 2),
                     "python_build_s_layout_cached": round(warm, 2), "edges": edges,
+                    "redraw_ms": round(float(np.median(redraw)), 1),
+                    "redraw_while_panning_ms": round(float(np.median(redraw_lod)), 1),
                     "js_render_ms": round(float(nb.wait_for("view.render_ms", timeout_s=120)), 1),
                     "console_errors": real_errors(nb.console_errors)}
     ctx.lab.close()

@@ -68,6 +68,19 @@ def knn_graph_project(root: Path, n: int, k: int = 18, seed: int = 0):
     return proj, len(edges)
 
 
+def graph_redraw_ms(page, n: int, canvas: str = GRAPH_CANVAS) -> tuple[list[float], list[float]]:
+    """``n`` zoom steps of the graph view's canvas, each drawn and finished (page clock, ms): in full, then
+    with the level of detail it uses while the user pans or zooms."""
+    redraw_js = """([n, lod]) => {
+        const r = el_.ptlGraph, out = [];
+        r.interacting = lod;
+        for (let i = 0; i < n; i++) { const t = performance.now(); r.scale *= 1.01; r.draw(); r.finish();
+                                      out.push(performance.now() - t); }
+        r.interacting = false;
+        return out; }""".replace("el_", "document.querySelector(\"" + canvas + "\")")
+    return page.evaluate(redraw_js, [n, False]), page.evaluate(redraw_js, [n, True])
+
+
 def measure_graph(ctx, n: int) -> dict:
     from ptl_core.registration.graph_arrays import cached_layout
 
@@ -81,15 +94,7 @@ def measure_graph(ctx, n: int) -> dict:
     nb.run_cell(0)
     first_ms = nb.run_cell(1, wait_for=GRAPH_CANVAS, timeout_s=300)
     js_ms = nb.wait_for("view.render_ms", timeout_s=60)
-    redraw_js = """([n, lod]) => {
-        const r = el_.ptlGraph, out = [];
-        r.interacting = lod;
-        for (let i = 0; i < n; i++) { const t = performance.now(); r.scale *= 1.01; r.draw(); r.finish();
-                                      out.push(performance.now() - t); }
-        r.interacting = false;
-        return out; }""".replace("el_", "document.querySelector('" + GRAPH_CANVAS + "')")
-    redraw = nb.page.evaluate(redraw_js, [max(3, ctx.repeats), False])
-    redraw_lod = nb.page.evaluate(redraw_js, [max(3, ctx.repeats), True])
+    redraw, redraw_lod = graph_redraw_ms(nb.page, max(3, ctx.repeats))
     nb.screenshot(f"graph_{n}", ".ptl-graph")
     from harness import real_errors
 
