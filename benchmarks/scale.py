@@ -436,12 +436,11 @@ def record_widgets(measured: dict) -> None:
     sizes = res.setdefault("sizes", {})
     for n, r in measured.items():
         sizes.setdefault(n, {})["widgets"] = r
-    pts = sorted((v["widgets"]["photos"], v["widgets"]) for v in sizes.values() if "widgets" in v)
+    pts = sorted((v["widgets"] for v in sizes.values() if "widgets" in v), key=lambda r: r["photos"])
     if len(pts) >= 2:
-        x = np.log([p for p, _ in pts])
-        res["widget_growth_exponents"] = {
-            w: float(np.polyfit(x, np.log([max(r[w]["first_render_ms"], 1e-3) for _, r in pts]), 1)[0])
-            for w in ("explorer", "labeltool", "graph", "app")}
+        ns = [r["photos"] for r in pts]
+        res["widget_growth_exponents"] = {w: slope(ns, [max(r[w]["first_render_ms"], 1e-3) for r in pts])
+                                          for w in ("explorer", "labeltool", "graph", "app")}
         print("  widget first-render growth (ms ~ N^e):",
               json.dumps({k: round(v, 2) for k, v in res["widget_growth_exponents"].items()}))
     write_results(OUT, res)
@@ -536,21 +535,24 @@ def projection(res: dict, cmp: dict, n: int, photos: int = 100_000, nodes: int =
 
 def growth(res: dict) -> dict:
     """Least-squares slope of log(seconds) on log(photos) per stage, over every N in ``res``."""
-    sizes = sorted((v["photos"], v) for k, v in res.items() if k.isdigit())
+    sizes = sorted((v for k, v in res.items() if k.isdigit() and "photos" in v), key=lambda v: v["photos"])
     out = {}
     if len(sizes) < 2:
         return out
-    x = np.log([s for s, _ in sizes])
+    ns = [v["photos"] for v in sizes]
     for stage in STAGES:
-        ys = [v["stages"].get(stage, {}).get("seconds") for _, v in sizes]
+        ys = [v["stages"].get(stage, {}).get("seconds") for v in sizes]
         if any(y is None or y <= 0 for y in ys):
             continue
-        out[stage] = float(np.polyfit(x, np.log(ys), 1)[0])
-    ys = [v["pipeline_seconds"] for _, v in sizes]
-    out["pipeline"] = float(np.polyfit(x, np.log(ys), 1)[0])
-    ys = [v["peak_rss_mb"] for _, v in sizes]
-    out["peak_rss"] = float(np.polyfit(x, np.log(ys), 1)[0])
+        out[stage] = slope(ns, ys)
+    out["pipeline"] = slope(ns, [v["pipeline_seconds"] for v in sizes])
+    out["peak_rss"] = slope(ns, [v["peak_rss_mb"] for v in sizes])
     return out
+
+
+def slope(ns: list[float], ys: list[float]) -> float:
+    """Least-squares slope of log(ys) on log(ns): the exponent e of ys ~ ns^e."""
+    return float(np.polyfit(np.log(ns), np.log(ys), 1)[0])
 
 
 PAIR_SIZES = (250, 1000, 2500, 10_000, 100_000)
@@ -602,6 +604,15 @@ def pair_scaling(res: dict, sizes=PAIR_SIZES) -> dict:
             "sizes": rows, "machine": machine_info()}
 
 
+def unregistered_copy(src: Path, dst: Path, *also: str) -> None:
+    """A copy of project ``src`` at ``dst`` without its registration and what is made from it (panoramas,
+    time-lapse, model, caches, the pair record), so that ``register`` there starts from scratch; ``also``:
+    more names to leave out (glob patterns)."""
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns(
+        "panoramas", "panoramas.parquet", "registration.parquet", "timelapse*", "splat", "thumbnails",
+        "pairs.json", "refined.json", "layout.parquet", *also))
+
+
 def pair_sweep(n: int, work: Path, settings: list[tuple[int, int, int]]) -> dict:
     """Fewer pairs against accuracy, on the size-``n`` project of a finished run (its matches in ``colmap.db``).
 
@@ -624,8 +635,6 @@ def pair_sweep(n: int, work: Path, settings: list[tuple[int, int, int]]) -> dict
     photos = work / f"n{n}" / "photos"
     base = work / f"n{n}" / "pair_sweep"
     shutil.rmtree(base, ignore_errors=True)
-    skip = shutil.ignore_patterns("panoramas", "panoramas.parquet", "registration.parquet", "timelapse*",
-                                  "splat", "thumbnails", "pairs.json", "refined.json", "layout.parquet")
     proj = Project(src)
     reg = proj.read("registration")
     cat = proj.read("catalog").drop(columns="is_primary").merge(reg[["image_id", "is_primary"]], on="image_id")
@@ -642,7 +651,7 @@ def pair_sweep(n: int, work: Path, settings: list[tuple[int, int, int]]) -> dict
         keep = {pycolmap.image_pair_to_pair_id(*sorted((colmap_id[int(a)], colmap_id[int(b)])))
                 for a, b in pairs if int(a) in colmap_id and int(b) in colmap_id}
         d = base / key.replace(",", "_")
-        shutil.copytree(src, d, ignore=skip)
+        unregistered_copy(src, d)
         with sqlite3.connect(d / "colmap.db") as con:
             con.execute("CREATE TEMP TABLE keep (pair_id INTEGER PRIMARY KEY)")
             con.executemany("INSERT INTO keep VALUES (?)", ((int(k),) for k in keep))
@@ -688,14 +697,12 @@ def feature_sweep(n: int, work: Path, sizes: list[int], pairs: tuple[int, int, i
     photos = work / f"n{n}" / "photos"
     base = work / f"n{n}" / "feature_sweep"
     shutil.rmtree(base, ignore_errors=True)
-    skip = shutil.ignore_patterns("colmap.db*", "panoramas", "panoramas.parquet", "registration.parquet",
-                                  "timelapse*", "splat", "thumbnails", "pairs.json", "refined.json", "layout.parquet")
     sw, sec, gp = pairs
     out: dict = {"label": f"SIFT at max_image_size px against accuracy at N={n} (a fresh database each), pairs "
                           f"session_window {sw}, secondary_window {sec}, global_primaries {gp}"}
     for size in sizes:
         d = base / f"size_{size}"
-        shutil.copytree(src, d, ignore=skip)
+        unregistered_copy(src, d, "colmap.db*")
         q = Project(d)
         cat = q.read("catalog")
         t = time.perf_counter()

@@ -45,6 +45,7 @@ import numpy as np
 import torch
 from _common import REPO, RESULTS_DIR, machine_info, read_results, write_results
 
+from ptl_core.project import atomic_write_text
 from ptl_core.splat import train
 from ptl_core.splat.data import load_project
 from ptl_core.splat.evaluate import EXTENDED_METHODS, RESIDUAL_METHOD, heldout_scores
@@ -175,7 +176,7 @@ def fitted(name: str, tr, held: list[int], change: dict) -> tuple[object, dict]:
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         save_model(model, path)
-        side.write_text(json.dumps({"key": key, "report": report}, indent=1))
+        atomic_write_text(side, json.dumps({"key": key, "report": report}, indent=1))
     return model, {**report, "model_reused": False}
 
 

@@ -71,14 +71,14 @@ def knn_graph_project(root: Path, n: int, k: int = 18, seed: int = 0):
 def graph_redraw_ms(page, n: int, canvas: str = GRAPH_CANVAS) -> tuple[list[float], list[float]]:
     """``n`` zoom steps of the graph view's canvas, each drawn and finished (page clock, ms): in full, then
     with the level of detail it uses while the user pans or zooms."""
-    redraw_js = """([n, lod]) => {
-        const r = el_.ptlGraph, out = [];
+    redraw_js = """([n, lod, sel]) => {
+        const r = document.querySelector(sel).ptlGraph, out = [];
         r.interacting = lod;
         for (let i = 0; i < n; i++) { const t = performance.now(); r.scale *= 1.01; r.draw(); r.finish();
                                       out.push(performance.now() - t); }
         r.interacting = false;
-        return out; }""".replace("el_", "document.querySelector(\"" + canvas + "\")")
-    return page.evaluate(redraw_js, [n, False]), page.evaluate(redraw_js, [n, True])
+        return out; }"""
+    return page.evaluate(redraw_js, [n, False, canvas]), page.evaluate(redraw_js, [n, True, canvas])
 
 
 def measure_graph(ctx, n: int) -> dict:

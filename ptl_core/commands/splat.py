@@ -188,12 +188,12 @@ def _render_with_residuals(project, model, session: int) -> np.ndarray:
         raise ValueError(f"{report_path}: fewer than 2 of its training sessions are stitched now")
     correction = ResidualCorrection.fit(model, train)
     row = _session_row(project, session)
-    with torch.no_grad():
-        out = model.render(_normalised(model, row, "reflectance"), _normalised(model, row, "shading"),
-                           long_side=max(train.images.shape[1:3]))
     query = normalise_labels(row, train.shading_names)[0]
     if not np.isfinite(query).all():
         raise ValueError(f"session {session}: labels {list(train.shading_names)} are not all known")
+    with torch.no_grad():
+        out = model.render(_normalised(model, row, "reflectance"), _normalised(model, row, "shading"),
+                           long_side=max(train.images.shape[1:3]))
     return correction.apply(out["image"].permute(1, 2, 0).numpy(), query)
 
 
