@@ -46,6 +46,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -60,10 +61,104 @@ PHOTOS_PER_SESSION = 3.5  # the demo's primary plus 1..4 secondaries
 SPLAT_STEPS = 20
 STAGES = ("ingest", "labels", "features", "pairs", "matching", "graph", "refinement", "stitching", "timelapse",
           "splat")
+ALIVE_EVERY_S = 10.0  # how often a resumable run records how long its running stage has run
 
 
-def run_measured(cmd: list[str], cwd: Path | None = None) -> dict:
-    """Run ``cmd``; wall seconds, peak RSS of its process tree (MB), return code and its stdout's last lines."""
+class RunState:
+    """What a ``--resume`` run at one N has measured so far, in ``root/run_state.json``, so that a run longer
+    than one sitting (10k photos: hours) goes on where it stopped.
+
+    A finished stage is not run again. A stage stopped part-way (SIGTERM, Ctrl-C, or the machine gone: its
+    running time is recorded every ``ALIVE_EVERY_S``) runs again on what it left in the project: extraction skips
+    the photos already in ``colmap.db``, matching the pairs already tried, stitching the panoramas up to date.
+    Its seconds are the sum over its segments (work a segment lost when stopped is done again and counted
+    twice, so the sum is an upper bound); its peak memory the largest.
+    """
+
+    def __init__(self, root: Path):
+        self.path = root / "run_state.json"
+        self.data = json.loads(self.path.read_text()) if self.path.exists() else {}
+        self.data.setdefault("done", {})
+        self.data.setdefault("segments", {})
+        self.data.setdefault("sittings", []).append(time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+        running = self.data.pop("running", None)
+        if running:  # the last sitting stopped inside this stage: what it ran is a segment
+            self.data["segments"].setdefault(running["stage"], []).append(
+                {"seconds": round(running["seconds"], 3), "peak_rss_mb": round(running["peak_rss_mb"], 1),
+                 "stopped": True})
+            self.save()
+
+    def save(self) -> None:
+        from ptl_core.project import atomic_write_text
+
+        atomic_write_text(self.path, json.dumps(self.data, indent=1, default=str))
+
+    def done(self, name: str) -> dict | None:
+        return self.data["done"].get(name)
+
+    def record(self, name: str, value: dict) -> dict:
+        self.data["done"][name] = value
+        self.save()
+        return value
+
+    def measure(self, name: str, cmd: list[str]) -> dict:
+        """``run_measured(cmd)`` unless ``name`` is done; the segments of earlier sittings summed in."""
+        if name in self.data["done"]:
+            print(f"  {name}: done in an earlier sitting ({self.data['done'][name]['seconds']:.0f} s)", flush=True)
+            return self.data["done"][name]
+        earlier = self.data["segments"].get(name, [])
+
+        def alive(seconds: float, peak_mb: float) -> None:
+            self.data["running"] = {"stage": name, "seconds": seconds, "peak_rss_mb": peak_mb,
+                                    "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+            self.save()
+
+        r = run_measured(cmd, alive=alive)
+        r["load_average"] = round(os.getloadavg()[0], 2)  # the machine's load as the stage ended
+        self.data.pop("running", None)
+        if earlier:
+            r = {**r, "seconds": round(sum(s["seconds"] for s in earlier) + r["seconds"], 3),
+                 "peak_rss_mb": max([r["peak_rss_mb"]] + [s["peak_rss_mb"] for s in earlier]),
+                 "segments": [*earlier, {"seconds": r["seconds"], "peak_rss_mb": r["peak_rss_mb"],
+                                         **({"report": r["report"]} if "report" in r else {})}]}
+        return self.record(name, r)
+
+
+def run_progress(root: Path) -> dict:
+    """A stopped ``--resume`` run's state, for the results file: each finished stage's seconds and peak, the
+    segments of the unfinished ones (the stage it stopped in last), and its sittings."""
+    data = json.loads((root / "run_state.json").read_text())
+    segments = {k: list(v) for k, v in data.get("segments", {}).items()}
+    if data.get("running"):
+        r = data["running"]
+        segments.setdefault(r["stage"], []).append({"seconds": round(r["seconds"], 1),
+                                                    "peak_rss_mb": round(r["peak_rss_mb"], 1), "stopped": True,
+                                                    "at": r["at"]})
+    return {"done": {k: {"seconds": v.get("seconds"), "peak_rss_mb": v.get("peak_rss_mb"),
+                         **({"report": v["report"]} if k == "features" and "report" in v else {})}
+                     for k, v in data["done"].items()},
+            "unfinished_segments": segments, "sittings": data.get("sittings", [])}
+
+
+class NoState:
+    """``RunState``'s calls for a run that starts afresh and keeps nothing."""
+
+    def done(self, name: str) -> None:
+        return None
+
+    def record(self, name: str, value: dict) -> dict:
+        return value
+
+    def measure(self, name: str, cmd: list[str]) -> dict:
+        return run_measured(cmd)
+
+
+def run_measured(cmd: list[str], cwd: Path | None = None, alive=None) -> dict:
+    """Run ``cmd``; wall seconds, peak RSS of its process tree (MB), return code and its stdout's last lines.
+
+    ``alive(seconds, peak_rss_mb)`` is called every few seconds while it runs, and once more if this run is
+    stopped (a signal raising in the main thread: the command is terminated, then the exception goes on).
+    """
     import psutil
 
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
@@ -88,11 +183,28 @@ def run_measured(cmd: list[str], cwd: Path | None = None) -> dict:
                 peak[0] = max(peak[0], rss)
             except psutil.NoSuchProcess:
                 return
+            if alive is not None and time.perf_counter() - last[0] >= ALIVE_EVERY_S:
+                last[0] = time.perf_counter()
+                alive(last[0] - t0, peak[0] / 2**20)
             stop.wait(0.1)
 
+    last = [t0]
     th = threading.Thread(target=sample, daemon=True)
     th.start()
-    out = proc.communicate()[0]
+    try:
+        out = proc.communicate()[0]
+    except BaseException:
+        proc.terminate()
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        stop.set()
+        th.join()
+        if alive is not None:
+            alive(time.perf_counter() - t0, peak[0] / 2**20)
+        raise
     stop.set()
     th.join()
     seconds = time.perf_counter() - t0
@@ -176,8 +288,15 @@ def accuracy(project: Path, photos: Path) -> dict:
                 err["error"].dropna(), 95)) if err["error"].notna().any() else None}
 
 
+def segment_seconds(measured: dict, part) -> float:
+    """The seconds of a registration part (``part(report)``) summed over a resumed stage's segments; a segment
+    stopped part-way counts its whole wall time (it printed no report)."""
+    segments = measured.get("segments") or [measured]
+    return float(sum(part(s["report"]) if "report" in s else s["seconds"] for s in segments))
+
+
 def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: bool = False,
-             synth_workers: int = 1) -> dict:
+             synth_workers: int = 1, resume: bool = False) -> dict:
     from ptl_core.synthetic import load_truth
 
     root = work / f"n{n}"
@@ -185,48 +304,56 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: b
     sessions = max(2, round(n / PHOTOS_PER_SESSION))
     res: dict = {"n_sessions": sessions}
     print(f"\n=== N ~ {n}: {sessions} sessions")
-    if project.exists():
+    state = RunState(root) if resume else NoState()
+    if project.exists() and not (resume and state.done("ingest")):
         shutil.rmtree(project)
     earlier = read_results(OUT).get("sizes", {}).get(str(n), {}).get("synth")
-    if reuse_photos and earlier and (photos / "truth.parquet").exists():
+    if state.done("synth"):
+        res["synth"] = state.done("synth")
+    elif reuse_photos and earlier and (photos / "truth.parquet").exists():
         # the photos of an earlier run at this N (the generator is deterministic); its synth measurement stays
         res["synth"] = {**earlier, "reused_by_a_later_run": True}
     else:
+        # the generator is not resumable (an unfinished data set is written again), so it is measured whole
         res["synth"] = run_measured(ptl("synth", photos, "--preset", "scale", "--sessions", sessions, "--quiet",
                                         "--workers", synth_workers))
         res["synth"]["workers"] = synth_workers
+        state.record("synth", res["synth"])
     truth = load_truth(photos)
     last = int(truth["session"].max())
     new = truth.loc[truth["session"] == last, "image"].tolist()
     held.mkdir(parents=True, exist_ok=True)
     for name in new:  # held back for the incremental run
-        if (photos / "images" / name).exists():
+        if (photos / "images" / name).exists() and not state.done("incremental_started"):
             shutil.move(photos / "images" / name, held / name)
     res["photos"] = len(truth) - len(new)
     res["held_back"] = len(new)
-    print(f"{res['photos']} photos (+{len(new)} held back), synth {res['synth']['seconds']:.0f} s")
+    print(f"{res['photos']} photos (+{len(new)} held back), synth {res['synth']['seconds']:.0f} s", flush=True)
     weather = photos / "weather_hourly.csv.gz"
     stages: dict = {}
-    stages["ingest"] = run_measured(ptl("ingest", photos / "images", project, "--quiet"))
-    stages["labels"] = run_measured(ptl("labels", project, "--weather-file", weather, "--offline"))
-    stages["features"] = run_measured(py(FEATURES, project))
-    m = run_measured(py(REGISTER, project, "norefine"))
+    stages["ingest"] = dict(state.measure("ingest", ptl("ingest", photos / "images", project, "--quiet")))
+    stages["labels"] = dict(state.measure("labels", ptl("labels", project, "--weather-file", weather, "--offline")))
+    stages["features"] = dict(state.measure("features", py(FEATURES, project)))
+    m = state.measure("register_norefine", py(REGISTER, project, "norefine"))
     rep = m["report"]
     stages["pairs"] = {"seconds": rep["pairs_s"], "peak_rss_mb": m["peak_rss_mb"], "in": "matching process"}
-    stages["matching"] = {"seconds": rep["timings"]["match"], "peak_rss_mb": m["peak_rss_mb"],
-                          "process_seconds": m["seconds"]}
-    g = run_measured(py(REGISTER, project, "refine"))
+    stages["matching"] = {"seconds": segment_seconds(m, lambda r: r["timings"]["match"]),
+                          "peak_rss_mb": m["peak_rss_mb"], "process_seconds": m["seconds"],
+                          **({"segments": len(m["segments"])} if "segments" in m else {})}
+    g = state.measure("register_refine", py(REGISTER, project, "refine"))
     rep2 = g["report"]
     stages["graph"] = {"seconds": rep2["timings"]["graph"], "peak_rss_mb": g["peak_rss_mb"]}
-    stages["refinement"] = {"seconds": rep2["timings"]["solve"], "peak_rss_mb": g["peak_rss_mb"],
-                            "process_seconds": g["seconds"], **(rep2["refinement"] or {})}
-    stages["stitching"] = run_measured(ptl("stitch", project, "--quiet"))
+    stages["refinement"] = {"seconds": segment_seconds(g, lambda r: r["timings"]["solve"]),
+                            "peak_rss_mb": g["peak_rss_mb"], "process_seconds": g["seconds"],
+                            **(rep2["refinement"] or {})}
+    stages["stitching"] = dict(state.measure("stitching", ptl("stitch", project, "--quiet")))
     # the options of `ptl run`'s time-lapse (a caption), so that the incremental `ptl run` below finds its parts
-    stages["timelapse"] = run_measured(ptl("timelapse", project, "--out", project / "timelapse.mp4", "--caption",
-                                           "%Y-%m-%d %H:%M"))
+    stages["timelapse"] = dict(state.measure("timelapse", ptl("timelapse", project, "--out",
+                                                               project / "timelapse.mp4", "--caption",
+                                                               "%Y-%m-%d %H:%M")))
     if splat:
-        stages["splat"] = run_measured(ptl("splat", "train", project, "--iterations", SPLAT_STEPS, "--size", 128,
-                                           "--gaussians", 2000))
+        stages["splat"] = dict(state.measure("splat", ptl("splat", "train", project, "--iterations", SPLAT_STEPS,
+                                                          "--size", 128, "--gaussians", 2000)))
         stages["splat"]["steps"] = SPLAT_STEPS
     for k, v in stages.items():
         v.pop("tail", None)
@@ -249,12 +376,25 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: b
         from ptl_core.registration.database import database_images, tried_pairs
 
         db = project / "colmap.db"
-        before_names, before_pairs = set(database_images(db)), tried_pairs(db)
-        panos = {f: f.stat().st_mtime_ns for f in (project / "panoramas").glob("session_*")}
-        for name in new:
-            shutil.copy2(held / name, photos / "images" / name)
-        inc = run_measured(ptl("run", photos / "images", project, "--no-splat", "--quiet", "--weather-file",
-                               weather))
+        before_file = root / "incremental_before.json"
+        if state.done("incremental_started"):  # the photos are in already: what was there before, as recorded
+            b = json.loads(before_file.read_text())
+            before_names, before_pairs = set(b["names"]), {tuple(q) for q in b["pairs"]}
+            panos = {project / "panoramas" / f: t for f, t in b["panoramas"].items()}
+        else:
+            before_names, before_pairs = set(database_images(db)), tried_pairs(db)
+            panos = {f: f.stat().st_mtime_ns for f in (project / "panoramas").glob("session_*")}
+            if resume:
+                from ptl_core.project import atomic_write_text
+
+                atomic_write_text(before_file, json.dumps({"names": sorted(before_names),
+                                                           "pairs": sorted(before_pairs),
+                                                           "panoramas": {f.name: t for f, t in panos.items()}}))
+                state.record("incremental_started", {"seconds": 0.0})
+            for name in new:
+                shutil.copy2(held / name, photos / "images" / name)
+        inc = dict(state.measure("incremental", ptl("run", photos / "images", project, "--no-splat", "--quiet",
+                                                    "--weather-file", weather)))
         ids = database_images(db)  # name -> COLMAP image_id
         after_names, after_pairs = set(ids), tried_pairs(db)
         from ptl_core.project import Project
@@ -283,6 +423,8 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: b
               f"re-stitched {res['incremental']['sessions_restitched']} of {len(pano_table)} sessions; "
               f"{res['incremental']['accuracy']['sessions_within_2px']}/{res['incremental']['accuracy']['sessions']} "
               "sessions within 2 px; " + "; ".join(rerun))
+    if resume:
+        res["sittings"] = state.data["sittings"]  # when each sitting of this run started
     return res
 
 
@@ -800,6 +942,9 @@ def main() -> None:
                     help="processes of `ptl synth` (the photos are the same; its peak sums their RSS)")
     ap.add_argument("--reuse-photos", action="store_true",
                     help="keep the photos an earlier run at the same N generated under --work (not timed again)")
+    ap.add_argument("--resume", action="store_true",
+                    help="go on with an earlier, stopped run at each size under --work (its run_state.json): "
+                         "finished stages are kept, a stopped one goes on, its seconds summed (stop with SIGTERM)")
     ap.add_argument("--no-incremental", action="store_true")
     ap.add_argument("--no-splat", action="store_true")
     ap.add_argument("--pairs-only", action="store_true",
@@ -823,6 +968,8 @@ def main() -> None:
     ap.add_argument("--keep-sweep", type=int, default=None, metavar="N",
                     help="only the keep_within_px sweep on the finished size-N project under --work")
     args = ap.parse_args()
+    # SIGTERM as an exception, so that a resumable run records how long its stopped stage ran
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(f"scale.py: stopped by SIGTERM at {time.ctime()}"))
     if args.feature_sweep is not None:
         print(f"\n=== SIFT image-size sweep at N ~ {args.feature_sweep}")
         sweep = feature_sweep(args.feature_sweep, args.work, [int(v) for v in args.feature_sizes.split(",")],
@@ -862,8 +1009,18 @@ def main() -> None:
         return
     for n in sizes:
         t0 = time.perf_counter()
-        res[str(n)] = one_size(n, args.work, not args.no_incremental, splat, args.reuse_photos, args.synth_workers)
+        try:
+            res[str(n)] = one_size(n, args.work, not args.no_incremental, splat, args.reuse_photos,
+                                   args.synth_workers, args.resume)
+        except (SystemExit, KeyboardInterrupt):
+            if args.resume:  # what the stopped run has measured so far goes into the results file too
+                write_results(OUT, {"in_progress": {**read_results(OUT).get("in_progress", {}),
+                                                    str(n): run_progress(args.work / f"n{n}")}}, merge=True)
+            raise
+        old.get("in_progress", {}).pop(str(n), None)  # finished: its row is in "sizes" now
         res[str(n)]["benchmark_seconds"] = time.perf_counter() - t0
+        if args.resume:
+            res[str(n)]["benchmark_seconds_note"] = "the last sitting alone; the stages' seconds sum every sitting"
         res[str(n)]["machine"] = machine_info()
         write_results(OUT, {**old, "sizes": res, "growth_exponents": growth(res)})
     result = {**old, "sizes": res, "growth_exponents": growth(res)}
