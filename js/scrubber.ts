@@ -10,6 +10,7 @@
 import type { RenderProps } from "@anywidget/types";
 import { type PackedColumn, decodeColumns, decodeIds, encodeIds, typedFrom } from "./lib/buffers";
 import { h, jpegUrl, listen } from "./lib/dom";
+import { type ResidualSpec, correctionFactor, residualQuery } from "./lib/splat_correction";
 import { SplatRenderer, type SplatSet } from "./lib/splat_render";
 import { sunPosition } from "./lib/splat_solar";
 
@@ -53,6 +54,9 @@ interface ScrubModel {
   fps: number;
   cursor_session: number;
   model_status: string;
+  residuals: DataView;
+  residual_spec: ResidualSpec;
+  corrected: boolean;
 }
 
 interface Step { session: number; time: number; cloud: number; hasPanorama: boolean; ids: number[] }
@@ -152,6 +156,9 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
   const relDate = slider("reflectance from", 0, 1, 1);
   const { wrap: direct, input: directBox } = checkbox("set sun directly");
   const { wrap: relight, input: relightBox } = checkbox("relight");
+  const { wrap: correctedWrap, input: correctedBox } = checkbox("corrected by the captures");
+  correctedWrap.title = "the image view times what the model missed at the training captures nearest in the labels";
+  correctedWrap.classList.add("ptl-corrected");
   const viewSel = h("select", {}, ...Object.keys(VIEWS).map((v) => new Option(v, v)));
   const playDay = h("button", { type: "button" }, "▶ day");
   const playYear = h("button", { type: "button" }, "▶ year");
@@ -179,7 +186,7 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
   const modelRows = [
     h("div", { class: "row" }, date.wrap, doy.wrap, tod.wrap, playDay, playYear),
     h("div", { class: "row" }, direct, az.wrap, alt.wrap, cloud.wrap),
-    h("div", { class: "row" }, viewSel, relight, relDate.wrap),
+    h("div", { class: "row" }, viewSel, relight, relDate.wrap, correctedWrap),
     h("div", { class: "row" }, status),
   ];
   const reconFig = h("figure", {}, canvas, fallbackImg, reconCap);
@@ -257,11 +264,30 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
   const saveSoon = (): void => {
     pendingSave = true;
   };
+  // the residual correction: its int16 buffer decoded once, its factor recomputed when the moment changes
+  let residuals: Int16Array | null = null;
+  let factor: Float32Array | undefined;
+  const loadResiduals = (): void => {
+    const rs = model.get("residual_spec");
+    residuals = rs && rs.count ? typedFrom(Int16Array, model.get("residuals")) : null;
+    correctedWrap.style.display = residuals ? "" : "none";
+  };
+  const applyCorrection = (): void => {
+    const rs = model.get("residual_spec");
+    if (!renderer) return;
+    if (!residuals || !model.get("corrected")) { renderer.setCorrection(null); return; }
+    const s = sun();
+    const now = { t: tOf(model.get("time_ms")), sun_azimuth: s.azimuth, sun_altitude: s.altitude,
+      cloud_cover: model.get("cloud_cover") };
+    factor = correctionFactor(rs, residuals, residualQuery(rs, now), factor);
+    renderer.setCorrection(factor, rs.width, rs.height);
+  };
   const draw = (): number => {
     if (!renderer) return 0;
     const spec = model.get("spec");
     const { refl, shade } = labels();
     const t0 = performance.now();
+    applyCorrection();
     renderer.render(refl, shade, whiteBalance(spec, shade).map((g) => g * spec.exposure) as [number, number, number],
       VIEWS[model.get("view")] ?? [0]);
     renderer.finish();
@@ -339,6 +365,7 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
     cloud.out.textContent = `${model.get("cloud_cover").toFixed(0)}%`;
     viewSel.value = model.get("view");
     relightBox.checked = model.get("relight");
+    correctedBox.checked = model.get("corrected");
     relDate.input.disabled = !model.get("relight");
     relDate.input.value = String(localDay(model.get("relight_time_ms")));
     relDate.out.textContent = new Date(localDay(model.get("relight_time_ms")) * DAY).toISOString().slice(0, 10);
@@ -364,6 +391,7 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
   cloud.input.addEventListener("input", onInput(() => model.set("cloud_cover", Number(cloud.input.value))));
   directBox.addEventListener("change", onInput(() => model.set("sun_mode", directBox.checked ? "direct" : "time")));
   relightBox.addEventListener("change", onInput(() => model.set("relight", relightBox.checked)));
+  correctedBox.addEventListener("change", onInput(() => model.set("corrected", correctedBox.checked)));
   relDate.input.addEventListener("input", onInput(() => model.set("relight_time_ms", fromLocal(Number(relDate.input.value), 12))));
   viewSel.addEventListener("change", onInput(() => model.set("view", viewSel.value)));
 
@@ -392,7 +420,7 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
     const info = model.get("nearest_info") || {};
     nearCap.textContent = info.caption ? String(info.caption) : "";
   };
-  const stateKeys = ["time_ms", "sun_mode", "sun_azimuth", "sun_altitude", "cloud_cover", "relight", "relight_time_ms", "time_range", "location"];
+  const stateKeys = ["time_ms", "sun_mode", "sun_azimuth", "sun_altitude", "cloud_cover", "relight", "relight_time_ms", "time_range", "location", "corrected"];
   const unlistenView = listen(model, {
     ...Object.fromEntries(stateKeys.map((k) => [k, onState])),
     view: onView,
@@ -403,6 +431,8 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
     frame_jpeg: onFrame,
     nearest_jpeg: onNearest,
     nearest_info: onNearest,
+    residuals: () => { loadResiduals(); onState(); },
+    residual_spec: () => { loadResiduals(); onState(); },
   });
 
   // -- the selection's step list and the player ---------------------------------------------------------
@@ -586,6 +616,7 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
   };
 
   loadModel();
+  loadResiduals();
   syncControls();
   onFrame();
   onNearest();

@@ -11,6 +11,14 @@ reflectance from a second date. Play buttons sweep a day or the project's time r
 rendering is unavailable the browser says so (``webgl``) and this side renders JPEG frames with the export's
 reference renderer (``ptl_core.splat.export``).
 
+Where the project's ``splat/residuals.npz`` was written for its model (``ptl splat train`` does it; or
+``residuals=`` a ``ResidualCorrection``), the image view is *corrected by the captures* (a box, on by default):
+the model's image times what it missed at the training captures nearest in the labels
+(``ptl_core.splat.residual``, the correction the held-out scores call ``splat_residual``). The residuals go once,
+as int16 (``RESIDUAL_SCALE`` steps per unit of log light); the browser averages the nearest ones at the
+captures' size on each change (``js/lib/splat_correction.ts``) and the shader samples that factor bilinearly.
+The reflectance and shading views stay the model's.
+
 Next to the reconstruction is the nearest real capture (the session whose labels are closest to the
 current ones, by the model's normalised label distance), so the user can tell data from what is filled in.
 
@@ -109,6 +117,49 @@ def render_views(export: dict, reflectance_labels: np.ndarray, shading_labels: n
 
     layers = render_export_layers(export, reflectance_labels, shading_labels, long_side)
     return {k: np.repeat(np.moveaxis(a, 0, 2), 3 // a.shape[0], axis=2).astype(np.float32) for k, a in layers.items()}
+
+
+RESIDUAL_SCALE = 4096.0  # int16 steps per unit of log light: 2.4e-4, far below an 8-bit step; range +-8
+UNCOVERED = -32768  # a capture's pixel outside what it covers
+
+
+def quantise_residuals(correction) -> np.ndarray:
+    """A ``ResidualCorrection``'s log residuals as int16 (M, H, W, 3): ``round(r * RESIDUAL_SCALE)``, and
+    ``UNCOVERED`` where its capture does not cover the canvas."""
+    q = np.clip(np.round(correction.residuals * RESIDUAL_SCALE), -32767, 32767).astype(np.int16)
+    q[~correction.masks] = UNCOVERED
+    return q
+
+
+def residual_payload(correction) -> tuple[bytes, dict]:
+    """The browser's part of a correction: the quantised residuals as one buffer, and the JSON beside them
+    (size, captures' normalised labels, their names, divisors and periodicity, ``k``, the scale)."""
+    from ptl_core.splat._constants import LABEL_NORMALISATION
+
+    q = quantise_residuals(correction)
+    m, h, w = q.shape[:3]
+    return q.tobytes(), {"count": int(m), "height": int(h), "width": int(w), "k": int(correction.k),
+                         "names": list(correction.names), "periodic": [bool(p) for p in correction.periodic],
+                         "divisors": [float(LABEL_NORMALISATION[n][0]) for n in correction.names],
+                         "labels": [float(v) for v in np.asarray(correction.labels, np.float64).ravel()],
+                         "scale": RESIDUAL_SCALE, "uncovered": UNCOVERED,
+                         "sessions": [int(v) for v in correction.sessions]}
+
+
+def corrected_image(image: np.ndarray, correction, raw: dict) -> np.ndarray:
+    """``image`` (H, W, 3 linear, any size) corrected at the raw labels ``raw``: the correction's factor at
+    the captures' size, resized bilinearly (pixel centres, as the browser samples it), then applied."""
+    import cv2
+
+    from ptl_core.splat.data import normalise_labels
+    from ptl_core.splat.residual import EPS
+
+    query = normalise_labels(raw, correction.names)[0]
+    factor = np.exp(correction.log_factor(query)).astype(np.float32)
+    h, w = image.shape[:2]
+    if factor.shape[:2] != (h, w):
+        factor = cv2.resize(factor, (w, h), interpolation=cv2.INTER_LINEAR)
+    return ((np.maximum(image, 0) + EPS) * factor - EPS).astype(np.float32)
 
 
 def sun_at(time_utc, lat: float, lon: float) -> tuple[float, float]:
@@ -241,6 +292,12 @@ class SplatScrubber(ImageSelection, anywidget.AnyWidget):
     nearest_jpeg = t.Bytes(b"").tag(sync=True)
     nearest_info = t.Dict().tag(sync=True)
 
+    # the training captures' residuals (ptl_core.splat.residual), int16 log ratios x RESIDUAL_SCALE, -32768
+    # where a capture does not cover the canvas; residual_spec: their size, labels, k; corrected: applied
+    residuals = t.Bytes(b"").tag(sync=True)
+    residual_spec = t.Dict().tag(sync=True)
+    corrected = t.Bool(False).tag(sync=True)
+
     model_status = t.Unicode("").tag(sync=True)  # '' with a model, else why there is none
     images = t.Dict().tag(sync=True)  # packed image_id, session of every image (steps from selected_ids)
     sessions = t.Dict().tag(sync=True)  # packed session, time, cloud_cover, has_panorama per session
@@ -251,8 +308,9 @@ class SplatScrubber(ImageSelection, anywidget.AnyWidget):
 
     def __init__(self, project, long_side: int | None = 512, lat: float | None = None,
                  lon: float | None = None, utc_offset_min: float | None = None,
-                 time_range: tuple | None = None, require_model: bool = True, **kwargs):
+                 time_range: tuple | None = None, require_model: bool = True, residuals=True, **kwargs):
         super().__init__(**kwargs)
+        self._correction = None
         if isinstance(project, dict):
             self.project, self.export = None, project
         elif isinstance(project, (str, os.PathLike, Project)):
@@ -283,6 +341,11 @@ class SplatScrubber(ImageSelection, anywidget.AnyWidget):
                 self.shading = shade.tobytes()
                 self.spec = spec
                 shading = self.export["labels"]["shading"]
+                self._correction = self._residuals_for(residuals)
+                if self._correction is not None:
+                    self.residuals, self.residual_spec = residual_payload(self._correction)
+                    if "corrected" not in kwargs:  # on by default where there is a correction
+                        self.corrected = True
                 if "cloud_cover" in shading.get("latent", []) and "min" in shading:
                     # a cloud cover learned per capture (no weather record): start mid-way through its range
                     at = shading["names"].index("cloud_cover")
@@ -445,9 +508,39 @@ class SplatScrubber(ImageSelection, anywidget.AnyWidget):
 
     def render(self) -> dict[str, np.ndarray]:
         """The current state by the export's reference renderer: ``image``, ``reflectance``, ``shading`` as
-        (H, W, 3) linear float32 (shading repeated over 3 channels)."""
+        (H, W, 3) linear float32 (shading repeated over 3 channels); with ``corrected``, the image corrected by
+        the training captures' residuals, as the browser does it."""
         lr, ls = self.label_vectors()
-        return render_views(self.export, lr, ls, self.long_side)
+        out = render_views(self.export, lr, ls, self.long_side)
+        if self.corrected and self._correction is not None:
+            out["image"] = corrected_image(out["image"], self._correction, self.raw_labels())
+        return out
+
+    def _residuals_for(self, residuals):
+        """The correction to send: ``residuals`` itself (a ``ResidualCorrection``), none (False), or with True
+        the project's ``splat/residuals.npz`` when it was written for its model, quantised as the browser gets
+        it (so that this side's renders are the browser's)."""
+        from ptl_core.splat.residual import ResidualCorrection, load_residuals
+
+        if residuals is False or residuals is None:
+            return None
+        if residuals is True:
+            if self.project is None:
+                return None
+            try:
+                residuals = load_residuals(self.project)
+            except (OSError, ValueError, KeyError) as exc:  # a damaged file: the model alone, said once
+                log.warning("%s: residuals not used (%s)", self.project.splat_dir / "residuals.npz", exc)
+                return None
+            if residuals is None:
+                return None
+        if not isinstance(residuals, ResidualCorrection):
+            raise TypeError(f"residuals must be a ResidualCorrection, True or False, not {type(residuals).__name__}")
+        q = quantise_residuals(residuals)
+        import dataclasses
+
+        return dataclasses.replace(residuals, residuals=q.astype(np.float32) / RESIDUAL_SCALE,
+                                   masks=q[..., 0] != UNCOVERED)
 
     def render_srgb(self) -> np.ndarray:
         """What the browser shows for ``view``: uint8 sRGB, views side by side."""
@@ -459,7 +552,7 @@ class SplatScrubber(ImageSelection, anywidget.AnyWidget):
 
     # -- Python frames where WebGL is missing; nearest capture -------------------------------------------
     @t.observe("time_ms", "sun_mode", "sun_azimuth", "sun_altitude", "cloud_cover", "view", "relight",
-               "relight_time_ms", "webgl")
+               "relight_time_ms", "webgl", "corrected")
     def _on_state(self, change) -> None:
         if getattr(self, "export", None) is None:  # no model (or still in __init__: traits come first)
             return

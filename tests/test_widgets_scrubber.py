@@ -319,3 +319,93 @@ def test_a_learned_cloud_cover_starts_mid_way_through_its_range(tmp_path):
     assert s.cloud_cover == pytest.approx(45.0, abs=1e-3)  # (20 + 70) / 2
     plain = SplatScrubber(base, lat=46.5, lon=6.6, time_range=("2024-01-01", "2024-12-31"), long_side=16)
     assert plain.cloud_cover == 0.0
+
+
+def random_correction(m: int = 5, height: int = 24, width: int = 32, seed: int = 0, k: int = 3):
+    """A ResidualCorrection with random residuals (up to +-0.5 in log light), each capture covering part of
+    the canvas, over three shading labels (azimuth periodic)."""
+    from ptl_core.splat.residual import ResidualCorrection
+
+    rng = np.random.default_rng(seed)
+    residuals = rng.uniform(-0.5, 0.5, (m, height, width, 3)).astype(np.float32)
+    masks = np.ones((m, height, width), bool)
+    for j in range(m):  # each capture misses a band of columns, as a rotated secondary would
+        masks[j, :, rng.integers(0, width // 2):][:, : width // 3] = False
+    residuals[~masks] = 0
+    labels = rng.uniform(0, 1, (m, 3)).astype(np.float32)
+    return ResidualCorrection(residuals, masks, labels, ("t", "sun_azimuth", "sun_altitude"), (False, True, False),
+                              k, {k: 0.1}, np.arange(m))
+
+
+def test_browser_correction_factor_matches_python(tmp_path):
+    from ptl_core.splat.data import normalise_labels
+    from ptl_widgets.scrubber import SplatScrubber
+
+    module = _bundle(tmp_path, "js/lib/splat_correction.ts")
+    model = random_model(n_refl=5, n_shade=5)
+    s = SplatScrubber(model, lat=46.5, lon=6.6, time_range=("2024-01-01", "2024-12-31"), long_side=16,
+                      residuals=random_correction())
+    spec = s.residual_spec
+    q = np.frombuffer(s.residuals, np.int16)
+    assert q.size == 5 * 24 * 32 * 3 and (q == spec["uncovered"]).any()
+    for raw in ({"t": 0.4, "sun_azimuth": 700.0, "sun_altitude": 35.0},
+                {"t": 0.9, "sun_azimuth": 10.0, "sun_altitude": 5.0}):
+        got = np.array(_node(tmp_path, module,
+                             "const f = m.correctionFactor(inp.spec, Int16Array.from(inp.q), "
+                             "m.residualQuery(inp.spec, inp.raw)); console.log(JSON.stringify(Array.from(f)));",
+                             {"spec": spec, "q": q.tolist(), "raw": raw}), np.float64).reshape(24, 32, 4)
+        want = np.exp(s._correction.log_factor(normalise_labels(raw, spec["names"])[0]))
+        assert np.abs(want - 1).max() > 0.1  # a real correction, not a flat one
+        np.testing.assert_allclose(got[..., :3], want, rtol=1e-5)
+        assert (got[..., 3] == 1).all()
+
+
+def test_scrubber_corrects_the_image_and_not_the_layers(tmp_path):
+    import cv2
+
+    from ptl_core.splat.data import normalise_labels
+    from ptl_widgets.scrubber import SplatScrubber
+
+    model = random_model(n_refl=60, n_shade=30)
+    c = random_correction()
+    kw = {"lat": 46.5, "lon": 6.6, "time_range": ("2024-01-01", "2024-12-31"), "long_side": 64}
+    s = SplatScrubber(model, residuals=c, **kw)
+    assert s.corrected and s.residual_spec["count"] == 5 and s.residual_spec["k"] == 3
+    corrected = s.render()
+    s.corrected = False
+    plain = s.render()
+    assert plain["image"].shape == corrected["image"].shape == (48, 64, 3)
+    for layer in ("reflectance", "shading"):
+        assert np.array_equal(plain[layer], corrected[layer])
+    # the factor at the captures' size (24 x 32), resized to the view's, times the model's image in EPS light
+    query = normalise_labels(s.raw_labels(), c.names)[0]
+    factor = cv2.resize(np.exp(c.log_factor(query)).astype(np.float32), (64, 48), interpolation=cv2.INTER_LINEAR)
+    np.testing.assert_allclose(corrected["image"], (np.maximum(plain["image"], 0) + 1e-3) * factor - 1e-3,
+                               rtol=2e-3, atol=2e-4)  # quantised residuals: 2.4e-4 in log light
+    assert np.abs(corrected["image"] - plain["image"]).mean() > 1e-3
+    none = SplatScrubber(model, residuals=False, **kw)
+    assert not none.corrected and none.residual_spec == {} and none.residuals == b""
+    off = SplatScrubber(model, residuals=c, corrected=False, **kw)
+    assert not off.corrected and off.residual_spec["count"] == 5
+    with pytest.raises(TypeError, match="ResidualCorrection"):
+        SplatScrubber(model, residuals="yes", **kw)
+
+
+def test_a_project_scrubber_uses_the_residuals_of_its_model(tmp_path):
+    from ptl_core.splat.export import write_export
+    from ptl_core.splat.model import save_model
+    from ptl_core.splat.residual import RESIDUALS_FILE, model_stamp
+    from ptl_widgets.scrubber import SplatScrubber
+
+    proj = _tiny_project(tmp_path)
+    model = random_model(n_refl=25, n_shade=15)
+    write_export(model, proj.root / "splat" / "export")
+    save_model(model, proj.root / "splat" / "model.pt")
+    c = random_correction()
+    c.save(proj.root / "splat" / RESIDUALS_FILE, model=model_stamp(proj.root / "splat" / "model.pt"))
+    s = SplatScrubber(proj.root, long_side=32)
+    assert s.corrected and s.residual_spec["count"] == 5
+    # another model.pt than the one they were fitted to: the model alone
+    save_model(random_model(n_refl=26, n_shade=15), proj.root / "splat" / "model.pt")
+    stale = SplatScrubber(proj.root, long_side=32)
+    assert not stale.corrected and stale.residual_spec == {}

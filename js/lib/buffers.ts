@@ -10,7 +10,7 @@ export type PackedColumn =
   | { kind: "num"; dtype: "float32" | "float64"; data: DataView; time?: boolean }
   | { kind: "cat"; codes: DataView; categories: string[] };
 
-type Typed = Float32Array | Float64Array | Int32Array | Uint32Array | Uint8Array;
+type Typed = Float32Array | Float64Array | Int32Array | Uint32Array | Int16Array | Uint8Array;
 type TypedCtor<T extends Typed> = { new (buffer: ArrayBuffer, byteOffset: number, length: number): T; BYTES_PER_ELEMENT: number };
 
 /**

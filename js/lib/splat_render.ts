@@ -113,6 +113,8 @@ uniform int u_view;        // 0 image, 1 reflectance, 2 shading
 uniform vec3 u_gain;       // white balance * exposure
 uniform vec2 u_origin;     // viewport origin in window px
 uniform vec2 u_size;
+uniform highp sampler2D u_corr;  // the residual correction's factor (lib/splat_correction.ts), any size
+uniform int u_useCorr;
 out vec4 color;
 vec3 srgb(vec3 x) {
   x = clamp(x, 0.0, 1.0);
@@ -125,6 +127,11 @@ void main() {
   // grey shading is packed into all three channels, RGB shading (shading_channels=3) one per channel
   vec3 S = exp(clamp(texelFetch(u_shade, src, 0).rgb, -8.0, 4.0));
   vec3 lin = u_view == 0 ? R * S * u_gain : (u_view == 1 ? R : S);
+  if (u_view == 0 && u_useCorr == 1) {
+    // sampled at the pixel's centre with bilinear filtering, as cv2.resize does it on the Python side
+    vec3 f = texture(u_corr, (vec2(src) + 0.5) / u_size).rgb;
+    lin = (max(lin, 0.0) + 1e-3) * f - 1e-3;  // residual.EPS: the offset light the residuals are taken in
+  }
   color = vec4(srgb(lin), 1.0);
 }`;
 
@@ -142,6 +149,9 @@ export class SplatRenderer {
   private data: (WebGLTexture | null)[] = [null, null];
   private sets: (SplatSet | null)[] = [null, null];
   private targets: Target[] = [];
+  private corr: WebGLTexture | null = null;
+  private corrSize: [number, number] = [0, 0];
+  private useCorr = false;
   private floatFormat: number;
   width = 0;
   height = 0;
@@ -216,6 +226,27 @@ export class SplatRenderer {
     gl.bindFramebuffer(gl.FRAMEBUFFER, null);
   }
 
+  /** The image view multiplied by `factor` (RGBA float, `width` x `height`, top row first), or not (null). */
+  setCorrection(factor: Float32Array | null, width = 0, height = 0): void {
+    const gl = this.gl;
+    this.useCorr = factor !== null;
+    if (!factor) return;
+    if (!this.corr || this.corrSize[0] !== width || this.corrSize[1] !== height) {
+      if (this.corr) gl.deleteTexture(this.corr);
+      this.corr = gl.createTexture()!;
+      gl.bindTexture(gl.TEXTURE_2D, this.corr);
+      // half floats filter linearly in core WebGL2 (32-bit float textures would need an extension)
+      gl.texStorage2D(gl.TEXTURE_2D, 1, gl.RGBA16F, width, height);
+      gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.LINEAR);
+      gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.LINEAR);
+      gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
+      gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
+      this.corrSize = [width, height];
+    }
+    gl.bindTexture(gl.TEXTURE_2D, this.corr);
+    gl.texSubImage2D(gl.TEXTURE_2D, 0, 0, 0, width, height, gl.RGBA, gl.FLOAT, factor);
+  }
+
   private accumulate(which: 0 | 1, labels: number[]): void {
     const gl = this.gl;
     const set = this.sets[which];
@@ -270,6 +301,10 @@ export class SplatRenderer {
     const u = (n: string) => gl.getUniformLocation(prog, n);
     gl.uniform1i(u("u_refl"), 0);
     gl.uniform1i(u("u_shade"), 1);
+    gl.activeTexture(gl.TEXTURE2);
+    gl.bindTexture(gl.TEXTURE_2D, this.useCorr ? this.corr : null);
+    gl.uniform1i(u("u_corr"), 2);
+    gl.uniform1i(u("u_useCorr"), this.useCorr ? 1 : 0);
     gl.uniform3f(u("u_gain"), gain[0], gain[1], gain[2]);
     gl.uniform2f(u("u_size"), this.width, this.height);
     gl.bindVertexArray(this.vao);

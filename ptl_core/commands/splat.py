@@ -177,23 +177,27 @@ def _render_with_residuals(project, model, session: int) -> np.ndarray:
 
     from ptl_core.splat.data import load_project, normalise_labels
     from ptl_core.splat.residual import ResidualCorrection
+    from ptl_core.splat.step import load_residuals
 
-    report_path = project.splat_dir / "report.json"
-    if not report_path.exists():
-        raise ValueError(f"{report_path}: not found; --residuals needs the training report (`ptl splat train`)")
-    report = json.loads(report_path.read_text())
-    data = load_project(project, long_side=int(report["options"]["long_side"]))
-    train = data.subset(np.nonzero(np.isin(data.sessions, report["training_sessions"]))[0])
-    if len(train) < 2:
-        raise ValueError(f"{report_path}: fewer than 2 of its training sessions are stitched now")
-    correction = ResidualCorrection.fit(model, train)
+    correction = load_residuals(project)  # written by `ptl splat train` with this model
     row = _session_row(project, session)
-    query = normalise_labels(row, train.shading_names)[0]
+    if correction is None:  # a model trained before residuals.npz existed: fit them now (one render a session)
+        report_path = project.splat_dir / "report.json"
+        if not report_path.exists():
+            raise ValueError(f"{report_path}: not found; --residuals needs the training report "
+                             "(`ptl splat train`)")
+        report = json.loads(report_path.read_text())
+        data = load_project(project, long_side=int(report["options"]["long_side"]))
+        train = data.subset(np.nonzero(np.isin(data.sessions, report["training_sessions"]))[0])
+        if len(train) < 2:
+            raise ValueError(f"{report_path}: fewer than 2 of its training sessions are stitched now")
+        correction = ResidualCorrection.fit(model, train)
+    query = normalise_labels(row, correction.names)[0]
     if not np.isfinite(query).all():
-        raise ValueError(f"session {session}: labels {list(train.shading_names)} are not all known")
+        raise ValueError(f"session {session}: labels {list(correction.names)} are not all known")
     with torch.no_grad():
         out = model.render(_normalised(model, row, "reflectance"), _normalised(model, row, "shading"),
-                           long_side=max(train.images.shape[1:3]))
+                           long_side=max(correction.residuals.shape[1:3]))
     return correction.apply(out["image"].permute(1, 2, 0).numpy(), query)
 
 

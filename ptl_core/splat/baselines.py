@@ -76,10 +76,17 @@ def _knn_weights(train: TrainingSet, shading_labels: np.ndarray, k: int, exclude
     weighted (an exact label match takes all the weight)."""
     from ptl_core.splat.data import label_spec
 
-    dist = label_distance(train.shading_labels, shading_labels, label_spec(train.shading_names).periodic)
+    return knn_weights(train.shading_labels, label_spec(train.shading_names).periodic, shading_labels, k, exclude)
+
+
+def knn_weights(labels: np.ndarray, periodic: Sequence[bool], query: np.ndarray, k: int,
+                exclude: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(indices, weights) of the ``k`` rows of ``labels`` (M, n, normalised) nearest ``query``,
+    inverse-distance weighted (an exact match takes all the weight); ``exclude``: a row left out."""
+    dist = label_distance(labels, query, periodic)
     if exclude is not None:
         dist[exclude] = np.inf
-    order = np.argsort(dist, kind="stable")[:max(1, min(k, len(train) - (exclude is not None)))]
+    order = np.argsort(dist, kind="stable")[:max(1, min(k, len(labels) - (exclude is not None)))]
     w = 1.0 / np.maximum(dist[order], 1e-6)
     return order, (w / w.sum()).astype(np.float32)
 

@@ -25,14 +25,16 @@ This is beyond the paper, whose renders come from the model alone; ``evaluate.he
 
 from __future__ import annotations
 
+import json
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from ptl_core.splat import baselines
 from ptl_core.splat.data import TrainingSet
-from ptl_core.splat.evaluate import fit_gain, render_like
 
 EPS = 1e-3  # linear light; keeps log() finite in black pixels
 RESIDUAL_KS = (1, 2, 3, 5, 8, 13)
@@ -57,14 +59,15 @@ def correct(render: np.ndarray, residuals: np.ndarray, train: TrainingSet, shadi
     """``render`` (H, W, 3) times the exponentiated inverse-distance-weighted mean residual of the ``k``
     training captures nearest in ``shading_labels`` (normalised; ``exclude``: a capture left out)."""
     order, w = baselines._knn_weights(train, shading_labels, k, exclude)
-    corr = baselines._weighted_mean(residuals[order], train.masks[order], w)
-    return ((np.maximum(render, 0) + EPS) * np.exp(corr) - EPS).astype(np.float32)
+    return apply_log_factor(render, baselines._weighted_mean(residuals[order], train.masks[order], w))
 
 
 def tune_residual_k(renders: np.ndarray, residuals: np.ndarray, train: TrainingSet,
                     ks: Sequence[int] = RESIDUAL_KS) -> tuple[int, dict[int, float]]:
     """The ``k`` of ``correct`` with the lowest leave-one-out masked MSE on the training captures (each
     capture's render corrected by the others' residuals, after its per-channel gain), and every ``k``'s MSE."""
+    from ptl_core.splat.evaluate import fit_gain  # torch: only the fitting needs it, not reading a saved one
+
     scores = {}
     for k in ks:
         errs = []
@@ -81,25 +84,115 @@ def tune_residual_k(renders: np.ndarray, residuals: np.ndarray, train: TrainingS
 
 @dataclass
 class ResidualCorrection:
-    """The training captures' residuals against a model and the ``k`` chosen for them (``fit``)."""
+    """The training captures' residuals against a model and the ``k`` chosen for them (``fit``).
 
-    train: TrainingSet
-    residuals: np.ndarray  # (M, H, W, 3) float32
+    It holds what ``correct`` needs and nothing of the training images, so it can be saved beside the model
+    (``save``, ``load``: ``ptl splat train`` writes ``PROJECT/splat/residuals.npz``) and sent to the browser.
+
+    Attributes
+    ----------
+    residuals : (M, H, W, 3) float32
+        Log residuals ``r_k`` (``capture_residuals``), 0 where a capture does not cover the canvas.
+    masks : (M, H, W) bool
+        Where each capture covers the canvas.
+    labels : (M, n) float32
+        The captures' normalised shading labels, under ``names`` (``periodic`` wraps).
+    k : int
+        Captures averaged per query (chosen by leave-one-out).
+    loo_mse : dict
+        Every tried ``k``'s leave-one-out MSE.
+    sessions : (M,) int
+        The captures' sessions.
+    """
+
+    residuals: np.ndarray
+    masks: np.ndarray
+    labels: np.ndarray
+    names: tuple[str, ...]
+    periodic: tuple[bool, ...]
     k: int
     loo_mse: dict[int, float]
+    sessions: np.ndarray
 
     @classmethod
     def fit(cls, model, train: TrainingSet, ks: Sequence[int] = RESIDUAL_KS) -> ResidualCorrection:
         """Render ``model`` at every training capture's labels (weather unknown), take the residuals and
         choose ``k`` by leave-one-out. Costs one render per capture (and per latent sample)."""
+        from ptl_core.splat.data import label_spec
+        from ptl_core.splat.evaluate import render_like
+
         renders = np.stack([render_like(model, train, j)["image"] for j in range(len(train))])
         residuals = capture_residuals(renders, train)
         k, scores = tune_residual_k(renders, residuals, train, ks)
-        return cls(train, residuals, k, scores)
+        return cls(residuals, train.masks.copy(), train.shading_labels.astype(np.float32),
+                   tuple(train.shading_names), tuple(bool(v) for v in label_spec(train.shading_names).periodic),
+                   k, scores, np.asarray(train.sessions, np.int64))
+
+    def log_factor(self, shading_labels: np.ndarray) -> np.ndarray:
+        """The correction's log factor (H, W, 3) at normalised ``shading_labels`` (under ``names``): the
+        inverse-distance-weighted mean residual of the ``k`` captures nearest, 0 where none of them covers."""
+        order, w = baselines.knn_weights(self.labels, self.periodic, shading_labels, self.k)
+        return baselines._weighted_mean(self.residuals[order].astype(np.float32), self.masks[order], w)
 
     def apply(self, render: np.ndarray, shading_labels: np.ndarray) -> np.ndarray:
         """``render`` (the model's, at normalised ``shading_labels``, the captures' size) corrected."""
         if render.shape != self.residuals.shape[1:]:
             raise ValueError(f"render of shape {render.shape} does not match the captures' "
                              f"{self.residuals.shape[1:]}: render at the training set's size")
-        return correct(render, self.residuals, self.train, shading_labels, self.k)
+        return apply_log_factor(render, self.log_factor(shading_labels))
+
+    def save(self, path: str | os.PathLike, **meta) -> Path:
+        """Write to ``path`` (``.npz``, atomically): residuals as float16 (half the memory; 1e-3 relative in
+        log light, far below a JPEG's step), the rest as is; ``meta`` (JSON values) kept beside."""
+        from ptl_core.project import atomic_write_with
+
+        def writer(tmp: Path) -> None:
+            with open(tmp, "wb") as f:
+                np.savez_compressed(f, residuals=self.residuals.astype(np.float16), masks=self.masks,
+                                    labels=self.labels, sessions=self.sessions,
+                                    meta=np.array(json.dumps({"names": list(self.names),
+                                                              "periodic": list(self.periodic), "k": int(self.k),
+                                                              "loo_mse": {str(a): b for a, b in
+                                                                          self.loo_mse.items()},
+                                                              **meta})))
+
+        atomic_write_with(Path(path), writer, suffix=".npz")
+        return Path(path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> tuple[ResidualCorrection, dict]:
+        """A correction written by ``save``, and the ``meta`` saved with it."""
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            out = cls(z["residuals"].astype(np.float32), z["masks"].astype(bool), z["labels"].astype(np.float32),
+                      tuple(meta.pop("names")), tuple(bool(v) for v in meta.pop("periodic")), int(meta.pop("k")),
+                      {int(a): float(b) for a, b in meta.pop("loo_mse").items()}, z["sessions"].astype(np.int64))
+        return out, meta
+
+
+def apply_log_factor(render: np.ndarray, log_factor: np.ndarray) -> np.ndarray:
+    """``render`` (linear) times ``exp(log_factor)``, in the ``EPS``-offset light the residuals are taken in."""
+    return ((np.maximum(render, 0) + EPS) * np.exp(log_factor) - EPS).astype(np.float32)
+
+
+RESIDUALS_FILE = "residuals.npz"  # in PROJECT/splat/: the training captures' residuals (ResidualCorrection)
+
+
+def model_stamp(model_path: str | os.PathLike) -> dict:
+    """Size and modification time of a saved model: ``residuals.npz`` records its model's, so a model
+    trained again (or replaced by hand) is not corrected with another model's residuals."""
+    st = Path(model_path).stat()
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def load_residuals(project) -> ResidualCorrection | None:
+    """``PROJECT/splat/residuals.npz`` if it was written for the ``model.pt`` there now, else None (no
+    torch needed)."""
+    from ptl_core.project import as_project
+
+    project = as_project(project)
+    path, model_path = project.splat_dir / RESIDUALS_FILE, project.splat_dir / "model.pt"
+    if not path.exists() or not model_path.exists():
+        return None
+    correction, meta = ResidualCorrection.load(path)
+    return correction if meta.get("model") == model_stamp(model_path) else None

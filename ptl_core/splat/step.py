@@ -6,9 +6,11 @@ on all but the held-out sessions, the model, its browser export, and ``report.js
 scores against the baselines (``ptl_core.splat.evaluate``).
 
 Files in ``PROJECT/splat/``: ``checkpoint.pt`` while training (a killed run resumes from it), ``model.pt``
-(the previous one kept as ``model.prev.pt``), ``export/`` (``splat.json`` + ``splat.bin``) and
-``report.json`` (``train``: the ``TrainReport``; ``options``: every option under its flat name;
-``holdout``; ``training_sessions``; ``heldout_scores`` where sessions were held out).
+(the previous one kept as ``model.prev.pt``), ``export/`` (``splat.json`` + ``splat.bin``),
+``residuals.npz`` (the training captures' residuals against the model, ``residual.ResidualCorrection``: what
+``ptl splat render --residuals`` and the scrubber correct renders with) and ``report.json`` (``train``: the
+``TrainReport``; ``options``: every option under its flat name; ``holdout``; ``training_sessions``;
+``residual_k``; ``heldout_scores`` where sessions were held out).
 """
 
 from __future__ import annotations
@@ -25,7 +27,10 @@ from ptl_core.project import Project, as_project, atomic_write_json, writes_proj
 from ptl_core.splat import data as sdata
 from ptl_core.splat import evaluate, export
 from ptl_core.splat.model import save_model
+from ptl_core.splat.residual import RESIDUALS_FILE, ResidualCorrection, load_residuals, model_stamp
 from ptl_core.splat.train import TrainingError, TrainOptions, TrainReport, fit, resolve_device
+
+__all__ = ["RESIDUALS_FILE", "TrainResult", "load_residuals", "train_project"]
 
 
 @dataclass
@@ -107,8 +112,14 @@ def train_project(project: Project | str | Path, options: TrainOptions | None = 
     export.write_export(model, export_dir, tr)
     report = {"train": asdict(model.report), "options": options.flat(), "holdout": holdout,
               "training_sessions": tr.sessions.tolist()}
+    correction = None
+    if len(tr) >= 2:  # what the model misses at its own captures, for renders corrected by them (residual.py)
+        correction = ResidualCorrection.fit(model.cpu(), tr)
+        correction.save(project.splat_dir / RESIDUALS_FILE, model=model_stamp(model_path))
+        report["residual_k"] = correction.k
     if held is not None and len(held):
-        report["heldout_scores"] = evaluate.heldout_scores(model.cpu(), tr, held, residual=True)
+        report["heldout_scores"] = evaluate.heldout_scores(model.cpu(), tr, held,
+                                                           residual=correction if correction else True)
     report_path = project.splat_dir / "report.json"
     atomic_write_json(report_path, report)
     if ckpt.exists():

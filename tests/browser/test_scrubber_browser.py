@@ -128,3 +128,53 @@ def test_python_frames_where_webgl_is_not_used(lab, tmp_path):
     assert nb.wait_for("abs(s.raw_labels()['time_of_day'] - 8) < 0.01", timeout_s=10)
     nb.screenshot("scrubber_python_frames", ".ptl-scrub")
     assert real_errors(nb.console_errors) == []
+
+
+CORRECTED = """
+import numpy as np
+from tests.test_widgets_scrubber import random_correction, random_model
+from ptl_core.images import linear_to_srgb
+from ptl_widgets.scrubber import SplatScrubber, render_views
+plain = lambda: np.round(linear_to_srgb(render_views(s.export, *s.label_vectors(), s.long_side)["image"]) * 255)
+model = random_model(n_refl=400, n_shade=200, height=48, width=64, seed=3)
+s = SplatScrubber(model, long_side=96, lat=46.52, lon=6.63, utc_offset_min=60,
+                  time_range=("2024-01-01", "2024-12-31"), view="image", zoom=3,
+                  residuals=random_correction(m=6, height=24, width=32, seed=1))
+s
+"""
+
+
+def test_webgl_corrected_render_matches_python_and_the_box_turns_it_off(lab, tmp_path):
+    """The image corrected by the captures' residuals (factor computed in JS at the captures' size, sampled
+    bilinearly in the shader) is the Python side's corrected render; unticking the box shows the model alone."""
+    nb = lab.open_notebook([CORRECTED])
+    nb.run_all()
+    page = nb.page
+    page.wait_for_selector(CANVAS, timeout=60_000)
+    assert nb.cell_errors() == []
+    precision = nb.wait_for("s.webgl", timeout_s=20)
+    n = frames(page)
+    nb.execute("s.sun_mode = 'direct'; s.sun_azimuth = 135.0; s.sun_altitude = 40.0")
+    wait_frames_after(page, n, nb.console_errors)
+    page.wait_for_timeout(300)
+    assert page.is_checked(".ptl-scrub .ptl-corrected input")
+    gl = canvas_rgb(page).astype(int)
+    py = np.array(nb.eval("s.render_srgb().tolist()"), dtype=int)
+    plain_py = np.array(nb.eval("plain().tolist()"), dtype=int)  # the model alone, the trait untouched
+    diff = np.abs(gl - py)
+    Image.fromarray(np.concatenate([gl, py, plain_py, np.clip(diff * 8, 0, 255)], 1).astype(np.uint8)).save(
+        tmp_path / "scrubber_corrected_webgl_vs_python.png")
+    assert np.abs(py - plain_py).mean() > 5  # the correction shows
+    tol_mean, tol_max = (0.8, 4) if precision == "float32" else (1.5, 8)
+    assert diff.mean() < tol_mean, diff.mean()
+    assert np.percentile(diff, 99.9) <= tol_max, np.percentile(diff, 99.9)
+
+    n = frames(page)
+    page.uncheck(".ptl-scrub .ptl-corrected input")
+    wait_frames_after(page, n, nb.console_errors)
+    assert nb.wait_for("s.corrected == False", timeout_s=10)
+    page.wait_for_timeout(300)
+    plain_gl = canvas_rgb(page).astype(int)
+    assert np.abs(plain_gl - plain_py).mean() < tol_mean
+    nb.screenshot("scrubber_corrected", ".ptl-scrub")
+    assert real_errors(nb.console_errors) == []

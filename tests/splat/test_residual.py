@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from ptl_core.splat.data import moving_shadow_scene
 from ptl_core.splat.evaluate import fit_gain
@@ -58,3 +59,27 @@ def test_heldout_scores_report_the_corrected_model():
     assert scores["residual_k"] in RESIDUAL_KS
     assert np.isfinite(scores[RESIDUAL_METHOD]["psnr"]) and np.isfinite(scores["splat"]["psnr"])
     assert RESIDUAL_METHOD not in heldout_scores(model, tr, te)
+
+
+def test_a_saved_correction_corrects_as_the_fitted_one(tmp_path):
+    from ptl_core.splat.data import label_spec
+    from ptl_core.splat.residual import ResidualCorrection
+
+    tr, te = _scene()
+    dim = np.linspace(0.5, 1.0, tr.images.shape[2], dtype=np.float32)[None, :, None]
+    renders = tr.images * dim
+    residuals = capture_residuals(renders, tr)
+    k, scores = tune_residual_k(renders, residuals, tr)
+    c = ResidualCorrection(residuals, tr.masks, tr.shading_labels, tuple(tr.shading_names),
+                           tuple(bool(v) for v in label_spec(tr.shading_names).periodic), k, scores, tr.sessions)
+    query = te.shading_labels[0]
+    direct = correct(te.images[0] * dim, residuals, tr, query, k)
+    assert np.array_equal(c.apply(te.images[0] * dim, query), direct)
+    back, meta = ResidualCorrection.load(c.save(tmp_path / "r.npz", model={"size": 1}))
+    assert meta == {"model": {"size": 1}} and back.k == k and back.loo_mse == scores
+    assert back.names == c.names and back.periodic == c.periodic and np.array_equal(back.sessions, tr.sessions)
+    # float16 on disk: the log residuals to about 1e-3 relative
+    assert np.abs(back.residuals - residuals).max() <= 1e-3 * max(1.0, np.abs(residuals).max())
+    assert np.abs(back.apply(te.images[0] * dim, query) - direct).max() < 2e-3
+    with pytest.raises(ValueError, match="does not match"):
+        c.apply(te.images[0][:, :-1], query)

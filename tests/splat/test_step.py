@@ -8,7 +8,7 @@ import numpy as np
 
 from ptl_core.splat.model import load_model
 from ptl_core.splat.options import TrainOptions
-from ptl_core.splat.step import TrainResult, train_project
+from ptl_core.splat.step import TrainResult, load_residuals, train_project
 
 
 def test_train_project_returns_what_it_wrote(project):
@@ -27,9 +27,18 @@ def test_train_project_returns_what_it_wrote(project):
     assert result.train.steps == 10
     assert result.summary().startswith("trained 10 steps in ") and "resumed" not in result.summary()
     assert f"{result.train.n_reflectance} reflectance + {result.train.n_shading} shading" in result.summary()
+    # the training captures' residuals against this model, saved beside it; the report's k is theirs
+    saved = load_residuals(project)
+    assert saved is not None and saved.k == written["residual_k"] == result.heldout_scores["residual_k"]
+    assert sorted(saved.sessions.tolist()) == sorted(written["training_sessions"])
+    assert saved.residuals.shape[1:3] == saved.masks.shape[1:] and max(saved.residuals.shape[1:3]) == 32
     again = train_project(project, opts, progress=False, project_id=project.identity())
     assert (project.splat_dir / "model.prev.pt").exists()  # the previous model is kept
     assert again.heldout_scores is None and "heldout_scores" not in again.report
+    assert len(load_residuals(project).sessions) == len(again.report["training_sessions"])
+    # a model.pt that is not the one they were fitted to gets no residuals
+    (project.splat_dir / "model.pt").write_bytes((project.splat_dir / "model.prev.pt").read_bytes())
+    assert load_residuals(project) is None
 
 
 def test_unreadable_panoramas_are_skipped_and_named(project):
