@@ -7,6 +7,8 @@ growth exponents over N, an incremental re-run, 1 vs 2 dask workers and a projec
     PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --pair-sweep 2500   # fewer pairs against accuracy
     PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --feature-sweep 1000   # SIFT on fewer pixels
     PYTHONPATH=. python3 benchmarks/scale.py --widgets-only --sizes 250,1000,2500   # after runs at those sizes
+    PYTHONPATH=. nice -n 5 python3 benchmarks/scale.py --sizes 10000 --resume --synth-workers 2   # hours:
+        # stop it with SIGTERM (kill PID) and run the same line again later; it goes on where it stopped
 
 For each N the synthetic generator (preset ``scale``: the demo street at the paper's working size, 1024x768)
 writes about N photos (N / 3.5 sessions: a primary and 1-4 secondaries each). The last session is held back;
