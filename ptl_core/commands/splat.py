@@ -254,7 +254,9 @@ def _train(args) -> int:
         for name in (*evaluate.METHODS, evaluate.RESIDUAL_METHOD):
             if name in scores:
                 print(f"held-out {name:15s} PSNR {scores[name]['psnr']:.2f} dB  SSIM {scores[name]['ssim']:.3f}")
-    print(f"wrote {result.model_path}, {result.export_dir}, {result.report_path}")
+    residuals = project.splat_dir / "residuals.npz"
+    print(f"wrote {result.model_path}, {result.export_dir}, {result.report_path}"
+          + (f", {residuals}" if residuals.exists() else ""))
     return 0
 
 

@@ -21,7 +21,7 @@ def test_train_holds_out_sessions_then_render_and_export(project, tmp_path, caps
                "--holdout", "2,5"])
     assert rc == 0
     out = capsys.readouterr().out
-    assert "held-out splat" in out
+    assert "held-out splat" in out and "residuals.npz" in out
     report = json.loads((project.splat_dir / "report.json").read_text())
     assert report["holdout"] == [2, 5]
     assert 2 not in report["training_sessions"] and 5 not in report["training_sessions"]
@@ -43,6 +43,13 @@ def test_train_holds_out_sessions_then_render_and_export(project, tmp_path, caps
     assert "residuals" in capsys.readouterr().out
     corrected, plain = (cv2.imread(str(p), cv2.IMREAD_UNCHANGED).astype(float) for p in (fixed, tmp_path / "image.png"))
     assert corrected.shape == plain.shape and np.abs(corrected - plain).mean() > 0.5
+    # without residuals.npz (a model trained before it existed) they are fitted on the spot: the same image
+    (project.splat_dir / "residuals.npz").unlink()
+    refit = tmp_path / "refit.png"
+    assert main(["splat", "render", str(project.root), "--like", "2", "--out", str(refit), "--residuals"]) == 0
+    capsys.readouterr()
+    again = cv2.imread(str(refit), cv2.IMREAD_UNCHANGED).astype(float)
+    assert np.abs(again - corrected).mean() < 0.002 * corrected.max()  # float16 on disk, float32 fitted
     assert main(["splat", "render", str(project.root), "--like", "2", "--out", str(fixed), "--residuals",
                  "--part", "shading"]) == 1
     assert "drop --part" in capsys.readouterr().err
