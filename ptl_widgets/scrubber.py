@@ -123,6 +123,36 @@ RESIDUAL_SCALE = 4096.0  # int16 steps per unit of log light: 2.4e-4, far below 
 UNCOVERED = -32768  # a capture's pixel outside what it covers
 
 
+MAX_RESIDUAL_BYTES = 64 * 2**20  # the most residual bytes sent to the browser; more captures: fewer pixels
+
+
+def shrink_residuals(correction, max_bytes: int = MAX_RESIDUAL_BYTES):
+    """``correction`` at fewer pixels where its int16 residuals would exceed ``max_bytes`` (thousands of
+    sessions): each capture's residual averaged over the pixels it covers (area resampling of ``r * mask`` and
+    ``mask``), covered where most of the area was. The browser upsamples the factor bilinearly anyway."""
+    import dataclasses
+
+    import cv2
+
+    m, h, w = correction.residuals.shape[:3]
+    size = m * h * w * 3 * 2
+    if size <= max_bytes:
+        return correction
+    f = float(np.sqrt(max_bytes / size))
+    nh, nw = max(1, int(h * f)), max(1, int(w * f))
+    res = np.zeros((m, nh, nw, 3), np.float32)
+    masks = np.zeros((m, nh, nw), bool)
+    for j in range(m):
+        mk = correction.masks[j].astype(np.float32)
+        cover = cv2.resize(mk, (nw, nh), interpolation=cv2.INTER_AREA)
+        total = cv2.resize(correction.residuals[j] * mk[..., None], (nw, nh), interpolation=cv2.INTER_AREA)
+        masks[j] = cover > 0.5
+        res[j] = np.where(masks[j][..., None], total / np.maximum(cover, 1e-6)[..., None], 0.0)
+    log.info("residuals of %d captures at %dx%d instead of %dx%d (%.0f MB would go to the browser)",
+             m, nw, nh, w, h, size / 2**20)
+    return dataclasses.replace(correction, residuals=res, masks=masks)
+
+
 def quantise_residuals(correction) -> np.ndarray:
     """A ``ResidualCorrection``'s log residuals as int16 (M, H, W, 3): ``round(r * RESIDUAL_SCALE)``, and
     ``UNCOVERED`` where its capture does not cover the canvas."""
@@ -263,6 +293,13 @@ class SplatScrubber(ImageSelection, anywidget.AnyWidget):
     require_model : bool
         For a project folder without a trained model: raise (True) or keep the step list and the player and
         say in ``model_status`` how to train one (False, as the App does).
+    residuals : ResidualCorrection or bool
+        True (default): a project's ``splat/residuals.npz`` where it was written for its model; False: none;
+        or a ``ptl_core.splat.residual.ResidualCorrection``. With one, ``corrected`` starts True.
+    corrected : bool
+        The image view corrected by the captures' residuals (where there are residuals).
+    max_residual_bytes : int
+        The most bytes of residuals sent to the browser (64 MB); above it they go at fewer pixels.
     """
 
     _esm = esm_file("scrubber")
@@ -308,9 +345,11 @@ class SplatScrubber(ImageSelection, anywidget.AnyWidget):
 
     def __init__(self, project, long_side: int | None = 512, lat: float | None = None,
                  lon: float | None = None, utc_offset_min: float | None = None,
-                 time_range: tuple | None = None, require_model: bool = True, residuals=True, **kwargs):
+                 time_range: tuple | None = None, require_model: bool = True, residuals=True,
+                 max_residual_bytes: int = MAX_RESIDUAL_BYTES, **kwargs):
         super().__init__(**kwargs)
         self._correction = None
+        self.max_residual_bytes = max_residual_bytes  # above it, the residuals at fewer pixels
         if isinstance(project, dict):
             self.project, self.export = None, project
         elif isinstance(project, (str, os.PathLike, Project)):
@@ -536,6 +575,7 @@ class SplatScrubber(ImageSelection, anywidget.AnyWidget):
                 return None
         if not isinstance(residuals, ResidualCorrection):
             raise TypeError(f"residuals must be a ResidualCorrection, True or False, not {type(residuals).__name__}")
+        residuals = shrink_residuals(residuals, self.max_residual_bytes)
         q = quantise_residuals(residuals)
         import dataclasses
 

@@ -383,6 +383,12 @@ def test_scrubber_corrects_the_image_and_not_the_layers(tmp_path):
     np.testing.assert_allclose(corrected["image"], (np.maximum(plain["image"], 0) + 1e-3) * factor - 1e-3,
                                rtol=2e-3, atol=2e-4)  # quantised residuals: 2.4e-4 in log light
     assert np.abs(corrected["image"] - plain["image"]).mean() > 1e-3
+    # thousands of captures: fewer pixels, not hundreds of MB to the browser; still its Python render
+    small = SplatScrubber(model, residuals=c, max_residual_bytes=5 * 12 * 16 * 3 * 2, **kw)
+    assert (small.residual_spec["height"], small.residual_spec["width"]) == (12, 16)
+    assert len(small.residuals) <= small.max_residual_bytes
+    coarse = small.render()["image"]
+    assert np.abs(coarse - corrected["image"]).mean() < np.abs(corrected["image"] - plain["image"]).mean()
     none = SplatScrubber(model, residuals=False, **kw)
     assert not none.corrected and none.residual_spec == {} and none.residuals == b""
     off = SplatScrubber(model, residuals=c, corrected=False, **kw)
