@@ -568,8 +568,8 @@ class SplatScrubber(ImageSelection, anywidget.AnyWidget):
                 return None
             try:
                 residuals = load_residuals(self.project)
-            except (OSError, ValueError, KeyError) as exc:  # a damaged file: the model alone, said once
-                log.warning("%s: residuals not used (%s)", self.project.splat_dir / "residuals.npz", exc)
+            except ValueError as exc:  # a damaged file: the model alone, said once
+                log.warning("%s; the scrubber shows the model alone", exc)
                 return None
             if residuals is None:
                 return None

@@ -397,7 +397,7 @@ def test_scrubber_corrects_the_image_and_not_the_layers(tmp_path):
         SplatScrubber(model, residuals="yes", **kw)
 
 
-def test_a_project_scrubber_uses_the_residuals_of_its_model(tmp_path):
+def test_a_project_scrubber_uses_the_residuals_of_its_model(tmp_path, caplog):
     from ptl_core.splat.export import write_export
     from ptl_core.splat.model import save_model
     from ptl_core.splat.residual import RESIDUALS_FILE, model_stamp
@@ -411,6 +411,13 @@ def test_a_project_scrubber_uses_the_residuals_of_its_model(tmp_path):
     c.save(proj.root / "splat" / RESIDUALS_FILE, model=model_stamp(proj.root / "splat" / "model.pt"))
     s = SplatScrubber(proj.root, long_side=32)
     assert s.corrected and s.residual_spec["count"] == 5
+    # a damaged residuals file: the model alone, and the file named
+    good = (proj.root / "splat" / RESIDUALS_FILE).read_bytes()
+    (proj.root / "splat" / RESIDUALS_FILE).write_bytes(good[:100])
+    with caplog.at_level("WARNING"):
+        broken = SplatScrubber(proj.root, long_side=32)
+    assert not broken.corrected and RESIDUALS_FILE in caplog.text and "unreadable residuals" in caplog.text
+    (proj.root / "splat" / RESIDUALS_FILE).write_bytes(good)
     # another model.pt than the one they were fitted to: the model alone
     save_model(random_model(n_refl=26, n_shade=15), proj.root / "splat" / "model.pt")
     stale = SplatScrubber(proj.root, long_side=32)

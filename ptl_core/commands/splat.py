@@ -179,7 +179,11 @@ def _render_with_residuals(project, model, session: int) -> np.ndarray:
     from ptl_core.splat.residual import ResidualCorrection
     from ptl_core.splat.step import load_residuals
 
-    correction = load_residuals(project)  # written by `ptl splat train` with this model
+    try:
+        correction = load_residuals(project)  # written by `ptl splat train` with this model
+    except ValueError as exc:
+        log.warning("%s; fitting them again for this render", exc)
+        correction = None
     row = _session_row(project, session)
     if correction is None:  # a model trained before residuals.npz existed: fit them now (one render a session)
         report_path = project.splat_dir / "report.json"

@@ -187,12 +187,16 @@ def model_stamp(model_path: str | os.PathLike) -> dict:
 
 def load_residuals(project) -> ResidualCorrection | None:
     """``PROJECT/splat/residuals.npz`` if it was written for the ``model.pt`` there now, else None (no
-    torch needed)."""
+    torch needed); ValueError naming the file where it cannot be read."""
     from ptl_core.project import as_project
 
     project = as_project(project)
     path, model_path = project.splat_dir / RESIDUALS_FILE, project.splat_dir / "model.pt"
     if not path.exists() or not model_path.exists():
         return None
-    correction, meta = ResidualCorrection.load(path)
+    try:
+        correction, meta = ResidualCorrection.load(path)
+    except Exception as exc:  # a truncated or foreign file (zipfile, JSON or key errors): say which and why
+        raise ValueError(f"{path}: unreadable residuals ({exc.__class__.__name__}: {exc}); "
+                         "`ptl splat train` writes them again") from exc
     return correction if meta.get("model") == model_stamp(model_path) else None
