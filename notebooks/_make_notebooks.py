@@ -793,13 +793,16 @@ show_animation([np.concatenate([r, t], axis=1) for r, t in zip(renders, truths, 
 ## The scrubber
 
 Drag the date, time of day, sun and cloud sliders: the model renders in the browser (WebGL2), next to the
-nearest real capture. `relight` takes the reflectance from a second date.
+nearest real capture. `relight` takes the reflectance from a second date. *Corrected by the captures* (on)
+multiplies the image by the residuals of the training sessions nearest the moment, as `splat_residual` above;
+untick it to see the model alone. (A project's scrubber finds them in `splat/residuals.npz`, which
+`ptl splat train` writes.)
 """),
     code('''
 from ptl_widgets import SplatScrubber
 
 scrubber = SplatScrubber(model, long_side=384, lat=lat, lon=lon, utc_offset_min=offset.total_seconds() / 60,
-                         time_range=(t_start, t_end))
+                         time_range=(t_start, t_end), residuals=correction)
 scrubber
 '''),
     code('''
