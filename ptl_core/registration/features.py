@@ -46,6 +46,7 @@ from ..images import HEIF_SUFFIXES, ImageReadError, read_image
 from ..options import require
 from ..project import Project, atomic_path, atomic_write_text, disk_full_as_error
 from .database import database_images, load_pycolmap, tried_pairs
+from .pairs import matching_order
 
 log = logging.getLogger(__name__)
 
@@ -457,6 +458,7 @@ def match_pairs(project: Project, name_pairs: Sequence[tuple[str, str]], options
         todo.append((a, b, key))
     report = MatchReport(requested=len(name_pairs), matched=len(todo))
     if todo:
+        todo = [todo[k] for k in matching_order(np.array([key for _, _, key in todo]))]  # COLMAP's cache
         atomic_write_text(project.pairs_txt, "".join(f"{a} {b}\n" for a, b, _ in todo))
         with disk_full_as_error(project.colmap_db):
             if matcher is None:

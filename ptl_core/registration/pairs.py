@@ -138,6 +138,25 @@ def pairs_for_sessions(catalog: pd.DataFrame, session_window: int = PairOptions.
     return _canonical(out)
 
 
+def matching_order(pairs: np.ndarray) -> np.ndarray:
+    """Indices that put ``pairs`` (K, 2 non-negative ids) in the order COLMAP should match them: grouped by
+    the endpoint with fewer pairs (ties: the smaller id), then by the other endpoint.
+
+    COLMAP matches imported pairs in blocks and keeps the descriptors of about a block's worth of images
+    (``ImportedPairingOptions.block_size``, 1225) in an LRU cache. In id order a global primary's row runs
+    through every primary, so once there are more primaries than the cache holds each such row reads them all
+    from the database again (at 10k photos matching took 0.033 s a pair against 0.021 s at 2.5k). Grouped by
+    the rarer endpoint, each photo's pairs come together and the few images in many pairs stay cached.
+    """
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    if not len(pairs):
+        return np.zeros(0, np.int64)
+    a, b = pairs[:, 0], pairs[:, 1]
+    degree = np.bincount(pairs.ravel())
+    swap = (degree[b] < degree[a]) | ((degree[b] == degree[a]) & (b < a))
+    return np.lexsort((np.where(swap, a, b), np.where(swap, b, a)))
+
+
 def pairs_for_baseline(catalog: pd.DataFrame, strategy: str) -> np.ndarray:
     """Extra pairs a baseline strategy needs beyond :func:`pairs_for_sessions`.
 

@@ -6,6 +6,7 @@ import numpy as np
 import pandas as pd
 
 from ptl_core.registration.pairs import (
+    matching_order,
     pair_fraction,
     pairs_for_baseline,
     pairs_for_sessions,
@@ -81,3 +82,38 @@ def test_sessions_from_time_gaps_across_days():
     s = sessions_from_time_gaps(pd.Series(t), gap_s=3600)
     # 23:40, 23:50, 00:05 are one session across midnight; order of rows does not matter
     assert s.tolist() == [0, 0, 1, 2, 2, 0]
+
+
+def lru_loads(pairs: np.ndarray, block: int, cache: int) -> int:
+    """Descriptor loads of COLMAP's imported-pairs matcher: blocks of ``block`` pairs, an LRU of ``cache``
+    images (``FeatureMatcherCache``), each block's images touched in pair order."""
+    from collections import OrderedDict
+
+    lru: OrderedDict[int, None] = OrderedDict()
+    loads = 0
+    for i, j in pairs.tolist():
+        for im in (i, j):
+            if im in lru:
+                lru.move_to_end(im)
+            else:
+                loads += 1
+                lru[im] = None
+                if len(lru) > cache:
+                    lru.popitem(last=False)
+    return loads
+
+
+def test_matching_order_keeps_colmaps_descriptor_cache_warm():
+    cat = catalog(900, 3)  # 2700 photos, 900 primaries: more than the cache below holds
+    pairs = pairs_for_sessions(cat)
+    order = matching_order(pairs)
+    assert sorted(order.tolist()) == list(range(len(pairs)))  # a permutation: the same pairs
+    ordered = pairs[order]
+    # every photo's pairs with the busy global primaries come together, under the photo
+    degree = np.bincount(pairs.ravel())
+    key = np.where(degree[ordered[:, 1]] < degree[ordered[:, 0]], ordered[:, 1], ordered[:, 0])
+    assert (np.diff(key) >= 0).all()
+    # in id order each global primary's row reaches all 900 primaries; grouped, each photo is read about once
+    before, after = lru_loads(pairs, 400, 400), lru_loads(ordered, 400, 400)
+    assert after < 1.2 * len(cat) < 2 * len(cat) < before
+    assert matching_order(np.zeros((0, 2), np.int64)).size == 0
