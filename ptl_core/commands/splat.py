@@ -176,8 +176,7 @@ def _render_with_residuals(project, model, session: int) -> np.ndarray:
     import torch
 
     from ptl_core.splat.data import load_project, normalise_labels
-    from ptl_core.splat.residual import ResidualCorrection
-    from ptl_core.splat.step import load_residuals
+    from ptl_core.splat.residual import ResidualCorrection, load_residuals
 
     try:
         correction = load_residuals(project)  # written by `ptl splat train` with this model

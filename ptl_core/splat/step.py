@@ -27,10 +27,8 @@ from ptl_core.project import Project, as_project, atomic_write_json, writes_proj
 from ptl_core.splat import data as sdata
 from ptl_core.splat import evaluate, export
 from ptl_core.splat.model import save_model
-from ptl_core.splat.residual import RESIDUALS_FILE, ResidualCorrection, load_residuals, model_stamp
+from ptl_core.splat.residual import RESIDUALS_FILE, ResidualCorrection, model_stamp
 from ptl_core.splat.train import TrainingError, TrainOptions, TrainReport, fit, resolve_device
-
-__all__ = ["RESIDUALS_FILE", "TrainResult", "load_residuals", "train_project"]
 
 
 @dataclass

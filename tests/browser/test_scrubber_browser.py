@@ -42,13 +42,17 @@ def frames(page) -> int:
     return int(page.get_attribute(CANVAS, "data-frames"))
 
 
-def test_webgl_render_matches_python_and_sliders_work(lab, tmp_path):
-    nb = lab.open_notebook([SETUP])
+def open_scrubber(lab, setup: str):
+    """The notebook of ``setup`` run, its scrubber's canvas in the page: (notebook, page, WebGL precision)."""
+    nb = lab.open_notebook([setup])
     nb.run_all()
-    page = nb.page
-    page.wait_for_selector(CANVAS, timeout=60_000)
+    nb.page.wait_for_selector(CANVAS, timeout=60_000)
     assert nb.cell_errors() == []
-    precision = nb.wait_for("s.webgl", timeout_s=20)
+    return nb, nb.page, nb.wait_for("s.webgl", timeout_s=20)
+
+
+def test_webgl_render_matches_python_and_sliders_work(lab, tmp_path):
+    nb, page, precision = open_scrubber(lab, SETUP)
     assert precision in ("float32", "float16"), precision
 
     # The browser computed the sun for the start moment: it matches pvlib.
@@ -147,12 +151,7 @@ s
 def test_webgl_corrected_render_matches_python_and_the_box_turns_it_off(lab, tmp_path):
     """The image corrected by the captures' residuals (factor computed in JS at the captures' size, sampled
     bilinearly in the shader) is the Python side's corrected render; unticking the box shows the model alone."""
-    nb = lab.open_notebook([CORRECTED])
-    nb.run_all()
-    page = nb.page
-    page.wait_for_selector(CANVAS, timeout=60_000)
-    assert nb.cell_errors() == []
-    precision = nb.wait_for("s.webgl", timeout_s=20)
+    nb, page, precision = open_scrubber(lab, CORRECTED)
     n = frames(page)
     nb.execute("s.sun_mode = 'direct'; s.sun_azimuth = 135.0; s.sun_altitude = 40.0")
     wait_frames_after(page, n, nb.console_errors)

@@ -8,7 +8,8 @@ import numpy as np
 
 from ptl_core.splat.model import load_model
 from ptl_core.splat.options import TrainOptions
-from ptl_core.splat.step import TrainResult, load_residuals, train_project
+from ptl_core.splat.residual import load_residuals
+from ptl_core.splat.step import TrainResult, train_project
 
 
 def test_train_project_returns_what_it_wrote(project):
