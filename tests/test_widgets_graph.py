@@ -331,3 +331,48 @@ def test_many_small_components_are_each_compact_and_apart():
     from scipy.spatial.distance import pdist
 
     assert pdist(centres).min() > pair.max() / 2  # no two pairs drawn on top of each other
+
+
+def test_hubs_pull_less_so_a_dense_alignment_graph_does_not_collapse():
+    """Session cliques, a window of earlier primaries and global primaries (degree ~50, as in the real
+    alignment graph) pulled at full strength crowd every node into a blob whose repulsion pairs grow with
+    the degree; with ``hub_degree`` the layout spreads out, and a session's photos still sit together."""
+    sessions, per, window, hubs = 300, 4, 10, 10
+    ids = np.arange(sessions * per)
+    session = ids // per
+    primary = ids[ids % per == 0]
+    e1, e2 = [], []
+    for s in range(sessions):
+        members = ids[session == s]
+        for a in range(per):
+            for b in range(a + 1, per):
+                e1.append(members[a])
+                e2.append(members[b])
+        for w in range(1, window + 1):
+            if s - w >= 0:
+                e1.append(primary[s - w])
+                e2.append(primary[s])
+    glob = primary[:: sessions // hubs]
+    for g_ in glob:
+        for p_ in primary:
+            if p_ != g_:
+                e1.append(g_)
+                e2.append(p_)
+    edges = pd.DataFrame({"image_id1": e1, "image_id2": e2, "inliers": 100}).drop_duplicates()
+    reg = pd.DataFrame({"image_id": ids, "image": ids.astype(str), "reference": "0"})
+    g = graph_from_tables(reg, edges)
+    from scipy.spatial import cKDTree
+
+    def crowding(xy):
+        return len(cKDTree(xy).query_pairs(3.0, output_type="ndarray")) / len(xy)
+
+    spread = ForceLayout().run(g)
+    blob = ForceLayout(hub_degree=0).run(g)
+    assert np.isfinite(spread).all()
+    assert crowding(spread) < 0.6 * crowding(blob)  # measured 34 against 77 pairs a node
+    sid = session[g.image_id]
+    rng = np.random.default_rng(0)
+    a, b = rng.integers(0, len(ids), (2, 5000))
+    same = [np.linalg.norm(spread[i] - spread[j]) for i, j in zip(g.edge_src, g.edge_dst, strict=True)
+            if sid[i] == sid[j]]
+    assert np.median(same) < np.median(np.linalg.norm(spread[a] - spread[b], axis=1)) / 3

@@ -342,6 +342,11 @@ class ForceLayout:
         Seed for the jitter that separates nodes starting at the same place.
     spectral_min_nodes : int
         Components of at least this many nodes start from the spectral layout.
+    hub_degree : float
+        An edge pulls with weight ``min(1, hub_degree / sqrt(deg_i * deg_j))`` (ForceAtlas2's "dissuade
+        hubs"): sparse graphs are laid out as before, but the alignment graph's session cliques and global
+        primaries (degree about 50) would otherwise pull everything into a dense blob, where the repulsion
+        pairs within ``cutoff`` grow with the degree (578k at 2482 photos against 152k). 0 turns it off.
     """
 
     iterations: int = 60
@@ -349,6 +354,7 @@ class ForceLayout:
     tree_only: bool = False
     seed: int = 0
     spectral_min_nodes: int = 200
+    hub_degree: float = 4.0
 
     def run(self, graph: GraphArrays) -> np.ndarray:
         """Positions, (N, 2) float64, roughly unit spacing between neighbours."""
@@ -379,6 +385,8 @@ class ForceLayout:
             start = _spectral_start(len(nodes), local[graph.edge_src[edges]], local[graph.edge_dst[edges]])
             if start is None:
                 start = _radial_start(graph, nodes, rng)
+            else:  # a spectral layout crowds most nodes near its centre: start at about one node per unit area
+                start = start * max(1.0, np.sqrt(len(nodes)) / max(float(np.ptp(start, axis=0).max()), 1e-9))
             boxes.append((nodes, self._relax(start, local[graph.edge_src[attract]],
                                              local[graph.edge_dst[attract]], rng)))
         boxes += self._relax_together(small, local, graph, rng)
@@ -415,6 +423,9 @@ class ForceLayout:
         if n <= 1:
             return np.zeros((n, 2))
         xy = xy + rng.normal(scale=1e-3, size=xy.shape)
+        degree = np.bincount(np.r_[es, ed], minlength=n).astype(np.float64)
+        pull = (np.minimum(1.0, self.hub_degree / np.sqrt(np.maximum(degree[es] * degree[ed], 1.0)))
+                if self.hub_degree > 0 else np.ones(len(es)))
         temperature = 0.1 * np.sqrt(size or n)  # the largest step shrinks from here to 0
         cool = temperature / (self.iterations + 1)
         for _ in range(self.iterations):
@@ -428,7 +439,7 @@ class ForceLayout:
             if len(es):
                 d = xy[es] - xy[ed]
                 dist = np.sqrt(np.maximum((d * d).sum(1), 1e-12))
-                f = d * dist[:, None]  # FR attraction d^2/k along the unit vector
+                f = d * (dist * pull)[:, None]  # FR attraction d^2/k along the unit vector, weighted
                 disp += _scatter_sum(ed, f, n) - _scatter_sum(es, f, n)
             length = np.sqrt(np.maximum((disp * disp).sum(1), 1e-12))
             xy += disp / length[:, None] * np.minimum(length, temperature)[:, None]
