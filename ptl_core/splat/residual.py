@@ -38,6 +38,7 @@ from ptl_core.splat.data import TrainingSet
 
 EPS = 1e-3  # linear light; keeps log() finite in black pixels
 RESIDUAL_KS = (1, 2, 3, 5, 8, 13)
+LOO_MAX_CAPTURES = 256  # leave-one-out on at most this many captures: six k's need no more to be told apart
 
 
 def capture_residuals(renders: np.ndarray, train: TrainingSet) -> np.ndarray:
@@ -63,15 +64,21 @@ def correct(render: np.ndarray, residuals: np.ndarray, train: TrainingSet, shadi
 
 
 def tune_residual_k(renders: np.ndarray, residuals: np.ndarray, train: TrainingSet,
-                    ks: Sequence[int] = RESIDUAL_KS) -> tuple[int, dict[int, float]]:
+                    ks: Sequence[int] = RESIDUAL_KS,
+                    max_captures: int = LOO_MAX_CAPTURES) -> tuple[int, dict[int, float]]:
     """The ``k`` of ``correct`` with the lowest leave-one-out masked MSE on the training captures (each
-    capture's render corrected by the others' residuals, after its per-channel gain), and every ``k``'s MSE."""
+    capture's render corrected by the others' residuals, after its per-channel gain), and every ``k``'s MSE.
+
+    With more than ``max_captures`` captures, the left-out ones are that many spread evenly over them (their
+    neighbours are still all the others): the cost stops growing with the project (2857 sessions: 6 x 2857
+    corrected renders otherwise, most of the 10k scale run's splat stage)."""
     from ptl_core.splat.evaluate import fit_gain  # torch: only the fitting needs it, not reading a saved one
 
+    left_out = np.unique(np.linspace(0, len(train) - 1, min(len(train), max_captures)).round().astype(int))
     scores = {}
     for k in ks:
         errs = []
-        for j in range(len(train)):
+        for j in left_out:
             m = train.masks[j]
             if m.sum() < 16:
                 continue

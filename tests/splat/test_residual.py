@@ -83,3 +83,29 @@ def test_a_saved_correction_corrects_as_the_fitted_one(tmp_path):
     assert np.abs(back.apply(te.images[0] * dim, query) - direct).max() < 2e-3
     with pytest.raises(ValueError, match="does not match"):
         c.apply(te.images[0][:, :-1], query)
+
+
+def test_leave_one_out_on_a_spread_subset_of_many_captures(monkeypatch):
+    """Past ``max_captures`` the k is chosen on that many left-out captures spread over all of them; at or
+    below it every capture is left out once (the result as before)."""
+    import ptl_core.splat.residual as residual
+
+    tr, _ = _scene()
+    dim = np.linspace(0.5, 1.0, tr.images.shape[2], dtype=np.float32)[None, :, None]
+    renders = tr.images * dim
+    residuals = capture_residuals(renders, tr)
+    seen = []
+    real = residual.correct
+
+    def spy(render, res, train, query, k, exclude=None):
+        seen.append(exclude)
+        return real(render, res, train, query, k, exclude=exclude)
+
+    monkeypatch.setattr(residual, "correct", spy)
+    full = tune_residual_k(renders, residuals, tr, ks=(2,))
+    assert sorted(seen) == [j for j in range(len(tr)) if tr.masks[j].sum() >= 16]
+    seen.clear()
+    assert tune_residual_k(renders, residuals, tr, ks=(2,), max_captures=len(tr)) == full
+    seen.clear()
+    _, part = tune_residual_k(renders, residuals, tr, ks=(2,), max_captures=4)
+    assert len(seen) == 4 and seen[0] == 0 and seen[-1] == len(tr) - 1 and np.isfinite(part[2])
