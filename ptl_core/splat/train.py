@@ -204,8 +204,17 @@ def _masked_percentile(vals: np.ndarray, valid: np.ndarray, percentile: float) -
     return out
 
 
+def _spread_in_time(index: np.ndarray, t: np.ndarray, most: int) -> np.ndarray:
+    """``index`` itself when it holds at most ``most`` captures, else ``most`` of them spread evenly in time."""
+    if len(index) <= most:
+        return index
+    by_time = index[np.argsort(t[index], kind="stable")]
+    return np.sort(by_time[np.unique(np.linspace(0, len(index) - 1, most).round().astype(int))])
+
+
 def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, percentile: float = 90.0,
-                          window: float = 0.15, min_images: int = 5, lowpass: float = 0.0) -> np.ndarray:
+                          window: float = 0.15, min_images: int = 5, lowpass: float = 0.0,
+                          max_images: int = 64) -> np.ndarray:
     """A shadow-free estimate of every capture at its own time: (M, H, W, 3).
 
     Each image is divided by its median brightness (so overcast and sunny captures compare), then per pixel
@@ -220,6 +229,10 @@ def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, 
     gets reflectance for what is light; the median of log-gradients balances surfaces against each other
     by what most captures agree on. The fine scales stay the percentile's, which sees past a shadow that
     lies on a pixel in most captures, where Weiss's median keeps it.
+
+    A window (or the fallback for pixels it leaves uncovered) with more than ``max_images`` captures takes
+    that many spread evenly over it in time: a long project's window holds hundreds (2857 sessions: about
+    850, a sort of 95 M values for every capture, so the cost grew with the square of the sessions).
     """
     m, h, w = masks.shape
     bright = median_brightness(images, masks)
@@ -232,11 +245,13 @@ def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, 
     for j in range(m):
         dt = np.abs(t - t[j])
         kth = np.sort(dt)[min(min_images, m) - 1]
-        near = np.nonzero(dt <= max(window, kth))[0]
+        near = _spread_in_time(np.nonzero(dt <= max(window, kth))[0], t, max_images)
         ref = _masked_percentile(flat[near], seen[near], percentile)
         gap = ~np.isfinite(ref[:, 0])
         if gap.any():  # no nearby capture covers these pixels: any covering capture
-            ref[gap] = _masked_percentile(flat[:, gap], seen[:, gap], percentile)
+            cover = _spread_in_time(np.flatnonzero(seen[:, gap].any(1)), t, max_images)
+            if len(cover):
+                ref[gap] = _masked_percentile(flat[cover][:, gap], seen[cover][:, gap], percentile)
         ref = np.nan_to_num(ref, nan=1.0)
         if sigma > 0:
             key = tuple(near.tolist())

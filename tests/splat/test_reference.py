@@ -91,3 +91,34 @@ def test_prior_window_in_days_where_capture_times_are_known(caplog):
     data.labels.loc[2, "days"] = np.nan
     assert data.capture_days is None
 
+
+
+def test_a_long_project_takes_a_bounded_spread_of_each_window(monkeypatch):
+    """Past ``max_images`` captures in a window the percentile runs on that many spread over it in time,
+    so the cost stops growing with the square of the sessions; it still sees past the shadows, and with
+    the bound above every window's size the result is the unbounded one."""
+    data, _, truth = moving_shadow_scene(n_images=90, height=12, width=16, seed=2)
+    t = data.reflectance_labels[:, 0]
+    sizes = []
+    real = train._masked_percentile
+
+    def spy(vals, valid, percentile):
+        sizes.append(len(vals))
+        return real(vals, valid, percentile)
+
+    monkeypatch.setattr(train, "_masked_percentile", spy)
+    capped = train.shadow_free_reference(data.images, data.masks, t, 90, window=0.5, max_images=12)
+    assert max(sizes) == 12
+    sizes.clear()
+    full = train.shadow_free_reference(data.images, data.masks, t, 90, window=0.5, max_images=len(data))
+    assert max(sizes) > 12
+    monkeypatch.setattr(train, "_masked_percentile", real)
+    assert np.array_equal(full, train.shadow_free_reference(data.images, data.masks, t, 90, window=0.5,
+                                                            max_images=10**6))
+    shadow = truth["shadow"] & data.masks
+
+    def brightened(ref):  # a shadowed pixel's reference over its value: above 1 where it sees past the shadow
+        return float(np.median(ref[shadow] / np.maximum(data.images[shadow], 1e-3)))
+
+    assert np.isfinite(capped).all()
+    assert brightened(capped) > 1.2 and abs(brightened(capped) - brightened(full)) < 0.15 * brightened(full)
