@@ -92,7 +92,6 @@ def test_prior_window_in_days_where_capture_times_are_known(caplog):
     assert data.capture_days is None
 
 
-
 def test_a_long_project_takes_a_bounded_spread_of_each_window(monkeypatch):
     """Past ``max_images`` captures in a window the percentile runs on that many spread over it in time,
     so the cost stops growing with the square of the sessions; it still sees past the shadows, and with
