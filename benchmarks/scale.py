@@ -6,6 +6,7 @@ growth exponents over N, an incremental re-run, 1 vs 2 dask workers and a projec
     PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --keep-sweep 250   # after a run at 250: keep_within_px
     PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --pair-sweep 2500   # fewer pairs against accuracy
     PYTHONPATH=. nice -n 10 python3 benchmarks/scale.py --feature-sweep 1000   # SIFT on fewer pixels
+    PYTHONPATH=. python3 benchmarks/scale.py --incremental-again 10000 --days 9   # one more session, timed
     PYTHONPATH=. python3 benchmarks/scale.py --widgets-only --sizes 250,1000,2500   # after runs at those sizes
     PYTHONPATH=. nice -n 5 python3 benchmarks/scale.py --sizes 10000 --resume --synth-workers 2   # hours:
         # stop it with SIGTERM (kill PID) and run the same line again later; it goes on where it stopped
@@ -375,56 +376,13 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: b
           f"{res['pairs_per_photo']:.2f}; peak {res['peak_rss_mb']:.0f} MB; disk {res['disk_mb']}")
 
     if incremental:
-        from ptl_core.registration.database import database_images, tried_pairs
-
-        db = project / "colmap.db"
         before_file = root / "incremental_before.json"
-        if state.done("incremental_started"):  # the photos are in already: what was there before, as recorded
-            b = json.loads(before_file.read_text())
-            before_names, before_pairs = set(b["names"]), {tuple(q) for q in b["pairs"]}
-            panos = {project / "panoramas" / f: t for f, t in b["panoramas"].items()}
-        else:
-            before_names, before_pairs = set(database_images(db)), tried_pairs(db)
-            panos = {f: f.stat().st_mtime_ns for f in (project / "panoramas").glob("session_*")}
-            if resume:
-                from ptl_core.project import atomic_write_text
 
-                atomic_write_text(before_file, json.dumps({"names": sorted(before_names),
-                                                           "pairs": sorted(before_pairs),
-                                                           "panoramas": {f.name: t for f, t in panos.items()}}))
-                state.record("incremental_started", {"seconds": 0.0})
+        def add() -> None:
             for name in new:
                 shutil.copy2(held / name, photos / "images" / name)
-        inc = dict(state.measure("incremental", ptl("run", photos / "images", project, "--no-splat", "--quiet",
-                                                    "--weather-file", weather)))
-        ids = database_images(db)  # name -> COLMAP image_id
-        after_names, after_pairs = set(ids), tried_pairs(db)
-        from ptl_core.project import Project
 
-        cat = Project(project).read("catalog")
-        new_ids = set(cat.loc[cat["image"].isin(new), "image_id"].astype(int))
-        added = after_names - before_names
-        new_cids = {ids[nm] for nm in added}
-        fresh = after_pairs - before_pairs
-        only_new = all(i in new_cids or j in new_cids for i, j in fresh)
-        inc.pop("report", None)
-        # panoramas written again (their files' mtimes changed) and the re-run line of the register summary
-        rewritten = sorted(f.name for f, t in panos.items() if not f.exists() or f.stat().st_mtime_ns != t)
-        pano_table = Project(project).read("panoramas")
-        rerun = [ln for ln in (project / "graph" / "summary.txt").read_text().splitlines()
-                 if ln.startswith(("re-run:", "pairs:"))]
-        res["incremental"] = {**inc, "new_photos": len(new), "extracted": len(added),
-                              "extracted_only_new": {n.split(".")[0] for n in added} == {str(i) for i in new_ids},
-                              "pairs_matched": len(fresh), "matched_only_pairs_with_new": bool(only_new),
-                              "sessions_before": len(panos) // 2, "panorama_files_rewritten": rewritten,
-                              "sessions_restitched": len({f.split("_")[1].split(".")[0] for f in rewritten}),
-                              "sessions_in_table": len(pano_table), "register_summary": rerun,
-                              "accuracy": accuracy(project, photos)}
-        print(f"  incremental (+{len(new)} photos, ptl run): {inc['seconds']:.1f} s, extracted {len(added)}, "
-              f"matched {len(fresh)} pairs, only new: {res['incremental']['extracted_only_new']} / {only_new}; "
-              f"re-stitched {res['incremental']['sessions_restitched']} of {len(pano_table)} sessions; "
-              f"{res['incremental']['accuracy']['sessions_within_2px']}/{res['incremental']['accuracy']['sessions']} "
-              "sessions within 2 px; " + "; ".join(rerun))
+        res["incremental"] = measure_incremental(project, photos, new, add, state, before_file if resume else None)
     if resume:
         res["sittings"] = state.data["sittings"]  # when each sitting of this run started
     return res
@@ -473,6 +431,103 @@ WATCH_THUMBS = """([sel, timeout]) => {
   check();
 }"""
 
+
+
+def measure_incremental(project: Path, photos: Path, new: list[str], add, state, before_file: Path | None) -> dict:
+    """``add()`` puts the photos ``new`` into the photo folder; then ``ptl run`` again, timed, and what it did:
+    photos extracted, pairs matched (and whether each has a new photo), panoramas written again, accuracy.
+
+    ``before_file`` (a resumable run): what was there before is recorded in it before the photos go in, and a
+    later sitting that finds ``incremental_started`` done reads it back instead.
+    """
+    from ptl_core.project import Project, atomic_write_text
+    from ptl_core.registration.database import database_images, tried_pairs
+
+    db = project / "colmap.db"
+    if state.done("incremental_started") and before_file is not None:  # the photos are in already: as recorded
+        b = json.loads(before_file.read_text())
+        before_names, before_pairs = set(b["names"]), {tuple(q) for q in b["pairs"]}
+        panos = {project / "panoramas" / f: t for f, t in b["panoramas"].items()}
+    else:
+        before_names, before_pairs = set(database_images(db)), tried_pairs(db)
+        panos = {f: f.stat().st_mtime_ns for f in (project / "panoramas").glob("session_*")}
+        if before_file is not None:
+            atomic_write_text(before_file, json.dumps({"names": sorted(before_names),
+                                                       "pairs": sorted(before_pairs),
+                                                       "panoramas": {f.name: t for f, t in panos.items()}}))
+            state.record("incremental_started", {"seconds": 0.0})
+        add()
+    inc = dict(state.measure("incremental", ptl("run", photos / "images", project, "--no-splat", "--quiet",
+                                                "--weather-file", photos / "weather_hourly.csv.gz")))
+    ids = database_images(db)  # name -> COLMAP image_id
+    after_names, after_pairs = set(ids), tried_pairs(db)
+    cat = Project(project).read("catalog")
+    new_ids = set(cat.loc[cat["image"].isin(new), "image_id"].astype(int))
+    added = after_names - before_names
+    new_cids = {ids[nm] for nm in added}
+    fresh = after_pairs - before_pairs
+    only_new = all(i in new_cids or j in new_cids for i, j in fresh)
+    inc.pop("report", None)
+    # panoramas written again (their files' mtimes changed) and the re-run line of the register summary
+    rewritten = sorted(f.name for f, t in panos.items() if not f.exists() or f.stat().st_mtime_ns != t)
+    pano_table = Project(project).read("panoramas")
+    rerun = [ln for ln in (project / "graph" / "summary.txt").read_text().splitlines()
+             if ln.startswith(("re-run:", "pairs:", "time:"))]
+    out = {**inc, "new_photos": len(new), "extracted": len(added),
+           "extracted_only_new": {n.split(".")[0] for n in added} == {str(i) for i in new_ids},
+           "pairs_matched": len(fresh), "matched_only_pairs_with_new": bool(only_new),
+           "sessions_before": len(panos) // 2, "panorama_files_rewritten": rewritten,
+           "sessions_restitched": len({f.split("_")[1].split(".")[0] for f in rewritten}),
+           "sessions_in_table": len(pano_table), "register_summary": rerun, "accuracy": accuracy(project, photos)}
+    print(f"  incremental (+{len(new)} photos, ptl run): {inc['seconds']:.1f} s, peak {inc['peak_rss_mb']:.0f} MB, "
+          f"extracted {len(added)}, matched {len(fresh)} pairs, only new: {out['extracted_only_new']} / {only_new}; "
+          f"re-stitched {out['sessions_restitched']} of {len(pano_table)} sessions; "
+          f"{out['accuracy']['sessions_within_2px']}/{out['accuracy']['sessions']} sessions within 2 px; "
+          + "; ".join(rerun), flush=True)
+    return out
+
+
+def add_session_again(root: Path, days: int) -> list[str]:
+    """A further session for ``--incremental-again``: the held-back photos again, their EXIF time and name
+    ``days`` later (JPEG re-encoded at quality 92), and their truth rows as a new last session."""
+    import pandas as pd
+    from PIL import ExifTags, Image
+
+    held, images = root / "held_back", root / "photos" / "images"
+    truth_path = root / "photos" / "truth.parquet"
+    truth = pd.read_parquet(truth_path)
+    rows, names = [], []
+    for name in sorted(p.name for p in held.iterdir()):
+        first = truth.loc[truth["image"] == name].iloc[0]
+        when = first["time"] + pd.Timedelta(days=days)  # UTC; EXIF holds local time, shifted the same
+        im = Image.open(held / name)
+        exif = im.getexif()
+        sub = exif.get_ifd(ExifTags.IFD.Exif)
+        local = pd.Timestamp(time.strftime("%Y-%m-%d %H:%M:%S", time.strptime(
+            sub[ExifTags.Base.DateTimeOriginal], "%Y:%m:%d %H:%M:%S"))) + pd.Timedelta(days=days)
+        sub[ExifTags.Base.DateTimeOriginal] = local.strftime("%Y:%m:%d %H:%M:%S")
+        out = f"IMG_{local.strftime('%Y%m%d_%H%M%S')}.jpg"
+        if (images / out).exists():
+            raise SystemExit(f"{images / out}: exists already; choose other --days")
+        im.save(images / out, "JPEG", quality=92, exif=exif, subsampling=2)
+        rows.append({**first.to_dict(), "image": out, "session": int(truth["session"].max()) + 1, "time": when})
+        names.append(out)
+    pd.concat([truth, pd.DataFrame(rows)], ignore_index=True).to_parquet(truth_path)
+    return names
+
+
+def incremental_again(n: int, work: Path, days: int) -> dict:
+    """One more session added to the finished size-``n`` project under ``work`` and ``ptl run`` again."""
+    root = work / f"n{n}"
+    holder: list[str] = []
+
+    def add() -> None:
+        holder.extend(add_session_again(root, days))
+
+    # the names are known only once written: measure_incremental reads ``new`` after ``add()`` ran
+    res = measure_incremental(root / "project", root / "photos", holder, add, NoState(), None)
+    res["added"] = f"the held-back photos again, {days} days later (a new last session)"
+    return res
 
 def widgets_on_project(ctx, project: Path, repeats: int = 3) -> dict:
     """First render (page clock, from Lab's run-cell command) of the explorer, the label tool (and until its
@@ -967,6 +1022,12 @@ def main() -> None:
                     help="--feature-sweep: max_image_size values (default %(default)s)")
     ap.add_argument("--feature-pairs", default="10,2,10",
                     help="--feature-sweep: the pair settings of its registrations (default %(default)s)")
+    ap.add_argument("--incremental-again", type=int, default=None, metavar="N",
+                    help="only a further incremental run on the finished size-N project under --work: the "
+                         "held-back photos again, --days later, as a new session; replaces the size's "
+                         "`incremental` (the earlier one goes to `incremental_history`)")
+    ap.add_argument("--days", type=int, default=7, help="--incremental-again: days after the held-back session")
+    ap.add_argument("--code-note", default="", help="--incremental-again: which code it ran with, for the record")
     ap.add_argument("--keep-sweep", type=int, default=None, metavar="N",
                     help="only the keep_within_px sweep on the finished size-N project under --work")
     args = ap.parse_args()
@@ -985,6 +1046,20 @@ def main() -> None:
         sweep = pair_sweep(args.pair_sweep, args.work, settings)
         write_results(OUT, {"pair_sweep": {**read_results(OUT).get("pair_sweep", {}), str(args.pair_sweep): sweep}},
                       merge=True)
+        return
+    if args.incremental_again is not None:
+        n = str(args.incremental_again)
+        print(f"\n=== one more session added at N ~ {n}")
+        inc = incremental_again(args.incremental_again, args.work, args.days)
+        inc["machine"], inc["code_note"] = machine_info(), args.code_note
+        old = read_results(OUT)
+        row = old.get("sizes", {}).get(n)
+        if row is None:
+            raise SystemExit(f"{OUT}: no size {n} to add the incremental run to")
+        if "incremental" in row:
+            row.setdefault("incremental_history", []).append(row["incremental"])
+        row["incremental"] = inc
+        write_results(OUT, old)
         return
     if args.keep_sweep is not None:
         print(f"\n=== keep_within_px sweep at N ~ {args.keep_sweep}")

@@ -856,10 +856,12 @@ class Stitcher:
             atomic_write_parquet(df, project.path("panoramas"))
 
         groups = {int(s): g for s, g in reg_ok.groupby("session", sort=True)}
+        # every row's hash inputs at once: selecting columns per session took 3.7 s over 2858 sessions
+        inputs = self._hash_inputs(reg_ok)
+        positions = reg_ok.groupby("session", sort=True).indices
         jobs = []
         for s in todo:
-            g = groups[s]
-            digest = self._session_hash(base, g)
+            digest = self._session_hash(base, [inputs[k] for k in positions[s]])
             prev = rows.get(s)
             if (not force and prev is not None and prev.get("settings_hash") == digest
                     and (project.root / prev["file"]).exists() and (project.root / prev["alpha_file"]).exists()):
@@ -936,9 +938,14 @@ class Stitcher:
             else:
                 yield s, digest, (None, out["color"], out["alpha"], out["n_used"], out["info"])
 
-    def _session_hash(self, base: dict, g: pd.DataFrame) -> str:
-        cols = ["image", *H_COLS] + (["sha1"] if "sha1" in g.columns else [])
-        inputs = [[r[0], *[round(float(v), 10) for v in r[1:10]], *(r[10:])] for r in g[cols].itertuples(index=False)]
+    @staticmethod
+    def _hash_inputs(reg: pd.DataFrame) -> list[list]:
+        cols = ["image", *H_COLS] + (["sha1"] if "sha1" in reg.columns else [])
+        return [[r[0], *[round(float(v), 10) for v in r[1:10]], *(r[10:])] for r in reg[cols].itertuples(index=False)]
+
+    def _session_hash(self, base: dict, inputs: list[list]) -> str:
+        """What a session's panorama depends on: the settings, the canvas and its images' names, homographies
+        and file hashes (rows in table order)."""
         blob = json.dumps({**base, "inputs": inputs}, sort_keys=True, default=str)
         return hashlib.sha1(blob.encode()).hexdigest()[:16]
 

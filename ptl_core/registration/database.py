@@ -9,6 +9,7 @@ at (0, 0)): points shift by -0.5 and homographies become ``inv(T) @ H @ T`` with
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import sqlite3
@@ -21,6 +22,7 @@ import numpy as np
 import pandas as pd
 
 from ..homography import H_COLS, apply_homography, normalize, opencv_from_colmap
+from ..project import atomic_write_text
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +56,9 @@ def check_database(db_path: str | os.PathLike) -> None:
     """Raise DatabaseError naming the file when ``db_path`` exists but is not a readable SQLite database.
 
     :class:`DatabaseUnreadable` (a subclass) when the file cannot be opened or read now although it may be
-    intact (no permission, locked by another program, an I/O error): such a file is never set aside.
+    intact (no permission, locked by another program, an I/O error): such a file is never set aside. A file
+    unchanged since :func:`record_database_checked` only has to answer a query; any other gets SQLite's
+    ``quick_check``, and passing it is recorded.
     """
     db_path = Path(db_path)
     if not db_path.exists():
@@ -64,10 +68,13 @@ def check_database(db_path: str | os.PathLike) -> None:
     if not os.access(db_path, os.R_OK | os.W_OK):
         raise DatabaseUnreadable(f"{db_path}: cannot open the COLMAP database (no permission to read and write "
                                  "it); it was left as it is")
+    # quick_check reads every page (38 s for the 7.7 GB database of 10k photos, on every run); a file whose size,
+    # mtime and inode are those recorded after the last check or the last run's own writes gets only the query
+    unchanged = _stamp(db_path) == _recorded_stamp(db_path)
     try:
         con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=2)
         try:
-            ok = con.execute("PRAGMA quick_check").fetchone()[0]
+            ok = "ok" if unchanged else con.execute("PRAGMA quick_check").fetchone()[0]
             con.execute("SELECT count(*) FROM images").fetchone()
         finally:
             con.close()
@@ -81,6 +88,40 @@ def check_database(db_path: str | os.PathLike) -> None:
                                  "it?); it was left as it is") from exc
     if ok != "ok":
         raise DatabaseError(f"{db_path}: corrupt COLMAP database (sqlite quick_check: {ok})")
+    if not unchanged:
+        record_database_checked(db_path)
+
+
+def _stamp_path(db_path: Path) -> Path:
+    return db_path.with_name(f".{db_path.name}.checked")
+
+
+def _stamp(db_path: Path) -> dict | None:
+    try:
+        st = db_path.stat()
+    except OSError:
+        return None
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "inode": st.st_ino}
+
+
+def _recorded_stamp(db_path: Path) -> dict | None:
+    try:
+        return json.loads(_stamp_path(db_path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def record_database_checked(db_path: str | os.PathLike) -> None:
+    """Record that the database as it is now is sound: checked, or just written by this program's transactions.
+
+    ``.colmap.db.checked`` beside it holds the file's size, mtime and inode. While they stay the same,
+    :func:`check_database` skips SQLite's ``quick_check`` (it reads the whole file); any other change to the file
+    (a copy, a truncation, another program's write) changes them and the next check is a full one.
+    """
+    db_path = Path(db_path)
+    stamp = _stamp(db_path)
+    if stamp is not None:
+        atomic_write_text(_stamp_path(db_path), json.dumps(stamp) + "\n")
 
 
 def set_aside_corrupt_database(db_path: str | os.PathLike) -> Path | None:

@@ -5,8 +5,13 @@ For a catalog with sessions (numbered in time order) and one primary image per s
 * every pair inside a session;
 * each primary with the primaries of the previous and next ``session_window`` sessions;
 * each secondary with every image of the previous and next ``secondary_window`` sessions;
-* ``global_primaries`` primaries spread uniformly over time, each with every primary (long-range links that
-  stop drift and join far-apart seasons).
+* up to ``global_primaries`` primaries spread uniformly over time, each with every primary (long-range links
+  that stop drift and join far-apart seasons): those of the sessions whose rank in time is a multiple of a
+  power-of-two stride, the smallest stride that picks no more than ``global_primaries``
+  (:func:`global_primary_ranks`). Appending sessions keeps the pick or halves it (the stride only doubles),
+  so a re-run after new photos selects, between two earlier photos, only pairs the earlier run selected too:
+  it matches the new photos' pairs and nothing else. A uniform ``linspace`` pick moved with every session and
+  always made the newest primary a hub, so adding 3 photos to 10,070 matched 2891 pairs instead of about 100.
 
 With a bounded number of images per session every rule adds O(1) pairs per image, so the total grows linearly
 (the paper's Sec. 4.1). ``exhaustive=True`` gives all N(N-1)/2 pairs for small sets. Windows count sessions
@@ -57,6 +62,29 @@ def sessions_from_time_gaps(times: pd.Series, gap_s: float = 3600.0) -> np.ndarr
     out = np.empty(len(t), dtype=np.int64)
     out[order] = sess_sorted
     return out
+
+
+def global_primary_ranks(n_sessions: int, global_primaries: int) -> np.ndarray:
+    """Ranks (0-based, in time order) of the sessions whose primaries are matched with every primary.
+
+    Every ``stride``-th session from the first, with ``stride`` the smallest power of two that picks at most
+    ``global_primaries`` of them: between ``global_primaries / 2`` and ``global_primaries`` hubs, all of them
+    when there are that few sessions. The pick depends only on the count, and growing the count keeps it or
+    keeps every other hub, so it is stable under appending sessions.
+
+    Examples
+    --------
+    >>> global_primary_ranks(10, 4).tolist()
+    [0, 4, 8]
+    >>> global_primary_ranks(3, 4).tolist()
+    [0, 1, 2]
+    """
+    if global_primaries <= 0 or n_sessions < 2:
+        return np.zeros(0, dtype=np.int64)
+    stride = 1
+    while -(-n_sessions // stride) > global_primaries:
+        stride *= 2
+    return np.arange(0, n_sessions, stride, dtype=np.int64)
 
 
 def _canonical(pairs: list[np.ndarray]) -> np.ndarray:
@@ -131,9 +159,8 @@ def pairs_for_sessions(catalog: pd.DataFrame, session_window: int = PairOptions.
         if len(seconds[r]) and near:
             out.append(_cross(seconds[r], np.concatenate(near)))
     all_prim = np.concatenate(prim_of) if prim_of else np.zeros(0, np.int64)
-    if global_primaries > 0 and len(all_prim) > 1:
-        k = min(global_primaries, len(all_prim))
-        pick = np.unique(np.round(np.linspace(0, len(all_prim) - 1, k)).astype(int))
+    pick = global_primary_ranks(len(all_prim), global_primaries)
+    if len(pick):
         out.append(_cross(all_prim[pick], all_prim))
     return _canonical(out)
 

@@ -60,6 +60,7 @@ from .database import (
     keypoint_counts,
     read_inlier_points,
     read_pair_geometries,
+    record_database_checked,
     set_aside_corrupt_database,
     tried_pairs,
 )
@@ -423,6 +424,7 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
         left_out = int((old & ~_tried(project, names, pairs)).sum())
         pairs = pairs[~old]
     match(pairs)
+    record_database_checked(project.colmap_db)  # the last write: the next run need not read all of it again
     atomic_write_text(project.graph_dir / PAIRS_STATE, _pairs_state(options, work_ok))
     timings["match"] = time.perf_counter() - t
     frac = pair_fraction(selected_total, len(work_ok))
@@ -579,11 +581,15 @@ def _tried(project: Project, names: pd.Series, pairs: np.ndarray) -> np.ndarray:
     """Which image_id ``pairs`` already have a match entry in the database."""
     cid = database_images(project.colmap_db)
     done = tried_pairs(project.colmap_db)
-    out = np.zeros(len(pairs), bool)
-    for k, (a, b) in enumerate(pairs):
-        i, j = cid.get(names[a]), cid.get(names[b])
-        out[k] = i is not None and j is not None and (min(i, j), max(i, j)) in done
-    return out
+    if not len(pairs) or not done:
+        return np.zeros(len(pairs), bool)
+    # vectorised: a Series lookup per pair took 3.7 s for the 61k pairs of a re-run at 10k photos
+    col = names.map(cid).reindex(np.unique(pairs)).fillna(-1).astype(np.int64)
+    i, j = col.loc[pairs[:, 0]].to_numpy(), col.loc[pairs[:, 1]].to_numpy()
+    lo, hi = np.minimum(i, j), np.maximum(i, j)
+    tried = np.array(list(done), dtype=np.int64).reshape(-1, 2)
+    span = int(max(tried.max(), hi.max())) + 1
+    return (lo >= 0) & np.isin(lo * span + hi, tried[:, 0] * span + tried[:, 1])
 
 
 def _pairs_state(options: RegistrationOptions, work_ok: pd.DataFrame) -> str:

@@ -1,11 +1,13 @@
 """Re-running registration and stitching after adding one session: only the new work, the same result.
 
 A small synthetic time-lapse (``test_registration.make_timelapse``, 7 sessions of 3 photos) is registered and
-stitched without its last session, then again with it. Pair settings are narrow (``global_primaries=3`` over 6
-then 7 sessions) so that the uniform global pick moves when the session is added: from scratch it would match
-pairs between two earlier photos that the first run did not select. The re-run leaves those out, so it is
-compared with a from-scratch registration of the same photos and the same matches (a from-scratch run that also
-matched the left-out pairs has those extra edges: measured here up to 0.23 px apart at the corners).
+stitched without one session, then again with it. Appending the last session (``local_runs``) keeps the global
+pick of hub primaries, so the re-run matches exactly the selected pairs with a new photo. Inserting an older
+session (``runs``: session 3, photos found later) shifts the ranks after it, and with narrow settings
+(``global_primaries=3`` over 6 then 7 sessions) the pick moves: from scratch it would match pairs between two
+earlier photos that the first run did not select. The re-run leaves those out, so it is compared with a
+from-scratch registration of the same photos and the same matches (a from-scratch run that also matched the
+left-out pairs has those extra edges: measured here up to 0.23 px apart at the corners).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from ptl_core.stitch import Stitcher, panorama_table
 from .test_registration import VIEW_H, VIEW_W, corner_errors, make_timelapse, new_project, small_options
 
 PAIRS = {"session_window": 1, "secondary_window": 1, "global_primaries": 3}
+NEW = 3  # the session `runs` inserts
 
 
 def options(**kw):
@@ -39,11 +42,10 @@ def homographies(table: pd.DataFrame) -> dict[int, np.ndarray]:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """The first run (sessions 0-5, registered and stitched), the re-run with session 5, and what changed."""
+    """The first run (every session but 3, registered and stitched), the re-run with session 3, what changed."""
     folder = tmp_path_factory.mktemp("incremental") / "images"
     cat, truth = make_timelapse(folder, n_sessions=7, per_session=3, seed=4)
-    last = int(cat["session"].max())
-    first = cat[cat["session"] < last]
+    first = cat[cat["session"] != NEW]
     p = new_project(tmp_path_factory.mktemp("inc"), folder, first)
     r1 = register(p, options())
     stitcher = Stitcher(max_image_size=VIEW_W)
@@ -59,11 +61,12 @@ def runs(tmp_path_factory):
     shutil.copy(p.colmap_db, scratch.colmap_db)
     r0 = register(scratch, small_options(pairs=PairOptions(0, 0, 0),
                                          graph=GraphOptions(reference=r2.reference_image)))
-    return {"cat": cat, "first": first, "last": last, "project": p, "r1": r1, "r2": r2, "r0": r0, "s1": s1,
-            "s2": s2, "new_cids": {cids[n] for n in set(cids) - set(cids_before)}, "fresh": tried - tried_before}
+    return {"cat": cat, "first": first, "earlier": sorted(set(first["session"])), "project": p, "r1": r1,
+            "r2": r2, "r0": r0, "s1": s1, "s2": s2, "new_cids": {cids[n] for n in set(cids) - set(cids_before)},
+            "fresh": tried - tried_before}
 
 
-def test_the_uniform_global_pick_would_add_old_pairs(runs):
+def test_inserting_an_older_session_moves_the_global_pick(runs):
     # the premise: from scratch, the selection for all sessions has old-old pairs the first run did not select
     old = set(runs["first"]["image_id"])
     before = {tuple(p) for p in pairs_for_sessions(runs["first"], **PAIRS).tolist()}
@@ -88,11 +91,13 @@ def test_rerun_keeps_earlier_homographies_and_restitches_only_what_moved(runs):
              if int(i) in h1 and not np.array_equal(h1[int(i)], h2[int(i)])}
     assert r2.counts["kept_from_before"] + r2.counts["moved_since_before"] == len(h1)
     assert r2.counts["new_since_before"] == 3 and "re-run:" in r2.summary()
-    assert sorted(runs["s1"].stitched) == list(range(runs["last"]))
-    assert sorted(s2.stitched) == sorted({runs["last"]} | moved)
-    assert sorted(s2.up_to_date) == sorted(set(range(runs["last"])) - moved)
-    assert len(moved) < runs["last"]  # adding one session does not move everything
-    assert list(panorama_table(runs["project"])["session"]) == list(range(runs["last"] + 1))  # nothing lost
+    assert sorted(runs["s1"].stitched) == runs["earlier"]
+    assert sorted(s2.stitched) == sorted({NEW} | moved)
+    assert sorted(s2.up_to_date) == sorted(set(runs["earlier"]) - moved)
+    # an older session inserted between two others joins them anew, and the joint refinement moves them all a
+    # little (the appended session of `local_runs` moves none); what moved is re-stitched, the rest is not
+    assert 0.05 <= r2.counts["largest_move_px"] < 1.0, r2.counts
+    assert list(panorama_table(runs["project"])["session"]) == sorted(set(runs["cat"]["session"]))  # nothing lost
 
 
 def test_rerun_is_within_tolerance_of_a_from_scratch_run(runs):
@@ -112,10 +117,11 @@ def test_rerun_is_within_tolerance_of_a_from_scratch_run(runs):
 
 @pytest.fixture(scope="module")
 def local_runs(tmp_path_factory, runs):
-    """The same first run, then the re-run with a local refinement (up to all of the earlier count new)."""
+    """Sessions 0-5, then the last one appended, with a local refinement (up to all of the earlier count new)."""
     folder = tmp_path_factory.mktemp("incremental_local") / "images"
     cat, truth = make_timelapse(folder, n_sessions=7, per_session=3, seed=4)
-    first = cat[cat["session"] < runs["last"]]
+    last = int(cat["session"].max())
+    first = cat[cat["session"] < last]
     p = new_project(tmp_path_factory.mktemp("local"), folder, first)
     r1 = register(p, options())
     stitcher = Stitcher(max_image_size=VIEW_W)
@@ -123,7 +129,15 @@ def local_runs(tmp_path_factory, runs):
     p.write("catalog", cat)
     r2 = register(p, options(local_refine_fraction=1.0))
     s2 = stitcher.run(p, progress=False)
-    return {"cat": cat, "truth": truth, "r1": r1, "r2": r2, "s2": s2, "project": p}
+    return {"cat": cat, "first": first, "last": last, "truth": truth, "r1": r1, "r2": r2, "s2": s2, "project": p}
+
+
+def test_appending_a_session_matches_exactly_the_selected_pairs_with_a_new_photo(local_runs):
+    # the hub pick is stable under appending: no earlier pair is selected anew, none is left out
+    r2, old = local_runs["r2"], set(local_runs["first"]["image_id"])
+    with_new = [p for p in pairs_for_sessions(local_runs["cat"], **PAIRS).tolist() if not set(p) <= old]
+    assert r2.counts["pairs_left_out_old"] == 0 and "were left out" not in r2.summary()
+    assert r2.counts["extracted"] == 3 and r2.counts["pairs_matched"] == len(with_new) > 0
 
 
 def test_local_refinement_holds_earlier_images_and_restitches_only_the_new_session(local_runs, runs):
@@ -136,12 +150,15 @@ def test_local_refinement_holds_earlier_images_and_restitches_only_the_new_sessi
     assert r1.refinement.model == r2.refinement.model == "homography"
     assert "focal" not in json.loads((local_runs["project"].graph_dir / "refined.json").read_text())
     assert "refined locally" in r2.summary() and "--refine-all" in r2.summary()
-    assert sorted(s2.stitched) == [runs["last"]] and len(s2.up_to_date) == runs["last"]
+    assert sorted(s2.stitched) == [local_runs["last"]] and len(s2.up_to_date) == local_runs["last"]
     # the new photos land where a from-scratch joint refinement puts them, and on the truth
     new = sorted(set(h2) - set(h1))
     assert len(new) == 3
+    # (`runs` registered without another session, so its frame may be another image's: brought into this one)
     h0 = homographies(runs["r0"].table)
-    d = corner_distance(np.stack([h2[i] for i in new]), np.stack([h0[i] for i in new]), VIEW_W, VIEW_H)
+    ref = local_runs["cat"].set_index("image").at[r2.reference_image, "image_id"]
+    to_here = np.linalg.inv(h0[int(ref)])
+    d = corner_distance(np.stack([h2[i] for i in new]), np.stack([to_here @ h0[i] for i in new]), VIEW_W, VIEW_H)
     assert d.max() < 1.0, d
     err = corner_errors(r2.table, local_runs["truth"])
     assert err.loc[new].max() < 2.0, err.loc[new]

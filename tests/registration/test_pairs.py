@@ -6,6 +6,7 @@ import numpy as np
 import pandas as pd
 
 from ptl_core.registration.pairs import (
+    global_primary_ranks,
     matching_order,
     pair_fraction,
     pairs_for_baseline,
@@ -37,8 +38,37 @@ def test_counts_match_the_rules():
     assert (1, 2) in s and (1, 4) not in s  # secondary with the next session's images only
     assert (p[:, 0] < p[:, 1]).all() and len(s) == len(p)
     g = pairs_for_sessions(cat, session_window=2, secondary_window=1, global_primaries=2)
-    assert len(g) == 35  # + first and last primary with every primary: 0-6, 0-8, 0-10, 2-10, 4-10
-    assert {(0, 10), (0, 8), (2, 10)} <= as_set(g)
+    # + the primaries of session ranks 0 and 4 (stride 4: 6 sessions, at most 2 hubs) with every primary:
+    # 0-6, 0-8, 0-10 and 2-8 (4-8, 6-8 and 8-10 are in the window already)
+    assert len(g) == 34
+    assert {(0, 6), (0, 8), (0, 10), (2, 8)} <= as_set(g) and (2, 10) not in as_set(g)
+
+
+def test_global_hubs_are_a_power_of_two_stride_at_most_the_count():
+    assert global_primary_ranks(10, 4).tolist() == [0, 4, 8]
+    assert global_primary_ranks(3, 4).tolist() == [0, 1, 2]  # fewer sessions than hubs: all of them
+    assert global_primary_ranks(5, 0).tolist() == [] and global_primary_ranks(1, 25).tolist() == []
+    for n in (2, 25, 26, 51, 2857, 28585):
+        r = global_primary_ranks(n, 25)
+        assert 12 < len(r) <= 25 or len(r) == n, (n, len(r))
+
+
+def test_appending_sessions_selects_no_new_pair_between_two_earlier_photos():
+    # a re-run after new photos matches only the new photos' pairs: between two earlier photos the selection
+    # is the earlier one or a subset, for every count (hubs crossing a power of two included)
+    for n in (6, 24, 25, 26, 50, 51, 100):
+        before = as_set(pairs_for_sessions(catalog(n, 3)))
+        old = set(range(3 * n))
+        for extra in (1, 3, 40):
+            now = as_set(pairs_for_sessions(catalog(n + extra, 3)))
+            assert not {p for p in now if p[0] in old and p[1] in old} - before, (n, extra)
+    # inserting an older session shifts every rank after it, and with them the hubs: the re-run leaves those
+    # pairs out (``register``), so this is what it has to handle
+    cat = catalog(30, 3)
+    later = cat[cat["session"] > 0]
+    old = set(later["image_id"])
+    before = as_set(pairs_for_sessions(later))
+    assert {p for p in as_set(pairs_for_sessions(cat)) if p[0] in old and p[1] in old} - before
 
 
 def test_exhaustive_and_fraction():
