@@ -376,3 +376,50 @@ def test_hubs_pull_less_so_a_dense_alignment_graph_does_not_collapse():
     same = [np.linalg.norm(spread[i] - spread[j]) for i, j in zip(g.edge_src, g.edge_dst, strict=True)
             if sid[i] == sid[j]]
     assert np.median(same) < np.median(np.linalg.norm(spread[a] - spread[b], axis=1)) / 3
+
+
+def test_grid_repulsion_gives_the_pair_sums_and_the_same_layout():
+    """Past ``grid_min_nodes`` the repulsion between one and ``cutoff`` ideal lengths comes from a grid: its
+    forces are close to the exact pair sums, and a dense alignment-like graph comes out the same."""
+    from scipy.spatial import cKDTree
+
+    from ptl_core.registration.graph_arrays import pair_repulsion, ring_repulsion
+
+    rng = np.random.default_rng(3)
+    xy = np.concatenate([rng.normal(scale=6.0, size=(3000, 2)), rng.uniform(-30, 30, (1000, 2))])
+    exact, grid = pair_repulsion(xy, 3.0), ring_repulsion(xy, 3.0)
+    scale = np.median(np.linalg.norm(exact, axis=1))
+    err = np.linalg.norm(grid - exact, axis=1) / scale
+    assert np.median(err) < 0.15 and np.percentile(err, 95) < 0.35, (np.median(err), np.percentile(err, 95))
+    # a layout spread too thin for a grid (many far-apart pieces) is summed exactly
+    far = np.c_[np.arange(50) * 1e4, np.zeros(50)]
+    assert np.array_equal(ring_repulsion(far, 3.0), pair_repulsion(far, 3.0))
+
+    sessions, per = 600, 4  # 2400 nodes: session cliques, a window of primaries, global primaries
+    ids = np.arange(sessions * per)
+    primary = ids[::per]
+    e1, e2 = [], []
+    for s in range(sessions):
+        m = ids[s * per:(s + 1) * per]
+        i, j = np.triu_indices(per, 1)
+        e1 += list(m[i])
+        e2 += list(m[j])
+        for w in range(1, 6):
+            if s - w >= 0:
+                e1.append(primary[s - w])
+                e2.append(primary[s])
+    for h in primary[::60]:
+        e1 += [h] * len(primary)
+        e2 += list(primary)
+    edges = pd.DataFrame({"image_id1": e1, "image_id2": e2, "inliers": 100})
+    edges = edges[edges["image_id1"] != edges["image_id2"]].drop_duplicates()
+    g = graph_from_tables(pd.DataFrame({"image_id": ids, "image": ids.astype(str), "reference": "0"}), edges)
+
+    def stats(lay):
+        d = np.linalg.norm(lay[g.edge_src] - lay[g.edge_dst], axis=1)
+        return (np.ptp(lay, 0).mean(), len(cKDTree(lay).query_pairs(1.0, output_type="ndarray")) / len(lay),
+                np.median(d))
+
+    a = stats(ForceLayout().run(g))
+    b = stats(ForceLayout(grid_min_nodes=10**9).run(g))
+    assert np.allclose(a, b, rtol=0.15), (a, b)

@@ -347,6 +347,12 @@ class ForceLayout:
         hubs"): sparse graphs are laid out as before, but the alignment graph's session cliques and global
         primaries (degree about 50) would otherwise pull everything into a dense blob, where the repulsion
         pairs within ``cutoff`` grow with the degree (578k at 2482 photos against 152k). 0 turns it off.
+    grid_min_nodes : int
+        Layouts of at least this many nodes take the repulsion between one ideal length and ``cutoff`` from
+        a grid (:func:`ring_repulsion`) and only the closer pairs exactly. At 10k photos the layout holds
+        113 pairs within ``cutoff`` a node and 13 within one; the grid's forces are within about 10 % of the
+        pair sums and the layout came out the same (extent, crowding and edge lengths within 3 %) in a third
+        of the time (8.1 s against 24.5 s).
     """
 
     iterations: int = 60
@@ -355,6 +361,7 @@ class ForceLayout:
     seed: int = 0
     spectral_min_nodes: int = 200
     hub_degree: float = 4.0
+    grid_min_nodes: int = 2000
 
     def run(self, graph: GraphArrays) -> np.ndarray:
         """Positions, (N, 2) float64, roughly unit spacing between neighbours."""
@@ -429,13 +436,10 @@ class ForceLayout:
         temperature = 0.1 * np.sqrt(size or n)  # the largest step shrinks from here to 0
         cool = temperature / (self.iterations + 1)
         for _ in range(self.iterations):
-            disp = np.zeros_like(xy)
-            pairs = cKDTree(xy).query_pairs(self.cutoff, output_type="ndarray")
-            if len(pairs):
-                d = xy[pairs[:, 0]] - xy[pairs[:, 1]]
-                dist2 = np.maximum((d * d).sum(1), 1e-6)
-                f = d / dist2[:, None]  # FR repulsion k^2/d along the unit vector, k = 1
-                disp += _scatter_sum(pairs[:, 0], f, n) - _scatter_sum(pairs[:, 1], f, n)
+            if n >= self.grid_min_nodes:
+                disp = ring_repulsion(xy, self.cutoff)
+            else:
+                disp = pair_repulsion(xy, self.cutoff)
             if len(es):
                 d = xy[es] - xy[ed]
                 dist = np.sqrt(np.maximum((d * d).sum(1), 1e-12))
@@ -445,6 +449,62 @@ class ForceLayout:
             xy += disp / length[:, None] * np.minimum(length, temperature)[:, None]
             temperature -= cool
         return xy - xy.mean(0) if centre else xy
+
+
+def pair_repulsion(xy: np.ndarray, cutoff: float) -> np.ndarray:
+    """Fruchterman-Reingold repulsion (k = 1): per node, the sum of ``(x_i - x_j) / |x_i - x_j|^2`` over the
+    nodes ``j`` closer than ``cutoff``, found with a k-d tree. (n, 2) float64."""
+    n = len(xy)
+    out = np.zeros((n, 2))
+    pairs = cKDTree(xy).query_pairs(cutoff, output_type="ndarray")
+    if len(pairs):
+        d = xy[pairs[:, 0]] - xy[pairs[:, 1]]
+        f = d / np.maximum((d * d).sum(1), 1e-6)[:, None]  # k^2/d along the unit vector
+        out += _scatter_sum(pairs[:, 0], f, n) - _scatter_sum(pairs[:, 1], f, n)
+    return out
+
+
+def ring_repulsion(xy: np.ndarray, cutoff: float, exact_within: float = 1.0, cell: float = 0.25,
+                   max_cells_per_node: int = 256) -> np.ndarray:
+    """:func:`pair_repulsion`, with the pairs between ``exact_within`` and ``cutoff`` apart taken from a grid.
+
+    The nodes are spread over grid cells of side ``cell`` (bilinear weights), the density convolved (FFT)
+    with the repulsion kernel restricted to that ring, and the field read back at each node with the same
+    weights; pairs closer than ``exact_within``, where the force is largest and the grid coarsest, are summed
+    exactly. The cost is that of the near pairs plus the grid, not of every pair within ``cutoff``. A layout
+    spread so thin that the grid would have more than ``max_cells_per_node`` cells a node (many small
+    components side by side, with few pairs anyway) gets the exact sum.
+    """
+    from scipy.signal import fftconvolve
+
+    n = len(xy)
+    exact_within = min(exact_within, cutoff)
+    lo = xy.min(0)
+    g = (xy - lo) / cell
+    i0 = np.floor(g).astype(np.int64)
+    shape = (int(i0[:, 0].max()) + 2, int(i0[:, 1].max()) + 2)
+    if n == 0 or shape[0] * shape[1] > max_cells_per_node * n:
+        return pair_repulsion(xy, cutoff)
+    fr = g - i0
+    corners = [((1 - fr[:, 0]) * (1 - fr[:, 1]), 0, 0), (fr[:, 0] * (1 - fr[:, 1]), 1, 0),
+               ((1 - fr[:, 0]) * fr[:, 1], 0, 1), (fr[:, 0] * fr[:, 1], 1, 1)]
+    flat = [(i0[:, 0] + dx) * shape[1] + i0[:, 1] + dy for _, dx, dy in corners]
+    rho = sum(np.bincount(f, weights=w, minlength=shape[0] * shape[1])
+              for f, (w, _, _) in zip(flat, corners, strict=True)).reshape(shape)
+    k = int(np.ceil(cutoff / cell))
+    offsets = np.arange(-k, k + 1) * cell
+    ox, oy = np.meshgrid(offsets, offsets, indexing="ij")
+    r2 = ox * ox + oy * oy
+    ring = (r2 >= exact_within ** 2) & (r2 < cutoff ** 2)
+    inv = np.where(ring, 1.0 / np.where(r2 > 0, r2, 1.0), 0.0)
+    # the force at x from density at y is K(x - y): a convolution of the density with K
+    fx = fftconvolve(rho, ox * inv, mode="same").ravel()
+    fy = fftconvolve(rho, oy * inv, mode="same").ravel()
+    out = pair_repulsion(xy, exact_within)
+    for f, (w, _, _) in zip(flat, corners, strict=True):
+        out[:, 0] += w * fx[f]
+        out[:, 1] += w * fy[f]
+    return out
 
 
 def _scatter_sum(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
