@@ -11,7 +11,7 @@ For a catalog with sessions (numbered in time order) and one primary image per s
   (:func:`global_primary_ranks`). Appending sessions keeps the pick or halves it (the stride only doubles),
   so a re-run after new photos selects, between two earlier photos, only pairs the earlier run selected too:
   it matches the new photos' pairs and nothing else. A uniform ``linspace`` pick moved with every session and
-  always made the newest primary a hub, so adding 3 photos to 10,070 matched 2891 pairs instead of about 100.
+  always made the newest primary a hub, so adding 3 photos to 10,070 matched 2891 pairs instead of 81.
 
 With a bounded number of images per session every rule adds O(1) pairs per image, so the total grows linearly
 (the paper's Sec. 4.1). ``exhaustive=True`` gives all N(N-1)/2 pairs for small sets. Windows count sessions
