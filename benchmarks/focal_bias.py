@@ -6,15 +6,17 @@ On a finished scale project (``benchmarks/scale.py``, under ``--work``), from it
 synthetic truth:
 
 1. ``refinement``: the joint rotation refinement of the registration step again from the chained start
-   (``_refine_rotations``, the same options), once as it runs (the shared focal solved) and once with the focal
-   held at the truth; each scored against the truth (sessions within 2 px, median and p95 corner error) with
-   its residual. If holding the focal removes the misses while the residual stays the same, the misses are
-   the focal's error, which the matches barely constrain.
+   (``_refine_rotations``, the same options), three ways: ``uniform_points`` (each edge's inliers a uniform
+   subsample, as before ``RobustSolveOptions.finest_points``), ``held_at_truth`` (the same points, the focal
+   held at the truth) and ``finest_points`` (the default now: each edge's finest keypoints); each scored
+   against the truth (sessions within 2 px, median and p95 corner error) with its residual. If holding the
+   focal removes the misses while the residual stays the same, the misses are the focal's error, which the
+   matches barely constrain.
 2. ``focal_scan``: the in-session pairs of the first ``--sessions`` sessions (a primary and a secondary taken
    seconds apart, the pairs with the largest rotations), their inlier correspondences within 3 px of the
    truth, and for focal lengths around the truth the summed squared symmetric transfer error with each pair's
    rotation fitted. The minimum is the focal those keypoints prefer, with no scene change and no solver
-   between.
+   between: for all of them, and for each pair's finer and coarser half by SIFT scale.
 
 Results to benchmarks/results/scale.json, ``focal_bias`` by N.
 """
@@ -22,6 +24,7 @@ Results to benchmarks/results/scale.json, ``focal_bias`` by N.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -72,21 +75,25 @@ def refinement(root: Path) -> dict:
     ref = int(cat.set_index("image")["image_id"][ref_name])
     tree = shortest_path_tree(graph, ref)
     e = graph.edges
-    pts = read_inlier_points(p.colmap_db, id_of_name, zip(e["image_id1"].astype(int), e["image_id2"].astype(int),
-                                                          strict=True), max_per_pair=opts.refine.max_points_per_edge)
+    edge_list = list(zip(e["image_id1"].astype(int), e["image_id2"].astype(int), strict=True))
+    points = {finest: read_inlier_points(p.colmap_db, id_of_name, edge_list, finest=finest,
+                                         max_per_pair=opts.refine.max_points_per_edge) for finest in (False, True)}
     load_s = time.perf_counter() - t
     sizes = {int(i): (float(w), float(h)) for i, w, h in zip(cat["image_id"], cat["width"], cat["height"],
                                                               strict=True)}
     start = {int(i): tree.H[graph.index.get_loc(i)] for i in graph.node_ids[tree.registered]}
     f_true = truth_focal(root)
-    out = {"graph_and_points_s": round(load_s, 1), "images": len(start), "edges": len(pts), "focal_truth": f_true}
-    for name in ("solved", "held_at_truth"):
+    out = {"graph_and_points_s": round(load_s, 1), "images": len(start), "edges": len(points[False]),
+           "focal_truth": f_true}
+    for name in ("uniform_points", "held_at_truth", "finest_points"):
+        finest = name == "finest_points"
+        ro = dataclasses.replace(opts.refine, finest_points=finest)
         t = time.perf_counter()
-        if name == "solved":
-            h, rep = _refine_rotations(start, ref, sizes, pts, cat, opts.refine)
+        if name == "held_at_truth":
+            rot = RotationRefineOptions(shared_focal=True, **ro.solver_options())
+            h, rep = refine_rotations(start, ref, sizes, points[finest], rot, focal=f_true)
         else:
-            ro = RotationRefineOptions(shared_focal=True, **opts.refine.solver_options())
-            h, rep = refine_rotations(start, ref, sizes, pts, ro, focal=f_true)
+            h, rep = _refine_rotations(start, ref, sizes, points[finest], cat, ro)
         secs = time.perf_counter() - t
         tab = cat[["image_id", "image", "width", "height"]].copy()
         tab["registered"] = tab["image_id"].isin(h)
@@ -96,7 +103,7 @@ def refinement(root: Path) -> dict:
         err = registration_errors(tab, truth)
         s = session_errors(err)
         f = float(next(iter(rep.focal.values())))
-        out[name] = {"seconds": round(secs, 1), "focal": f, "focal_offset": f / f_true - 1,
+        out[name] = {"seconds": round(secs, 1), "points": rep.n_points, "focal": f, "focal_offset": f / f_true - 1,
                      "residual_median_px": rep.after_median, "residual_p95_px": rep.after_p95,
                      "sessions": len(s), "sessions_within_2px": int(s["within"].sum()),
                      "fraction_within_2px": float(s["within"].mean()),
@@ -104,7 +111,7 @@ def refinement(root: Path) -> dict:
                      "p95_error_px": float(np.nanpercentile(err["error"].dropna(), 95)),
                      "max_error_px": float(err["error"].max())}
         r = out[name]
-        print(f"  {name:>13}: focal {f:.3f} ({r['focal_offset'] * 1e4:+.2f}e-4), residual median "
+        print(f"  {name:>14}: focal {f:.3f} ({r['focal_offset'] * 1e4:+.2f}e-4), residual median "
               f"{r['residual_median_px']:.4f} px; {r['sessions_within_2px']}/{r['sessions']} sessions within 2 px, "
               f"median {r['median_error_px']:.3f} px, p95 {r['p95_error_px']:.3f} px ({secs:.0f} s)", flush=True)
     return out
@@ -123,11 +130,13 @@ def focal_scan(root: Path, sessions: int) -> dict:
     prim = sub[sub["is_primary"]].set_index("session")["image_id"]
     pairs = [tuple(sorted((int(prim[s]), int(i)))) for s, i in zip(sub["session"], sub["image_id"], strict=True)
              if s in prim.index and i != prim[s]]
-    pts = read_inlier_points(p.colmap_db, id_of_name, pairs, max_per_pair=400)
+    pts = read_inlier_points(p.colmap_db, id_of_name, pairs, max_per_pair=10**6)
+    fine = read_inlier_points(p.colmap_db, id_of_name, pairs, max_per_pair=10**6, finest=True)
     image = cat.set_index("image_id")["image"]
     size = cat.set_index("image_id")[["width", "height"]].astype(float)
     f_true = truth_focal(root)
-    costs, n_points, near = np.zeros(len(OFFSETS)), 0, []
+    parts = ("all", "finer_half", "coarser_half")  # each pair's matches split at its median keypoint scale
+    costs, n_points, near = {k: np.zeros(len(OFFSETS)) for k in parts}, dict.fromkeys(parts, 0), []
     for (a, b), (pa, pb) in pts.items():
         h_ab = np.linalg.inv(from_table(by_image.loc[image[b]])) @ from_table(by_image.loc[image[a]])
         w, h = size.loc[a]
@@ -137,31 +146,37 @@ def focal_scan(root: Path, sessions: int) -> dict:
         res = np.linalg.norm(apply_homography(h_ab, pa) - pb, axis=1)
         ok = res < 3.0  # the truth's inliers: mismatches left out, so only the keypoints' positions speak
         near.append(res[ok])
-        pa, pb = pa[ok], pb[ok]
-        if len(pa) < 20:
+        is_fine = (pa[:, None, :] == fine[(a, b)][0][None, :, :]).all(-1).any(1)  # the finer half's rows
+        if ok.sum() < 40:
             continue
-        n_points += len(pa)
-        for k, off in enumerate(OFFSETS):
-            kk = _camera(f_true * (1 + off), w, h)
-            kinv = np.linalg.inv(kk)
+        for part, sel in (("all", ok), ("finer_half", ok & is_fine), ("coarser_half", ok & ~is_fine)):
+            qa, qb = pa[sel], pb[sel]
+            n_points[part] += len(qa)
+            for k, off in enumerate(OFFSETS):
+                kk = _camera(f_true * (1 + off), w, h)
+                kinv = np.linalg.inv(kk)
 
-            def fun(rv, kk=kk, kinv=kinv, pa=pa, pb=pb):
-                hh = kk @ Rotation.from_rotvec(rv).as_matrix() @ kinv
-                return np.r_[(apply_homography(hh, pa) - pb).ravel(),
-                             (apply_homography(np.linalg.inv(hh), pb) - pa).ravel()]
+                def fun(rv, kk=kk, kinv=kinv, qa=qa, qb=qb):
+                    hh = kk @ Rotation.from_rotvec(rv).as_matrix() @ kinv
+                    return np.r_[(apply_homography(hh, qa) - qb).ravel(),
+                                 (apply_homography(np.linalg.inv(hh), qb) - qa).ravel()]
 
-            costs[k] += float((least_squares(fun, rv0, method="lm").fun ** 2).sum())
-    k = int(np.argmin(costs))
-    best = float(OFFSETS[k])
-    if 0 < k < len(costs) - 1:  # the parabola through the minimum and its neighbours
-        c = np.polyfit(OFFSETS[k - 1:k + 2], costs[k - 1:k + 2], 2)
-        best = float(-c[1] / (2 * c[0]))
-    out = {"sessions": sessions, "pairs": len(pts), "points": n_points, "focal_truth": f_true,
+                costs[part][k] += float((least_squares(fun, rv0, method="lm").fun ** 2).sum())
+    out = {"sessions": sessions, "pairs": len(pts), "focal_truth": f_true,
            "truth_residual_median_px": float(np.median(np.concatenate(near))) if near else None,
-           "offsets": OFFSETS.tolist(), "costs": [round(float(c), 2) for c in costs],
-           "preferred_focal_offset": best}
-    print(f"  focal scan: {len(pts)} in-session pairs, {n_points} points (median {out['truth_residual_median_px']:.3f}"
-          f" px from the truth); the keypoints prefer the focal {best * 1e4:+.2f}e-4 from the truth", flush=True)
+           "offsets": OFFSETS.tolist()}
+    for part in parts:
+        c_ = costs[part]
+        k = int(np.argmin(c_))
+        best = float(OFFSETS[k])
+        if 0 < k < len(c_) - 1:  # the parabola through the minimum and its neighbours
+            c = np.polyfit(OFFSETS[k - 1:k + 2], c_[k - 1:k + 2], 2)
+            best = float(-c[1] / (2 * c[0]))
+        rms = float(np.sqrt(c_.min() / (4 * max(n_points[part], 1))))
+        out[part] = {"points": n_points[part], "costs": [round(float(v), 2) for v in c_],
+                     "preferred_focal_offset": best, "rms_px": rms}
+        print(f"  focal scan, {part}: {len(pts)} in-session pairs, {n_points[part]} points (rms {rms:.3f} px); "
+              f"they prefer the focal {best * 1e4:+.2f}e-4 from the truth", flush=True)
     return out
 
 

@@ -236,12 +236,14 @@ def read_pair_geometries(db_path: str | os.PathLike, id_of_name: dict[str, int])
 
 def read_inlier_points(db_path: str | os.PathLike, id_of_name: dict[str, int],
                        pairs: Iterable[tuple[int, int]], max_per_pair: int = 100, seed: int = 0,
-                       max_error: float = 4.0) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
+                       max_error: float = 4.0, finest: bool = False,
+                       ) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
     """Verified inlier correspondences of ``pairs`` (catalog image_ids), in OpenCV pixel coordinates.
 
     Only matches within ``max_error`` pixels of the pair's own homography are kept. Returns
-    ``{(id1, id2): (points1, points2)}`` with (n, 2) float64 arrays, at most ``max_per_pair`` each
-    (a seeded uniform subsample, so runs are repeatable).
+    ``{(id1, id2): (points1, points2)}`` with (n, 2) float64 arrays, at most ``max_per_pair`` each: a seeded
+    uniform subsample (runs are repeatable), with ``finest`` of the finer half of the matches by SIFT scale
+    (the larger of the two keypoints').
     """
     pycolmap = load_pycolmap()
     rng = np.random.default_rng(seed)
@@ -253,10 +255,15 @@ def read_inlier_points(db_path: str | os.PathLike, id_of_name: dict[str, int],
         cid_of_iid = {id_of_name[im.name]: int(im.image_id) for im in db.read_all_images() if im.name in id_of_name}
 
         def kp(cid: int) -> np.ndarray:
+            """x, y (OpenCV) and the SIFT scale of every keypoint of an image."""
             if cid in keypoints:
                 keypoints.move_to_end(cid)
             else:
-                keypoints[cid] = np.asarray(db.read_keypoints(cid))[:, :2].astype(np.float64) - 0.5
+                k = np.asarray(db.read_keypoints(cid)).astype(np.float64)
+                # COLMAP keeps each keypoint's affine shape (a11, a12, a21, a22): its scale is sqrt(|det|)
+                scale = np.sqrt(np.abs(k[:, 2] * k[:, 5] - k[:, 3] * k[:, 4])) if k.shape[1] >= 6 else (
+                    k[:, 2] if k.shape[1] >= 3 else np.ones(len(k)))
+                keypoints[cid] = np.c_[k[:, :2] - 0.5, scale]
                 if len(keypoints) > KEYPOINT_CACHE_IMAGES:
                     keypoints.popitem(last=False)
             return keypoints[cid]
@@ -269,7 +276,8 @@ def read_inlier_points(db_path: str | os.PathLike, id_of_name: dict[str, int],
             m = np.asarray(g.inlier_matches)
             if len(m) == 0 or g.H is None:
                 continue
-            pa, pb = kp(ca)[m[:, 0]], kp(cb)[m[:, 1]]
+            ka, kb = kp(ca)[m[:, 0]], kp(cb)[m[:, 1]]
+            pa, pb = ka[:, :2], kb[:, :2]
             # COLMAP's inlier list can hold matches that fit its F/E model but not the homography (measured:
             # residuals of thousands of pixels on synthetic rotations); keep the homography's own inliers
             h = opencv_from_colmap(g.H)
@@ -278,6 +286,9 @@ def read_inlier_points(db_path: str | os.PathLike, id_of_name: dict[str, int],
             keep = np.flatnonzero(np.isfinite(err) & (err <= max_error))
             if len(keep) == 0:
                 continue
+            if finest:  # the finer half by SIFT scale (the larger of the two keypoints'), in index order
+                order = np.argsort(np.maximum(ka[keep, 2], kb[keep, 2]), kind="stable")
+                keep = np.sort(keep[order[:-(-len(keep) // 2)]])
             if len(keep) > max_per_pair:
                 keep = np.sort(rng.choice(keep, max_per_pair, replace=False))
             out[(a, b)] = (pa[keep], pb[keep])

@@ -62,6 +62,14 @@ class RobustSolveOptions:
         Correspondences (one direction each) per row block of the Jacobian: the solve builds its normal
         equations block by block, so memory stays bounded by this, not by the number of points (the whole
         Jacobian at once took 2.4 GB at 2477 photos, 478k points).
+    finest_points : bool
+        Take each edge's points from the finer half of its inliers by SIFT scale
+        (``read_inlier_points(finest=True)``), instead of from all of them. A blob's position is
+        biased under the strong foreshortening of a turned photo, more the coarser it is: on the synthetic
+        street's in-session pairs, each pair's finer half prefers a focal 1.4e-4 above the truth and the
+        coarser half 4.2e-4 (``benchmarks/focal_bias.py``). The one shared focal follows: at 10k photos a
+        uniform subsample solved it 4.1e-4 long, 97.7 % of sessions within 2 px; the finer half 1.3e-4,
+        99.97 %.
     solver : str
         ``direct`` (default): robust Levenberg-Marquardt on the sparse normal equations, factorised by SuperLU
         (:func:`sparse_lm`), whose cost grows about linearly with the images; ``lsmr``: ``least_squares``'
@@ -81,6 +89,7 @@ class RobustSolveOptions:
     tol: float = 1e-6
     points_per_block: int = 65_536
     solver: str = "direct"
+    finest_points: bool = True
 
     def __post_init__(self) -> None:
         self.validate()

@@ -462,7 +462,8 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
             use &= ~(e["image_id1"].isin(held) & e["image_id2"].isin(held))
         pts = read_inlier_points(project.colmap_db, id_of_name,
                                  zip(e.loc[use, "image_id1"].astype(int), e.loc[use, "image_id2"].astype(int),
-                                     strict=True), max_per_pair=options.refine.max_points_per_edge)
+                                     strict=True), max_per_pair=options.refine.max_points_per_edge,
+                                 finest=options.refine.finest_points)
         sizes = {int(i): (float(w), float(h)) for i, w, h in zip(cat["image_id"], cat["width"], cat["height"],
                                                                   strict=True)}
         start = {int(i): tree.H[graph.index.get_loc(i)] for i in reg_ids}

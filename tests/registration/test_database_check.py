@@ -80,3 +80,37 @@ def test_the_last_writer_records_the_file_it_left(tmp_path, statements):
     statements.clear()
     check_database(db)
     assert any("quick_check" in s for s in statements)
+
+
+def test_the_finer_half_of_each_pairs_inliers_by_keypoint_scale(tmp_path):
+    """``read_inlier_points(finest=True)``: the matches whose larger keypoint scale is in the finer half (coarse
+    SIFT blobs are localised with a bias under foreshortening), in index order, OpenCV pixel centres."""
+    import numpy as np
+    import pycolmap
+
+    from ptl_core.registration.database import read_inlier_points
+
+    path = tmp_path / "colmap.db"
+    with pycolmap.Database.open(str(path)) as db:
+        cam = db.write_camera(pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId.SIMPLE_RADIAL, 500.0,
+                                                                    640, 480))
+        ids = [db.write_image(pycolmap.Image(name=n, camera_id=cam)) for n in ("a.jpg", "b.jpg")]
+        k = np.zeros((10, 6), np.float32)
+        k[:, 0], k[:, 1] = np.arange(10) * 10 + 5.5, 20.5
+        scale_a = np.array([9, 1, 8, 2, 7, 3, 6, 4, 5, 10], np.float32)  # the affine shape's sqrt(|det|)
+        k[:, 2], k[:, 5] = scale_a, scale_a
+        db.write_keypoints(ids[0], k)
+        kb = k.copy()
+        kb[:, 2] = kb[:, 5] = 1.0  # image b's are all fine: image a's decide
+        db.write_keypoints(ids[1], kb)
+        g = pycolmap.TwoViewGeometry()
+        g.config = pycolmap.TwoViewGeometryConfiguration.PLANAR
+        g.H = np.eye(3)
+        g.inlier_matches = np.c_[np.arange(10), np.arange(10)].astype(np.uint32)
+        db.write_two_view_geometry(ids[0], ids[1], g)
+    names = {"a.jpg": 0, "b.jpg": 1}
+    every = read_inlier_points(path, names, [(0, 1)])[(0, 1)][0]
+    fine = read_inlier_points(path, names, [(0, 1)], finest=True)[(0, 1)][0]
+    assert len(every) == 10 and np.allclose(every[:, 1], 20.0)  # COLMAP's corner convention to OpenCV's
+    assert np.allclose(fine[:, 0], np.arange(10)[np.sort(np.flatnonzero(scale_a <= 5))] * 10 + 5.0)
+    assert len(read_inlier_points(path, names, [(0, 1)], finest=True, max_per_pair=3)[(0, 1)][0]) == 3
