@@ -378,9 +378,10 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: b
     if incremental:
         before_file = root / "incremental_before.json"
 
-        def add() -> None:
+        def add() -> list[str]:
             for name in new:
                 shutil.copy2(held / name, photos / "images" / name)
+            return new
 
         res["incremental"] = measure_incremental(project, photos, new, add, state, before_file if resume else None)
     if resume:
@@ -434,7 +435,8 @@ WATCH_THUMBS = """([sel, timeout]) => {
 
 
 def measure_incremental(project: Path, photos: Path, new: list[str], add, state, before_file: Path | None) -> dict:
-    """``add()`` puts the photos ``new`` into the photo folder; then ``ptl run`` again, timed, and what it did:
+    """``add()`` puts the photos ``new`` into the photo folder (and returns their names: ``new`` may be empty
+    until they are made); then ``ptl run`` again, timed, and what it did:
     photos extracted, pairs matched (and whether each has a new photo), panoramas written again, accuracy.
 
     ``before_file`` (a resumable run): what was there before is recorded in it before the photos go in, and a
@@ -456,7 +458,7 @@ def measure_incremental(project: Path, photos: Path, new: list[str], add, state,
                                                        "pairs": sorted(before_pairs),
                                                        "panoramas": {f.name: t for f, t in panos.items()}}))
             state.record("incremental_started", {"seconds": 0.0})
-        add()
+        new = add()
     inc = dict(state.measure("incremental", ptl("run", photos / "images", project, "--no-splat", "--quiet",
                                                 "--weather-file", photos / "weather_hourly.csv.gz")))
     ids = database_images(db)  # name -> COLMAP image_id
@@ -503,8 +505,8 @@ def add_session_again(root: Path, days: int) -> list[str]:
         im = Image.open(held / name)
         exif = im.getexif()
         sub = exif.get_ifd(ExifTags.IFD.Exif)
-        local = pd.Timestamp(time.strftime("%Y-%m-%d %H:%M:%S", time.strptime(
-            sub[ExifTags.Base.DateTimeOriginal], "%Y:%m:%d %H:%M:%S"))) + pd.Timedelta(days=days)
+        local = pd.to_datetime(sub[ExifTags.Base.DateTimeOriginal], format="%Y:%m:%d %H:%M:%S") + pd.Timedelta(
+            days=days)
         sub[ExifTags.Base.DateTimeOriginal] = local.strftime("%Y:%m:%d %H:%M:%S")
         out = f"IMG_{local.strftime('%Y%m%d_%H%M%S')}.jpg"
         if (images / out).exists():
@@ -519,13 +521,8 @@ def add_session_again(root: Path, days: int) -> list[str]:
 def incremental_again(n: int, work: Path, days: int) -> dict:
     """One more session added to the finished size-``n`` project under ``work`` and ``ptl run`` again."""
     root = work / f"n{n}"
-    holder: list[str] = []
-
-    def add() -> None:
-        holder.extend(add_session_again(root, days))
-
-    # the names are known only once written: measure_incremental reads ``new`` after ``add()`` ran
-    res = measure_incremental(root / "project", root / "photos", holder, add, NoState(), None)
+    res = measure_incremental(root / "project", root / "photos", [], lambda: add_session_again(root, days),
+                              NoState(), None)
     res["added"] = f"the held-back photos again, {days} days later (a new last session)"
     return res
 

@@ -855,10 +855,11 @@ class Stitcher:
                 df[c] = df[c].astype("int64")
             atomic_write_parquet(df, project.path("panoramas"))
 
-        groups = {int(s): g for s, g in reg_ok.groupby("session", sort=True)}
+        by_session = reg_ok.groupby("session", sort=True)
+        groups = {int(s): g for s, g in by_session}
         # every row's hash inputs at once: selecting columns per session took 3.7 s over 2858 sessions
         inputs = self._hash_inputs(reg_ok)
-        positions = reg_ok.groupby("session", sort=True).indices
+        positions = by_session.indices
         jobs = []
         for s in todo:
             digest = self._session_hash(base, [inputs[k] for k in positions[s]])

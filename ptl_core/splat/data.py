@@ -153,6 +153,14 @@ def _check_labels(labels: pd.DataFrame, shading_names: Sequence[str], source: st
     return labels, tuple(names), notes
 
 
+def evenly_spaced(n: int, most: int) -> np.ndarray:
+    """Positions ``0..n-1``, or ``most`` of them spread evenly (first and last included) when ``n`` is larger:
+    how a long project bounds work that would otherwise run over every capture."""
+    if n <= most:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, most).round().astype(int))
+
+
 def median_brightness(images: np.ndarray, masks: np.ndarray) -> np.ndarray:
     """Per capture, the median over covered pixels of the channel mean (1 where nothing is covered)."""
     out = [np.median(im.mean(-1)[mk]) if mk.any() else 1.0 for im, mk in zip(images, masks, strict=True)]

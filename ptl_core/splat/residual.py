@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ptl_core.splat import baselines
-from ptl_core.splat.data import TrainingSet
+from ptl_core.splat.data import TrainingSet, evenly_spaced
 
 EPS = 1e-3  # linear light; keeps log() finite in black pixels
 RESIDUAL_KS = (1, 2, 3, 5, 8, 13)
@@ -74,7 +74,7 @@ def tune_residual_k(renders: np.ndarray, residuals: np.ndarray, train: TrainingS
     corrected renders otherwise, most of the 10k scale run's splat stage)."""
     from ptl_core.splat.evaluate import fit_gain  # torch: only the fitting needs it, not reading a saved one
 
-    left_out = np.unique(np.linspace(0, len(train) - 1, min(len(train), max_captures)).round().astype(int))
+    left_out = evenly_spaced(len(train), max_captures)
     scores = {}
     for k in ks:
         errs = []

@@ -98,6 +98,7 @@ from ptl_core.splat.data import (
     SplatDataError,
     TrainingSet,
     check_reflectance_labels,
+    evenly_spaced,
     label_spec,
     median_brightness,
     with_estimated_cloud_cover,
@@ -209,7 +210,7 @@ def _spread_in_time(index: np.ndarray, t: np.ndarray, most: int) -> np.ndarray:
     if len(index) <= most:
         return index
     by_time = index[np.argsort(t[index], kind="stable")]
-    return np.sort(by_time[np.unique(np.linspace(0, len(index) - 1, most).round().astype(int))])
+    return np.sort(by_time[evenly_spaced(len(index), most)])
 
 
 def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, percentile: float = 90.0,
