@@ -40,6 +40,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-features", type=int, default=FeatureOptions.max_features,
                         help="SIFT features per image (default %(default)s)")
     parser.add_argument("--exhaustive", action="store_true", help="match all pairs (small sets only)")
+    parser.add_argument("--epipolar-check", action="store_true",
+                        help="verify pairs with COLMAP's full classification (E, F and H; slower): pairs with "
+                             "parallax are then left out of the graph instead of joined by their homography")
     parser.add_argument("--reference", metavar="IMAGE", default=GraphOptions.reference,
                         help="reference image (catalog `image` or image_id); default: most central")
     parser.add_argument("--no-refine", action="store_true", help="skip the joint refinement")
@@ -83,7 +86,7 @@ def options_from_args(args: argparse.Namespace) -> RegistrationOptions:
     """The RegistrationOptions the command-line flags ask for."""
     return RegistrationOptions(
         features=FeatureOptions(max_image_size=args.max_image_size, max_features=args.max_features),
-        matching=MatchOptions(),
+        matching=MatchOptions(homography_only=not args.epipolar_check),
         pairs=PairOptions(session_window=args.session_window, secondary_window=args.secondary_window,
                           global_primaries=args.global_primaries, exhaustive=args.exhaustive),
         graph=GraphOptions(reference=args.reference),

@@ -87,3 +87,21 @@ def test_refine_all_turns_the_local_refinement_off():
     args = build_parser().parse_args(["register", "proj", "--refine-all"])
     assert options_from_args(args).local_refine_fraction == 0.0
     assert build_parser().parse_args(["run", "a", "b", "--refine-all"]).refine_all
+
+
+def test_epipolar_check_restores_colmaps_full_verification(monkeypatch):
+    import pycolmap
+
+    from ptl_core.cli import build_parser
+    from ptl_core.commands.register import options_from_args
+    from ptl_core.registration.features import colmap_match
+
+    default = options_from_args(build_parser().parse_args(["register", "proj"])).matching
+    full = options_from_args(build_parser().parse_args(["register", "proj", "--epipolar-check"])).matching
+    assert default.homography_only and not full.homography_only
+    seen = []
+    monkeypatch.setattr(pycolmap, "match_image_pairs",
+                        lambda *a, verification_options, **k: seen.append(verification_options.force_H_use))
+    colmap_match("db", "pairs.txt", default)
+    colmap_match("db", "pairs.txt", full)
+    assert seen == [True, False]

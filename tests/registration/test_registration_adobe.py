@@ -67,3 +67,32 @@ def test_hotel_matches_ground_truth(shared_data, tmp_path):
     assert max(errors) < 6.0, errors
     ref = result.table.set_index("image").loc[result.reference_image]
     assert ref["hops"] == 0 and result.table["hops"].max() <= 4  # most central image of a 8-image strip
+
+
+def test_yard_parallax_pairs_join_the_graph_by_their_homography(shared_data, tmp_path):
+    # yard is hand-held with a near foreground: COLMAP's full classification calls some pairs CALIBRATED
+    # (parallax), which the graph cannot use; verified by a homography alone they join it
+    import sqlite3
+
+    from ptl_core.registration import MatchOptions
+
+    folder = shared_data / "adobe_panoramas" / "yard"
+    cat = adobe_catalog(folder)
+    registered, configs = {}, {}
+    for homography_only in (True, False):
+        project = Project.create(tmp_path / f"yard_{homography_only}", folder)
+        project.write("catalog", cat)
+        opt = RegistrationOptions(features=FeatureOptions(max_image_size=640, max_features=2048),
+                                  matching=MatchOptions(homography_only=homography_only))
+        opt.pairs.exhaustive = True
+        result = register(project, opt)
+        registered[homography_only] = int(result.table["registered"].sum())
+        con = sqlite3.connect(project.colmap_db)
+        configs[homography_only] = {c for (c,) in con.execute("SELECT config FROM two_view_geometries WHERE rows > 0")}
+        con.close()
+        if homography_only:
+            errors = truth_pair_errors(folder, result.table, cat)
+            assert np.median(errors) < 2.0, errors  # measured 1.27 px over 19 truth pairs
+    assert configs[True] <= {6, 7}, configs  # PLANAR_OR_PANORAMIC (or WATERMARK): never E/F
+    assert configs[False] - {6, 7}, configs  # the full classification finds parallax pairs
+    assert registered[True] == len(cat) > registered[False], registered

@@ -1,0 +1,129 @@
+"""Two-view verification: COLMAP's full classification (E, F and H) against a homography alone
+(``MatchOptions.homography_only``, the default), in one run on the same features.
+Prints and writes benchmarks/results/verification.json.
+
+    PYTHONPATH=. python3 benchmarks/verification.py [--sessions 80] [--work /tmp/ptl_verification]
+
+synthetic
+    The ``scale`` preset (the demo street at 1024x768) with ``--sessions`` sessions, ingested and its features
+    extracted once; then for each setting a copy of the project with the matches removed is matched and
+    registered again with the default pairs. Matching seconds, the configurations COLMAP gave the verified
+    pairs, and accuracy against the synthetic truth (sessions within 2 px, median and p95 error).
+adobe
+    The Adobe panoramas (../shared/data/adobe_panoramas, exhaustive pairs, 1024 px) with each setting:
+    registered images and the error against the ground-truth pair homographies (``registration.py``'s
+    measure).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sqlite3
+import subprocess
+import time
+from pathlib import Path
+
+from _common import RESULTS_DIR, machine_info, write_results
+
+RESULTS = RESULTS_DIR / "verification.json"
+CONFIG_NAMES = {1: "DEGENERATE", 2: "CALIBRATED", 3: "UNCALIBRATED", 4: "PLANAR", 5: "PANORAMIC",
+                6: "PLANAR_OR_PANORAMIC", 7: "WATERMARK", 8: "MULTIPLE"}
+
+
+def configs(db: Path) -> dict:
+    con = sqlite3.connect(db)
+    try:
+        rows = con.execute("SELECT config, count(*) FROM two_view_geometries GROUP BY config").fetchall()
+    finally:
+        con.close()
+    return {CONFIG_NAMES.get(c, str(c)): n for c, n in rows}
+
+
+def run_synthetic(work: Path, sessions: int) -> dict:
+    from scale import accuracy
+
+    from ptl_core.registration import MatchOptions, RegistrationOptions, register
+
+    photos = work / "photos"
+    subprocess.run(["ptl", "synth", photos, "--preset", "scale", "--sessions", str(sessions), "--workers", "2",
+                    "--quiet"], check=True)
+    base = work / "base"
+    if not (base / "registration.parquet").exists():
+        shutil.rmtree(base, ignore_errors=True)
+        subprocess.run(["ptl", "ingest", photos / "images", base, "--quiet"], check=True)
+        t = time.perf_counter()
+        register(base, RegistrationOptions())  # the features, once, for both settings
+        print(f"synthetic: {sessions} sessions extracted and registered once in {time.perf_counter() - t:.0f} s")
+    out = {"sessions": sessions}
+    for homography_only in (False, True):
+        dst = work / f"homography_only_{homography_only}"
+        shutil.rmtree(dst, ignore_errors=True)
+        shutil.copytree(base, dst)
+        for f in dst.glob("*.checked"):
+            f.unlink()
+        con = sqlite3.connect(dst / "colmap.db")
+        con.execute("DELETE FROM matches")
+        con.execute("DELETE FROM two_view_geometries")
+        con.commit()
+        con.close()
+        (dst / "registration.parquet").unlink()
+        shutil.rmtree(dst / "graph")  # it records the pairs tried, which a re-run would not match again
+        res = register(dst, RegistrationOptions(matching=MatchOptions(homography_only=homography_only)))
+        row = {"match_s": round(res.timings["match"], 1),
+               "pairs": sum(1 for line in (dst / "pairs.txt").read_text().splitlines() if line.strip()),
+               "configs": configs(dst / "colmap.db"), "accuracy": accuracy(dst, photos)}
+        out[f"homography_only={homography_only}"] = row
+        print(f"synthetic homography_only={homography_only}: match {row['match_s']} s, {row['configs']}, "
+              f"{row['accuracy']['sessions_within_2px']}/{row['accuracy']['sessions']} sessions within 2 px, "
+              f"median {row['accuracy']['median_error_px']:.3f} px", flush=True)
+    full, h = out["homography_only=False"], out["homography_only=True"]
+    out["match_time_ratio"] = round(h["match_s"] / full["match_s"], 3)
+    print(f"synthetic: homography-only matching takes {out['match_time_ratio']}x the full classification's time")
+    return out
+
+
+def run_adobe() -> dict:
+    import registration as R
+
+    from ptl_core.registration import features
+
+    out = {}
+    field = features.MatchOptions.__dataclass_fields__["homography_only"]
+    default = field.default
+    try:
+        for homography_only in (False, True):
+            # run_adobe builds its options from the defaults: set this one for the run
+            field.default = homography_only
+            features.MatchOptions.__init__.__defaults__ = (*features.MatchOptions.__init__.__defaults__[:-1],
+                                                          homography_only)
+            log = {"stage_runs": []}
+            res = R.run_adobe(1024, 4096, "carmel,fishbowl,goldengate,halfdome,hotel,office,yard".split(","), log)
+            res["match_s"] = round(sum(r.get("match", 0.0) for r in log["stage_runs"]), 2)
+            out[f"homography_only={homography_only}"] = res
+    finally:
+        field.default = default
+        features.MatchOptions.__init__.__defaults__ = (*features.MatchOptions.__init__.__defaults__[:-1], default)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sessions", type=int, default=80)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/ptl_verification"))
+    ap.add_argument("--parts", default="synthetic,adobe")
+    args = ap.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)
+    result = {"machine": machine_info()}
+    parts = args.parts.split(",")
+    if "synthetic" in parts:
+        result["synthetic"] = run_synthetic(args.work, args.sessions)
+        write_results(RESULTS, result, merge=True)
+    if "adobe" in parts:
+        result["adobe"] = run_adobe()
+        write_results(RESULTS, result, merge=True)
+    print(f"wrote {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
