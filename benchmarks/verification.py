@@ -5,10 +5,11 @@ Prints and writes benchmarks/results/verification.json.
     PYTHONPATH=. python3 benchmarks/verification.py [--sessions 80] [--work /tmp/ptl_verification]
 
 synthetic
-    The ``scale`` preset (the demo street at 1024x768) with ``--sessions`` sessions, ingested and its features
-    extracted once; then for each setting a copy of the project with the matches removed is matched and
-    registered again with the default pairs. Matching seconds, the configurations COLMAP gave the verified
-    pairs, and accuracy against the synthetic truth (sessions within 2 px, median and p95 error).
+    The ``scale`` preset (the demo street at 1024x768) with ``--sessions`` sessions (one entry per number of
+    sessions in the results), ingested and its features extracted once; then for each setting a copy of the
+    project with the matches removed is matched and registered again with the default pairs. Matching
+    seconds, the configurations COLMAP gave the verified pairs, and accuracy against the synthetic truth
+    (sessions within 2 px, median and p95 error).
 adobe
     The Adobe panoramas (../shared/data/adobe_panoramas, exhaustive pairs, 1024 px) with each setting:
     registered images and the error against the ground-truth pair homographies (``registration.py``'s
@@ -24,7 +25,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from _common import RESULTS_DIR, machine_info, write_results
+from _common import RESULTS_DIR, machine_info, read_results, write_results
 
 RESULTS = RESULTS_DIR / "verification.json"
 CONFIG_NAMES = {1: "DEGENERATE", 2: "CALIBRATED", 3: "UNCALIBRATED", 4: "PLANAR", 5: "PANORAMIC",
@@ -116,8 +117,9 @@ def main() -> None:
     args.work.mkdir(parents=True, exist_ok=True)
     result = {"machine": machine_info()}
     parts = args.parts.split(",")
-    if "synthetic" in parts:
-        result["synthetic"] = run_synthetic(args.work, args.sessions)
+    if "synthetic" in parts:  # one entry per number of sessions
+        result["synthetic"] = {**read_results(RESULTS).get("synthetic", {}),
+                               str(args.sessions): run_synthetic(args.work / str(args.sessions), args.sessions)}
         write_results(RESULTS, result, merge=True)
     if "adobe" in parts:
         result["adobe"] = run_adobe()

@@ -118,7 +118,7 @@ class MatchOptions:
         Verify each pair with a homography alone (COLMAP's ``force_H_use``). The graph's edges are homographies,
         so the essential and fundamental matrices COLMAP also estimates by default would only classify the pair:
         a pair whose E/F fit clearly beats its homography (parallax) would be left out of the graph. Measured:
-        matching 0.73x the time on the synthetic street with the same accuracy, and on the Adobe panoramas every
+        matching 0.73-0.79x the time on the synthetic street, as accurate, and on the Adobe panoramas every
         image of ``yard`` registered (9 against 6). False restores COLMAP's full classification.
     """
 
