@@ -42,7 +42,14 @@ from _common import RESULTS_DIR, machine_info, write_results
 
 from ptl_core.homography import H_COLS, apply_homography, from_table
 from ptl_core.project import Project
-from ptl_core.registration import FeatureOptions, RefineOptions, RegistrationOptions, refine_homographies, register
+from ptl_core.registration import (
+    FeatureOptions,
+    MatchOptions,
+    RefineOptions,
+    RegistrationOptions,
+    refine_homographies,
+    register,
+)
 from ptl_core.registration.graph import build_graph, choose_reference, shortest_path_tree
 from ptl_core.registration.pairs import pair_fraction, pairs_for_sessions
 from ptl_core.synthetic.truth import corner_errors, registration_errors, session_errors
@@ -186,7 +193,8 @@ def adobe_errors(folder: Path, table: pd.DataFrame, cat: pd.DataFrame) -> dict:
             "truth_pairs": len(pair_err)}
 
 
-def run_adobe(max_image_size: int, max_features: int, sets: list[str], log: dict) -> dict:
+def run_adobe(max_image_size: int, max_features: int, sets: list[str], log: dict,
+              matching: MatchOptions | None = None) -> dict:
     out = {}
     base = SHARED / "adobe_panoramas"
     if not base.exists():
@@ -203,7 +211,8 @@ def run_adobe(max_image_size: int, max_features: int, sets: list[str], log: dict
         res = {"images": len(cat)}
         for refine in (False, True):
             opt = RegistrationOptions(features=FeatureOptions(max_image_size=max_image_size,
-                                                              max_features=max_features))
+                                                              max_features=max_features),
+                                      matching=matching or MatchOptions())
             opt.pairs.exhaustive = True
             opt.refine.enabled = refine
             r = register(project, opt)

@@ -28,21 +28,22 @@ from pathlib import Path
 from _common import RESULTS_DIR, machine_info, read_results, write_results
 
 RESULTS = RESULTS_DIR / "verification.json"
-CONFIG_NAMES = {1: "DEGENERATE", 2: "CALIBRATED", 3: "UNCALIBRATED", 4: "PLANAR", 5: "PANORAMIC",
-                6: "PLANAR_OR_PANORAMIC", 7: "WATERMARK", 8: "MULTIPLE"}
 
 
 def configs(db: Path) -> dict:
+    """Verified pairs by COLMAP's two-view configuration name."""
+    import pycolmap
+
     con = sqlite3.connect(db)
     try:
         rows = con.execute("SELECT config, count(*) FROM two_view_geometries GROUP BY config").fetchall()
     finally:
         con.close()
-    return {CONFIG_NAMES.get(c, str(c)): n for c, n in rows}
+    return {pycolmap.TwoViewGeometryConfiguration(int(c)).name: n for c, n in rows}
 
 
 def run_synthetic(work: Path, sessions: int) -> dict:
-    from scale import accuracy
+    from scale import accuracy, unregistered_copy
 
     from ptl_core.registration import MatchOptions, RegistrationOptions, register
 
@@ -60,16 +61,14 @@ def run_synthetic(work: Path, sessions: int) -> dict:
     for homography_only in (False, True):
         dst = work / f"homography_only_{homography_only}"
         shutil.rmtree(dst, ignore_errors=True)
-        shutil.copytree(base, dst)
-        for f in dst.glob("*.checked"):
-            f.unlink()
+        unregistered_copy(base, dst)  # without the record of the pairs tried, which a re-run would not match again
         con = sqlite3.connect(dst / "colmap.db")
-        con.execute("DELETE FROM matches")
-        con.execute("DELETE FROM two_view_geometries")
-        con.commit()
-        con.close()
-        (dst / "registration.parquet").unlink()
-        shutil.rmtree(dst / "graph")  # it records the pairs tried, which a re-run would not match again
+        try:  # closed before COLMAP opens the file: two connections of one process must not overlap
+            for table in ("matches", "two_view_geometries"):
+                con.execute(f"DELETE FROM {table}")
+            con.commit()
+        finally:
+            con.close()
         res = register(dst, RegistrationOptions(matching=MatchOptions(homography_only=homography_only)))
         row = {"match_s": round(res.timings["match"], 1),
                "pairs": sum(1 for line in (dst / "pairs.txt").read_text().splitlines() if line.strip()),
@@ -87,24 +86,15 @@ def run_synthetic(work: Path, sessions: int) -> dict:
 def run_adobe() -> dict:
     import registration as R
 
-    from ptl_core.registration import features
+    from ptl_core.registration import MatchOptions
 
     out = {}
-    field = features.MatchOptions.__dataclass_fields__["homography_only"]
-    default = field.default
-    try:
-        for homography_only in (False, True):
-            # run_adobe builds its options from the defaults: set this one for the run
-            field.default = homography_only
-            features.MatchOptions.__init__.__defaults__ = (*features.MatchOptions.__init__.__defaults__[:-1],
-                                                          homography_only)
-            log = {"stage_runs": []}
-            res = R.run_adobe(1024, 4096, "carmel,fishbowl,goldengate,halfdome,hotel,office,yard".split(","), log)
-            res["match_s"] = round(sum(r.get("match", 0.0) for r in log["stage_runs"]), 2)
-            out[f"homography_only={homography_only}"] = res
-    finally:
-        field.default = default
-        features.MatchOptions.__init__.__defaults__ = (*features.MatchOptions.__init__.__defaults__[:-1], default)
+    for homography_only in (False, True):
+        log = {"stage_runs": []}
+        res = R.run_adobe(1024, 4096, "carmel,fishbowl,goldengate,halfdome,hotel,office,yard".split(","), log,
+                          matching=MatchOptions(homography_only=homography_only))
+        res["match_s"] = round(sum(r.get("match", 0.0) for r in log["stage_runs"]), 2)
+        out[f"homography_only={homography_only}"] = res
     return out
 
 
