@@ -194,7 +194,7 @@ def adobe_errors(folder: Path, table: pd.DataFrame, cat: pd.DataFrame) -> dict:
 
 
 def run_adobe(max_image_size: int, max_features: int, sets: list[str], log: dict,
-              matching: MatchOptions | None = None) -> dict:
+              matching: MatchOptions | None = None, extractor: str = FeatureOptions.extractor) -> dict:
     out = {}
     base = SHARED / "adobe_panoramas"
     if not base.exists():
@@ -211,7 +211,7 @@ def run_adobe(max_image_size: int, max_features: int, sets: list[str], log: dict
         res = {"images": len(cat)}
         for refine in (False, True):
             opt = RegistrationOptions(features=FeatureOptions(max_image_size=max_image_size,
-                                                              max_features=max_features),
+                                                              max_features=max_features, extractor=extractor),
                                       matching=matching or MatchOptions())
             opt.pairs.exhaustive = True
             opt.refine.enabled = refine

@@ -211,7 +211,7 @@ class Pool:
     def extract(self, db_path: str | os.PathLike, image_dir: str | os.PathLike, names: Sequence[str],
                 options) -> None:
         """Extract ``names`` on the workers and merge their rows into ``db_path`` (what
-        :func:`ptl_core.registration.features.colmap_extract` does in one process)."""
+        :func:`ptl_core.registration.features.sift_extract` does in one process)."""
         names = list(names)
         if not names:
             return
@@ -387,7 +387,7 @@ def _scratch() -> str | None:
 
 def _extract_task(image_dir: str, names: list[str], offset: int, options, per_host: dict[str, int]) -> dict:
     """SIFT of ``names`` into a scratch database whose ids start above ``offset``; returns its rows."""
-    from .registration.features import colmap_extract
+    from .registration.features import sift_extract
 
     with tempfile.TemporaryDirectory(dir=_scratch(), prefix="ptl-extract-") as tmp:
         db = Path(tmp) / "chunk.db"
@@ -399,7 +399,7 @@ def _extract_task(image_dir: str, names: list[str], offset: int, options, per_ho
                                 [(t, int(offset)) for t in _AUTOINCREMENT])
         finally:
             con.close()
-        colmap_extract(db, image_dir, names, options, num_threads=_task_threads(options.num_threads, per_host))
+        sift_extract(db, image_dir, names, options, num_threads=_task_threads(options.num_threads, per_host))
         rows = _dump(db)
     for table, column in _RENUMBERED.items():
         if table in rows and column in rows[table][0]:

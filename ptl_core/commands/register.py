@@ -15,6 +15,7 @@ from ..distributed import add_arguments as add_cluster_arguments
 from ..distributed import from_args as cluster_from_args
 from ..project import Project, check_output_path
 from ..registration import (
+    EXTRACTORS,
     REFINE_MODELS,
     STRATEGIES,
     FeatureOptions,
@@ -39,6 +40,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="longer side for SIFT (default %(default)s)")
     parser.add_argument("--max-features", type=int, default=FeatureOptions.max_features,
                         help="SIFT features per image (default %(default)s)")
+    parser.add_argument("--extractor", choices=EXTRACTORS, default=FeatureOptions.extractor,
+                        help="whose SIFT: COLMAP's (default) or OpenCV's (extraction about 3.6x faster, "
+                             "matching 0.7x the time, somewhat less precise); a database keeps the one it was "
+                             "started with")
     parser.add_argument("--exhaustive", action="store_true", help="match all pairs (small sets only)")
     parser.add_argument("--epipolar-check", action="store_true",
                         help="verify pairs with COLMAP's full classification (E, F and H; slower): pairs with "
@@ -85,7 +90,8 @@ def rerun_options(args: argparse.Namespace) -> dict:
 def options_from_args(args: argparse.Namespace) -> RegistrationOptions:
     """The RegistrationOptions the command-line flags ask for."""
     return RegistrationOptions(
-        features=FeatureOptions(max_image_size=args.max_image_size, max_features=args.max_features),
+        features=FeatureOptions(max_image_size=args.max_image_size, max_features=args.max_features,
+                                extractor=args.extractor),
         matching=MatchOptions(homography_only=not args.epipolar_check),
         pairs=PairOptions(session_window=args.session_window, secondary_window=args.secondary_window,
                           global_primaries=args.global_primaries, exhaustive=args.exhaustive),

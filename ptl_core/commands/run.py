@@ -26,7 +26,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     # the defaults' one source is the options dataclasses (importing them loads pandas/SciPy: `ptl run` only)
     from ..catalog import IngestOptions
     from ..pipeline import SplatStep
-    from ..registration import FeatureOptions
+    from ..registration import EXTRACTORS, FeatureOptions
     from .register import add_rerun_arguments
 
     p.add_argument("paths", nargs="*", metavar="PATH", help="IMAGES_DIR PROJECT_DIR, or DIR with --demo")
@@ -40,6 +40,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weather-file", default=None, help="local meteostat-format hourly CSV")
     p.add_argument("--max-image-size", type=int, default=FeatureOptions.max_image_size,
                    help="registration: longest side for SIFT (default %(default)s)")
+    p.add_argument("--extractor", choices=EXTRACTORS, default=FeatureOptions.extractor,
+                   help="registration: whose SIFT, COLMAP's (default) or OpenCV's (faster, somewhat less "
+                        "precise)")
     add_rerun_arguments(p)
     p.add_argument("--no-splat", action="store_true", help="skip time splatting")
     p.add_argument("--splat-iterations", type=positive_int, default=SplatStep.iterations,
@@ -75,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
               "--no-splat skips it without this note", file=sys.stderr)
         args.no_splat = True
     cluster = cluster_from_args(args)
-    reg = RegistrationOptions(features=FeatureOptions(max_image_size=args.max_image_size), distributed=cluster,
+    reg = RegistrationOptions(features=FeatureOptions(max_image_size=args.max_image_size, extractor=args.extractor),
+                              distributed=cluster,
                               **rerun_options(args))
     pipe = Pipeline(
         stitcher=Stitcher(distributed=cluster),

@@ -2,7 +2,8 @@
 
 Modules, in the order the step runs them (``step.register`` wires them together):
 
-``features``      SIFT extraction and imported-pairs matching with two-view verification (pycolmap)
+``features``      SIFT extraction (OpenCV's or COLMAP's) and imported-pairs matching with two-view verification
+                  (pycolmap)
 ``database``      the one reader of ``PROJECT/colmap.db``: images, keypoints, verified geometries, inliers
 ``pairs``         session-aware pair selection, linear in the number of photos (a pure function of the catalog)
 ``graph``         the alignment graph: homography edges, reference by closeness, shortest-path tree, chaining
@@ -20,7 +21,7 @@ Examples
 """
 
 from .bundle import RotationRefineOptions, RotationRefineReport, refine_rotations
-from .features import FeatureOptions, MatchOptions
+from .features import EXTRACTORS, FeatureOptions, MatchOptions
 from .graph import AlignmentGraph, GraphOptions, TreeResult
 from .graph_arrays import ForceLayout, GraphArrays, cached_layout, graph_from_tables, load_graph
 from .pairs import PairOptions, pairs_for_sessions
@@ -29,8 +30,9 @@ from .step import RegistrationOptions, RegistrationResult, register
 from .strategies import STRATEGIES
 
 __all__ = [
-    "REFINE_MODELS", "STRATEGIES", "AlignmentGraph", "FeatureOptions", "ForceLayout", "GraphArrays", "GraphOptions",
-    "MatchOptions", "PairOptions", "RefineOptions", "RefineReport", "RegistrationOptions", "RegistrationResult",
+    "EXTRACTORS", "REFINE_MODELS", "STRATEGIES", "AlignmentGraph", "FeatureOptions", "ForceLayout", "GraphArrays",
+    "GraphOptions", "MatchOptions", "PairOptions", "RefineOptions", "RefineReport", "RegistrationOptions",
+    "RegistrationResult",
     "RotationRefineOptions", "RotationRefineReport", "TreeResult", "cached_layout", "graph_from_tables",
     "load_graph", "pairs_for_sessions", "refine_homographies", "refine_rotations", "register",
 ]

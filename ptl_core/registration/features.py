@@ -34,7 +34,7 @@ import shutil
 import sqlite3
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +54,8 @@ UPRIGHT_SUFFIX = ".upright.jpg"
 SMALL_SUFFIX = ".small.jpg"
 LARGE_PHOTO_PIXELS = 30_000_000  # above this, SIFT reads a downscaled copy (see the module docstring)
 NAMING = "image_id"  # what ptl_meta records: names are <image_id>.<ext>
+EXTRACTORS = ("colmap", "opencv")
+EXTRACTOR_LABELS = {"opencv": "OpenCV", "colmap": "COLMAP"}
 
 
 @dataclass
@@ -67,9 +69,18 @@ class FeatureOptions:
     max_features : int
         Most SIFT keypoints kept per image.
     first_octave : int
-        SIFT's first octave; COLMAP's default -1 upsamples once. 0 is about 3x faster with half the keypoints.
+        SIFT's first octave; -1 (COLMAP's default) upsamples once. 0 is about 3x faster with half the keypoints
+        and, measured, too imprecise for 2 px (COLMAP's extractor only: OpenCV's always upsamples).
     peak_threshold : float
         SIFT's contrast threshold of a keypoint (COLMAP's default 0.02 / 3); lower keeps fainter ones.
+    extractor : str
+        Whose SIFT: ``"colmap"`` (COLMAP's own, the default) or ``"opencv"`` (``cv2.SIFT`` with its precise
+        upscaling, one image a thread). Measured on 2 cores (``benchmarks/extractor.py``): OpenCV's extracts
+        in 0.28-0.31x the time and its matching takes 0.70-0.73x (fewer keypoints); on the synthetic street it
+        is about as accurate (every session within 2 px at 281 and 998 photos), on the real Adobe panoramas
+        mixed (yard 2.37 against 1.68 px), so COLMAP's stays the default. The two describe keypoints
+        differently, so a database keeps the extractor it was started with (recorded in its ``ptl_meta``); a
+        database of an earlier version, which has no record, holds COLMAP's.
     camera_model : str
         COLMAP camera model given to each image (only used by COLMAP's own E/F checks).
     num_threads : int
@@ -82,6 +93,7 @@ class FeatureOptions:
     max_features: int = 4096
     first_octave: int = -1
     peak_threshold: float = 0.02 / 3
+    extractor: str = "colmap"
     camera_model: str = "SIMPLE_RADIAL"
     num_threads: int = -1
     upright_quality: int = 95
@@ -94,6 +106,9 @@ class FeatureOptions:
         require(self.max_image_size > 0, self, "max_image_size", "a positive number of pixels")
         require(self.max_features > 0, self, "max_features", "a positive count")
         require(self.peak_threshold > 0, self, "peak_threshold", "a positive contrast")
+        require(self.extractor in EXTRACTORS, self, "extractor", f"one of {', '.join(EXTRACTORS)}")
+        require(self.extractor == "colmap" or self.first_octave == -1, self, "first_octave",
+                "-1 with OpenCV's SIFT (it always upsamples); use extractor='colmap' for other octaves")
         require(1 <= self.upright_quality <= 100, self, "upright_quality", "a JPEG quality 1..100")
 
 
@@ -148,6 +163,8 @@ class ExtractionReport:
     skipped: dict[int, str] = field(default_factory=dict)
     converted: int = 0
     renamed: int = 0  # images of an earlier version's database renamed to today's names
+    extractor: str = ""  # whose SIFT described the images extracted now
+    extractor_kept: str | None = None  # the database's extractor, used instead of the one asked for
     seconds: float = 0.0
 
 
@@ -342,6 +359,128 @@ def colmap_extract(db_path: str | os.PathLike, image_dir: str | os.PathLike, nam
                               extraction_options=extraction, device=pycolmap.Device.cpu)
 
 
+def _sift_of_file(path: Path, options: FeatureOptions) -> tuple[np.ndarray, np.ndarray] | None:
+    """OpenCV SIFT of one image file in COLMAP's form: (n, 6) keypoints and (n, 128) uint8 descriptors.
+
+    Keypoints are in COLMAP's pixel convention (top-left pixel corner at (0, 0)) and in the file's pixels, also
+    when detection ran on a copy scaled to ``max_image_size`` (as COLMAP's extractor does). Descriptors are
+    RootSIFT scaled to bytes as COLMAP stores its own (its default L1-root normalisation). None when the file
+    cannot be decoded.
+    """
+    import cv2
+
+    # the file's pixels as stored: COLMAP ignores EXIF orientation too (rotated photos get upright copies)
+    gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
+    if gray is None:
+        return None
+    h, w = gray.shape
+    scale = min(1.0, options.max_image_size / max(h, w))
+    if scale < 1.0:
+        gray = cv2.resize(gray, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
+    sx, sy = w / gray.shape[1], h / gray.shape[0]
+    # OpenCV divides the contrast threshold by the 3 layers an octave; COLMAP's peak threshold is already divided
+    sift = cv2.SIFT_create(nfeatures=options.max_features, contrastThreshold=3 * options.peak_threshold,
+                           enable_precise_upscale=True)
+    points, desc = sift.detectAndCompute(gray, None)
+    n = len(points)
+    if n == 0 or desc is None:
+        return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
+    xy = np.array([p.pt for p in points], np.float64) + 0.5  # OpenCV's centre convention to COLMAP's corner
+    size = np.array([p.size for p in points], np.float64) / 2  # OpenCV's size is a diameter
+    angle = -np.deg2rad([p.angle for p in points])  # OpenCV's angle turns the other way (y down)
+    kp = np.empty((n, 6), np.float32)
+    kp[:, 0], kp[:, 1] = xy[:, 0] * sx, xy[:, 1] * sy
+    kp[:, 2], kp[:, 3] = size * np.cos(angle) * sx, -size * np.sin(angle) * sx
+    kp[:, 4], kp[:, 5] = size * np.sin(angle) * sy, size * np.cos(angle) * sy
+    desc = desc.astype(np.float32)
+    desc = np.sqrt(desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12))
+    return kp, np.minimum(np.round(512 * desc), 255).astype(np.uint8)
+
+
+def opencv_extract(db_path: str | os.PathLike, image_dir: str | os.PathLike, names: Sequence[str],
+                   options: FeatureOptions, num_threads: int | None = None) -> None:
+    """OpenCV's SIFT of ``names`` (in ``image_dir``) into the database ``db_path``, one camera each.
+
+    The images, cameras (from EXIF, as COLMAP's extractor makes them), rigs and frames come from COLMAP's own
+    image reader (``pycolmap.import_images``); the keypoints and descriptors from ``cv2.SIFT``, one image per
+    thread (OpenCV releases the GIL). A file COLMAP cannot read is left out of the database, as COLMAP's
+    extraction does; one OpenCV cannot decode is stored without features (named in the log). ``num_threads``
+    overrides ``options.num_threads`` (-1: all cores).
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    import cv2
+
+    pycolmap = load_pycolmap()
+    if not Path(db_path).exists():
+        pycolmap.Database.open(str(db_path)).close()  # import_images wants the file to exist
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = options.camera_model
+    pycolmap.import_images(str(db_path), str(image_dir), pycolmap.CameraMode.PER_IMAGE, list(names), reader)
+    wanted = set(names)
+    with pycolmap.Database.open(str(db_path)) as db:
+        todo = [(im.name, im.image_id) for im in db.read_all_images()
+                if im.name in wanted and not db.exists_keypoints(im.image_id)]
+    threads = options.num_threads if num_threads is None else num_threads
+    if threads is None or threads <= 0:
+        threads = os.cpu_count() or 1
+    image_dir = Path(image_dir)
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # one image a thread: OpenCV's own threads inside each would oversubscribe the cores
+    try:
+        with ThreadPoolExecutor(max(1, threads)) as pool, pycolmap.Database.open(str(db_path)) as db:
+            features = pool.map(lambda item: _sift_of_file(image_dir / item[0], options), todo)
+            for (name, cid), result in zip(todo, features, strict=True):
+                if result is None:  # COLMAP's reader took it: keep it, featureless (it will match nothing)
+                    log.warning("%s: OpenCV could not decode the image; stored without features", image_dir / name)
+                    result = np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
+                kp, desc = result
+                db.write_keypoints(cid, kp)
+                db.write_descriptors(cid, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, desc))
+    finally:
+        cv2.setNumThreads(before)
+
+
+def database_extractor(db_path: str | os.PathLike) -> str | None:
+    """Whose SIFT the database's features are (``ptl_meta``'s ``extractor``): ``"colmap"`` for a database with
+    features but no record (an earlier version's), None for one without features."""
+    if not Path(db_path).exists():
+        return None
+    con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=5)
+    try:
+        try:
+            row = con.execute("SELECT value FROM ptl_meta WHERE key = 'extractor'").fetchone()
+        except sqlite3.OperationalError:
+            row = None
+        if row:
+            return row[0]
+        try:
+            has = con.execute("SELECT 1 FROM keypoints WHERE rows > 0 LIMIT 1").fetchone()
+        except sqlite3.OperationalError:  # no tables yet
+            has = None
+        return "colmap" if has else None
+    finally:
+        con.close()
+
+
+def _record_extractor(db_path: Path, extractor: str) -> None:
+    con = sqlite3.connect(str(db_path), timeout=5)
+    try:
+        with con:
+            con.execute("CREATE TABLE IF NOT EXISTS ptl_meta (key TEXT PRIMARY KEY NOT NULL, value TEXT)")
+            con.execute("INSERT OR REPLACE INTO ptl_meta (key, value) VALUES ('extractor', ?)", (extractor,))
+    finally:
+        con.close()
+
+
+def sift_extract(db_path: str | os.PathLike, image_dir: str | os.PathLike, names: Sequence[str],
+                 options: FeatureOptions, num_threads: int | None = None) -> None:
+    """SIFT of ``names`` into ``db_path`` by ``options.extractor`` (:func:`opencv_extract` or
+    :func:`colmap_extract`)."""
+    extract = opencv_extract if options.extractor == "opencv" else colmap_extract
+    extract(db_path, image_dir, names, options, num_threads=num_threads)
+
+
 def colmap_match(db_path: str | os.PathLike, pairs_txt: str | os.PathLike, options: MatchOptions,
                  num_threads: int | None = None) -> None:
     """COLMAP's matching and two-view verification of the pairs listed in ``pairs_txt`` (``name1 name2`` lines)."""
@@ -366,13 +505,19 @@ def extract_features(project: Project, catalog: pd.DataFrame, options: FeatureOp
 
     Images missing from disk (deleted since ingest, even when their features are in the database) or that
     cannot be decoded are skipped and reported (``report.skipped``), never fatal. ``extractor(db, image_dir,
-    names, options)`` does the extraction itself (default :func:`colmap_extract` in this process; a cluster's
+    names, options)`` does the extraction itself (default :func:`sift_extract` in this process; a cluster's
     in :mod:`ptl_core.distributed`). Returns an :class:`ExtractionReport`.
     """
     options = options or FeatureOptions()
     t0 = time.perf_counter()
     report = ExtractionReport()
     fresh = not project.colmap_db.exists()
+    existing = database_extractor(project.colmap_db)
+    if existing is not None and existing != options.extractor:
+        # descriptors of two extractors do not match each other: new photos are described as the old ones
+        report.extractor_kept = existing
+        options = replace(options, extractor=existing)
+    report.extractor = options.extractor
     report.renamed = migrate_database_names(project, catalog)
     names = colmap_names(catalog)
     present = database_images(project.colmap_db)
@@ -413,11 +558,17 @@ def extract_features(project: Project, catalog: pd.DataFrame, options: FeatureOp
         batch.append(name)
 
     if batch:
+        if report.extractor_kept:
+            log.warning("%s holds %s's SIFT features: the %d new images are extracted with it too, so that they "
+                        "match (move the database aside to extract everything again)", project.colmap_db,
+                        EXTRACTOR_LABELS[report.extractor_kept], len(batch))
         project.root.mkdir(parents=True, exist_ok=True)
         with disk_full_as_error(project.colmap_db):
             at(f"register: COLMAP SIFT extraction of {len(batch)} images ({batch[0]} = {catalog_image[batch[0]]!r}"
                f"{', ...' if len(batch) > 1 else ''}) into {project.colmap_db}",
-               extractor or colmap_extract, project.colmap_db, links, batch, options)
+               extractor or sift_extract, project.colmap_db, links, batch, options)
+        if existing is None:
+            _record_extractor(project.colmap_db, options.extractor)
     now = database_images(project.colmap_db)
     for name in batch:
         if name in now:

@@ -64,7 +64,14 @@ from .database import (
     set_aside_corrupt_database,
     tried_pairs,
 )
-from .features import FeatureOptions, MatchOptions, colmap_names, extract_features, match_pairs
+from .features import (
+    EXTRACTOR_LABELS,
+    FeatureOptions,
+    MatchOptions,
+    colmap_names,
+    extract_features,
+    match_pairs,
+)
 from .graph import (
     AlignmentGraph,
     GraphOptions,
@@ -367,6 +374,11 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
     if ext.renamed:
         problems.append(f"{project.colmap_db.name} came from an earlier version: {ext.renamed} images renamed to "
                         "image-id names in place; features and matches kept, nothing extracted again")
+    if ext.extractor_kept and ext.extracted:
+        problems.append(f"{project.colmap_db.name} holds {EXTRACTOR_LABELS[ext.extractor_kept]}'s SIFT features: the "
+                        f"{len(ext.extracted)} new images were extracted with it too, so that they match the "
+                        f"earlier ones (move {project.colmap_db.name} aside to extract everything with "
+                        f"{EXTRACTOR_LABELS[options.features.extractor]}'s)")
     for image_id, why in ext.skipped.items():
         notes[image_id] = why
         problems.append(why)
