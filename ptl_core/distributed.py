@@ -216,6 +216,15 @@ class Pool:
         if not names:
             return
         _ensure_schema(db_path)
+        from .registration.database import database_images
+        from .registration.features import sift_extract
+
+        cut_short = set(names) & set(database_images(db_path))  # rows of a run cut short, without keypoints
+        if cut_short:  # extracted here: a task's rows would collide with those image rows
+            sift_extract(db_path, image_dir, sorted(cut_short), options)
+            names = [n for n in names if n not in cut_short]
+            if not names:
+                return
         base = _max_id(db_path)
         k = _chunk_size(len(names), self.spec.images_per_task, self.n_workers)
         chunks = [names[i:i + k] for i in range(0, len(names), k)]

@@ -157,6 +157,19 @@ def database_images(db_path: str | os.PathLike) -> dict[str, int]:
         raise DatabaseError(f"{db_path}: cannot read the COLMAP database ({exc})") from exc
 
 
+def images_with_features(db_path: str | os.PathLike) -> set[str]:
+    """Names of the images that have their keypoints stored (an image row alone is an extraction cut short)."""
+    if not Path(db_path).exists():
+        return set()
+    con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=5)
+    try:
+        return {name for (name,) in con.execute("SELECT name FROM images JOIN keypoints USING (image_id)")}
+    except sqlite3.OperationalError:  # no tables yet
+        return set()
+    finally:
+        con.close()
+
+
 def keypoint_counts(db_path: str | os.PathLike) -> dict[str, int]:
     """Number of SIFT keypoints stored per image name."""
     pycolmap = load_pycolmap()

@@ -45,7 +45,7 @@ from ..crashinfo import at
 from ..images import HEIF_SUFFIXES, ImageReadError, read_image
 from ..options import require
 from ..project import Project, atomic_path, atomic_write_text, disk_full_as_error
-from .database import database_images, load_pycolmap, tried_pairs
+from .database import database_images, images_with_features, load_pycolmap, tried_pairs
 from .pairs import matching_order
 
 log = logging.getLogger(__name__)
@@ -520,7 +520,8 @@ def extract_features(project: Project, catalog: pd.DataFrame, options: FeatureOp
     report.extractor = options.extractor
     report.renamed = migrate_database_names(project, catalog)
     names = colmap_names(catalog)
-    present = database_images(project.colmap_db)
+    # an image row without keypoints is an extraction cut short (OpenCV's writes the rows first): done again
+    present = images_with_features(project.colmap_db)
     links = project.colmap_images_dir
     batch: list[str] = []
     large: dict[str, tuple[int, int]] = {}
@@ -564,8 +565,9 @@ def extract_features(project: Project, catalog: pd.DataFrame, options: FeatureOp
                         EXTRACTOR_LABELS[report.extractor_kept], len(batch))
         project.root.mkdir(parents=True, exist_ok=True)
         with disk_full_as_error(project.colmap_db):
-            at(f"register: COLMAP SIFT extraction of {len(batch)} images ({batch[0]} = {catalog_image[batch[0]]!r}"
-               f"{', ...' if len(batch) > 1 else ''}) into {project.colmap_db}",
+            at(f"register: {EXTRACTOR_LABELS[options.extractor]} SIFT extraction of {len(batch)} images "
+               f"({batch[0]} = {catalog_image[batch[0]]!r}{', ...' if len(batch) > 1 else ''}) into "
+               f"{project.colmap_db}",
                extractor or sift_extract, project.colmap_db, links, batch, options)
         if existing is None:
             _record_extractor(project.colmap_db, options.extractor)

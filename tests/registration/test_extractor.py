@@ -166,3 +166,37 @@ def test_a_cluster_task_extracts_with_opencv_into_its_own_id_range(photo, tmp_pa
     task_kp = np.frombuffer(kdata[0][kcols.index("data")], np.float32).reshape(-1, 6)
     opencv_extract(tmp_path / "one.db", photo, ["a.jpg"], opt)
     assert np.array_equal(task_kp, _keypoints(tmp_path / "one.db", "a.jpg"))  # the same as in one process
+
+
+def test_an_extraction_cut_short_is_done_again(tiny_synth, tmp_path):
+    """OpenCV's path writes the image rows before the keypoints: rows without keypoints are extracted again."""
+    from ptl_core.registration.database import keypoint_counts
+    from ptl_core.registration.features import colmap_names
+
+    cv = FeatureOptions(max_image_size=320, max_features=1500, extractor="opencv")
+    project, cat = _project(tiny_synth, tmp_path / "cut")
+    extract_features(project, cat.iloc[:2], cv)
+    names = colmap_names(cat)
+    cut = [names[i] for i in cat["image_id"].iloc[2:4]]
+    for name, image in zip(cut, cat["image"].iloc[2:4], strict=True):
+        (project.colmap_images_dir / name).symlink_to(project.image_path(image).resolve())
+    pycolmap.import_images(str(project.colmap_db), str(project.colmap_images_dir), pycolmap.CameraMode.PER_IMAGE,
+                           cut)  # the rows a killed run left, without keypoints
+    assert all(keypoint_counts(project.colmap_db)[n] == 0 for n in cut)
+    report = extract_features(project, cat, cv)
+    assert sorted(report.extracted) == sorted(int(i) for i in cat["image_id"].iloc[2:])
+    counts = keypoint_counts(project.colmap_db)
+    assert all(counts[n] > 100 for n in names), counts
+
+
+def test_a_cluster_run_extracts_the_rows_cut_short_on_the_driver(photo, tmp_path):
+    """Image rows without keypoints would collide with a task's rows: the driver extracts those itself."""
+    from ptl_core.distributed import Pool
+
+    cv = FeatureOptions(max_image_size=320, max_features=1500, extractor="opencv")
+    db = tmp_path / "cut.db"
+    pycolmap.Database.open(str(db)).close()
+    pycolmap.import_images(str(db), str(photo), pycolmap.CameraMode.PER_IMAGE, ["a.jpg"])
+    pool = object.__new__(Pool)  # no tasks are sent, so no client is needed
+    pool.extract(db, photo, ["a.jpg"], cv)
+    assert len(_keypoints(db, "a.jpg")) > 100
