@@ -41,9 +41,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-features", type=int, default=FeatureOptions.max_features,
                         help="SIFT features per image (default %(default)s)")
     parser.add_argument("--extractor", choices=EXTRACTORS, default=FeatureOptions.extractor,
-                        help="whose SIFT: COLMAP's (default) or OpenCV's (extraction about 3.6x faster, "
-                             "matching 0.7x the time, somewhat less precise); a database keeps the one it was "
-                             "started with")
+                        help="whose SIFT: COLMAP's (default) or OpenCV's (extraction about 3x faster, "
+                             "matching about 0.7x the time; mixed accuracy on real photos); a database keeps the "
+                             "one it was started with")
     parser.add_argument("--exhaustive", action="store_true", help="match all pairs (small sets only)")
     parser.add_argument("--epipolar-check", action="store_true",
                         help="verify pairs with COLMAP's full classification (E, F and H; slower): pairs with "

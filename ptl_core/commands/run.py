@@ -41,8 +41,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-image-size", type=int, default=FeatureOptions.max_image_size,
                    help="registration: longest side for SIFT (default %(default)s)")
     p.add_argument("--extractor", choices=EXTRACTORS, default=FeatureOptions.extractor,
-                   help="registration: whose SIFT, COLMAP's (default) or OpenCV's (faster, somewhat less "
-                        "precise)")
+                   help="registration: whose SIFT, COLMAP's (default) or OpenCV's (about 3x faster "
+                        "extraction; mixed accuracy on real photos)")
     add_rerun_arguments(p)
     p.add_argument("--no-splat", action="store_true", help="skip time splatting")
     p.add_argument("--splat-iterations", type=positive_int, default=SplatStep.iterations,
@@ -78,9 +78,8 @@ def run(args: argparse.Namespace) -> int:
               "--no-splat skips it without this note", file=sys.stderr)
         args.no_splat = True
     cluster = cluster_from_args(args)
-    reg = RegistrationOptions(features=FeatureOptions(max_image_size=args.max_image_size, extractor=args.extractor),
-                              distributed=cluster,
-                              **rerun_options(args))
+    features = FeatureOptions(max_image_size=args.max_image_size, extractor=args.extractor)
+    reg = RegistrationOptions(features=features, distributed=cluster, **rerun_options(args))
     pipe = Pipeline(
         stitcher=Stitcher(distributed=cluster),
         ingest=IngestOptions(session_gap=args.session_gap, tz=args.tz),
