@@ -46,6 +46,13 @@ def write_results(path: Path, result: dict, merge: bool = False) -> Path:
     return Path(path)
 
 
+def write_sized_entry(path: Path, result: dict, key: str, size: int, value: dict) -> Path:
+    """Write ``result`` with ``result[key]`` the file's entries per size plus ``value`` under ``str(size)``
+    (so runs at other sizes are kept), merged into the file's other top-level keys."""
+    result[key] = {**read_results(path).get(key, {}), str(size): value}
+    return write_results(path, result, merge=True)
+
+
 def _plain(value):
     """numpy scalars and arrays as plain JSON values, anything else (timestamps, paths) as text."""
     tolist = getattr(value, "tolist", None)

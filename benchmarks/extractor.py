@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import RESULTS_DIR, machine_info, read_results, write_results
+from _common import RESULTS_DIR, machine_info, write_results, write_sized_entry
 
 RESULTS = RESULTS_DIR / "extractor.json"
 EXTRACTOR_NAMES = ("colmap", "opencv")
@@ -93,20 +93,13 @@ def run_synthetic(work: Path, sessions: int, extractors: tuple[str, ...] = EXTRA
 
 
 def run_fewer_pairs(work: Path, sessions: int, windows: tuple[int, int, int] = (10, 2, 10)) -> dict:
-    from scale import accuracy, unregistered_copy
+    from scale import accuracy, unmatched_copy
 
     from ptl_core.registration import FeatureOptions, PairOptions, RegistrationOptions, register
 
     src, dst = work / "opencv", work / "opencv_fewer_pairs"
     shutil.rmtree(dst, ignore_errors=True)
-    unregistered_copy(src, dst)
-    con = sqlite3.connect(dst / "colmap.db")
-    try:  # closed before COLMAP opens the file
-        for table in ("matches", "two_view_geometries"):
-            con.execute(f"DELETE FROM {table}")
-        con.commit()
-    finally:
-        con.close()
+    unmatched_copy(src, dst)
     pairs = PairOptions(session_window=windows[0], secondary_window=windows[1], global_primaries=windows[2])
     t = time.perf_counter()
     res = register(dst, RegistrationOptions(features=FeatureOptions(extractor="opencv"), pairs=pairs))
@@ -125,16 +118,7 @@ def run_fewer_pairs(work: Path, sessions: int, windows: tuple[int, int, int] = (
 def run_adobe() -> dict:
     import registration as R
 
-    out = {}
-    for extractor in EXTRACTOR_NAMES:
-        log = {"stage_runs": []}
-        res = R.run_adobe(1024, 4096, "carmel,fishbowl,goldengate,halfdome,hotel,office,yard".split(","), log,
-                          extractor=extractor)
-        res["extract_s"] = round(sum(r.get("extract", 0.0) for r in log["stage_runs"]), 2)
-        res["match_s"] = round(sum(r.get("match", 0.0) for r in log["stage_runs"]), 2)
-        out[extractor] = res
-        print(f"adobe {extractor}: extract {res['extract_s']} s, match {res['match_s']} s", flush=True)
-    return out
+    return R.adobe_by_setting({extractor: {"extractor": extractor} for extractor in EXTRACTOR_NAMES})
 
 
 def main() -> None:
@@ -147,15 +131,12 @@ def main() -> None:
     args.work.mkdir(parents=True, exist_ok=True)
     result = {"machine": machine_info()}
     parts = args.parts.split(",")
+    work = args.work / str(args.sessions)
     if "synthetic" in parts:  # one entry per number of sessions
-        result["synthetic"] = {**read_results(RESULTS).get("synthetic", {}),
-                               str(args.sessions): run_synthetic(args.work / str(args.sessions), args.sessions,
-                                                                 tuple(args.extractors.split(",")))}
-        write_results(RESULTS, result, merge=True)
+        write_sized_entry(RESULTS, result, "synthetic", args.sessions,
+                          run_synthetic(work, args.sessions, tuple(args.extractors.split(","))))
     if "pairs" in parts:
-        result["fewer_pairs"] = {**read_results(RESULTS).get("fewer_pairs", {}),
-                                 str(args.sessions): run_fewer_pairs(args.work / str(args.sessions), args.sessions)}
-        write_results(RESULTS, result, merge=True)
+        write_sized_entry(RESULTS, result, "fewer_pairs", args.sessions, run_fewer_pairs(work, args.sessions))
     if "adobe" in parts:
         result["adobe"] = run_adobe()
         write_results(RESULTS, result, merge=True)

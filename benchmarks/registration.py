@@ -229,6 +229,23 @@ def run_adobe(max_image_size: int, max_features: int, sets: list[str], log: dict
     return out
 
 
+ADOBE_SETS = ("carmel", "fishbowl", "goldengate", "halfdome", "hotel", "office", "yard")
+
+
+def adobe_by_setting(settings: dict[str, dict]) -> dict:
+    """:func:`run_adobe` on every set (1024 px, 4096 features) once per named setting (its keyword arguments),
+    with the extraction and matching seconds summed over the sets."""
+    out = {}
+    for name, kwargs in settings.items():
+        log = {"stage_runs": []}
+        res = run_adobe(1024, 4096, list(ADOBE_SETS), log, **kwargs)
+        for stage in ("extract", "match"):
+            res[f"{stage}_s"] = round(sum(r.get(stage, 0.0) for r in log["stage_runs"]), 2)
+        out[name] = res
+        print(f"adobe {name}: extract {res['extract_s']} s, match {res['match_s']} s", flush=True)
+    return out
+
+
 # -- cost ----------------------------------------------------------------------------------------------
 def pair_growth() -> dict:
     rng = np.random.default_rng(0)

@@ -809,6 +809,21 @@ def unregistered_copy(src: Path, dst: Path, *also: str) -> None:
         "pairs.json", "refined.json", "layout.parquet", *also))
 
 
+def unmatched_copy(src: Path, dst: Path) -> None:
+    """:func:`unregistered_copy` with every match and two-view geometry deleted too (the features kept), so
+    that ``register`` there matches every pair again."""
+    import sqlite3
+
+    unregistered_copy(src, dst)
+    con = sqlite3.connect(dst / "colmap.db")
+    try:  # closed before COLMAP opens the file: two connections of one process must not overlap
+        for table in ("matches", "two_view_geometries"):
+            con.execute(f"DELETE FROM {table}")
+        con.commit()
+    finally:
+        con.close()
+
+
 def pair_sweep(n: int, work: Path, settings: list[tuple[int, int, int]]) -> dict:
     """Fewer pairs against accuracy, on the size-``n`` project of a finished run (its matches in ``colmap.db``).
 

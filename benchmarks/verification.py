@@ -25,7 +25,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from _common import RESULTS_DIR, machine_info, read_results, write_results
+from _common import RESULTS_DIR, machine_info, write_results, write_sized_entry
 
 RESULTS = RESULTS_DIR / "verification.json"
 
@@ -43,7 +43,7 @@ def configs(db: Path) -> dict:
 
 
 def run_synthetic(work: Path, sessions: int) -> dict:
-    from scale import accuracy, unregistered_copy
+    from scale import accuracy, unmatched_copy
 
     from ptl_core.registration import MatchOptions, RegistrationOptions, register
 
@@ -61,14 +61,7 @@ def run_synthetic(work: Path, sessions: int) -> dict:
     for homography_only in (False, True):
         dst = work / f"homography_only_{homography_only}"
         shutil.rmtree(dst, ignore_errors=True)
-        unregistered_copy(base, dst)  # without the record of the pairs tried, which a re-run would not match again
-        con = sqlite3.connect(dst / "colmap.db")
-        try:  # closed before COLMAP opens the file: two connections of one process must not overlap
-            for table in ("matches", "two_view_geometries"):
-                con.execute(f"DELETE FROM {table}")
-            con.commit()
-        finally:
-            con.close()
+        unmatched_copy(base, dst)  # nor the record of the pairs tried, which a re-run would not match again
         res = register(dst, RegistrationOptions(matching=MatchOptions(homography_only=homography_only)))
         row = {"match_s": round(res.timings["match"], 1),
                "pairs": sum(1 for line in (dst / "pairs.txt").read_text().splitlines() if line.strip()),
@@ -88,14 +81,8 @@ def run_adobe() -> dict:
 
     from ptl_core.registration import MatchOptions
 
-    out = {}
-    for homography_only in (False, True):
-        log = {"stage_runs": []}
-        res = R.run_adobe(1024, 4096, "carmel,fishbowl,goldengate,halfdome,hotel,office,yard".split(","), log,
-                          matching=MatchOptions(homography_only=homography_only))
-        res["match_s"] = round(sum(r.get("match", 0.0) for r in log["stage_runs"]), 2)
-        out[f"homography_only={homography_only}"] = res
-    return out
+    return R.adobe_by_setting({f"homography_only={h}": {"matching": MatchOptions(homography_only=h)}
+                               for h in (False, True)})
 
 
 def main() -> None:
@@ -108,9 +95,8 @@ def main() -> None:
     result = {"machine": machine_info()}
     parts = args.parts.split(",")
     if "synthetic" in parts:  # one entry per number of sessions
-        result["synthetic"] = {**read_results(RESULTS).get("synthetic", {}),
-                               str(args.sessions): run_synthetic(args.work / str(args.sessions), args.sessions)}
-        write_results(RESULTS, result, merge=True)
+        write_sized_entry(RESULTS, result, "synthetic", args.sessions,
+                          run_synthetic(args.work / str(args.sessions), args.sessions))
     if "adobe" in parts:
         result["adobe"] = run_adobe()
         write_results(RESULTS, result, merge=True)
