@@ -57,6 +57,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "rotations unless they do not fit, then the better of the two")
     parser.add_argument("--out", metavar="FILE", default=None,
                         help="output table (.parquet or .csv; default PROJECT/registration.parquet)")
+    add_pair_arguments(parser)
+    parser.add_argument("--primary-by-centrality", action="store_true",
+                        help="pick each session's primary as its most central image (unlabelled folders)")
+    add_cluster_arguments(parser)
+
+
+def add_pair_arguments(parser: argparse.ArgumentParser) -> None:
+    """The pair selection's windows (`ptl register` and `ptl run` share them)."""
     parser.add_argument("--session-window", type=int, default=PairOptions.session_window,
                         help="primaries matched with the primaries of this many sessions before/after "
                              "(default %(default)s)")
@@ -65,9 +73,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "(default %(default)s)")
     parser.add_argument("--global-primaries", type=int, default=PairOptions.global_primaries,
                         help="primaries spread over time that are matched with every primary (default %(default)s)")
-    parser.add_argument("--primary-by-centrality", action="store_true",
-                        help="pick each session's primary as its most central image (unlabelled folders)")
-    add_cluster_arguments(parser)
+
+
+def pair_options(args: argparse.Namespace, exhaustive: bool = False) -> PairOptions:
+    """The PairOptions the pair flags ask for."""
+    return PairOptions(session_window=args.session_window, secondary_window=args.secondary_window,
+                       global_primaries=args.global_primaries, exhaustive=exhaustive)
 
 
 def add_rerun_arguments(parser: argparse.ArgumentParser) -> None:
@@ -93,8 +104,7 @@ def options_from_args(args: argparse.Namespace) -> RegistrationOptions:
         features=FeatureOptions(max_image_size=args.max_image_size, max_features=args.max_features,
                                 extractor=args.extractor),
         matching=MatchOptions(homography_only=not args.epipolar_check),
-        pairs=PairOptions(session_window=args.session_window, secondary_window=args.secondary_window,
-                          global_primaries=args.global_primaries, exhaustive=args.exhaustive),
+        pairs=pair_options(args, exhaustive=args.exhaustive),
         graph=GraphOptions(reference=args.reference),
         refine=RefineOptions(enabled=not args.no_refine, model=args.refine_model),
         strategy=args.strategy,

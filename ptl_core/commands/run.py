@@ -27,7 +27,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     from ..catalog import IngestOptions
     from ..pipeline import SplatStep
     from ..registration import EXTRACTORS, FeatureOptions
-    from .register import add_rerun_arguments
+    from .register import add_pair_arguments, add_rerun_arguments
 
     p.add_argument("paths", nargs="*", metavar="PATH", help="IMAGES_DIR PROJECT_DIR, or DIR with --demo")
     p.add_argument("--demo", action="store_true", help="generate and use the synthetic demo data")
@@ -43,6 +43,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--extractor", choices=EXTRACTORS, default=FeatureOptions.extractor,
                    help="registration: whose SIFT, COLMAP's (default) or OpenCV's (about 3x faster "
                         "extraction; mixed accuracy on real photos)")
+    add_pair_arguments(p)
     add_rerun_arguments(p)
     p.add_argument("--no-splat", action="store_true", help="skip time splatting")
     p.add_argument("--splat-iterations", type=positive_int, default=SplatStep.iterations,
@@ -65,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     from ..registration import FeatureOptions, RegistrationOptions
     from ..stitch import Stitcher
     from .notebooks import QUICKSTART, notebooks_dir
-    from .register import rerun_options
+    from .register import pair_options, rerun_options
 
     # what the end of the run needs is checked before minutes of work, not after
     if args.lab:
@@ -79,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
         args.no_splat = True
     cluster = cluster_from_args(args)
     features = FeatureOptions(max_image_size=args.max_image_size, extractor=args.extractor)
-    reg = RegistrationOptions(features=features, distributed=cluster, **rerun_options(args))
+    reg = RegistrationOptions(features=features, pairs=pair_options(args), distributed=cluster,
+                              **rerun_options(args))
     pipe = Pipeline(
         stitcher=Stitcher(distributed=cluster),
         ingest=IngestOptions(session_gap=args.session_gap, tz=args.tz),
