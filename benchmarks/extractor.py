@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import shutil
 import sqlite3
-import subprocess
 import time
 from pathlib import Path
 
@@ -53,17 +52,11 @@ def verified_pairs(db: Path) -> int:
 
 
 def run_synthetic(work: Path, sessions: int, extractors: tuple[str, ...] = EXTRACTOR_NAMES) -> dict:
-    from scale import accuracy
+    from scale import accuracy, synth_and_ingest
 
     from ptl_core.registration import FeatureOptions, RegistrationOptions, register
 
-    photos = work / "photos"
-    subprocess.run(["ptl", "synth", photos, "--preset", "scale", "--sessions", str(sessions), "--workers", "2",
-                    "--quiet"], check=True)
-    base = work / "base"
-    if not (base / "catalog.parquet").exists():
-        shutil.rmtree(base, ignore_errors=True)
-        subprocess.run(["ptl", "ingest", photos / "images", base, "--quiet"], check=True)
+    photos, base = synth_and_ingest(work, sessions)
     out = {"sessions": sessions}
     for extractor in extractors:
         dst = work / extractor
@@ -137,10 +130,8 @@ def main() -> None:
                           run_synthetic(work, args.sessions, tuple(args.extractors.split(","))))
     if "pairs" in parts:
         write_sized_entry(RESULTS, result, "fewer_pairs", args.sessions, run_fewer_pairs(work, args.sessions))
-    if "adobe" in parts:
-        result["adobe"] = run_adobe()
-        write_results(RESULTS, result, merge=True)
-    print(f"wrote {RESULTS}")
+    if "adobe" in parts:  # real photos: one entry, both extractors
+        write_results(RESULTS, {**result, "adobe": run_adobe()}, merge=True)
 
 
 if __name__ == "__main__":

@@ -809,6 +809,18 @@ def unregistered_copy(src: Path, dst: Path, *also: str) -> None:
         "pairs.json", "refined.json", "layout.parquet", *also))
 
 
+def synth_and_ingest(work: Path, sessions: int) -> tuple[Path, Path]:
+    """The ``scale`` preset with ``sessions`` sessions in ``work/photos`` (kept when already there) and its
+    catalog in the project ``work/base`` (ingested once); returns both folders."""
+    photos, base = work / "photos", work / "base"
+    subprocess.run(["ptl", "synth", photos, "--preset", "scale", "--sessions", str(sessions), "--workers", "2",
+                    "--quiet"], check=True)
+    if not (base / "catalog.parquet").exists():
+        shutil.rmtree(base, ignore_errors=True)
+        subprocess.run(["ptl", "ingest", photos / "images", base, "--quiet"], check=True)
+    return photos, base
+
+
 def unmatched_copy(src: Path, dst: Path) -> None:
     """:func:`unregistered_copy` with every match and two-view geometry deleted too (the features kept), so
     that ``register`` there matches every pair again."""

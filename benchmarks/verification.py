@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import shutil
 import sqlite3
-import subprocess
 import time
 from pathlib import Path
 
@@ -43,17 +42,12 @@ def configs(db: Path) -> dict:
 
 
 def run_synthetic(work: Path, sessions: int) -> dict:
-    from scale import accuracy, unmatched_copy
+    from scale import accuracy, synth_and_ingest, unmatched_copy
 
     from ptl_core.registration import MatchOptions, RegistrationOptions, register
 
-    photos = work / "photos"
-    subprocess.run(["ptl", "synth", photos, "--preset", "scale", "--sessions", str(sessions), "--workers", "2",
-                    "--quiet"], check=True)
-    base = work / "base"
+    photos, base = synth_and_ingest(work, sessions)
     if not (base / "registration.parquet").exists():
-        shutil.rmtree(base, ignore_errors=True)
-        subprocess.run(["ptl", "ingest", photos / "images", base, "--quiet"], check=True)
         t = time.perf_counter()
         register(base, RegistrationOptions())  # the features, once, for both settings
         print(f"synthetic: {sessions} sessions extracted and registered once in {time.perf_counter() - t:.0f} s")
