@@ -221,21 +221,31 @@ def legacy_colmap_names(catalog: pd.DataFrame) -> pd.Series:
     return pd.Series(names, index=catalog["image_id"].to_numpy(), name="legacy_name")
 
 
+def _read_meta(con: sqlite3.Connection, key: str) -> str | None:
+    """``ptl_meta``'s value of ``key``, or None (no such row, or no such table: an older or fresh database)."""
+    try:
+        row = con.execute("SELECT value FROM ptl_meta WHERE key = ?", (key,)).fetchone()
+    except sqlite3.OperationalError:
+        return None
+    return row[0] if row else None
+
+
+def _write_meta(con: sqlite3.Connection, key: str, value: str) -> None:
+    con.execute("CREATE TABLE IF NOT EXISTS ptl_meta (key TEXT PRIMARY KEY NOT NULL, value TEXT)")
+    con.execute("INSERT OR REPLACE INTO ptl_meta (key, value) VALUES (?, ?)", (key, value))
+
+
 def database_naming(db_path: str | os.PathLike) -> str | None:
     """The naming recorded in the database (``"image_id"``), or None for a database without ``ptl_meta``."""
     con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=5)
     try:
-        row = con.execute("SELECT value FROM ptl_meta WHERE key = 'names'").fetchone()
-    except sqlite3.OperationalError:  # no such table: an older database, or a fresh one
-        row = None
+        return _read_meta(con, "names")
     finally:
         con.close()
-    return row[0] if row else None
 
 
 def _record_naming(con: sqlite3.Connection) -> None:
-    con.execute("CREATE TABLE IF NOT EXISTS ptl_meta (key TEXT PRIMARY KEY NOT NULL, value TEXT)")
-    con.execute("INSERT OR REPLACE INTO ptl_meta (key, value) VALUES ('names', ?)", (NAMING,))
+    _write_meta(con, "names", NAMING)
 
 
 def migrate_database_names(project: Project, catalog: pd.DataFrame) -> int:
@@ -448,27 +458,14 @@ def database_extractor(db_path: str | os.PathLike) -> str | None:
         return None
     con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=5)
     try:
-        try:
-            row = con.execute("SELECT value FROM ptl_meta WHERE key = 'extractor'").fetchone()
-        except sqlite3.OperationalError:
-            row = None
-        if row:
-            return row[0]
+        recorded = _read_meta(con, "extractor")
+        if recorded:
+            return recorded
         try:
             has = con.execute("SELECT 1 FROM keypoints WHERE rows > 0 LIMIT 1").fetchone()
         except sqlite3.OperationalError:  # no tables yet
             has = None
         return "colmap" if has else None
-    finally:
-        con.close()
-
-
-def _record_extractor(db_path: Path, extractor: str) -> None:
-    con = sqlite3.connect(str(db_path), timeout=5)
-    try:
-        with con:
-            con.execute("CREATE TABLE IF NOT EXISTS ptl_meta (key TEXT PRIMARY KEY NOT NULL, value TEXT)")
-            con.execute("INSERT OR REPLACE INTO ptl_meta (key, value) VALUES ('extractor', ?)", (extractor,))
     finally:
         con.close()
 
@@ -560,17 +557,15 @@ def extract_features(project: Project, catalog: pd.DataFrame, options: FeatureOp
 
     if batch:
         if report.extractor_kept:
-            log.warning("%s holds %s's SIFT features: the %d new images are extracted with it too, so that they "
-                        "match (move the database aside to extract everything again)", project.colmap_db,
-                        EXTRACTOR_LABELS[report.extractor_kept], len(batch))
+            log.info("%s holds %s's SIFT features: the %d new images are extracted with it too, so that they "
+                     "match (move the database aside to extract everything again)", project.colmap_db,
+                     EXTRACTOR_LABELS[report.extractor_kept], len(batch))
         project.root.mkdir(parents=True, exist_ok=True)
         with disk_full_as_error(project.colmap_db):
             at(f"register: {EXTRACTOR_LABELS[options.extractor]} SIFT extraction of {len(batch)} images "
                f"({batch[0]} = {catalog_image[batch[0]]!r}{', ...' if len(batch) > 1 else ''}) into "
                f"{project.colmap_db}",
                extractor or sift_extract, project.colmap_db, links, batch, options)
-        if existing is None:
-            _record_extractor(project.colmap_db, options.extractor)
     now = database_images(project.colmap_db)
     for name in batch:
         if name in now:
@@ -583,11 +578,15 @@ def extract_features(project: Project, catalog: pd.DataFrame, options: FeatureOp
         for name, (w, h) in large.items():  # also finishes a run killed between extraction and rescaling
             if name in now:
                 _rescale_to_photo(project.colmap_db, now[name], w, h)
-        if fresh and project.colmap_db.exists():
+        record_extractor = existing is None and bool(batch)  # the first features decide the database's
+        if (fresh or record_extractor) and project.colmap_db.exists():
             con = sqlite3.connect(str(project.colmap_db), timeout=5)
             try:
                 with con:
-                    _record_naming(con)
+                    if fresh:
+                        _record_naming(con)
+                    if record_extractor:
+                        _write_meta(con, "extractor", options.extractor)
             finally:
                 con.close()
     report.seconds = time.perf_counter() - t0

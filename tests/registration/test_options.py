@@ -105,3 +105,29 @@ def test_epipolar_check_restores_colmaps_full_verification(monkeypatch):
     colmap_match("db", "pairs.txt", default)
     colmap_match("db", "pairs.txt", full)
     assert seen == [True, False]
+
+
+def test_the_extractor_flag_reaches_the_options():
+    from ptl_core.cli import build_parser
+    from ptl_core.commands.register import options_from_args
+
+    parse = build_parser().parse_args
+    assert options_from_args(parse(["register", "proj"])).features.extractor == "colmap"
+    assert options_from_args(parse(["register", "proj", "--extractor", "opencv"])).features.extractor == "opencv"
+    assert parse(["run", "a", "b", "--extractor", "opencv"]).extractor == "opencv"
+
+
+def test_ptl_run_takes_the_pair_windows_of_the_measured_large_project_trade():
+    from ptl_core.cli import build_parser
+    from ptl_core.commands.register import options_from_args, pair_options
+    from ptl_core.registration import PairOptions
+
+    parse = build_parser().parse_args
+    flags = ["--session-window", "10", "--secondary-window", "2", "--global-primaries", "10"]
+    for args in (parse(["run", "a", "b", *flags]), parse(["register", "proj", *flags])):
+        pairs = pair_options(args)
+        assert (pairs.session_window, pairs.secondary_window, pairs.global_primaries) == (10, 2, 10)
+    assert options_from_args(parse(["register", "proj", *flags])).pairs.global_primaries == 10
+    default = pair_options(parse(["run", "a", "b"]))
+    assert (default.session_window, default.global_primaries) == (PairOptions.session_window,
+                                                                  PairOptions.global_primaries)
