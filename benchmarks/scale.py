@@ -239,16 +239,19 @@ from ptl_core.project import Project
 from ptl_core.registration import FeatureOptions
 from ptl_core.registration.features import extract_features
 p = Project(sys.argv[1])
-rep = extract_features(p, p.read("catalog"), FeatureOptions())
+rep = extract_features(p, p.read("catalog"), FeatureOptions(extractor=sys.argv[2]))
 print(json.dumps({"extracted": len(rep.extracted), "skipped": len(rep.skipped), "seconds": rep.seconds}))
 """
 REGISTER = """
 import json, sys, time
 from ptl_core.project import Project
-from ptl_core.registration import RegistrationOptions, register
+from ptl_core.registration import PairOptions, RegistrationOptions, register
 from ptl_core.registration.pairs import pairs_for_sessions
 p = Project(sys.argv[1])
 opt = RegistrationOptions()
+if len(sys.argv) > 4:  # session_window,secondary_window,global_primaries
+    sw, sec, gp = (int(v) for v in sys.argv[4].split(","))
+    opt.pairs = PairOptions(session_window=sw, secondary_window=sec, global_primaries=gp)
 opt.refine.enabled = sys.argv[2] == "refine"
 if len(sys.argv) > 3 and sys.argv[3] != "0":
     from ptl_core.distributed import Distributed
@@ -298,19 +301,50 @@ def segment_seconds(measured: dict, part) -> float:
     return float(sum(part(s["report"]) if "report" in s else s["seconds"] for s in segments))
 
 
+class RunConfig:
+    """The extractor and pair windows of the main run's features and registration (``--extractor``,
+    ``--pairs``); anything but the defaults is recorded apart from the default rows, under ``configurations``."""
+
+    def __init__(self, extractor: str = "colmap", pairs: tuple[int, int, int] | None = None):
+        self.extractor, self.pairs = extractor, pairs
+
+    @property
+    def default(self) -> bool:
+        return self.extractor == "colmap" and self.pairs is None
+
+    @property
+    def label(self) -> str:
+        pairs = "default pairs" if self.pairs is None else "pairs {},{},{}".format(*self.pairs)
+        return f"{self.extractor} SIFT, {pairs}"
+
+    def register_args(self) -> list[str]:
+        return [] if self.pairs is None else ["{},{},{}".format(*self.pairs)]
+
+    def run_flags(self) -> list[str]:
+        """``ptl run``'s flags for the same settings (the database keeps its extractor anyway)."""
+        flags = ["--extractor", self.extractor]
+        if self.pairs is not None:
+            sw, sec, gp = self.pairs
+            flags += ["--session-window", sw, "--secondary-window", sec, "--global-primaries", gp]
+        return [str(f) for f in flags]
+
+
 def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: bool = False,
-             synth_workers: int = 1, resume: bool = False) -> dict:
+             synth_workers: int = 1, resume: bool = False, config: RunConfig | None = None) -> dict:
     from ptl_core.synthetic import load_truth
 
+    config = config or RunConfig()
     root = work / f"n{n}"
     photos, project, held = root / "photos", root / "project", root / "held_back"
     sessions = max(2, round(n / PHOTOS_PER_SESSION))
     res: dict = {"n_sessions": sessions}
+    if not config.default:
+        res["configuration"] = {"extractor": config.extractor, "pairs": config.pairs, "label": config.label}
     print(f"\n=== N ~ {n}: {sessions} sessions")
     state = RunState(root) if resume else NoState()
     if project.exists() and not (resume and state.done("ingest")):
         shutil.rmtree(project)
-    earlier = read_results(OUT).get("sizes", {}).get(str(n), {}).get("synth")
+    earlier = results_rows(read_results(OUT), config).get(str(n), {}).get("synth")
     if state.done("synth"):
         res["synth"] = state.done("synth")
     elif reuse_photos and earlier and (photos / "truth.parquet").exists():
@@ -336,14 +370,14 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: b
     stages: dict = {}
     stages["ingest"] = dict(state.measure("ingest", ptl("ingest", photos / "images", project, "--quiet")))
     stages["labels"] = dict(state.measure("labels", ptl("labels", project, "--weather-file", weather, "--offline")))
-    stages["features"] = dict(state.measure("features", py(FEATURES, project)))
-    m = state.measure("register_norefine", py(REGISTER, project, "norefine"))
+    stages["features"] = dict(state.measure("features", py(FEATURES, project, config.extractor)))
+    m = state.measure("register_norefine", py(REGISTER, project, "norefine", 0, *config.register_args()))
     rep = m["report"]
     stages["pairs"] = {"seconds": rep["pairs_s"], "peak_rss_mb": m["peak_rss_mb"], "in": "matching process"}
     stages["matching"] = {"seconds": segment_seconds(m, lambda r: r["timings"]["match"]),
                           "peak_rss_mb": m["peak_rss_mb"], "process_seconds": m["seconds"],
                           **({"segments": len(m["segments"])} if "segments" in m else {})}
-    g = state.measure("register_refine", py(REGISTER, project, "refine"))
+    g = state.measure("register_refine", py(REGISTER, project, "refine", 0, *config.register_args()))
     rep2 = g["report"]
     stages["graph"] = {"seconds": rep2["timings"]["graph"], "peak_rss_mb": g["peak_rss_mb"]}
     stages["refinement"] = {"seconds": segment_seconds(g, lambda r: r["timings"]["solve"]),
@@ -383,7 +417,8 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: b
                 shutil.copy2(held / name, photos / "images" / name)
             return new
 
-        res["incremental"] = measure_incremental(project, photos, new, add, state, before_file if resume else None)
+        res["incremental"] = measure_incremental(project, photos, new, add, state, before_file if resume else None,
+                                                 config.run_flags())
     if resume:
         res["sittings"] = state.data["sittings"]  # when each sitting of this run started
     return res
@@ -434,7 +469,8 @@ WATCH_THUMBS = """([sel, timeout]) => {
 
 
 
-def measure_incremental(project: Path, photos: Path, new: list[str], add, state, before_file: Path | None) -> dict:
+def measure_incremental(project: Path, photos: Path, new: list[str], add, state, before_file: Path | None,
+                        run_flags: list[str] = ()) -> dict:
     """``add()`` puts the photos ``new`` into the photo folder (and returns their names: ``new`` may be empty
     until they are made); then ``ptl run`` again, timed, and what it did:
     photos extracted, pairs matched (and whether each has a new photo), panoramas written again, accuracy.
@@ -460,7 +496,8 @@ def measure_incremental(project: Path, photos: Path, new: list[str], add, state,
             state.record("incremental_started", {"seconds": 0.0})
         new = add()
     inc = dict(state.measure("incremental", ptl("run", photos / "images", project, "--no-splat", "--quiet",
-                                                "--weather-file", photos / "weather_hourly.csv.gz")))
+                                                "--weather-file", photos / "weather_hourly.csv.gz",
+                                                *run_flags)))
     ids = database_images(db)  # name -> COLMAP image_id
     after_names, after_pairs = set(ids), tried_pairs(db)
     cat = Project(project).read("catalog")
@@ -727,6 +764,22 @@ def projection(res: dict, cmp: dict, n: int, photos: int = 100_000, nodes: int =
             "bytes_moved_per_photo": cmp["bytes_per_photo"], "bytes_moved_total_gb": photos * cmp["bytes_per_photo"]
             / 1e9, "cluster_wall_s": cluster_s, "driver_merge_s": driver_s,
             "driver_graph_refinement_s": driver_stages, "growth_exponents_used": exps}
+
+
+def results_rows(results: dict, config: RunConfig) -> dict:
+    """The rows by N that runs with ``config`` write: ``sizes`` for the defaults, else that configuration's."""
+    if config.default:
+        return results.get("sizes", {})
+    return results.get("configurations", {}).get(config.label, {}).get("sizes", {})
+
+
+def with_rows(results: dict, config: RunConfig, rows: dict) -> dict:
+    """``results`` with ``rows`` as ``config``'s rows (and, for the defaults, their growth exponents)."""
+    if config.default:
+        return {**results, "sizes": rows, "growth_exponents": growth(rows)}
+    configs = dict(results.get("configurations", {}))
+    configs[config.label] = {"extractor": config.extractor, "pairs": config.pairs, "sizes": rows}
+    return {**results, "configurations": configs}
 
 
 def growth(res: dict) -> dict:
@@ -1027,6 +1080,10 @@ def main() -> None:
                     help="go on with an earlier, stopped run at each size under --work (its run_state.json): "
                          "finished stages are kept, a stopped one goes on, its seconds summed (stop with SIGTERM)")
     ap.add_argument("--no-incremental", action="store_true")
+    ap.add_argument("--extractor", choices=("colmap", "opencv"), default="colmap",
+                    help="the main run's SIFT (rows recorded under `configurations` unless the default)")
+    ap.add_argument("--pairs", default=None, metavar="SW,SEC,GP",
+                    help="the main run's session_window,secondary_window,global_primaries (default: PairOptions')")
     ap.add_argument("--no-splat", action="store_true")
     ap.add_argument("--pairs-only", action="store_true",
                     help="only the pair-count pass (pairs_for_sessions on synthetic catalogs, no photos)")
@@ -1101,30 +1158,33 @@ def main() -> None:
         splat = not args.no_splat
     except ImportError:
         splat = False
+    config = RunConfig(args.extractor, None if args.pairs is None else tuple(int(v) for v in args.pairs.split(",")))
     old = read_results(OUT)
-    res = {k: v for k, v in old.get("sizes", {}).items()}
-    print("\n=== pair selection alone (synthetic catalogs)")
-    old["pair_scaling"] = pair_scaling(res)
-    write_results(OUT, old)
+    res = dict(results_rows(old, config))
+    if config.default:
+        print("\n=== pair selection alone (synthetic catalogs)")
+        old["pair_scaling"] = pair_scaling(res)
+        write_results(OUT, old)
     if args.pairs_only:
         return
+    progress_key = "in_progress" if config.default else f"in_progress ({config.label})"
     for n in sizes:
         t0 = time.perf_counter()
         try:
             res[str(n)] = one_size(n, args.work, not args.no_incremental, splat, args.reuse_photos,
-                                   args.synth_workers, args.resume)
+                                   args.synth_workers, args.resume, config)
         except (SystemExit, KeyboardInterrupt):
             if args.resume:  # what the stopped run has measured so far goes into the results file too
-                write_results(OUT, {"in_progress": {**read_results(OUT).get("in_progress", {}),
-                                                    str(n): run_progress(args.work / f"n{n}")}}, merge=True)
+                write_results(OUT, {progress_key: {**read_results(OUT).get(progress_key, {}),
+                                                   str(n): run_progress(args.work / f"n{n}")}}, merge=True)
             raise
-        old.get("in_progress", {}).pop(str(n), None)  # finished: its row is in "sizes" now
+        old.get(progress_key, {}).pop(str(n), None)  # finished: its row is with the others now
         res[str(n)]["benchmark_seconds"] = time.perf_counter() - t0
         if args.resume:
             res[str(n)]["benchmark_seconds_note"] = "the last sitting alone; the stages' seconds sum every sitting"
         res[str(n)]["machine"] = machine_info()
-        write_results(OUT, {**old, "sizes": res, "growth_exponents": growth(res)})
-    result = {**old, "sizes": res, "growth_exponents": growth(res)}
+        write_results(OUT, with_rows(old, config, res))
+    result = with_rows(old, config, res)
     if args.workers_at is not None:
         print(f"\n=== dask workers at N ~ {args.workers_at}")
         cmp = workers_compare(args.workers_at, args.work)
