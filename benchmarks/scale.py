@@ -577,10 +577,15 @@ def widgets_on_project(ctx, project: Path, repeats: int = 3) -> dict:
     from widgets_ii import graph_redraw_ms
 
     from ptl_core.project import Project
+    from ptl_core.registration import cached_layout
 
     proj = Project(project)
-    (proj.graph_dir / "layout.parquet").unlink(missing_ok=True)
     shutil.rmtree(proj.thumbnails_dir, ignore_errors=True)
+    # the graph view's layout as `ptl register` writes it (timed here: a project registered before it did so
+    # has none, or a stale one)
+    t0 = time.perf_counter()
+    cached_layout(proj)
+    layout_s = time.perf_counter() - t0
     n = len(proj.read("catalog"))
     out: dict = {"photos": n, "sessions": int(proj.read("catalog")["session"].nunique())}
     root = str(project)
@@ -622,15 +627,15 @@ def widgets_on_project(ctx, project: Path, repeats: int = 3) -> dict:
     warm = nb.eval(f"(lambda t: (AlignmentGraphView({root!r}), time.time() - t)[1])(time.time())", timeout_s=900)
     edges = nb.eval("len(view.edge_in_tree)")  # uint8 a verified edge
     redraw, redraw_lod = graph_redraw_ms(nb.page, max(3, repeats))
-    out["graph"] = {"first_render_ms": round(first, 1), "python_build_s_with_layout": round(py_first, 2),
-                    "python_build_s_layout_cached": round(warm, 2), "edges": edges,
+    out["graph"] = {"first_render_ms": round(first, 1), "python_build_s": round(py_first, 2),
+                    "python_build_s_again": round(warm, 2), "layout_written_by_register_s": round(layout_s, 2),
+                    "edges": edges,
                     "redraw_ms": round(float(np.median(redraw)), 1),
                     "redraw_while_panning_ms": round(float(np.median(redraw_lod)), 1),
                     "js_render_ms": round(float(nb.wait_for("view.render_ms", timeout_s=120)), 1),
                     "console_errors": real_errors(nb.console_errors)}
     ctx.lab.close()
 
-    (proj.graph_dir / "layout.parquet").unlink(missing_ok=True)  # the App's first build computes it too
     nb = ctx.lab.open_notebook(["import time\nfrom ptl_widgets import App",
                                 f"_t = time.time(); app = App({root!r}); _py = time.time() - _t\napp"],
                                name=f"scale_app_{n}.ipynb")
@@ -663,12 +668,18 @@ def widgets_on_project(ctx, project: Path, repeats: int = 3) -> dict:
     return out
 
 
-def record_widgets(measured: dict) -> None:
-    """Merge widget timings into scale.json: each size's ``widgets`` and their growth exponents over N."""
+def record_widgets(measured: dict, config: RunConfig | None = None) -> None:
+    """Merge widget timings into scale.json: each size's ``widgets`` (in ``config``'s rows) and, for the
+    defaults, their growth exponents over N."""
+    config = config or RunConfig()
     res = read_results(OUT)
-    sizes = res.setdefault("sizes", {})
+    sizes = dict(results_rows(res, config))
     for n, r in measured.items():
         sizes.setdefault(n, {})["widgets"] = r
+    res = with_rows(res, config, sizes) if not config.default else {**res, "sizes": sizes}
+    if not config.default:
+        write_results(OUT, res)
+        return
     pts = sorted((v["widgets"] for v in sizes.values() if "widgets" in v), key=lambda r: r["photos"])
     if len(pts) >= 2:
         ns = [r["photos"] for r in pts]
@@ -699,8 +710,8 @@ def widgets_stage(sizes: list[int], work: Path, repeats: int = 3) -> dict:
             print(f"  widgets at {r['photos']} photos: explorer {r['explorer']['first_render_ms']:.0f} ms "
                   f"(brush {r['explorer']['brush_to_python_ms']:.0f} ms), label tool {lt['first_render_ms']:.0f} "
                   f"ms ({lt['thumbnails_in_view_shown_ms']} ms with its {lt['tiles_in_page']} thumbnails), graph "
-                  f"{r['graph']['first_render_ms']:.0f} ms (Python {r['graph']['python_build_s_with_layout']:.1f} s "
-                  f"with the layout), app "
+                  f"{r['graph']['first_render_ms']:.0f} ms (Python {r['graph']['python_build_s']:.1f} s; the "
+                  f"layout `ptl register` writes {r['graph']['layout_written_by_register_s']:.1f} s), app "
                   f"{r['app']['first_render_ms']:.0f} ms (brush to every view {r['app']['brush_to_views_ms']} ms)",
                   flush=True)
     return out
@@ -1114,6 +1125,7 @@ def main() -> None:
     args = ap.parse_args()
     # SIGTERM as an exception, so that a resumable run records how long its stopped stage ran
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(f"scale.py: stopped by SIGTERM at {time.ctime()}"))
+    config = RunConfig(args.extractor, None if args.pairs is None else tuple(int(v) for v in args.pairs.split(",")))
     if args.feature_sweep is not None:
         print(f"\n=== SIFT image-size sweep at N ~ {args.feature_sweep}")
         sweep = feature_sweep(args.feature_sweep, args.work, [int(v) for v in args.feature_sizes.split(",")],
@@ -1151,14 +1163,13 @@ def main() -> None:
     sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
     if args.widgets_only:
         print("\n=== widgets on the finished projects")
-        record_widgets(widgets_stage(sizes, args.work))
+        record_widgets(widgets_stage(sizes, args.work), config)
         return
     try:
         import torch  # noqa: F401
         splat = not args.no_splat
     except ImportError:
         splat = False
-    config = RunConfig(args.extractor, None if args.pairs is None else tuple(int(v) for v in args.pairs.split(",")))
     old = read_results(OUT)
     res = dict(results_rows(old, config))
     if config.default:
@@ -1198,7 +1209,7 @@ def main() -> None:
     if args.widgets:
         print("\n=== widgets on the finished projects")
         write_results(OUT, result)
-        record_widgets(widgets_stage(sizes, args.work))
+        record_widgets(widgets_stage(sizes, args.work), config)
         result = read_results(OUT)
     print("\ngrowth exponents (time ~ N^e):", json.dumps({k: round(v, 2) for k, v in
                                                         result["growth_exponents"].items()}))

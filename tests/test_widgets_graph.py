@@ -153,9 +153,14 @@ def test_layout_is_cached_and_recomputed_when_the_graph_changes(tmp_path):
     assert list(table.columns) == ["image_id", "x", "y", "graph_key"]
     assert table["image_id"].tolist() == reg["image_id"].tolist()
     stamp = path.stat().st_mtime_ns
-    again = cached_layout(proj, layout=ForceLayout(seed=5))  # a cache hit ignores new options
+    again = cached_layout(proj, layout=ForceLayout())  # the same options: a cache hit
     assert path.stat().st_mtime_ns == stamp
     np.testing.assert_allclose(again, xy)
+    # other options are a new layout (the registration step writes the default one: options must not be lost)
+    other = cached_layout(proj, layout=ForceLayout(seed=5, iterations=5))
+    assert pd.read_parquet(path)["graph_key"].iloc[0] != table["graph_key"].iloc[0]
+    assert not np.allclose(other, xy)
+    np.testing.assert_allclose(cached_layout(proj), xy)
     edges.iloc[:-1].to_parquet(proj.graph_dir / "edges.parquet")
     cached_layout(proj)
     assert pd.read_parquet(path)["graph_key"].iloc[0] != table["graph_key"].iloc[0]
@@ -229,6 +234,19 @@ def test_widget_sends_binary_arrays(graph_project):
     assert not {"image", "h0", "reference"} & set(view.color_options)
     with pytest.raises(ValueError, match="color_by='nope'"):
         view.color_by = "nope"
+
+
+def test_widget_reads_the_cached_layout(graph_project, monkeypatch):
+    from ptl_widgets.graphview import AlignmentGraphView
+
+    xy = cached_layout(graph_project)  # as `ptl register` leaves it
+
+    def no_layout(self, graph):
+        raise AssertionError("the layout was computed again")
+
+    monkeypatch.setattr(ForceLayout, "run", no_layout)
+    view = AlignmentGraphView(graph_project)
+    np.testing.assert_allclose(np.frombuffer(view.node_xy, np.float32).reshape(-1, 2), xy, rtol=1e-6)
 
 
 def test_click_reports_path_inliers_and_images(graph_project):

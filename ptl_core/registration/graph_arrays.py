@@ -589,13 +589,16 @@ def cached_layout(project: Project | str | os.PathLike, graph: GraphArrays | Non
                   layout: ForceLayout | None = None, recompute: bool = False) -> np.ndarray:
     """The layout of the project's graph from ``graph/layout.parquet``, computed and written when stale.
 
-    Returns positions (N, 2) in the node order of ``graph``. The cache is keyed by ``GraphArrays.key()``
-    so adding images or edges triggers a new layout; the write is atomic.
+    Returns positions (N, 2) in the node order of ``graph``. The cache is keyed by ``GraphArrays.key()`` and
+    the layout options, so adding images or edges, or other options, trigger a new layout (the registration
+    step writes the default one); the write is atomic.
     """
     proj = as_project(project)
     graph = load_graph(proj) if graph is None else graph
     path = proj.graph_dir / "layout.parquet"
     key = graph.key()
+    if layout is not None and layout != ForceLayout():
+        key += "-" + hashlib.sha1(repr(layout).encode()).hexdigest()[:8]
     if path.exists() and not recompute:
         try:
             cached = read_parquet(path)

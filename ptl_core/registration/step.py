@@ -82,6 +82,7 @@ from .graph import (
     shortest_path_tree,
     tree_edge_mask,
 )
+from .graph_arrays import cached_layout
 from .pairs import PairOptions, pair_fraction, pairs_for_baseline, pairs_for_sessions, sessions_from_time_gaps
 from .refine import RefineOptions, RefineReport, refine_homographies
 from .strategies import STRATEGIES, register_all_to_one, register_sequential
@@ -121,6 +122,9 @@ class RegistrationOptions:
         the new ones are solved, against the edges that touch them. A photo or a session added to a large
         project then costs seconds and only its own panorama is stitched again. 0 always refines every image
         jointly (``--refine-all``).
+    layout : bool
+        Also write the graph view's layout (``graph/layout.parquet``, :func:`cached_layout`), so that the view
+        opens without computing it: at 10k photos that is most of its first open (11.7 s of 17.7 s).
     """
 
     features: FeatureOptions = field(default_factory=FeatureOptions)
@@ -136,6 +140,7 @@ class RegistrationOptions:
     distributed: Distributed | None = None
     keep_within_px: float = 0.05
     local_refine_fraction: float = 0.1
+    layout: bool = True
 
     def __post_init__(self) -> None:
         self.validate()
@@ -523,6 +528,14 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
     table = _table(cat, graph, tree, ref_image, notes, problems)
     _write_table(table, out_path)
     _write_graph(project, graph, tree)
+    if options.layout:
+        t = time.perf_counter()
+        try:
+            cached_layout(project)
+        except Exception as exc:  # only a cache: the graph view computes it when it opens
+            problems.append(f"{project.graph_dir / 'layout.parquet'}: the graph view's layout was not written "
+                            f"({type(exc).__name__}: {exc}); the view computes it when it opens")
+        timings["layout"] = time.perf_counter() - t
     atomic_write_text(project.graph_dir / REFINED_STATE, json.dumps(
         {"refined": refinement is not None and refinement.status == "ok", "table": str(out_path.resolve()),
          **_refined_focal(refinement)}) + "\n")

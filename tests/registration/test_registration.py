@@ -18,7 +18,7 @@ import pytest
 from ptl_core.cli import main as cli_main
 from ptl_core.homography import H_COLS
 from ptl_core.project import Project
-from ptl_core.registration import FeatureOptions, RegistrationOptions, register
+from ptl_core.registration import FeatureOptions, RegistrationOptions, load_graph, register
 from ptl_core.synthetic.truth import registration_errors
 
 VIEW_W, VIEW_H = 480, 360
@@ -129,7 +129,9 @@ def registered(timelapse, tmp_path_factory):
                 results["written"] = {"table": pd.read_parquet(p.path("registration")),
                                       "edges": pd.read_parquet(p.graph_dir / "edges.parquet"),
                                       "nodes": pd.read_parquet(p.graph_dir / "nodes.parquet"),
-                                      "summary": (p.graph_dir / "summary.txt").read_text()}
+                                      "summary": (p.graph_dir / "summary.txt").read_text(),
+                                      "layout": pd.read_parquet(p.graph_dir / "layout.parquet"),
+                                      "graph_key": load_graph(p).key()}
     return p, results
 
 
@@ -156,6 +158,11 @@ def test_graph_strategy_registers_everything_accurately(registered):
     nodes = written["nodes"]
     assert len(nodes) == len(table) and nodes["is_reference"].sum() == 1
     assert "refinement" in written["summary"]
+    # the graph view's layout is written for the graph just written, so the view opens without computing it
+    layout = written["layout"]
+    assert sorted(layout["image_id"]) == sorted(table["image_id"])
+    assert (layout["graph_key"] == written["graph_key"]).all() and np.isfinite(layout[["x", "y"]]).all().all()
+    assert "layout" in r.timings
 
 
 def test_refinement_does_not_hurt_and_chaining_is_already_close(registered):
