@@ -555,11 +555,12 @@ def add_session_again(root: Path, days: int) -> list[str]:
     return names
 
 
-def incremental_again(n: int, work: Path, days: int) -> dict:
-    """One more session added to the finished size-``n`` project under ``work`` and ``ptl run`` again."""
+def incremental_again(n: int, work: Path, days: int, config: RunConfig | None = None) -> dict:
+    """One more session added to the finished size-``n`` project under ``work`` and ``ptl run`` again (with
+    ``config``'s flags, as the project's run)."""
     root = work / f"n{n}"
     res = measure_incremental(root / "project", root / "photos", [], lambda: add_session_again(root, days),
-                              NoState(), None)
+                              NoState(), None, (config or RunConfig()).run_flags())
     res["added"] = f"the held-back photos again, {days} days later (a new last session)"
     return res
 
@@ -1143,16 +1144,17 @@ def main() -> None:
     if args.incremental_again is not None:
         n = str(args.incremental_again)
         print(f"\n=== one more session added at N ~ {n}")
-        inc = incremental_again(args.incremental_again, args.work, args.days)
+        inc = incremental_again(args.incremental_again, args.work, args.days, config)
         inc["machine"], inc["code_note"] = machine_info(), args.code_note
         old = read_results(OUT)
-        row = old.get("sizes", {}).get(n)
+        rows = dict(results_rows(old, config))
+        row = rows.get(n)
         if row is None:
-            raise SystemExit(f"{OUT}: no size {n} to add the incremental run to")
+            raise SystemExit(f"{OUT}: no size {n} ({config.label}) to add the incremental run to")
         if "incremental" in row:
             row.setdefault("incremental_history", []).append(row["incremental"])
         row["incremental"] = inc
-        write_results(OUT, old)
+        write_results(OUT, with_rows(old, config, rows))
         return
     if args.keep_sweep is not None:
         print(f"\n=== keep_within_px sweep at N ~ {args.keep_sweep}")
