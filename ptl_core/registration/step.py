@@ -124,7 +124,8 @@ class RegistrationOptions:
         jointly (``--refine-all``).
     layout : bool
         Also write the graph view's layout (``graph/layout.parquet``, :func:`cached_layout`), so that the view
-        opens without computing it: at 10k photos that is most of its first open (11.7 s of 17.7 s).
+        opens without computing it: at 10k photos that is most of its first open (11.7 s of 17.7 s). Not on a
+        re-run that refines locally (a few photos added: the view lays the graph out again when it opens).
     """
 
     features: FeatureOptions = field(default_factory=FeatureOptions)
@@ -528,7 +529,7 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
     table = _table(cat, graph, tree, ref_image, notes, problems)
     _write_table(table, out_path)
     _write_graph(project, graph, tree)
-    if options.layout:
+    if options.layout and held is None:  # not on a small re-run: at 10k photos it took 14 s of its 51
         t = time.perf_counter()
         try:
             cached_layout(project)

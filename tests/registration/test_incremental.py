@@ -144,6 +144,8 @@ def test_local_refinement_holds_earlier_images_and_restitches_only_the_new_sessi
     r1, r2, s2 = local_runs["r1"], local_runs["r2"], local_runs["s2"]
     h1, h2 = homographies(r1.table), homographies(r2.table)
     assert r2.counts["refine_scope"] == "local" and r2.refinement.scope == "local"
+    # the joint run wrote the graph view's layout; the small re-run leaves it to the view (14 s of 51 at 10k)
+    assert "layout" in r1.timings and "layout" not in r2.timings
     assert r2.counts["kept_from_before"] == len(h1) and r2.counts["moved_since_before"] == 0
     assert all(np.array_equal(h1[i], h2[i]) for i in h1)  # exactly, not within a tolerance
     # this scene is fitted by free homographies (not rotations): so are the new photos, and no focal is recorded
