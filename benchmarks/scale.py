@@ -313,12 +313,16 @@ class RunConfig:
         return self.extractor == "colmap" and self.pairs is None
 
     @property
+    def pairs_arg(self) -> str | None:
+        """The pair windows as ``--pairs`` and the stage script take them (``SW,SEC,GP``)."""
+        return None if self.pairs is None else ",".join(map(str, self.pairs))
+
+    @property
     def label(self) -> str:
-        pairs = "default pairs" if self.pairs is None else "pairs {},{},{}".format(*self.pairs)
-        return f"{self.extractor} SIFT, {pairs}"
+        return f"{self.extractor} SIFT, " + ("default pairs" if self.pairs is None else f"pairs {self.pairs_arg}")
 
     def register_args(self) -> list[str]:
-        return [] if self.pairs is None else ["{},{},{}".format(*self.pairs)]
+        return [] if self.pairs is None else [self.pairs_arg]
 
     def run_flags(self) -> list[str]:
         """``ptl run``'s flags for the same settings (the database keeps its extractor anyway)."""
@@ -677,10 +681,10 @@ def record_widgets(measured: dict, config: RunConfig | None = None) -> None:
     sizes = dict(results_rows(res, config))
     for n, r in measured.items():
         sizes.setdefault(n, {})["widgets"] = r
-    res = with_rows(res, config, sizes) if not config.default else {**res, "sizes": sizes}
-    if not config.default:
-        write_results(OUT, res)
+    if not config.default:  # no growth exponents over another configuration's few sizes
+        write_results(OUT, with_rows(res, config, sizes))
         return
+    res["sizes"] = sizes
     pts = sorted((v["widgets"] for v in sizes.values() if "widgets" in v), key=lambda r: r["photos"])
     if len(pts) >= 2:
         ns = [r["photos"] for r in pts]
