@@ -568,6 +568,59 @@ def incremental_again(n: int, work: Path, days: int, config: RunConfig | None = 
     res["added"] = f"the held-back photos again, {days} days later (a new last session)"
     return res
 
+REMEASURABLE = ("stitching", "timelapse", "splat")
+
+
+def remeasure_stages(n: int, work: Path, names: list[str]) -> dict:
+    """The finished size-``n`` project's ``names`` stages (of ``REMEASURABLE``) run again, timed, with their
+    work redone as in the first run (every panorama stitched again, the video's parts encoded again, the
+    splat trained afresh), with the same commands as ``one_size``; their records, to replace the row's."""
+    project = work / f"n{n}" / "project"
+    if not (project / "panoramas.parquet").exists():
+        raise SystemExit(f"{project}: no finished size-{n} run to measure stages of again")
+    cmds = {"stitching": ptl("stitch", project, "--quiet", "--force"),
+            "timelapse": ptl("timelapse", project, "--out", project / "timelapse.mp4", "--caption",
+                             "%Y-%m-%d %H:%M"),
+            "splat": ptl("splat", "train", project, "--iterations", SPLAT_STEPS, "--size", 128,
+                         "--gaussians", 2000)}
+    out = {}
+    for name in REMEASURABLE:  # in pipeline order, whatever order they were asked in
+        if name not in names:
+            continue
+        if name == "timelapse":  # no parts kept from before: every frame read and encoded again
+            shutil.rmtree(project / "timelapse_parts", ignore_errors=True)
+            (project / "timelapse.mp4").unlink(missing_ok=True)
+        if name == "splat":  # no checkpoint to resume from
+            shutil.rmtree(project / "splat", ignore_errors=True)
+        r = run_measured(cmds[name])  # raises, with the command's output, when it fails
+        r["load_average"] = round(os.getloadavg()[0], 2)
+        if name == "splat":
+            r["steps"] = SPLAT_STEPS
+        r.pop("report", None)
+        out[name] = r
+        print(f"  {name:<11} {r['seconds']:9.2f} s  peak {r['peak_rss_mb']:8.1f} MB", flush=True)
+    return out
+
+
+def with_remeasured(row: dict, new: dict, note: str) -> dict:
+    """``row`` with the stages in ``new`` replaced (the earlier records kept in ``stages_history``), its total
+    and peak summed again, and what was measured again, when and why, in ``remeasured``."""
+    row = dict(row)
+    stages = dict(row["stages"])
+    history = dict(row.get("stages_history", {}))
+    for name, rec in new.items():
+        history.setdefault(name, []).append(stages[name])
+        stages[name] = {**{k: v for k, v in rec.items() if k != "tail"}, "remeasured": True}
+    row["stages"], row["stages_history"] = stages, history
+    earlier = row["pipeline_seconds"]
+    row["pipeline_seconds"] = sum(v["seconds"] for v in stages.values())
+    row["peak_rss_mb"] = max(v["peak_rss_mb"] for v in stages.values())
+    row.setdefault("remeasured", []).append({
+        "stages": list(new), "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "note": note,
+        "pipeline_seconds_before": earlier, "machine": machine_info()})
+    return row
+
+
 def widgets_on_project(ctx, project: Path, repeats: int = 3) -> dict:
     """First render (page clock, from Lab's run-cell command) of the explorer, the label tool (and until its
     thumbnails in view are shown, made from the photos), the graph view and the App on a finished scale
@@ -1124,7 +1177,12 @@ def main() -> None:
                          "held-back photos again, --days later, as a new session; replaces the size's "
                          "`incremental` (the earlier one goes to `incremental_history`)")
     ap.add_argument("--days", type=int, default=7, help="--incremental-again: days after the held-back session")
-    ap.add_argument("--code-note", default="", help="--incremental-again: which code it ran with, for the record")
+    ap.add_argument("--code-note", default="",
+                    help="--incremental-again, --remeasure: which code it ran with, for the record")
+    ap.add_argument("--remeasure", default=None, metavar="STAGES",
+                    help="only these stages (of stitching,timelapse,splat) again on the finished project of the one "
+                         "size in --sizes, their work redone; they replace the row's (the earlier ones go to "
+                         "`stages_history`), and the total is summed again")
     ap.add_argument("--keep-sweep", type=int, default=None, metavar="N",
                     help="only the keep_within_px sweep on the finished size-N project under --work")
     args = ap.parse_args()
@@ -1159,6 +1217,25 @@ def main() -> None:
             row.setdefault("incremental_history", []).append(row["incremental"])
         row["incremental"] = inc
         write_results(OUT, with_rows(old, config, rows))
+        return
+    if args.remeasure:
+        names = [v.strip() for v in args.remeasure.split(",") if v.strip()]
+        bad = sorted(set(names) - set(REMEASURABLE))
+        if bad or len(args.sizes.split(",")) != 1:
+            raise SystemExit(f"--remeasure takes some of {', '.join(REMEASURABLE)} (not {bad}) and one --sizes")
+        n = args.sizes.strip()
+        rows = dict(results_rows(read_results(OUT), config))
+        if n not in rows:
+            raise SystemExit(f"{OUT}: no size {n} ({config.label}) whose stages to measure again")
+        print(f"\n=== {', '.join(names)} measured again at N ~ {n}")
+        new = remeasure_stages(int(n), args.work, names)
+        old = read_results(OUT)
+        rows = dict(results_rows(old, config))
+        rows[n] = with_remeasured(rows[n], new, args.code_note)
+        write_results(OUT, with_rows(old, config, rows))
+        r = rows[n]
+        before = r["remeasured"][-1]["pipeline_seconds_before"]
+        print(f"  all stages now {r['pipeline_seconds']:.0f} s (before {before:.0f} s), peak {r['peak_rss_mb']:.0f} MB")
         return
     if args.keep_sweep is not None:
         print(f"\n=== keep_within_px sweep at N ~ {args.keep_sweep}")

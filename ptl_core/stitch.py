@@ -26,8 +26,10 @@ Output of ``stitch_project`` (``ptl stitch``)::
     PROJECT/panoramas.parquet                   session, file, alpha_file, time, h0..h8 (reference-image pixels
                                                 -> canvas pixels), width, height, settings_hash, n_images, ...
 
-Sessions are processed one at a time (memory does not grow with their number) and the table is rewritten
-atomically every few sessions, so an interrupted run loses at most those. A session whose ``settings_hash`` (the
+Sessions are processed a few at a time (``Stitcher.threads`` of them in threads: NumPy and OpenCV release the
+GIL in the array work, which is most of a session; results are written in session order and at most twice that
+many are in flight, so memory does not grow with their number) and the table is rewritten atomically every few
+sessions, so an interrupted run loses at most those. A session whose ``settings_hash`` (the
 stitch options, the canvas, the calibration and the session's images and homographies) matches the table and
 whose files exist is skipped: re-running is cheap and adding sessions stitches only the new ones.
 """
@@ -70,6 +72,7 @@ from .project import (
     atomic_write_parquet,
     writes_project,
 )
+from .threaded import cpu_threads, in_order
 
 log = logging.getLogger(__name__)
 
@@ -732,6 +735,9 @@ class Stitcher:
     max_image_size: int | None = None
     max_scale: float = 20.0
     flush_every: int = 25
+    # Sessions stitched at once in this process (threads); None: one per CPU core, at most 4. Two threads on
+    # 2 cores: 0.20 s a session against 0.35 s (1536x1152 canvas, 4 photos of 1024 px).
+    threads: int | None = None
     distributed: Distributed | None = None  # stitch the sessions as tasks on a dask cluster (ptl_core.distributed)
 
     # -- one session ----------------------------------------------------------------
@@ -870,7 +876,7 @@ class Stitcher:
                 continue
             jobs.append((s, digest))
         try:
-            done = self._stitched(project, jobs, groups, canvas, report, pool)
+            done = self._stitched(project, jobs, groups, canvas, report, pool, keep_panorama=on_session is not None)
             for s, digest, out in tqdm(done, total=len(jobs), desc="stitch", unit="session", disable=not progress):
                 color_rel = f"panoramas/session_{s:06d}.{self.output.format}"
                 alpha_rel = f"panoramas/session_{s:06d}_alpha.png"
@@ -911,20 +917,37 @@ class Stitcher:
             report.seconds = _time.perf_counter() - t0
         return report
 
+    def thread_count(self) -> int:
+        """Sessions stitched at once in this process: ``threads``, else one per CPU core, at most 4."""
+        if self.threads is not None:
+            return max(1, int(self.threads))
+        return cpu_threads(4)
+
     def _stitched(self, project: Project, jobs: list[tuple[int, str]], groups: dict[int, pd.DataFrame],
-                  canvas: Canvas, report: StitchReport, pool):
-        """Yield ``(session, digest, outcome)`` per job: the exception it failed with, or ``(pano, color bytes,
-        alpha bytes, images used, info)``; in this process one session at a time (``pano`` set, no bytes), on a
-        cluster as the workers finish (``pano`` None, the encoded files)."""
+                  canvas: Canvas, report: StitchReport, pool, keep_panorama: bool = False):
+        """Yield ``(session, digest, outcome)`` per job, in job order: the exception it failed with, or ``(pano,
+        color bytes, alpha bytes, images used, info)``; in this process ``thread_count()`` sessions at a time
+        (the encoded files, and ``pano`` too where ``keep_panorama``), on a cluster as the workers finish
+        (``pano`` None, the encoded files)."""
         if pool is None:
-            for s, digest in jobs:
+            def one(job):
+                s, digest = job
+                mine = StitchReport(canvas)  # this session's messages, merged in session order below
                 try:
-                    pano, info = self._stitch_rows(project, groups[s], canvas, report)
+                    pano, info = self._stitch_rows(project, groups[s], canvas, mine)
+                    if keep_panorama:
+                        return s, digest, (pano, None, None, len(pano.used), info), mine
+                    # encoded in the thread too: only the files' bytes wait for the writer
+                    encoded = self.output.encode(pano.to_srgb8()), encode_alpha(pano.alpha8())
+                    return s, digest, (None, *encoded, len(pano.used), info), mine
                 except (StitchError, ImageReadError, CalibrationError) as exc:
-                    yield s, digest, exc
-                    continue
-                yield s, digest, (pano, None, None, len(pano.used), info)
-                del pano
+                    return s, digest, exc, mine
+
+            for s, digest, out, mine in in_order(one, jobs, self.thread_count()):
+                report.skipped_images.extend(mine.skipped_images)
+                report.notes.extend(mine.notes)
+                yield s, digest, out
+                del out
             return
         from .distributed import _stitch_task
 

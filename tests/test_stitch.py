@@ -13,6 +13,7 @@ from ptl_core import stitch as st
 from ptl_core.calibrate import calibration_from_values, save_calibration
 from ptl_core.homography import H_COLS, apply_homography, image_corners
 from ptl_core.project import ProjectError
+from ptl_core.threaded import in_order
 from tests.test_stitch_helpers import (
     make_project,
     psnr,
@@ -366,3 +367,46 @@ def test_downscaled_inputs_stay_aligned(tmp_path):
     off_by_two = st.Canvas(c.width, c.height, translate(2, 0) @ c.H_ref)  # what a 2-pixel error would score
     p_bad, _ = _psnr_vs_truth(sp, row, off_by_two)
     assert p > p_bad + 3
+
+
+def test_threads_give_the_same_files_and_messages_in_session_order(tmp_path):
+    outs = {}
+    for threads in (1, 3):
+        sp = make_project(tmp_path / f"t{threads}", n_sessions=5, per_session=3)
+        for name in sp.project.read("registration").query("session in (1, 3) and not is_primary")["image"]:
+            (sp.project.images_dir / name).write_bytes(b"not an image")  # a skipped image in two sessions
+        report = st.Stitcher(threads=threads).run(sp.project, progress=False)
+        assert report.stitched == [0, 1, 2, 3, 4]
+        df = st.panorama_table(sp.project)
+        outs[threads] = (report.skipped_images, report.notes,
+                         [(sp.project.root / f).read_bytes() for f in [*df["file"], *df["alpha_file"]]],
+                         df.drop(columns=["time"]).to_dict("list"))
+    assert outs[1][0] and [m.split("/t1/")[-1] for m in outs[1][0]] == [m.split("/t3/")[-1] for m in outs[3][0]]
+    assert outs[1][1] == outs[3][1]
+    assert outs[1][2] == outs[3][2]  # byte-identical panoramas
+    assert outs[1][3] == outs[3][3]
+
+
+def test_in_order_keeps_order_and_computes_only_a_window_ahead():
+    import threading
+    import time
+
+    started = []
+    lock = threading.Lock()
+
+    def slow(x):
+        with lock:
+            started.append(x)
+        time.sleep(0.01 * (x % 3))  # finish out of order
+        return x * x
+
+    gen = in_order(slow, range(40), threads=3)
+    assert next(gen) == 0
+    time.sleep(0.1)
+    assert len(started) <= 2 * 3 + 1  # a slow consumer: the rest has not started
+    assert [next(gen) for _ in range(5)] == [1, 4, 9, 16, 25]
+    gen.close()  # stopped early: the pool is shut down, what had not started does not run
+    n = len(started)
+    time.sleep(0.1)
+    assert len(started) == n < 40
+    assert list(in_order(slow, range(10), threads=1)) == [x * x for x in range(10)]

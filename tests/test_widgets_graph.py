@@ -168,6 +168,66 @@ def test_layout_is_cached_and_recomputed_when_the_graph_changes(tmp_path):
     assert np.isfinite(cached_layout(proj)).all()
 
 
+def _chain_of_sessions(n_sessions: int, per: int = 4) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Sessions of ``per`` photos, each a clique, each primary matched to the previous session's."""
+    ids = np.arange(n_sessions * per) + 100
+    reg = pd.DataFrame({"image_id": ids, "image": [f"img{i}.png" for i in ids], "registered": True,
+                        "reference": "img100.png"})
+    pairs = []
+    for s in range(n_sessions):
+        base = 100 + s * per
+        pairs += [(base + a, base + b) for a in range(per) for b in range(a + 1, per)]
+        if s:
+            pairs.append((base - per, base))
+    edges = pd.DataFrame({"image_id1": [a for a, _ in pairs], "image_id2": [b for _, b in pairs],
+                          "inliers": 100})
+    return reg, edges
+
+
+def _write_graph_tables(proj: Project, reg: pd.DataFrame, edges: pd.DataFrame) -> None:
+    proj.write("registration", reg)
+    proj.graph_dir.mkdir(exist_ok=True)
+    edges.to_parquet(proj.graph_dir / "edges.parquet")
+
+
+def test_an_added_session_is_placed_among_the_old_nodes_which_keep_their_positions(tmp_path):
+    proj = _make_project(tmp_path, {})
+    reg, edges = _chain_of_sessions(30)
+    _write_graph_tables(proj, reg.iloc[:-4], edges[(edges[["image_id1", "image_id2"]] < 216).all(axis=1)])
+    before = cached_layout(proj)  # as the joint registration leaves it
+    _write_graph_tables(proj, reg, edges)  # the last session appended, as a local re-run writes it
+    g = load_graph(proj)
+    xy = cached_layout(proj, graph=g, extend=True)
+    assert len(xy) == 120 and np.isfinite(xy).all()
+    np.testing.assert_array_equal(xy[:116], before)  # exactly where the user saw them
+    new = xy[116:]
+    from scipy.spatial.distance import cdist, pdist
+
+    # next to the session they matched (the primary 212), apart from each other and from every old node
+    assert np.linalg.norm(new[0] - xy[112]) < 3.0 and cdist(new, xy[112:116]).min() < 3.0
+    assert pdist(new).min() > 0.05 and cdist(new, xy[:116]).min() > 0.05
+    assert pd.read_parquet(proj.graph_dir / "layout.parquet")["graph_key"].iloc[0] == g.key()
+    np.testing.assert_array_equal(cached_layout(proj), xy)  # the cache the view reads: a hit
+    # without extend, or when the new photos are more than max_new_fraction, the graph is laid out again
+    _write_graph_tables(proj, reg.iloc[:-4], edges[(edges[["image_id1", "image_id2"]] < 216).all(axis=1)])
+    np.testing.assert_allclose(cached_layout(proj, extend=True), before)  # nodes removed: the rest stay
+    _write_graph_tables(proj, reg, edges)
+    again = cached_layout(proj, extend=True, max_new_fraction=0.01)
+    assert not np.array_equal(again[:116], before)
+
+
+def test_a_new_photo_that_matched_nothing_lays_the_graph_out_again():
+    reg, edges = _chain_of_sessions(5)
+    g = graph_from_tables(reg, edges[edges["image_id1"] != 116])  # the last session's primary matched nothing
+    lay = ForceLayout()
+    known = np.ones(g.n_nodes, bool)
+    known[16:] = False
+    xy = np.zeros((g.n_nodes, 2))
+    assert lay.extend(g, xy, known) is None  # the new session is a component of its own
+    g2 = graph_from_tables(reg, edges)
+    assert lay.extend(g2, xy, np.ones(g2.n_nodes, bool)) is not None  # nothing new: the positions as they are
+
+
 def test_load_graph_without_edges_draws_isolated_nodes(tmp_path):
     proj = _make_project(tmp_path, {})
     reg, _ = hand_made()

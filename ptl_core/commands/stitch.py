@@ -61,6 +61,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     g.add_argument("--sessions", type=_sessions, default=None, metavar="LIST",
                    help="only these sessions, e.g. 0,3,10-20")
     g.add_argument("--force", action="store_true", help="re-stitch sessions that are up to date")
+    g.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="sessions stitched at once in this process (default: one per CPU core, at most 4)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
     add_cluster_arguments(p)
 
@@ -79,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
         undistorter=Undistorter.from_file(cal_path),
         output=OutputOptions(format=args.format, jpeg_quality=args.jpeg_quality),
         max_image_size=args.max_image_size,
+        threads=args.threads,
         distributed=cluster_from_args(args),
     )
     report = stitcher.run(project, sessions=args.sessions, force=args.force, progress=not args.quiet)

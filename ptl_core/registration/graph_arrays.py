@@ -408,6 +408,63 @@ class ForceLayout:
             xy[iso, 1] = top + (k // side) * 1.5
         return xy
 
+    def extend(self, graph: GraphArrays, xy: np.ndarray, known: np.ndarray, iterations: int = 20) -> np.ndarray | None:
+        """Positions for ``graph`` where the nodes ``known`` keep theirs (``xy``, (N, 2); the other rows are
+        ignored) and the others are placed among their neighbours: a photo or a session added to a large
+        project moves nothing the user has seen. None when some new node has no path of new nodes to a
+        known one (a new component, a photo that matched nothing): lay the graph out again then.
+
+        Each new node starts at the mean of its placed neighbours (placed in rings outward from the known
+        nodes), then ``iterations`` force steps move the new nodes only, against every node within ``cutoff``.
+        """
+        n = graph.n_nodes
+        xy = np.asarray(xy, np.float64).copy()
+        placed = np.asarray(known, bool).copy()
+        new = np.flatnonzero(~placed)
+        if len(new) == 0:
+            return xy
+        if not placed.any():
+            return None
+        es, ed = graph.edge_src, graph.edge_dst
+        rng = np.random.default_rng(self.seed)
+        while not placed.all():
+            ring = (placed[es] & ~placed[ed]) | (placed[ed] & ~placed[es])
+            if not ring.any():
+                return None
+            a = np.r_[es[ring], ed[ring]]  # (node, neighbour) both ways; keep where the neighbour is placed
+            b = np.r_[ed[ring], es[ring]]
+            take = placed[b] & ~placed[a]
+            a, b = a[take], b[take]
+            count = np.bincount(a, minlength=n)
+            step = np.flatnonzero(count > 0)
+            xy[step] = _scatter_sum(a, xy[b], n)[step] / count[step, None]
+            xy[step] += rng.normal(scale=0.3, size=(len(step), 2))  # apart from each other and the mean
+            placed[step] = True
+        moving = np.zeros(n, bool)
+        moving[new] = True
+        touch = moving[es] | moving[ed]
+        es_m, ed_m = es[touch], ed[touch]
+        degree = np.bincount(np.r_[es, ed], minlength=n).astype(np.float64)
+        pull = (np.minimum(1.0, self.hub_degree / np.sqrt(np.maximum(degree[es_m] * degree[ed_m], 1.0)))
+                if self.hub_degree > 0 else np.ones(len(es_m)))
+        temperature = 0.5
+        for _ in range(iterations):
+            disp = np.zeros((len(new), 2))
+            tree = cKDTree(xy)
+            for k, near in enumerate(tree.query_ball_point(xy[new], self.cutoff)):
+                d = xy[new[k]] - xy[np.asarray(near, np.int64)]
+                d2 = (d * d).sum(1)
+                ok = d2 > 0
+                disp[k] = (d[ok] / np.maximum(d2[ok], 1e-6)[:, None]).sum(0)
+            d = xy[es_m] - xy[ed_m]
+            f = d * (np.sqrt(np.maximum((d * d).sum(1), 1e-12)) * pull)[:, None]
+            full = _scatter_sum(ed_m, f, n) - _scatter_sum(es_m, f, n)
+            disp += full[new]
+            length = np.sqrt(np.maximum((disp * disp).sum(1), 1e-12))
+            xy[new] += disp / length[:, None] * np.minimum(length, temperature)[:, None]
+            temperature -= 0.5 / (iterations + 1)
+        return xy
+
     def _relax_together(self, parts, local: np.ndarray, graph: GraphArrays, rng: np.random.Generator):
         """Relax many small components in one run (per-component runs cost milliseconds each): their starts
         sit in grid cells far beyond the repulsion range, so they do not interact; then split them again."""
@@ -586,19 +643,26 @@ def _pack(boxes: list[tuple[np.ndarray, np.ndarray]], xy: np.ndarray) -> np.ndar
 
 
 def cached_layout(project: Project | str | os.PathLike, graph: GraphArrays | None = None,
-                  layout: ForceLayout | None = None, recompute: bool = False) -> np.ndarray:
+                  layout: ForceLayout | None = None, recompute: bool = False, extend: bool = False,
+                  max_new_fraction: float = 0.1) -> np.ndarray:
     """The layout of the project's graph from ``graph/layout.parquet``, computed and written when stale.
 
     Returns positions (N, 2) in the node order of ``graph``. The cache is keyed by ``GraphArrays.key()`` and
     the layout options, so adding images or edges, or other options, trigger a new layout (the registration
     step writes the default one); the write is atomic.
+
+    ``extend``: where the cache is stale but holds, laid out with the same options, all but at most
+    ``max_new_fraction`` of the nodes, keep their positions and place the new nodes among their neighbours
+    (:meth:`ForceLayout.extend`) instead of laying everything out again. For a re-run that only added photos
+    (their edges all touch a new photo): at 10k photos milliseconds, not 13 s, and the view does not move.
     """
     proj = as_project(project)
     graph = load_graph(proj) if graph is None else graph
     path = proj.graph_dir / "layout.parquet"
-    key = graph.key()
-    if layout is not None and layout != ForceLayout():
-        key += "-" + hashlib.sha1(repr(layout).encode()).hexdigest()[:8]
+    default = layout is None or layout == ForceLayout()
+    options = "" if default else "-" + hashlib.sha1(repr(layout).encode()).hexdigest()[:8]
+    key = graph.key() + options
+    xy = None
     if path.exists() and not recompute:
         try:
             cached = read_parquet(path)
@@ -608,7 +672,15 @@ def cached_layout(project: Project | str | os.PathLike, graph: GraphArrays | Non
             cached = cached.set_index("image_id").reindex(graph.image_id)
             if not cached[["x", "y"]].isna().any().any():
                 return cached[["x", "y"]].to_numpy(np.float64)
-    xy = (layout or ForceLayout()).run(graph)
+        if extend and cached is not None and len(cached) and cached["graph_key"].nunique() == 1 \
+                and str(cached["graph_key"].iloc[0])[16:] == options:
+            old = cached.set_index("image_id")[["x", "y"]]
+            old = old[~old.index.duplicated()].reindex(graph.image_id)
+            known = old.notna().all(axis=1).to_numpy()
+            if (~known).sum() <= max_new_fraction * graph.n_nodes:
+                xy = (layout or ForceLayout()).extend(graph, old.fillna(0.0).to_numpy(np.float64), known)
+    if xy is None:
+        xy = (layout or ForceLayout()).run(graph)
     atomic_write_parquet(pd.DataFrame({"image_id": graph.image_id, "x": xy[:, 0], "y": xy[:, 1],
                                        "graph_key": key}), path)
     return xy

@@ -124,8 +124,9 @@ class RegistrationOptions:
         jointly (``--refine-all``).
     layout : bool
         Also write the graph view's layout (``graph/layout.parquet``, :func:`cached_layout`), so that the view
-        opens without computing it: at 10k photos that is most of its first open (11.7 s of 17.7 s). Not on a
-        re-run that refines locally (a few photos added: the view lays the graph out again when it opens).
+        opens without computing it: at 10k photos that is most of its first open (11.7 s of 17.7 s). On a
+        re-run that refines locally (a few photos added) the new photos are placed among the old ones, which
+        keep their positions (``cached_layout(extend=True)``).
     """
 
     features: FeatureOptions = field(default_factory=FeatureOptions)
@@ -529,10 +530,13 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
     table = _table(cat, graph, tree, ref_image, notes, problems)
     _write_table(table, out_path)
     _write_graph(project, graph, tree)
-    if options.layout and held is None:  # not on a small re-run: at 10k photos it took 14 s of its 51
+    if options.layout:
         t = time.perf_counter()
         try:
-            cached_layout(project)
+            # a re-run that refines locally (small by `local_refine_fraction`) only added photos and edges
+            # that touch them: their nodes are placed among the old ones (laying out 10k photos again took
+            # 14 s of such a run's 51)
+            cached_layout(project, extend=held is not None, max_new_fraction=1.0)
         except Exception as exc:  # only a cache: the graph view computes it when it opens
             problems.append(f"{project.graph_dir / 'layout.parquet'}: the graph view's layout was not written "
                             f"({type(exc).__name__}: {exc}); the view computes it when it opens")

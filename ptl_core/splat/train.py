@@ -106,6 +106,7 @@ from ptl_core.splat.data import (
 from ptl_core.splat.densify import DensifyStrategy
 from ptl_core.splat.model import ModelConfig, SplatModel, model_from_payload, model_payload, seasonal_width
 from ptl_core.splat.options import DensifyOptions, ModelOptions, OptimOptions, PriorOptions, TrainOptions
+from ptl_core.threaded import cpu_threads, in_order
 
 __all__ = ["DensifyOptions", "ModelOptions", "OptimOptions", "PriorOptions", "TrainOptions", "TrainReport",
            "TrainingError", "fit", "initialise", "label_noise_std", "prior_window", "resolve_device",
@@ -190,15 +191,17 @@ def label_noise_std(labels: np.ndarray, periodic: np.ndarray, factor: float, k: 
 def _masked_percentile(vals: np.ndarray, valid: np.ndarray, percentile: float) -> np.ndarray:
     """Percentile along axis 0 over the entries where ``valid`` (linear interpolation, as numpy's default);
     NaN where none is valid. ``vals`` (k, n, c), ``valid`` (k, n)."""
-    v = np.where(valid[..., None], vals, np.inf)
-    v.sort(axis=0)
+    k, n, c = vals.shape
+    # sorted along the last axis of a contiguous (n, c, k) copy: 1.6x faster than along the first
+    v = np.where(valid[..., None], vals, np.float32(np.inf)).transpose(1, 2, 0).copy()
+    v.sort(axis=-1)
     count = valid.sum(0)  # (n,)
     pos = np.clip((count - 1) * (percentile / 100.0), 0, None)
-    lo = np.floor(pos).astype(int)
+    lo = np.floor(pos).astype(np.intp)
     hi = np.minimum(lo + 1, np.maximum(count - 1, 0))
     frac = (pos - lo)[:, None]
-    take = np.arange(v.shape[1])
-    a, b = v[lo, take], v[hi, take]
+    a = np.take_along_axis(v, np.broadcast_to(lo[:, None, None], (n, c, 1)), -1)[..., 0]
+    b = np.take_along_axis(v, np.broadcast_to(hi[:, None, None], (n, c, 1)), -1)[..., 0]
     with np.errstate(invalid="ignore"):  # inf - inf where nothing is valid; set to NaN below
         out = a + (b - a) * frac
     out[count == 0] = np.nan
@@ -215,8 +218,11 @@ def _spread_in_time(index: np.ndarray, t: np.ndarray, most: int) -> np.ndarray:
 
 def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, percentile: float = 90.0,
                           window: float = 0.15, min_images: int = 5, lowpass: float = 0.0,
-                          max_images: int = 64) -> np.ndarray:
-    """A shadow-free estimate of every capture at its own time: (M, H, W, 3).
+                          max_images: int = 64, at: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                          channels_first: bool = False) -> np.ndarray:
+    """A shadow-free estimate of every capture at its own time: (M, H, W, 3), or (M, 3, H, W) where
+    ``channels_first`` (the training's layout, without a copy of the whole stack); with ``at`` = (captures, ys,
+    xs), only there: (n, 3), the same values.
 
     Each image is divided by its median brightness (so overcast and sunny captures compare), then per pixel
     the ``percentile`` over the covering captures within ``window`` of the capture's ``t`` (widened to the
@@ -234,25 +240,36 @@ def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, 
     A window (or the fallback for pixels it leaves uncovered) with more than ``max_images`` captures takes
     that many spread evenly over it in time: a long project's window holds hundreds (2857 sessions: about
     850, a sort of 95 M values for every capture, so the cost grew with the square of the sessions).
+
+    The captures are estimated on a few threads (the sorts release the GIL); ``at`` estimates only the
+    captures and pixels asked for (the model's initial colours need a thousand pixels, not every capture).
     """
     m, h, w = masks.shape
     bright = median_brightness(images, masks)
     level = float(np.median(bright))
     flat = (images / bright[:, None, None, None]).reshape(m, h * w, 3)
     seen = masks.reshape(m, h * w)
-    out = np.empty((m, h * w, 3), np.float32)
     weiss_of: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # nearby sets repeat (a whole-span window: one)
     sigma = lowpass * max(h, w)
-    for j in range(m):
+
+    def estimate(j: int, pix: np.ndarray | None) -> np.ndarray:
+        """Capture ``j``'s estimate at the flat pixel indices ``pix`` (None: all), before ``level``."""
+        if sigma > 0 and pix is not None:  # Weiss's low-pass needs the whole image
+            return estimate(j, None)[pix]
         dt = np.abs(t - t[j])
         kth = np.sort(dt)[min(min_images, m) - 1]
         near = _spread_in_time(np.nonzero(dt <= max(window, kth))[0], t, max_images)
-        ref = _masked_percentile(flat[near], seen[near], percentile)
-        gap = ~np.isfinite(ref[:, 0])
+        if pix is None:
+            ref = _masked_percentile(flat[near], seen[near], percentile)
+        else:
+            ref = _masked_percentile(flat[np.ix_(near, pix)], seen[np.ix_(near, pix)], percentile)
+        gap = ~seen[near].any(0)  # over every pixel: the captures that stand in are chosen for all of them
         if gap.any():  # no nearby capture covers these pixels: any covering capture
             cover = _spread_in_time(np.flatnonzero(seen[:, gap].any(1)), t, max_images)
-            if len(cover):
-                ref[gap] = _masked_percentile(flat[cover][:, gap], seen[cover][:, gap], percentile)
+            here = gap if pix is None else gap[pix]
+            if len(cover) and here.any():
+                idx = np.flatnonzero(gap) if pix is None else pix[here]
+                ref[here] = _masked_percentile(flat[np.ix_(cover, idx)], seen[np.ix_(cover, idx)], percentile)
         ref = np.nan_to_num(ref, nan=1.0)
         if sigma > 0:
             key = tuple(near.tolist())
@@ -266,8 +283,23 @@ def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, 
             d_low = d_low / np.maximum(wgt, 1e-6)
             d_low -= d_low[cover].mean(0)  # the percentile's overall level and colour balance stay
             ref = ref * np.exp(np.where(cover[..., None], d_low, 0)).reshape(h * w, 3)
-        out[j] = ref * level
-    return out.reshape(m, h, w, 3)
+        return ref
+
+    threads = cpu_threads(4)
+    if at is not None:
+        captures, ys, xs = (np.asarray(a) for a in at)
+        pix = (ys.astype(np.intp) * w + xs.astype(np.intp)).ravel()
+        captures = captures.ravel()
+        vals = np.empty((len(pix), 3), np.float32)
+        which = np.unique(captures)
+        for j, ref in zip(which, in_order(lambda j: estimate(int(j), pix[captures == j]), which, threads),
+                          strict=True):
+            vals[captures == j] = ref * level
+        return vals
+    out = np.empty((m, 3, h * w) if channels_first else (m, h * w, 3), np.float32)
+    for j, ref in zip(range(m), in_order(lambda j: estimate(j, None), range(m), threads), strict=True):
+        out[j] = (ref * level).T if channels_first else ref * level
+    return out.reshape((m, 3, h, w) if channels_first else (m, h, w, 3))
 
 
 def prior_window(data: TrainingSet, options: TrainOptions) -> tuple[np.ndarray, float]:
@@ -350,9 +382,9 @@ def initialise(data: TrainingSet, options: TrainOptions, images: np.ndarray, mas
                 yi = np.clip(np.round(pos[:, 1]).astype(int), 0, h - 1)
                 if mo.reflectance_init_percentile > 0:
                     when, window = prior_window(data, options)
-                    ref = shadow_free_reference(images, masks, when, mo.reflectance_init_percentile, window,
-                                                lowpass=options.priors.reflectance_prior_lowpass)
-                    colour = ref[src, yi, xi]
+                    colour = shadow_free_reference(images, masks, when, mo.reflectance_init_percentile, window,
+                                                   lowpass=options.priors.reflectance_prior_lowpass,
+                                                   at=(src, yi, xi))
                 else:
                     colour = np.where(masks[src, yi, xi][:, None], images[src, yi, xi], mean[yi, xi])
                 # Expected label weight over the training labels, and the additive overlap 2 pi sigma^2 rho.
@@ -457,8 +489,8 @@ def _targets(data: TrainingSet, options: TrainOptions, images: np.ndarray, masks
     if priors.reflectance_prior > 0:
         when, window = prior_window(data, options)
         ref = torch.from_numpy(shadow_free_reference(images, masks, when, priors.reflectance_prior_percentile,
-                                                     window, lowpass=priors.reflectance_prior_lowpass))
-        ref = ref.permute(0, 3, 1, 2).contiguous().to(device)
+                                                     window, lowpass=priors.reflectance_prior_lowpass,
+                                                     channels_first=True)).to(device)
         full, coarse = (*full, ref), (*coarse, halve(ref))
     return full, coarse
 

@@ -20,7 +20,7 @@ import pandas as pd
 import pytest
 
 from ptl_core.homography import H_COLS, corner_distance
-from ptl_core.registration import GraphOptions, PairOptions, register
+from ptl_core.registration import GraphOptions, PairOptions, load_graph, register
 from ptl_core.registration.database import database_images, tried_pairs
 from ptl_core.registration.pairs import pairs_for_sessions
 from ptl_core.stitch import Stitcher, panorama_table
@@ -124,12 +124,14 @@ def local_runs(tmp_path_factory, runs):
     first = cat[cat["session"] < last]
     p = new_project(tmp_path_factory.mktemp("local"), folder, first)
     r1 = register(p, options())
+    layout1 = pd.read_parquet(p.graph_dir / "layout.parquet")
     stitcher = Stitcher(max_image_size=VIEW_W)
     stitcher.run(p, progress=False)
     p.write("catalog", cat)
     r2 = register(p, options(local_refine_fraction=1.0))
     s2 = stitcher.run(p, progress=False)
-    return {"cat": cat, "first": first, "last": last, "truth": truth, "r1": r1, "r2": r2, "s2": s2, "project": p}
+    return {"cat": cat, "first": first, "last": last, "truth": truth, "r1": r1, "r2": r2, "s2": s2, "project": p,
+            "layout1": layout1}
 
 
 def test_appending_a_session_matches_exactly_the_selected_pairs_with_a_new_photo(local_runs):
@@ -144,8 +146,14 @@ def test_local_refinement_holds_earlier_images_and_restitches_only_the_new_sessi
     r1, r2, s2 = local_runs["r1"], local_runs["r2"], local_runs["s2"]
     h1, h2 = homographies(r1.table), homographies(r2.table)
     assert r2.counts["refine_scope"] == "local" and r2.refinement.scope == "local"
-    # the joint run wrote the graph view's layout; the small re-run leaves it to the view (14 s of 51 at 10k)
-    assert "layout" in r1.timings and "layout" not in r2.timings
+    # the joint run wrote the graph view's layout; the small re-run placed the new photos in it, the old ones
+    # where they were (laying out again took 14 s of 51 at 10k)
+    assert "layout" in r1.timings and "layout" in r2.timings
+    layout1 = local_runs["layout1"].set_index("image_id")
+    layout2 = pd.read_parquet(local_runs["project"].graph_dir / "layout.parquet").set_index("image_id")
+    assert len(layout2) == len(layout1) + 3 and layout2["graph_key"].nunique() == 1
+    assert layout2.loc[layout1.index, ["x", "y"]].equals(layout1[["x", "y"]])
+    assert layout2["graph_key"].iloc[0] == load_graph(local_runs["project"]).key()
     assert r2.counts["kept_from_before"] == len(h1) and r2.counts["moved_since_before"] == 0
     assert all(np.array_equal(h1[i], h2[i]) for i in h1)  # exactly, not within a tolerance
     # this scene is fitted by free homographies (not rotations): so are the new photos, and no focal is recorded

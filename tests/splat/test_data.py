@@ -41,3 +41,36 @@ def test_daylight_under_a_night_time_stamp_is_named():
     assert daylight_at_night(data) == [13]
     assert daylight_at_night(TrainingSet(images, np.ones((4, 6, 8), bool), labels.drop(columns=["sun_altitude"]),
                                          shading_names=("t",))) == []
+
+
+def test_session_labels_medians_and_circular_azimuth():
+    import pandas as pd
+
+    from ptl_core.splat.data import session_labels
+
+    labels = pd.DataFrame({"session": [3, 3, 3, 1, 1], "t": [0.5, 0.7, 0.6, 0.1, 0.2],
+                           "sun_azimuth": [350.0, 10.0, np.nan, 90.0, 180.0],
+                           "cloud_cover": [np.nan, np.nan, np.nan, 20.0, 40.0]})
+    out = session_labels(labels)
+    assert list(out["session"]) == [1, 3] and out["session"].dtype == np.int64
+    assert np.allclose(out["t"], [0.15, 0.6])
+    assert np.isnan(out["cloud_cover"].iloc[1]) and out["cloud_cover"].iloc[0] == 30.0
+    az = out["sun_azimuth"].to_numpy()
+    assert np.isclose(az[0], 135.0) and min(az[1], 360 - az[1]) < 1e-9  # 350 and 10 average to 0, not 180
+
+
+def test_truncated_panorama_is_skipped_and_named(project):
+    from ptl_core.splat.data import load_project
+
+    panoramas = project.read("panoramas")
+    cut = project.root / panoramas["file"].iloc[2]
+    good = cut.read_bytes()
+    try:
+        cut.write_bytes(good[: len(good) // 2])  # OpenCV would decode half a PNG and fill the rest
+        data = load_project(project, long_side=32)
+    finally:
+        cut.write_bytes(good)
+    assert 2 not in set(data.labels["session"]) and len(data.images) == len(panoramas) - 1
+    assert any(cut.name in m for m in data.skipped)
+    whole = load_project(project, long_side=32)
+    assert len(whole.images) == len(panoramas) and whole.labels["session"].tolist() == sorted(panoramas["session"])

@@ -121,3 +121,23 @@ def test_a_long_project_takes_a_bounded_spread_of_each_window(monkeypatch):
 
     assert np.isfinite(capped).all()
     assert brightened(capped) > 1.2 and abs(brightened(capped) - brightened(full)) < 0.15 * brightened(full)
+
+
+def test_the_estimate_at_some_pixels_is_the_whole_estimate_there():
+    """``at`` (what the model's initial colours use) gives exactly the values of the whole estimate, also
+    where no nearby capture covers a pixel (the stand-ins are chosen over every pixel) and with the low-pass;
+    so does ``channels_first`` (what the training's targets use), in its own layout."""
+    data, _, _ = moving_shadow_scene(n_images=60, height=12, width=16, seed=4)
+    masks = data.masks.copy()
+    masks[:30, :, :5] = False  # the first half of the year never saw the left side
+    masks[:, :2] = False  # nothing ever saw the top rows
+    t = data.reflectance_labels[:, 0]
+    rng = np.random.default_rng(1)
+    src, ys, xs = rng.integers(0, 60, 300), rng.integers(0, 12, 300), rng.integers(0, 16, 300)
+    for kw in ({"window": 0.1, "max_images": 8}, {"window": 0.3, "lowpass": 0.2}):
+        whole = train.shadow_free_reference(data.images, masks, t, 80, **kw)
+        some = train.shadow_free_reference(data.images, masks, t, 80, at=(src, ys, xs), **kw)
+        assert some.shape == (300, 3)
+        assert np.array_equal(some, whole[src, ys, xs])
+        first = train.shadow_free_reference(data.images, masks, t, 80, channels_first=True, **kw)
+        assert np.array_equal(first, whole.transpose(0, 3, 1, 2))
