@@ -544,6 +544,10 @@ def _register(project: Project, options: RegistrationOptions, catalog: pd.DataFr
     atomic_write_text(project.graph_dir / REFINED_STATE, json.dumps(
         {"refined": refinement is not None and refinement.status == "ok", "table": str(out_path.resolve()),
          **_refined_focal(refinement)}) + "\n")
+    # recorded again after this run's last read: pycolmap opens the file read-write and closing it changes its
+    # mtime, so the refinement's reads made the record after matching stale, and the next run read the whole
+    # file through (quick_check: 24 s of a 54 s re-run at 10k photos). This run holds the project's lock.
+    record_database_checked(project.colmap_db)
     timings["total"] = time.perf_counter() - t_all
     counts = {"strategy": options.strategy, "pairs_selected": selected_total, "pairs_matched": matched,
               "pairs_fraction": frac, "extracted": len(ext.extracted), "images": len(cat),

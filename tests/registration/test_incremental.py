@@ -20,7 +20,7 @@ import pandas as pd
 import pytest
 
 from ptl_core.homography import H_COLS, corner_distance
-from ptl_core.registration import GraphOptions, PairOptions, load_graph, register
+from ptl_core.registration import GraphOptions, PairOptions, database, load_graph, register
 from ptl_core.registration.database import database_images, tried_pairs
 from ptl_core.registration.pairs import pairs_for_sessions
 from ptl_core.stitch import Stitcher, panorama_table
@@ -149,6 +149,9 @@ def test_local_refinement_holds_earlier_images_and_restitches_only_the_new_sessi
     # the joint run wrote the graph view's layout; the small re-run placed the new photos in it, the old ones
     # where they were (laying out again took 14 s of 51 at 10k)
     assert "layout" in r1.timings and "layout" in r2.timings
+    # the run's record of the database it left holds after its last read: the next run need not read it through
+    db = local_runs["project"].colmap_db
+    assert database._stamp(db) == database._recorded_stamp(db) is not None
     layout1 = local_runs["layout1"].set_index("image_id")
     layout2 = pd.read_parquet(local_runs["project"].graph_dir / "layout.parquet").set_index("image_id")
     assert len(layout2) == len(layout1) + 3 and layout2["graph_key"].nunique() == 1
