@@ -149,11 +149,18 @@ def database_images(db_path: str | os.PathLike) -> dict[str, int]:
     db_path = Path(db_path)
     if not db_path.exists():
         return {}
-    pycolmap = load_pycolmap()
+    # read-only SQLite, not pycolmap: its read-write open touches the file (the check record goes stale)
     try:
-        with pycolmap.Database.open(str(db_path)) as db:
-            return {im.name: int(im.image_id) for im in db.read_all_images()}
-    except RuntimeError as exc:
+        con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=5)
+        try:
+            return {str(name): int(i) for name, i in con.execute("SELECT name, image_id FROM images")}
+        finally:
+            con.close()
+    except sqlite3.OperationalError as exc:
+        if "no such table" in str(exc):  # an empty file: no images yet
+            return {}
+        raise DatabaseError(f"{db_path}: cannot read the COLMAP database ({exc})") from exc
+    except sqlite3.DatabaseError as exc:
         raise DatabaseError(f"{db_path}: cannot read the COLMAP database ({exc})") from exc
 
 

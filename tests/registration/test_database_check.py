@@ -114,3 +114,19 @@ def test_the_finer_half_of_each_pairs_inliers_by_keypoint_scale(tmp_path):
     assert len(every) == 10 and np.allclose(every[:, 1], 20.0)  # COLMAP's corner convention to OpenCV's
     assert np.allclose(fine[:, 0], np.arange(10)[np.sort(np.flatnonzero(scale_a <= 5))] * 10 + 5.0)
     assert len(read_inlier_points(path, names, [(0, 1)], finest=True, max_per_pair=3)[(0, 1)][0]) == 3
+
+
+def test_reading_the_image_ids_leaves_the_file_and_its_record_as_they_were(tmp_path):
+    """``database_images`` reads read-only (pycolmap's read-write open changed the file's mtime, so the check
+    record went stale and the next run read the whole file through)."""
+    db = tmp_path / "colmap.db"
+    make_db(db, rows=50)
+    record_database_checked(db)
+    before = database._stamp(db)
+    time.sleep(0.01)
+    ids = database.database_images(db)
+    assert ids == {f"{i}.jpg": i for i in range(50)}
+    assert database._stamp(db) == before == database._recorded_stamp(db)
+    (tmp_path / "bad.db").write_bytes(b"not a database" * 100)
+    with pytest.raises(DatabaseError, match="bad.db"):
+        database.database_images(tmp_path / "bad.db")
