@@ -654,14 +654,16 @@ def cached_layout(project: Project | str | os.PathLike, graph: GraphArrays | Non
     ``extend``: where the cache is stale but holds, laid out with the same options, all but at most
     ``max_new_fraction`` of the nodes, keep their positions and place the new nodes among their neighbours
     (:meth:`ForceLayout.extend`) instead of laying everything out again. For a re-run that only added photos
-    (their edges all touch a new photo): at 10k photos milliseconds, not 13 s, and the view does not move.
+    (their edges all touch a new photo): at 10k photos 0.5-1 s with reading and writing the cache, not 13 s,
+    and the view does not move.
     """
     proj = as_project(project)
     graph = load_graph(proj) if graph is None else graph
     path = proj.graph_dir / "layout.parquet"
     default = layout is None or layout == ForceLayout()
     options = "" if default else "-" + hashlib.sha1(repr(layout).encode()).hexdigest()[:8]
-    key = graph.key() + options
+    graph_key = graph.key()
+    key = graph_key + options
     xy = None
     if path.exists() and not recompute:
         try:
@@ -673,7 +675,7 @@ def cached_layout(project: Project | str | os.PathLike, graph: GraphArrays | Non
             if not cached[["x", "y"]].isna().any().any():
                 return cached[["x", "y"]].to_numpy(np.float64)
         if extend and cached is not None and len(cached) and cached["graph_key"].nunique() == 1 \
-                and str(cached["graph_key"].iloc[0])[16:] == options:
+                and str(cached["graph_key"].iloc[0])[len(graph_key):] == options:
             old = cached.set_index("image_id")[["x", "y"]]
             old = old[~old.index.duplicated()].reindex(graph.image_id)
             known = old.notna().all(axis=1).to_numpy()
