@@ -333,6 +333,14 @@ class RunConfig:
         return [str(f) for f in flags]
 
 
+def late_stage_commands(project: Path) -> dict[str, list[str]]:
+    """The commands of the stitching, time-lapse and splat stages (``one_size``, ``--remeasure``)."""
+    return {"stitching": ptl("stitch", project, "--quiet"),
+            # the options of `ptl run`'s time-lapse (a caption), so that an incremental `ptl run` finds its parts
+            "timelapse": ptl("timelapse", project, "--out", project / "timelapse.mp4", "--caption", "%Y-%m-%d %H:%M"),
+            "splat": ptl("splat", "train", project, "--iterations", SPLAT_STEPS, "--size", 128, "--gaussians", 2000)}
+
+
 def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: bool = False,
              synth_workers: int = 1, resume: bool = False, config: RunConfig | None = None) -> dict:
     from ptl_core.synthetic import load_truth
@@ -387,14 +395,11 @@ def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: b
     stages["refinement"] = {"seconds": segment_seconds(g, lambda r: r["timings"]["solve"]),
                             "peak_rss_mb": g["peak_rss_mb"], "process_seconds": g["seconds"],
                             **(rep2["refinement"] or {})}
-    stages["stitching"] = dict(state.measure("stitching", ptl("stitch", project, "--quiet")))
-    # the options of `ptl run`'s time-lapse (a caption), so that the incremental `ptl run` below finds its parts
-    stages["timelapse"] = dict(state.measure("timelapse", ptl("timelapse", project, "--out",
-                                                               project / "timelapse.mp4", "--caption",
-                                                               "%Y-%m-%d %H:%M")))
+    late = late_stage_commands(project)
+    stages["stitching"] = dict(state.measure("stitching", late["stitching"]))
+    stages["timelapse"] = dict(state.measure("timelapse", late["timelapse"]))
     if splat:
-        stages["splat"] = dict(state.measure("splat", ptl("splat", "train", project, "--iterations", SPLAT_STEPS,
-                                                          "--size", 128, "--gaussians", 2000)))
+        stages["splat"] = dict(state.measure("splat", late["splat"]))
         stages["splat"]["steps"] = SPLAT_STEPS
     for k, v in stages.items():
         v.pop("tail", None)
@@ -578,11 +583,8 @@ def remeasure_stages(n: int, work: Path, names: list[str]) -> dict:
     project = work / f"n{n}" / "project"
     if not (project / "panoramas.parquet").exists():
         raise SystemExit(f"{project}: no finished size-{n} run to measure stages of again")
-    cmds = {"stitching": ptl("stitch", project, "--quiet", "--force"),
-            "timelapse": ptl("timelapse", project, "--out", project / "timelapse.mp4", "--caption",
-                             "%Y-%m-%d %H:%M"),
-            "splat": ptl("splat", "train", project, "--iterations", SPLAT_STEPS, "--size", 128,
-                         "--gaussians", 2000)}
+    cmds = late_stage_commands(project)
+    cmds["stitching"] = [*cmds["stitching"], "--force"]
     out = {}
     for name in REMEASURABLE:  # in pipeline order, whatever order they were asked in
         if name not in names:

@@ -445,8 +445,7 @@ class ForceLayout:
         touch = moving[es] | moving[ed]
         es_m, ed_m = es[touch], ed[touch]
         degree = np.bincount(np.r_[es, ed], minlength=n).astype(np.float64)
-        pull = (np.minimum(1.0, self.hub_degree / np.sqrt(np.maximum(degree[es_m] * degree[ed_m], 1.0)))
-                if self.hub_degree > 0 else np.ones(len(es_m)))
+        pull = self._pull(degree, es_m, ed_m)
         temperature = 0.5
         for _ in range(iterations):
             disp = np.zeros((len(new), 2))
@@ -481,6 +480,12 @@ class ForceLayout:
         xy = self._relax(xy, es, ed, rng, size=largest, centre=False)
         return [(nodes, xy[offsets[k]:offsets[k + 1]]) for k, (nodes, _, _) in enumerate(parts)]
 
+    def _pull(self, degree: np.ndarray, es: np.ndarray, ed: np.ndarray) -> np.ndarray:
+        """Each edge's attraction weight: ``min(1, hub_degree / sqrt(deg_i * deg_j))`` (see ``hub_degree``)."""
+        if self.hub_degree <= 0:
+            return np.ones(len(es))
+        return np.minimum(1.0, self.hub_degree / np.sqrt(np.maximum(degree[es] * degree[ed], 1.0)))
+
     def _relax(self, xy: np.ndarray, es: np.ndarray, ed: np.ndarray, rng: np.random.Generator,
                size: int | None = None, centre: bool = True) -> np.ndarray:
         n = len(xy)
@@ -488,8 +493,7 @@ class ForceLayout:
             return np.zeros((n, 2))
         xy = xy + rng.normal(scale=1e-3, size=xy.shape)
         degree = np.bincount(np.r_[es, ed], minlength=n).astype(np.float64)
-        pull = (np.minimum(1.0, self.hub_degree / np.sqrt(np.maximum(degree[es] * degree[ed], 1.0)))
-                if self.hub_degree > 0 else np.ones(len(es)))
+        pull = self._pull(degree, es, ed)
         temperature = 0.1 * np.sqrt(size or n)  # the largest step shrinks from here to 0
         cool = temperature / (self.iterations + 1)
         for _ in range(self.iterations):

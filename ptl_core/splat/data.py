@@ -247,16 +247,6 @@ def resize_to(image: np.ndarray, long_side: int | None, interpolation=cv2.INTER_
     return cv2.resize(image, (max(1, round(w * s)), max(1, round(h * s))), interpolation=interpolation)
 
 
-def _decode_whole(path, flag: int) -> np.ndarray | None:
-    """A panorama file decoded by OpenCV (written by `ptl stitch`, no orientation tag: the same pixels as
-    ``read_image``, 1.7x faster); None where it cannot (missing, not an image, truncated: measured, OpenCV 5.1
-    returns no image for a JPEG or PNG cut anywhere)."""
-    try:
-        return cv2.imdecode(np.fromfile(path, np.uint8), flag)
-    except OSError:
-        return None
-
-
 def load_project(project: Project | str, long_side: int | None = 256, min_images: int = 3) -> TrainingSet:
     """The training set of a project: every stitched session's panorama, its alpha mask and labels.
 
@@ -273,8 +263,10 @@ def load_project(project: Project | str, long_side: int | None = 256, min_images
         """One panorama at training size (linear light), its mask and its size, or why it is skipped."""
         path = project.root / rec.file
         alpha_path = project.root / rec.alpha_file if isinstance(rec.alpha_file, str) and rec.alpha_file else None
-        rgb = _decode_whole(path, cv2.IMREAD_COLOR)
-        alpha = _decode_whole(alpha_path, cv2.IMREAD_GRAYSCALE) if alpha_path is not None else None
+        # OpenCV decodes the panoramas (written by `ptl stitch`, no orientation tag) to read_image's pixels, 1.7x
+        # faster; it gives None for a file missing, not an image or cut anywhere (measured, OpenCV 5.1)
+        rgb = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        alpha = cv2.imread(str(alpha_path), cv2.IMREAD_GRAYSCALE) if alpha_path is not None else None
         if rgb is None or (alpha_path is not None and alpha is None):
             try:  # the reader that names the problem (missing, truncated, not an image)
                 rgb = read_image(path)

@@ -292,9 +292,10 @@ def shadow_free_reference(images: np.ndarray, masks: np.ndarray, t: np.ndarray, 
         captures = captures.ravel()
         vals = np.empty((len(pix), 3), np.float32)
         which = np.unique(captures)
-        for j, ref in zip(which, in_order(lambda j: estimate(int(j), pix[captures == j]), which, threads),
-                          strict=True):
-            vals[captures == j] = ref * level
+        jobs = [(int(j), np.flatnonzero(captures == j)) for j in which]  # a capture and its rows in ``at``
+        for (_, r), ref in zip(jobs, in_order(lambda job: estimate(job[0], pix[job[1]]), jobs, threads),
+                               strict=True):
+            vals[r] = ref * level
         return vals
     out = np.empty((m, 3, h * w) if channels_first else (m, h * w, 3), np.float32)
     for j, ref in zip(range(m), in_order(lambda j: estimate(j, None), range(m), threads), strict=True):
