@@ -24,7 +24,9 @@ Beside the model's own renders, each run scores them corrected by the training c
 (``splat_residual``, ``ptl_core.splat.residual``: regression kriging, beyond the paper).
 ``--oracle-gap`` (no model) records on the folds' splits where the oracle's frame ranks among the training
 frames by distance in the labels and in time, and the best PSNR among the ``k`` label-nearest frames: how
-far the labels can lead toward the oracle ("oracle_gap").
+far the labels can lead toward the oracle ("oracle_gap"). ``--detail-check`` (the defaults' fold models from
+``--model-cache``) scores how much SSIM rests on detail under 2 px and whose fine detail scores best
+("detail_check"; analysis, no method of the product).
 ``--model-cache DIR`` keeps each fitted model there under its set, options and held-out sessions and reuses
 it when all three match (training is deterministic: the same commit's training code gives the same model;
 the results file records which runs reused one).
@@ -84,6 +86,9 @@ VARIANTS: dict[str, dict] = {
     "prior_decay_1": {"prior_decay": 1.0},
     # a longer schedule (the issue measured 9000 steps ahead of 3000 on another real set)
     "steps_6000": {"iterations": 6000},
+    # the three changes that each helped SSIM and LPIPS a little on both sets' scored frames, together: twice
+    # the Gaussians, the worst-fitted 5 % of pixels trimmed, wider shading label floors
+    "gaussians_40k_trim_sigma": {"gaussians": 40000, "trim_fraction": 0.05, "shading_min_sigma": 0.08},
 }
 
 
@@ -323,6 +328,69 @@ def oracle_gap(name: str, folds: int, result: dict) -> None:
     _save(result)
 
 
+def _masked_blur(x: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur (sigma px) of ``x`` (H, W, 3) over the pixels of ``mask`` only (normalised by coverage)."""
+    import cv2
+
+    cover = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), sigma)[..., None]
+    return cv2.GaussianBlur(np.where(mask[..., None], x, 0).astype(np.float32), (0, 0), sigma) / np.maximum(cover,
+                                                                                                          1e-6)
+
+
+def detail_check(name: str, folds: int, result: dict) -> None:
+    """Where SSIM's gap to temporal low-pass comes from (the defaults' models of ``--folds``, so use
+    ``--model-cache``): the frames' fine detail. Scored over every frame, beside the corrected render:
+    low-pass blurred by 0.7 px (how much SSIM at this size rests on detail under 2 px), the corrected render
+    with its detail finer than ``DETAIL_SIGMA`` px replaced by low-pass's (in log light: the averaged frames'
+    detail, whose shadows are averaged too) and with its residual's fine detail taken from every training
+    capture alike (the detail the model lacks whatever the light: a static detail layer). Analysis only:
+    nothing here is a method of the product."""
+    from ptl_core.splat import baselines
+    from ptl_core.splat.evaluate import render_like, score_image
+    from ptl_core.splat.residual import EPS, ResidualCorrection, apply_log_factor
+
+    _, _, data, _ = frames_of(name)
+    sessions = np.sort(data.sessions)
+    rows: dict[str, list[dict]] = {}
+    for offset in range(folds):
+        held = sessions[offset::folds].tolist()
+        tr, te = data.split(held)
+        model, _ = fitted(name, tr, held, VARIANTS["defaults"])
+        corr = ResidualCorrection.fit(model, tr)
+        width, _ = baselines.tune_lowpass_width(tr)
+        cover = corr.masks.any(0)
+        every = np.full(len(tr), 1.0 / len(tr), np.float32)
+        static = baselines._weighted_mean(corr.residuals, corr.masks, every)
+        static_fine = static - _masked_blur(static, cover, DETAIL_SIGMA)
+        for i in range(len(te)):
+            render = render_like(model, te, i)["image"]
+            order, w = baselines.knn_weights(corr.labels, corr.periodic, te.shading_labels[i], corr.k)
+            factor = baselines._weighted_mean(corr.residuals[order], corr.masks[order], w)
+            corrected = apply_log_factor(render, factor)
+            low = baselines.temporal_lowpass(tr, float(te.reflectance_labels[i, 0]), width)
+            log_c, log_l = np.log(np.maximum(corrected, 0) + EPS), np.log(np.maximum(low, 0) + EPS)
+            with_low_detail = np.exp(_masked_blur(log_c, cover, DETAIL_SIGMA) + log_l
+                                     - _masked_blur(log_l, cover, DETAIL_SIGMA)) - EPS
+            preds = {"splat_residual": corrected, "lowpass_time": low,
+                     "lowpass_time_blurred_0.7px": _masked_blur(low, cover, 0.7),
+                     "splat_residual_lowpass_detail": with_low_detail,
+                     "splat_residual_static_detail": apply_log_factor(
+                         render, _masked_blur(factor, cover, DETAIL_SIGMA) + static_fine)}
+            for method, pred in preds.items():
+                rows.setdefault(method, []).append(score_image(pred.astype(np.float32), te.images[i], te.masks[i],
+                                                               True, True))
+        print(f"[{name}] detail check, fold {offset}", flush=True)
+    mean = {m: {k: float(np.mean([r[k] for r in v])) for k in ("psnr", "ssim", "lpips")} for m, v in rows.items()}
+    result[name] = {"runs": {}, "detail_check": {"folds": folds, "detail_sigma_px": DETAIL_SIGMA,
+                                                 "frames": len(rows["splat_residual"]), "mean": mean}}
+    print(f"[{name}] detail check: " + " | ".join(f"{m} {v['psnr']:.2f}/{v['ssim']:.3f}/{v['lpips']:.3f}"
+                                                  for m, v in mean.items()), flush=True)
+    _save(result)
+
+
+DETAIL_SIGMA = 2.0  # px at the training size: detail finer than this is what ``detail_check`` swaps
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sets", default="chamonix,mexico")
@@ -333,6 +401,9 @@ def main() -> None:
     ap.add_argument("--oracle-gap", action="store_true",
                     help="instead: on the --folds splits (8 if not given), where the oracle's frame ranks in the "
                          "labels and what choosing among the label-nearest frames could reach (no model)")
+    ap.add_argument("--detail-check", action="store_true",
+                    help="instead: with the defaults' models of the --folds splits (8 if not given), how much "
+                         "SSIM rests on fine detail and whose detail scores best (analysis; use --model-cache)")
     ap.add_argument("--model-cache", type=Path, default=None, metavar="DIR",
                     help="keep fitted models in DIR and reuse one of the same set, options and held-out sessions")
     args = ap.parse_args()
@@ -351,6 +422,8 @@ def main() -> None:
             sys.exit(f"unknown set {name!r}; known: {list(PLACES)}")
         if args.oracle_gap:
             oracle_gap(name, args.folds or HOLDOUT_EVERY, result)
+        elif args.detail_check:
+            detail_check(name, args.folds or HOLDOUT_EVERY, result)
         elif args.folds:
             for variant in variants:
                 run_folds(name, args.folds, result, variant)
