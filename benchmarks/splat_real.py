@@ -61,6 +61,7 @@ PLACES = {"chamonix": (45.92, 6.87), "mexico": (19.43, -99.13)}  # the data READ
 HOLDOUT_EVERY, HOLDOUT_OFFSET = 8, 4
 SCORED = (*EXTENDED_METHODS, RESIDUAL_METHOD)  # what a run reports
 MODEL_CACHE: Path | None = None  # --model-cache
+DETAIL_SIGMA = 2.0  # px at the training size: detail finer than this is what ``detail_check`` swaps
 CUDA_NOTE = "no GPU lent to this task (device status: not drawn)"
 
 # Option changes measured against the defaults (flat names, as ``TrainOptions.replace`` takes them).
@@ -364,8 +365,7 @@ def detail_check(name: str, folds: int, result: dict) -> None:
         static_fine = static - _masked_blur(static, cover, DETAIL_SIGMA)
         for i in range(len(te)):
             render = render_like(model, te, i)["image"]
-            order, w = baselines.knn_weights(corr.labels, corr.periodic, te.shading_labels[i], corr.k)
-            factor = baselines._weighted_mean(corr.residuals[order], corr.masks[order], w)
+            factor = corr.log_factor(te.shading_labels[i])
             corrected = apply_log_factor(render, factor)
             low = baselines.temporal_lowpass(tr, float(te.reflectance_labels[i, 0]), width)
             log_c, log_l = np.log(np.maximum(corrected, 0) + EPS), np.log(np.maximum(low, 0) + EPS)
@@ -386,9 +386,6 @@ def detail_check(name: str, folds: int, result: dict) -> None:
     print(f"[{name}] detail check: " + " | ".join(f"{m} {v['psnr']:.2f}/{v['ssim']:.3f}/{v['lpips']:.3f}"
                                                   for m, v in mean.items()), flush=True)
     _save(result)
-
-
-DETAIL_SIGMA = 2.0  # px at the training size: detail finer than this is what ``detail_check`` swaps
 
 
 def main() -> None:
