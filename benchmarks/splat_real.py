@@ -26,7 +26,10 @@ Beside the model's own renders, each run scores them corrected by the training c
 frames by distance in the labels and in time, and the best PSNR among the ``k`` label-nearest frames: how
 far the labels can lead toward the oracle ("oracle_gap"). ``--detail-check`` (the defaults' fold models from
 ``--model-cache``) scores how much SSIM rests on detail under 2 px and whose fine detail scores best
-("detail_check"; analysis, no method of the product).
+("detail_check"; analysis, no method of the product). ``--relight-check`` (the same models) scores the
+residual correction at each ``relight_weight`` (how far it trusts the model's light; 1 is the default) and at
+the weight chosen on validation sessions of each training set (``ptl splat train
+--relight-validation-every 6``), its model without them cached as any other ("relight_check").
 ``--model-cache DIR`` keeps each fitted model there under its set, options and held-out sessions and reuses
 it when all three match (training is deterministic: the same commit's training code gives the same model;
 the results file records which runs reused one).
@@ -388,6 +391,67 @@ def detail_check(name: str, folds: int, result: dict) -> None:
     _save(result)
 
 
+RELIGHT_VALIDATION_EVERY = 6  # ``relight_check``: every 6th training session validates the weight
+
+
+def relight_check(name: str, folds: int, result: dict) -> None:
+    """How much of the corrected render's lead is the model's light (the defaults' fold models, so use
+    ``--model-cache``): over every frame, the residual correction at each of ``residual.RELIGHT_WEIGHTS``
+    (``ResidualCorrection.relight_weight``: 1 is the correction as made by default, 0 keeps of the model only
+    its exposure estimates), and at the weight that ``select.choose_relight_weight`` picks on every
+    ``RELIGHT_VALIDATION_EVERY``-th training session (``ptl splat train --relight-validation-every``; its
+    model without them is cached as any other)."""
+    from ptl_core.splat.evaluate import render_like, score_image
+    from ptl_core.splat.residual import RELIGHT_WEIGHTS, ResidualCorrection, capture_renders
+    from ptl_core.splat.select import choose_relight_weight
+
+    _, _, data, _ = frames_of(name)
+    sessions = np.sort(data.sessions)
+    options = train.TrainOptions().replace(relight_validation_every=RELIGHT_VALIDATION_EVERY)
+    rows: dict[str, list[dict]] = {}
+    choices = []
+    for offset in range(folds):
+        held = sessions[offset::folds].tolist()
+        tr, te = data.split(held)
+
+        def without(subset, opts, progress=False):  # the model trained without held and validation sessions
+            left_out = sorted(set(sessions.tolist()) - set(subset.sessions.tolist()))
+            return fitted(name, subset, left_out, VARIANTS["defaults"])[0]
+
+        chosen, record = choose_relight_weight(tr, options, fit_model=without)
+        model, _ = fitted(name, tr, held, VARIANTS["defaults"])
+        renders = capture_renders(model, tr)
+        corrections = {f"weight_{a:g}": ResidualCorrection.from_renders(renders, tr, relight_weight=a)
+                       for a in RELIGHT_WEIGHTS}
+        corrections["validation_choice"] = corrections[f"weight_{chosen:g}"]
+        for i in range(len(te)):
+            render = render_like(model, te, i)["image"]
+            for label, c in corrections.items():
+                rows.setdefault(label, []).append(score_image(c.apply(render, te.shading_labels[i]), te.images[i],
+                                                              te.masks[i], True, True))
+        choices.append({"offset": offset, **record})
+        print(f"[{name}] relight check, fold {offset}: validation sessions {record['validation_sessions']} chose "
+              f"{chosen:g} ({' '.join(f'{a}:{v:.2f}' for a, v in record['psnr'].items())})", flush=True)
+    metrics = ("psnr", "ssim", "lpips")
+    mean = {m: {k: float(np.mean([r[k] for r in v])) for k in metrics} for m, v in rows.items()}
+
+    def paired(a: str, b: str) -> dict:
+        out = {}
+        for k in metrics:
+            d = np.array([r[k] - q[k] for r, q in zip(rows[a], rows[b], strict=True)]) * (-1 if k == "lpips" else 1)
+            out[k] = {"mean": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(len(d))),
+                      "frames_better": int((d > 0).sum())}
+        return out
+
+    result[name] = {"runs": {}, "relight_check": {
+        "folds": folds, "frames": len(rows["weight_1"]), "validation_every": RELIGHT_VALIDATION_EVERY,
+        "mean": mean, "weight_1_vs_weight_0": paired("weight_1", "weight_0"),
+        "validation_choice_vs_weight_1": paired("validation_choice", "weight_1"), "choices": choices}}
+    print(f"[{name}] relight check: " + " | ".join(f"{m} {v['psnr']:.2f}/{v['ssim']:.3f}/{v['lpips']:.3f}"
+                                                   for m, v in mean.items()), flush=True)
+    _save(result)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sets", default="chamonix,mexico")
@@ -401,6 +465,10 @@ def main() -> None:
     ap.add_argument("--detail-check", action="store_true",
                     help="instead: with the defaults' models of the --folds splits (8 if not given), how much "
                          "SSIM rests on fine detail and whose detail scores best (analysis; use --model-cache)")
+    ap.add_argument("--relight-check", action="store_true",
+                    help="instead: with the defaults' models of the --folds splits (8 if not given), the correction "
+                         "by the captures' residuals trusting the model's light by each relight weight, and by "
+                         "the weight validation sessions choose (use --model-cache)")
     ap.add_argument("--model-cache", type=Path, default=None, metavar="DIR",
                     help="keep fitted models in DIR and reuse one of the same set, options and held-out sessions")
     args = ap.parse_args()
@@ -421,6 +489,8 @@ def main() -> None:
             oracle_gap(name, args.folds or HOLDOUT_EVERY, result)
         elif args.detail_check:
             detail_check(name, args.folds or HOLDOUT_EVERY, result)
+        elif args.relight_check:
+            relight_check(name, args.folds or HOLDOUT_EVERY, result)
         elif args.folds:
             for variant in variants:
                 run_folds(name, args.folds, result, variant)

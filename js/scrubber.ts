@@ -280,7 +280,7 @@ function render({ model, el }: RenderProps<ScrubModel>): () => void {
     const now = { t: tOf(model.get("time_ms")), sun_azimuth: s.azimuth, sun_altitude: s.altitude,
       cloud_cover: model.get("cloud_cover") };
     factor = correctionFactor(rs, residuals, residualQuery(rs, now), factor);
-    renderer.setCorrection(factor, rs.width, rs.height);
+    renderer.setCorrection(factor, rs.width, rs.height, rs.relight_weight ?? 1);
   };
   const draw = (): number => {
     if (!renderer) return 0;

@@ -173,6 +173,7 @@ def residual_payload(correction) -> tuple[bytes, dict]:
                          "divisors": [float(LABEL_NORMALISATION[n][0]) for n in correction.names],
                          "labels": [float(v) for v in np.asarray(correction.labels, np.float64).ravel()],
                          "scale": RESIDUAL_SCALE, "uncovered": UNCOVERED,
+                         "relight_weight": float(correction.relight_weight),
                          "sessions": [int(v) for v in correction.sessions]}
 
 
@@ -189,7 +190,10 @@ def corrected_image(image: np.ndarray, correction, raw: dict) -> np.ndarray:
     h, w = image.shape[:2]
     if factor.shape[:2] != (h, w):
         factor = cv2.resize(factor, (w, h), interpolation=cv2.INTER_LINEAR)
-    return ((np.maximum(image, 0) + EPS) * factor - EPS).astype(np.float32)
+    lit = np.maximum(image, 0) + EPS
+    if correction.relight_weight != 1.0:  # the render raised to it, as residual.apply_log_factor
+        lit = lit ** np.float32(correction.relight_weight)
+    return (lit * factor - EPS).astype(np.float32)
 
 
 def sun_at(time_utc, lat: float, lon: float) -> tuple[float, float]:

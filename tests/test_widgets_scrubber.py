@@ -321,7 +321,8 @@ def test_a_learned_cloud_cover_starts_mid_way_through_its_range(tmp_path):
     assert plain.cloud_cover == 0.0
 
 
-def random_correction(m: int = 5, height: int = 24, width: int = 32, seed: int = 0, k: int = 3):
+def random_correction(m: int = 5, height: int = 24, width: int = 32, seed: int = 0, k: int = 3,
+                      relight_weight: float = 1.0):
     """A ResidualCorrection with random residuals (up to +-0.5 in log light), each capture covering part of
     the canvas, over three shading labels (azimuth periodic)."""
     from ptl_core.splat.residual import ResidualCorrection
@@ -334,7 +335,7 @@ def random_correction(m: int = 5, height: int = 24, width: int = 32, seed: int =
     residuals[~masks] = 0
     labels = rng.uniform(0, 1, (m, 3)).astype(np.float32)
     return ResidualCorrection(residuals, masks, labels, ("t", "sun_azimuth", "sun_altitude"), (False, True, False),
-                              k, {k: 0.1}, np.arange(m))
+                              k, {k: 0.1}, np.arange(m), relight_weight)
 
 
 def test_browser_correction_factor_matches_python(tmp_path):
@@ -395,6 +396,11 @@ def test_scrubber_corrects_the_image_and_not_the_layers(tmp_path):
     assert not off.corrected and off.residual_spec["count"] == 5
     with pytest.raises(TypeError, match="ResidualCorrection"):
         SplatScrubber(model, residuals="yes", **kw)
+    # a correction that trusts the model's light by half: the render is raised to 0.5 before the factor
+    half = SplatScrubber(model, residuals=random_correction(relight_weight=0.5), **kw)
+    assert half.residual_spec["relight_weight"] == 0.5 and s.residual_spec["relight_weight"] == 1.0
+    np.testing.assert_allclose(half.render()["image"], np.sqrt(np.maximum(plain["image"], 0) + 1e-3) * factor - 1e-3,
+                               rtol=2e-3, atol=2e-4)
 
 
 def test_a_project_scrubber_uses_the_residuals_of_its_model(tmp_path, caplog):

@@ -14,6 +14,7 @@ export interface ResidualSpec {
   labels: number[]; // count x names.length, normalised
   scale: number; // int16 steps per unit of log light
   uncovered: number; // the int16 value of a pixel its capture does not cover
+  relight_weight?: number; // the render is raised to it before the factor (ResidualCorrection.relight_weight; 1 if absent)
 }
 
 /** Normalised query for the residuals' labels from raw values (degrees, percent, t), as normalise_labels. */

@@ -115,6 +115,7 @@ uniform vec2 u_origin;     // viewport origin in window px
 uniform vec2 u_size;
 uniform highp sampler2D u_corr;  // the residual correction's factor (lib/splat_correction.ts), any size
 uniform int u_useCorr;
+uniform float u_relight;  // the correction's relight_weight: the render is raised to it in offset light
 out vec4 color;
 vec3 srgb(vec3 x) {
   x = clamp(x, 0.0, 1.0);
@@ -130,7 +131,8 @@ void main() {
   if (u_view == 0 && u_useCorr == 1) {
     // sampled at the pixel's centre with bilinear filtering, as cv2.resize does it on the Python side
     vec3 f = texture(u_corr, (vec2(src) + 0.5) / u_size).rgb;
-    lin = (max(lin, 0.0) + 1e-3) * f - 1e-3;  // residual.EPS: the offset light the residuals are taken in
+    // residual.EPS: the offset light the residuals are taken in (residual.apply_log_factor)
+    lin = pow(max(lin, 0.0) + 1e-3, vec3(u_relight)) * f - 1e-3;
   }
   color = vec4(srgb(lin), 1.0);
 }`;
@@ -152,6 +154,7 @@ export class SplatRenderer {
   private corr: WebGLTexture | null = null;
   private corrSize: [number, number] = [0, 0];
   private useCorr = false;
+  private relightWeight = 1;
   private floatFormat: number;
   width = 0;
   height = 0;
@@ -226,10 +229,12 @@ export class SplatRenderer {
     gl.bindFramebuffer(gl.FRAMEBUFFER, null);
   }
 
-  /** The image view multiplied by `factor` (RGBA float, `width` x `height`, top row first), or not (null). */
-  setCorrection(factor: Float32Array | null, width = 0, height = 0): void {
+  /** The image view (raised to `relightWeight`, in the residuals' offset light) multiplied by `factor` (RGBA
+   * float, `width` x `height`, top row first), or not (null). */
+  setCorrection(factor: Float32Array | null, width = 0, height = 0, relightWeight = 1): void {
     const gl = this.gl;
     this.useCorr = factor !== null;
+    this.relightWeight = relightWeight;
     if (!factor) return;
     if (!this.corr || this.corrSize[0] !== width || this.corrSize[1] !== height) {
       if (this.corr) gl.deleteTexture(this.corr);
@@ -305,6 +310,7 @@ export class SplatRenderer {
     gl.bindTexture(gl.TEXTURE_2D, this.useCorr ? this.corr : null);
     gl.uniform1i(u("u_corr"), 2);
     gl.uniform1i(u("u_useCorr"), this.useCorr ? 1 : 0);
+    gl.uniform1f(u("u_relight"), this.relightWeight);
     gl.uniform3f(u("u_gain"), gain[0], gain[1], gain[2]);
     gl.uniform2f(u("u_size"), this.width, this.height);
     gl.bindVertexArray(this.vao);

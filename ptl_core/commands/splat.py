@@ -92,6 +92,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                    help="without a cloud-cover record, hold back every N-th session to choose how far to trust "
                         "the learned weather (ptl_core.splat.select; about 3x the training time); 0: no choice "
                         f"({TrainOptions.validation_every}; see the README on real light before using it)")
+    t.add_argument("--relight-validation-every", type=int, default=TrainOptions.relight_validation_every,
+                   metavar="N", help="hold back every N-th session to choose how far the correction by the "
+                                     "training sessions' residuals trusts the model's light (one more training); "
+                                     f"0: in full ({TrainOptions.relight_validation_every})")
     t.add_argument("--restart", action="store_true", help="ignore an existing checkpoint and start over")
     t.add_argument("--seed", type=int, default=TrainOptions.seed)
     t.add_argument("--threads", type=int, default=TrainOptions.threads,
@@ -233,6 +237,7 @@ def train_options(args):
     return TrainOptions(
         gaussians=args.gaussians, iterations=args.iterations, long_side=args.size, device=args.device,
         seed=args.seed, threads=args.threads, validation_every=args.validation_every,
+        relight_validation_every=args.relight_validation_every,
         model=ModelOptions(full_covariance=not args.diagonal, moving_mean=args.moving_mean,
                            reflectance_labels=args.reflectance_labels, shading_channels=args.shading_channels,
                            latent_cloud_cover=not args.no_latent_cloud),

@@ -234,6 +234,11 @@ class TrainOptions:
     # Off by default: with 4-6 validation frames (the real webcams' 24-35 training frames) it chose the
     # setting that scored worse on the held-out frames on both sets (``benchmarks/splat_real.py``).
     validation_every: int = 0
+    # Hold back every n-th training session to choose how far the residual correction trusts the model's
+    # light (``ptl_core.splat.select.choose_relight_weight``; one more training). 0 (the default): in full.
+    # Off by default: on the real webcams of ``benchmarks/splat_real.py`` (every frame held out once) it gained
+    # 0.25 dB on the one whose time stamps are wrong and cost 0.05 dB on the other, for twice the training time.
+    relight_validation_every: int = 0
     model: ModelOptions = field(default_factory=ModelOptions)
     optim: OptimOptions = field(default_factory=OptimOptions)
     priors: PriorOptions = field(default_factory=PriorOptions)
@@ -245,6 +250,7 @@ class TrainOptions:
         _check(self.long_side >= 1, "long_side", ">= 1", self.long_side)
         _non_negative("checkpoint_every", self.checkpoint_every)
         _non_negative("validation_every", self.validation_every)
+        _non_negative("relight_validation_every", self.relight_validation_every)
         if self.threads is not None:
             _check(self.threads >= 1, "threads", ">= 1 or None", self.threads)
         _check(self.method in RASTERIZER_METHODS, "method", f"one of {RASTERIZER_METHODS}", self.method)

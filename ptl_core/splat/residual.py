@@ -19,6 +19,18 @@ chosen by leave-one-out over the training captures' residuals (``tune_residual_k
 shrunk, because leave-one-out on residuals the model was fitted to would always ask for shrinkage (their
 residuals are smaller than a held-out moment's).
 
+``relight_weight`` (``a``, 1 by default) says how far the model's light is trusted: the residuals are taken
+against ``a log M`` and the render enters as ``a log M(l)``, so the prediction is::
+
+    log I(l) = sum_k w_k (log I_k - c_k) + a (log M(l) - sum_k w_k log M(l_k))
+
+(up to a constant per channel, which the exposure takes): the nearest captures, exposure removed, moved by
+``a`` times the model's change of light from their labels to ``l``. 1 is the regression kriging above; 0
+keeps of the model only its exposure estimates, for scenes whose labels do not say what the light was (a
+webcam serving stale frames under new time stamps). Leave-one-out cannot choose it (the model was fitted to
+those captures, so its light always looks right there); ``ptl_core.splat.select.choose_relight_weight``
+chooses it on validation sessions of a model trained without them.
+
 This is beyond the paper, whose renders come from the model alone; ``evaluate.heldout_scores`` reports both
 (``splat`` and ``splat_residual``).
 """
@@ -38,34 +50,38 @@ from ptl_core.splat.data import TrainingSet, evenly_spaced
 
 EPS = 1e-3  # linear light; keeps log() finite in black pixels
 RESIDUAL_KS = (1, 2, 3, 5, 8, 13)
+RELIGHT_WEIGHTS = (1.0, 0.75, 0.5, 0.25, 0.0)  # choose_relight_weight's candidates; ties keep the first
 LOO_MAX_CAPTURES = 256  # leave-one-out on at most this many captures: six k's need no more to be told apart
 
 
-def capture_residuals(renders: np.ndarray, train: TrainingSet) -> np.ndarray:
+def capture_residuals(renders: np.ndarray, train: TrainingSet, relight_weight: float = 1.0) -> np.ndarray:
     """Log residuals ``r_k`` (M, H, W, 3) of the training captures against ``renders`` (M, H, W, 3), the
-    model's renders at their labels with the weather unknown (linear light, the captures' size), each
-    channel's mean over the covered pixels removed; 0 where a capture does not cover the canvas."""
+    model's renders at their labels with the weather unknown (linear light, the captures' size; in log light
+    weighted by ``relight_weight``), each channel's mean over the covered pixels removed; 0 where a capture
+    does not cover the canvas."""
     out = np.zeros(train.images.shape, np.float32)
     for k in range(len(train)):
         m = train.masks[k]
         if m.sum() < 16:
             continue
-        r = np.log(np.maximum(train.images[k], 0) + EPS) - np.log(np.maximum(renders[k], 0) + EPS)
+        r = np.log(np.maximum(train.images[k], 0) + EPS) - relight_weight * np.log(np.maximum(renders[k], 0) + EPS)
         out[k] = np.where(m[..., None], r - r[m].mean(0), 0.0)
     return out
 
 
 def correct(render: np.ndarray, residuals: np.ndarray, train: TrainingSet, shading_labels: np.ndarray,
-            k: int, exclude: int | None = None) -> np.ndarray:
-    """``render`` (H, W, 3) times the exponentiated inverse-distance-weighted mean residual of the ``k``
-    training captures nearest in ``shading_labels`` (normalised; ``exclude``: a capture left out)."""
+            k: int, exclude: int | None = None, relight_weight: float = 1.0) -> np.ndarray:
+    """``render`` (H, W, 3; raised to ``relight_weight``, that of the ``residuals``) times the exponentiated
+    inverse-distance-weighted mean residual of the ``k`` training captures nearest in ``shading_labels``
+    (normalised; ``exclude``: a capture left out)."""
     order, w = baselines._knn_weights(train, shading_labels, k, exclude)
-    return apply_log_factor(render, baselines._weighted_mean(residuals[order], train.masks[order], w))
+    return apply_log_factor(render, baselines._weighted_mean(residuals[order], train.masks[order], w),
+                            relight_weight)
 
 
 def tune_residual_k(renders: np.ndarray, residuals: np.ndarray, train: TrainingSet,
-                    ks: Sequence[int] = RESIDUAL_KS,
-                    max_captures: int = LOO_MAX_CAPTURES) -> tuple[int, dict[int, float]]:
+                    ks: Sequence[int] = RESIDUAL_KS, max_captures: int = LOO_MAX_CAPTURES,
+                    relight_weight: float = 1.0) -> tuple[int, dict[int, float]]:
     """The ``k`` of ``correct`` with the lowest leave-one-out masked MSE on the training captures (each
     capture's render corrected by the others' residuals, after its per-channel gain), and every ``k``'s MSE.
 
@@ -82,7 +98,8 @@ def tune_residual_k(renders: np.ndarray, residuals: np.ndarray, train: TrainingS
             m = train.masks[j]
             if m.sum() < 16:
                 continue
-            pred = correct(renders[j], residuals, train, train.shading_labels[j], k, exclude=j)
+            pred = correct(renders[j], residuals, train, train.shading_labels[j], k, exclude=j,
+                           relight_weight=relight_weight)
             pred = fit_gain(pred, train.images[j], m)
             errs.append(float(((pred[m] - train.images[j][m]) ** 2).mean()))
         scores[int(k)] = float(np.mean(errs)) if errs else float("inf")
@@ -110,6 +127,9 @@ class ResidualCorrection:
         Every tried ``k``'s leave-one-out MSE.
     sessions : (M,) int
         The captures' sessions.
+    relight_weight : float
+        How far the model's light is trusted (the module docstring): the residuals are against the renders
+        raised to it, and so is the render it corrects. 1: regression kriging.
     """
 
     residuals: np.ndarray
@@ -120,20 +140,26 @@ class ResidualCorrection:
     k: int
     loo_mse: dict[int, float]
     sessions: np.ndarray
+    relight_weight: float = 1.0
 
     @classmethod
-    def fit(cls, model, train: TrainingSet, ks: Sequence[int] = RESIDUAL_KS) -> ResidualCorrection:
+    def fit(cls, model, train: TrainingSet, ks: Sequence[int] = RESIDUAL_KS,
+            relight_weight: float = 1.0) -> ResidualCorrection:
         """Render ``model`` at every training capture's labels (weather unknown), take the residuals and
         choose ``k`` by leave-one-out. Costs one render per capture (and per latent sample)."""
-        from ptl_core.splat.data import label_spec
-        from ptl_core.splat.evaluate import render_like
+        return cls.from_renders(capture_renders(model, train), train, ks, relight_weight)
 
-        renders = np.stack([render_like(model, train, j)["image"] for j in range(len(train))])
-        residuals = capture_residuals(renders, train)
-        k, scores = tune_residual_k(renders, residuals, train, ks)
+    @classmethod
+    def from_renders(cls, renders: np.ndarray, train: TrainingSet, ks: Sequence[int] = RESIDUAL_KS,
+                     relight_weight: float = 1.0) -> ResidualCorrection:
+        """As ``fit``, from the model's renders at the captures' labels (``capture_renders``) made already."""
+        from ptl_core.splat.data import label_spec
+
+        residuals = capture_residuals(renders, train, relight_weight)
+        k, scores = tune_residual_k(renders, residuals, train, ks, relight_weight=relight_weight)
         return cls(residuals, train.masks.copy(), train.shading_labels.astype(np.float32),
                    tuple(train.shading_names), tuple(bool(v) for v in label_spec(train.shading_names).periodic),
-                   k, scores, np.asarray(train.sessions, np.int64))
+                   k, scores, np.asarray(train.sessions, np.int64), float(relight_weight))
 
     def log_factor(self, shading_labels: np.ndarray) -> np.ndarray:
         """The correction's log factor (H, W, 3) at normalised ``shading_labels`` (under ``names``): the
@@ -146,7 +172,7 @@ class ResidualCorrection:
         if render.shape != self.residuals.shape[1:]:
             raise ValueError(f"render of shape {render.shape} does not match the captures' "
                              f"{self.residuals.shape[1:]}: render at the training set's size")
-        return apply_log_factor(render, self.log_factor(shading_labels))
+        return apply_log_factor(render, self.log_factor(shading_labels), self.relight_weight)
 
     def save(self, path: str | os.PathLike, **meta) -> Path:
         """Write to ``path`` (``.npz``, atomically): residuals as float16 (half the memory; 1e-3 relative in
@@ -159,6 +185,7 @@ class ResidualCorrection:
                                     labels=self.labels, sessions=self.sessions,
                                     meta=np.array(json.dumps({"names": list(self.names),
                                                               "periodic": list(self.periodic), "k": int(self.k),
+                                                              "relight_weight": float(self.relight_weight),
                                                               "loo_mse": {str(a): b for a, b in
                                                                           self.loo_mse.items()},
                                                               **meta})))
@@ -173,13 +200,26 @@ class ResidualCorrection:
             meta = json.loads(str(z["meta"]))
             out = cls(z["residuals"].astype(np.float32), z["masks"].astype(bool), z["labels"].astype(np.float32),
                       tuple(meta.pop("names")), tuple(bool(v) for v in meta.pop("periodic")), int(meta.pop("k")),
-                      {int(a): float(b) for a, b in meta.pop("loo_mse").items()}, z["sessions"].astype(np.int64))
+                      {int(a): float(b) for a, b in meta.pop("loo_mse").items()}, z["sessions"].astype(np.int64),
+                      float(meta.pop("relight_weight", 1.0)))  # files from before the weight: 1
         return out, meta
 
 
-def apply_log_factor(render: np.ndarray, log_factor: np.ndarray) -> np.ndarray:
-    """``render`` (linear) times ``exp(log_factor)``, in the ``EPS``-offset light the residuals are taken in."""
-    return ((np.maximum(render, 0) + EPS) * np.exp(log_factor) - EPS).astype(np.float32)
+def apply_log_factor(render: np.ndarray, log_factor: np.ndarray, relight_weight: float = 1.0) -> np.ndarray:
+    """``render`` (linear) raised to ``relight_weight``, times ``exp(log_factor)``, in the ``EPS``-offset light
+    the residuals are taken in."""
+    lit = np.maximum(render, 0) + EPS
+    if relight_weight != 1.0:
+        lit = lit ** np.float32(relight_weight)
+    return (lit * np.exp(log_factor) - EPS).astype(np.float32)
+
+
+def capture_renders(model, train: TrainingSet) -> np.ndarray:
+    """``model``'s renders (M, H, W, 3, linear) at every training capture's labels, the weather unknown (as a
+    held-out render is made): what the residuals are taken against."""
+    from ptl_core.splat.evaluate import render_like
+
+    return np.stack([render_like(model, train, j)["image"] for j in range(len(train))])
 
 
 RESIDUALS_FILE = "residuals.npz"  # in PROJECT/splat/: the training captures' residuals (ResidualCorrection)

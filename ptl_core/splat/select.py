@@ -12,6 +12,12 @@ trained on every session. Held-out sessions a caller scores later are never look
 
 Measured on those two webcams (4 and 6 validation frames), the choice went the wrong way on both: validation
 differences of a few tenths of a dB are below what the choice of frames moves, so it is not the default.
+
+``choose_relight_weight`` (``TrainOptions.relight_validation_every``, off by default) chooses, the same way,
+how far the residual correction trusts the model's light (``residual.ResidualCorrection.relight_weight``):
+one model is trained without the validation sessions, and each weight corrects its renders of them. Leave-one-
+out on the training captures cannot choose it: the model was fitted to them, so its light always looks right
+there.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ import numpy as np
 from ptl_core.splat.data import TrainingSet
 from ptl_core.splat.evaluate import render_like, score_image
 from ptl_core.splat.options import TrainOptions
+from ptl_core.splat.residual import RELIGHT_WEIGHTS, ResidualCorrection, capture_renders
 from ptl_core.splat.train import fit
 
 log = logging.getLogger(__name__)
@@ -87,3 +94,40 @@ def choose_options(data: TrainingSet, options: TrainOptions, candidates: dict[st
     record = {"validation_sessions": held, "candidates": {k: dict(v) for k, v in candidates.items()},
               "psnr": scores, "chosen": chosen}
     return options.replace(**candidates[chosen]), record
+
+
+def choose_relight_weight(data: TrainingSet, options: TrainOptions, weights=RELIGHT_WEIGHTS, fit_model=fit,
+                          progress: bool = False) -> tuple[float, dict] | None:
+    """The ``relight_weight`` of the residual correction that renders ``data``'s validation sessions best.
+
+    Every ``options.relight_validation_every``-th session (``validation_sessions``) is held back, one model
+    is trained on the rest with ``options`` (by ``fit_model``, ``train.fit``'s signature), and its renders of
+    them, corrected by its training captures' residuals at each weight, are scored (PSNR after a per-channel
+    gain, as ``validation_scores``). Costs one more training.
+
+    Returns
+    -------
+    (weight, record) or None
+        None where there are fewer than ``MIN_VALIDATION`` validation sessions. ``record`` holds the
+        validation sessions, each weight's mean PSNR and the chosen weight (ties: the earlier in ``weights``,
+        so the model's light in full where nothing tells them apart).
+    """
+    held = validation_sessions(data.sessions, options.relight_validation_every)
+    if len(held) < MIN_VALIDATION:
+        return None
+    train, validation = data.split(held)
+    model = fit_model(train, options.replace(relight_validation_every=0, validation_every=0, checkpoint_every=0),
+                      progress=progress)
+    renders = capture_renders(model, train)
+    held_renders = [render_like(model, validation, i)["image"] for i in range(len(validation))]
+    scores: dict[float, float] = {}
+    for weight in weights:
+        correction = ResidualCorrection.from_renders(renders, train, relight_weight=weight)
+        scores[float(weight)] = float(np.mean([
+            score_image(correction.apply(held_renders[i], validation.shading_labels[i]), validation.images[i],
+                        validation.masks[i], True, False)["psnr"] for i in range(len(validation))]))
+    chosen = max(scores, key=scores.get)  # ties: the earlier one
+    log.info("relight weight on validation sessions %s: %s, chose %g", held,
+             {k: round(v, 2) for k, v in scores.items()}, chosen)
+    return chosen, {"validation_sessions": held, "psnr": {f"{k:g}": v for k, v in scores.items()},
+                    "chosen": chosen}

@@ -10,7 +10,8 @@ Files in ``PROJECT/splat/``: ``checkpoint.pt`` while training (a killed run resu
 ``residuals.npz`` (the training captures' residuals against the model, ``residual.ResidualCorrection``: what
 ``ptl splat render --residuals`` and the scrubber correct renders with) and ``report.json`` (``train``: the
 ``TrainReport``; ``options``: every option under its flat name; ``holdout``; ``training_sessions``;
-``residual_k``; ``heldout_scores`` where sessions were held out).
+``residual_k`` and ``relight_weight`` of the correction, with ``relight_weight_choice`` where validation
+sessions chose it; ``heldout_scores`` where sessions were held out).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from ptl_core.splat import data as sdata
 from ptl_core.splat import evaluate, export
 from ptl_core.splat.model import save_model
 from ptl_core.splat.residual import RESIDUALS_FILE, ResidualCorrection, model_stamp
+from ptl_core.splat.select import choose_relight_weight
 from ptl_core.splat.train import TrainingError, TrainOptions, TrainReport, fit, resolve_device
 
 
@@ -112,9 +114,14 @@ def train_project(project: Project | str | Path, options: TrainOptions | None = 
               "training_sessions": tr.sessions.tolist()}
     correction = None
     if len(tr) >= 2:  # what the model misses at its own captures, for renders corrected by them (residual.py)
-        correction = ResidualCorrection.fit(model.cpu(), tr)
+        weight = 1.0
+        if options.relight_validation_every:  # how far to trust the model's light: chosen on validation sessions
+            chosen = choose_relight_weight(tr, _as_trained(model, options), progress=progress)
+            if chosen is not None:
+                weight, report["relight_weight_choice"] = chosen
+        correction = ResidualCorrection.fit(model.cpu(), tr, relight_weight=weight)
         correction.save(project.splat_dir / RESIDUALS_FILE, model=model_stamp(model_path))
-        report["residual_k"] = correction.k
+        report["residual_k"], report["relight_weight"] = correction.k, correction.relight_weight
     if held is not None and len(held):
         report["heldout_scores"] = evaluate.heldout_scores(model.cpu(), tr, held,
                                                            residual=correction if correction else True)
@@ -124,6 +131,15 @@ def train_project(project: Project | str | Path, options: TrainOptions | None = 
         ckpt.unlink()  # finished: the next train starts fresh (the model is saved)
     return TrainResult(model_path=model_path, export_dir=export_dir, report_path=report_path, report=report,
                        train=model.report, skipped=list(full.skipped))
+
+
+def _as_trained(model, options: TrainOptions) -> TrainOptions:
+    """``options`` with what ``fit`` chose on validation sessions applied (``validation_every``), so a model
+    trained again without other sessions is trained as ``model`` was."""
+    selection = model.report.selection
+    if not selection:
+        return options
+    return options.replace(validation_every=0, **selection["candidates"][selection["chosen"]])
 
 
 def _check_finite(model, model_path: Path) -> None:

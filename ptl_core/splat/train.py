@@ -433,7 +433,8 @@ def _fingerprint(data: TrainingSet, options: TrainOptions) -> str:
     if options.priors.reflectance_prior_days is not None and data.capture_days is not None:
         h.update(data.capture_days.tobytes())
     opts = options.flat()  # the flat names: checkpoints from before the options were grouped still resume
-    for k in ("device", "checkpoint_every", "threads", "iterations", "method", "validation_every"):
+    for k in ("device", "checkpoint_every", "threads", "iterations", "method", "validation_every",
+              "relight_validation_every"):
         opts.pop(k)  # these may change between a run and its resume (the rasterisers agree to float tolerance)
     for k, default in _NEW_OPTION_DEFAULTS.items():
         if opts.get(k) == default:

@@ -143,14 +143,15 @@ plain = lambda: np.round(linear_to_srgb(render_views(s.export, *s.label_vectors(
 model = random_model(n_refl=400, n_shade=200, height=48, width=64, seed=3)
 s = SplatScrubber(model, long_side=96, lat=46.52, lon=6.63, utc_offset_min=60,
                   time_range=("2024-01-01", "2024-12-31"), view="image", zoom=3,
-                  residuals=random_correction(m=6, height=24, width=32, seed=1))
+                  residuals=random_correction(m=6, height=24, width=32, seed=1, relight_weight=0.6))
 s
 """
 
 
 def test_webgl_corrected_render_matches_python_and_the_box_turns_it_off(lab, tmp_path):
     """The image corrected by the captures' residuals (factor computed in JS at the captures' size, sampled
-    bilinearly in the shader) is the Python side's corrected render; unticking the box shows the model alone."""
+    bilinearly in the shader; the render raised to the correction's relight weight, 0.6 here) is the Python
+    side's corrected render; unticking the box shows the model alone."""
     nb, page, precision = open_scrubber(lab, CORRECTED)
     n = frames(page)
     nb.execute("s.sun_mode = 'direct'; s.sun_azimuth = 135.0; s.sun_altitude = 40.0")

@@ -138,12 +138,13 @@ def test_train_flags_map_onto_the_option_groups_and_keep_their_defaults():
                                      "--reflectance-labels", "t,cloud_cover", "--shading-channels", "3",
                                      "--ssim-weight", "0.5", "--shading-chroma", "0.2", "--prior-days", "30",
                                      "--prior-lowpass", "0.05", "--prior-decay", "0.1", "--no-latent-cloud",
-                                     "--validation-every", "6"))
+                                     "--validation-every", "6", "--relight-validation-every", "5"))
     assert (opts.long_side, opts.gaussians, opts.iterations, opts.seed, opts.threads) == (64, 500, 30, 3, 2)
     assert not opts.model.full_covariance and opts.model.moving_mean
     assert opts.model.reflectance_labels == ("t", "cloud_cover") and opts.model.shading_channels == 3
     assert not opts.model.latent_cloud_cover and TrainOptions().model.latent_cloud_cover
     assert opts.validation_every == 6 and TrainOptions().validation_every == 0
+    assert opts.relight_validation_every == 5 and TrainOptions().relight_validation_every == 0
     assert opts.optim.lr_scale == 0.5 and opts.optim.ssim_weight == 0.5
     p = opts.priors
     assert (p.shading_chroma, p.reflectance_prior_days, p.reflectance_prior_lowpass, p.prior_decay) == \

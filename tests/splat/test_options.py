@@ -16,7 +16,7 @@ FLAT_NAMES = {
     "lr_scale", "threads", "method", "loss_space", "reflectance_tv", "reflectance_init_percentile",
     "reflectance_prior", "reflectance_prior_percentile", "reflectance_prior_window", "reflectance_prior_lowpass",
     "reflectance_prior_days", "prior_decay", "reflectance_labels", "shading_channels", "shading_chroma",
-    "trim_fraction", "latent_cloud_cover", "latent_lr", "validation_every",
+    "trim_fraction", "latent_cloud_cover", "latent_lr", "validation_every", "relight_validation_every",
 }
 
 

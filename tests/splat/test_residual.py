@@ -97,9 +97,9 @@ def test_leave_one_out_on_a_spread_subset_of_many_captures(monkeypatch):
     seen = []
     real = residual.correct
 
-    def spy(render, res, train, query, k, exclude=None):
+    def spy(render, res, train, query, k, exclude=None, **kw):
         seen.append(exclude)
-        return real(render, res, train, query, k, exclude=exclude)
+        return real(render, res, train, query, k, exclude=exclude, **kw)
 
     monkeypatch.setattr(residual, "correct", spy)
     full = tune_residual_k(renders, residuals, tr, ks=(2,))
@@ -109,3 +109,81 @@ def test_leave_one_out_on_a_spread_subset_of_many_captures(monkeypatch):
     seen.clear()
     _, part = tune_residual_k(renders, residuals, tr, ks=(2,), max_captures=4)
     assert len(seen) == 4 and seen[0] == 0 and seen[-1] == len(tr) - 1 and np.isfinite(part[2])
+
+
+def _correction(tr, renders, weight):
+    from ptl_core.splat.residual import ResidualCorrection
+
+    return ResidualCorrection.from_renders(renders, tr, relight_weight=weight)
+
+
+def test_relight_weight_trusts_the_model_light_by_that_much():
+    from ptl_core.splat import baselines
+    from ptl_core.splat.residual import EPS
+
+    tr, te = _scene()
+    ramp = np.linspace(0.5, 1.0, tr.images.shape[2], dtype=np.float32)[None, :, None]
+    renders = tr.images * ramp
+    full, half, none = (_correction(tr, renders, w) for w in (1.0, 0.5, 0.0))
+    assert full.relight_weight == 1.0 and none.relight_weight == 0.0
+    # weight 1 is the regression kriging of correct(), to the last bit
+    query, render = te.shading_labels[0], te.images[0] * ramp
+    assert np.array_equal(full.apply(render, query), correct(render, full.residuals, tr, query, full.k))
+    # weight 0 keeps nothing of the render: any two give the same image, the captures' exposure-free mean
+    other = np.full_like(render, 0.3)
+    assert np.allclose(none.apply(render, query), none.apply(other, query), atol=1e-6)
+    # in between, the documented blend: log pred = sum w (log I_k - c_k) + a (log M(l) - sum w log M(l_k)),
+    # up to one constant per channel (the exposure, which the gain takes)
+    order, w = baselines._knn_weights(tr, query, half.k)
+    log_i = np.log(tr.images[order] + EPS)
+    log_m = np.log(renders[order] + EPS)
+    c = (log_i - log_m).mean((1, 2), keepdims=True)
+    want = np.einsum("k,khwc->hwc", w, log_i - c) + 0.5 * (np.log(render + EPS) - np.einsum("k,khwc->hwc", w, log_m))
+    got = np.log(half.apply(render, query) + EPS)
+    offset = (got - want).mean((0, 1))
+    assert np.allclose(got - want, offset, atol=1e-4)
+
+
+def test_a_saved_relight_weight_is_kept_and_old_files_read_as_one(tmp_path):
+    import json
+
+    from ptl_core.splat.residual import ResidualCorrection
+
+    tr, _ = _scene()
+    c = _correction(tr, tr.images * np.float32(0.8), 0.25)
+    back, _ = ResidualCorrection.load(c.save(tmp_path / "r.npz"))
+    assert back.relight_weight == 0.25
+    with np.load(tmp_path / "r.npz") as z:  # a file written before the weight existed
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays["meta"]))
+    meta.pop("relight_weight")
+    arrays["meta"] = np.array(json.dumps(meta))
+    np.savez_compressed(tmp_path / "old.npz", **arrays)
+    assert ResidualCorrection.load(tmp_path / "old.npz")[0].relight_weight == 1.0
+
+
+def test_validation_sessions_choose_the_relight_weight():
+    from ptl_core.splat import train
+    from ptl_core.splat.options import DensifyOptions
+    from ptl_core.splat.residual import RELIGHT_WEIGHTS
+    from ptl_core.splat.select import choose_relight_weight, validation_sessions
+
+    data, _, _ = moving_shadow_scene(n_images=14, height=16, width=24, seed=3)
+    options = train.TrainOptions(gaussians=300, iterations=60, long_side=24, densify=DensifyOptions(every=0),
+                                 checkpoint_every=0, relight_validation_every=4)
+    seen = []
+
+    def fit_model(subset, opts, progress=False):
+        seen.append((subset.sessions.tolist(), opts))
+        return train.fit(subset, opts)
+
+    weight, record = choose_relight_weight(data, options, fit_model=fit_model)
+    held = validation_sessions(data.sessions, 4)
+    assert record["validation_sessions"] == held and len(held) >= 3
+    (trained_on, opts), = seen  # one model, trained without the validation sessions, as the options say
+    assert not set(held) & set(trained_on) and opts.relight_validation_every == 0 and opts.gaussians == 300
+    assert weight in RELIGHT_WEIGHTS and record["chosen"] == weight
+    assert set(record["psnr"]) == {f"{w:g}" for w in RELIGHT_WEIGHTS}
+    assert record["psnr"][f"{weight:g}"] == max(record["psnr"].values())
+    # too few sessions to validate on: no choice
+    assert choose_relight_weight(data.subset(np.arange(5)), options, fit_model=fit_model) is None

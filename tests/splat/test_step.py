@@ -31,6 +31,7 @@ def test_train_project_returns_what_it_wrote(project):
     # the training captures' residuals against this model, saved beside it; the report's k is theirs
     saved = load_residuals(project)
     assert saved is not None and saved.k == written["residual_k"] == result.heldout_scores["residual_k"]
+    assert saved.relight_weight == written["relight_weight"] == 1.0 and "relight_weight_choice" not in written
     assert sorted(saved.sessions.tolist()) == sorted(written["training_sessions"])
     assert saved.residuals.shape[1:3] == saved.masks.shape[1:] and max(saved.residuals.shape[1:3]) == 32
     again = train_project(project, opts, progress=False, project_id=project.identity())
@@ -40,6 +41,20 @@ def test_train_project_returns_what_it_wrote(project):
     # a model.pt that is not the one they were fitted to gets no residuals
     (project.splat_dir / "model.pt").write_bytes((project.splat_dir / "model.prev.pt").read_bytes())
     assert load_residuals(project) is None
+
+
+def test_validation_sessions_choose_the_saved_relight_weight(project):
+    from ptl_core.splat.residual import RELIGHT_WEIGHTS
+
+    opts = TrainOptions(gaussians=100, iterations=10, long_side=32, checkpoint_every=0, relight_validation_every=2)
+    result = train_project(project, opts, holdout=[2], progress=False, project_id=project.identity())
+    choice = result.report["relight_weight_choice"]
+    assert 2 not in choice["validation_sessions"] and len(choice["validation_sessions"]) >= 3
+    assert set(choice["validation_sessions"]) <= set(result.report["training_sessions"])
+    saved = load_residuals(project)
+    assert saved.relight_weight == result.report["relight_weight"] == choice["chosen"] in RELIGHT_WEIGHTS
+    assert len(saved.sessions) == len(result.report["training_sessions"])  # the final model's, on every session
+    assert np.isfinite(result.heldout_scores["splat_residual"]["psnr"])
 
 
 def test_unreadable_panoramas_are_skipped_and_named(project):
