@@ -198,7 +198,7 @@ def _render_with_residuals(project, model, session: int) -> np.ndarray:
         train = data.subset(np.nonzero(np.isin(data.sessions, report["training_sessions"]))[0])
         if len(train) < 2:
             raise ValueError(f"{report_path}: fewer than 2 of its training sessions are stitched now")
-        correction = ResidualCorrection.fit(model, train)
+        correction = ResidualCorrection.fit(model, train, relight_weight=float(report.get("relight_weight", 1.0)))
     query = normalise_labels(row, correction.names)[0]
     if not np.isfinite(query).all():
         raise ValueError(f"session {session}: labels {list(correction.names)} are not all known")
