@@ -217,6 +217,17 @@ def run_set(name: str, variants: dict[str, dict], result: dict) -> None:
         _save(result)
 
 
+def paired_difference(rows: list[dict], against: list[dict]) -> dict:
+    """Per metric, the mean frame-by-frame difference of ``rows`` to ``against`` (the same frames' scores;
+    better > 0, LPIPS's sign flipped), its standard error, and on how many frames ``rows`` is better."""
+    out = {}
+    for k in ("psnr", "ssim", "lpips"):
+        d = np.array([r[k] - q[k] for r, q in zip(rows, against, strict=True)]) * (-1 if k == "lpips" else 1)
+        out[k] = {"mean": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(len(d))),
+                  "frames_better": int((d > 0).sum())}
+    return out
+
+
 def run_folds(name: str, folds: int, result: dict, variant: str = "defaults") -> None:
     """Every one of the ``folds`` hold-out offsets (every ``folds``-th frame from offset 0, 1, ...) with the
     defaults (or ``variant``'s options, stored under ``folds_<variant>``): each frame is scored once, the model
@@ -250,17 +261,8 @@ def run_folds(name: str, folds: int, result: dict, variant: str = "defaults") ->
         return {k: (mean[method][k] < best[k]) if k == "lpips" else (mean[method][k] > best[k]) for k in best}
 
     def paired(method: str) -> dict:
-        """Per baseline and metric: the mean frame-by-frame difference (better > 0, LPIPS sign flipped), its
-        standard error, and on how many frames ``method`` is better: what a mean's lead is worth."""
-        out = {}
-        for b in baselines:
-            out[b] = {}
-            for k in ("psnr", "ssim", "lpips"):
-                d = np.array([r[k] - q[k] for r, q in zip(per_method[method], per_method[b], strict=True)])
-                d = -d if k == "lpips" else d
-                out[b][k] = {"mean": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(len(d))),
-                             "frames_better": int((d > 0).sum())}
-        return out
+        """Per baseline, ``paired_difference`` of ``method`` against it: what a mean's lead is worth."""
+        return {b: paired_difference(per_method[method], per_method[b]) for b in baselines}
 
     result[name] = {"runs": {}, key: {
         "folds": folds, "frames_scored": len(per_method["splat"]), "options": variant,
@@ -435,18 +437,11 @@ def relight_check(name: str, folds: int, result: dict) -> None:
     metrics = ("psnr", "ssim", "lpips")
     mean = {m: {k: float(np.mean([r[k] for r in v])) for k in metrics} for m, v in rows.items()}
 
-    def paired(a: str, b: str) -> dict:
-        out = {}
-        for k in metrics:
-            d = np.array([r[k] - q[k] for r, q in zip(rows[a], rows[b], strict=True)]) * (-1 if k == "lpips" else 1)
-            out[k] = {"mean": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(len(d))),
-                      "frames_better": int((d > 0).sum())}
-        return out
-
     result[name] = {"runs": {}, "relight_check": {
         "folds": folds, "frames": len(rows["weight_1"]), "validation_every": RELIGHT_VALIDATION_EVERY,
-        "mean": mean, "weight_1_vs_weight_0": paired("weight_1", "weight_0"),
-        "validation_choice_vs_weight_1": paired("validation_choice", "weight_1"), "choices": choices}}
+        "mean": mean, "weight_1_vs_weight_0": paired_difference(rows["weight_1"], rows["weight_0"]),
+        "validation_choice_vs_weight_1": paired_difference(rows["validation_choice"], rows["weight_1"]),
+        "choices": choices}}
     print(f"[{name}] relight check: " + " | ".join(f"{m} {v['psnr']:.2f}/{v['ssim']:.3f}/{v['lpips']:.3f}"
                                                    for m, v in mean.items()), flush=True)
     _save(result)

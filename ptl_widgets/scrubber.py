@@ -183,17 +183,14 @@ def corrected_image(image: np.ndarray, correction, raw: dict) -> np.ndarray:
     import cv2
 
     from ptl_core.splat.data import normalise_labels
-    from ptl_core.splat.residual import EPS
+    from ptl_core.splat.residual import apply_factor
 
     query = normalise_labels(raw, correction.names)[0]
     factor = np.exp(correction.log_factor(query)).astype(np.float32)
     h, w = image.shape[:2]
     if factor.shape[:2] != (h, w):
         factor = cv2.resize(factor, (w, h), interpolation=cv2.INTER_LINEAR)
-    lit = np.maximum(image, 0) + EPS
-    if correction.relight_weight != 1.0:  # the render raised to it, as residual.apply_log_factor
-        lit = lit ** np.float32(correction.relight_weight)
-    return (lit * factor - EPS).astype(np.float32)
+    return apply_factor(image, factor, correction.relight_weight)
 
 
 def sun_at(time_utc, lat: float, lon: float) -> tuple[float, float]:

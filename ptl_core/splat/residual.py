@@ -208,10 +208,15 @@ class ResidualCorrection:
 def apply_log_factor(render: np.ndarray, log_factor: np.ndarray, relight_weight: float = 1.0) -> np.ndarray:
     """``render`` (linear) raised to ``relight_weight``, times ``exp(log_factor)``, in the ``EPS``-offset light
     the residuals are taken in."""
+    return apply_factor(render, np.exp(log_factor), relight_weight)
+
+
+def apply_factor(render: np.ndarray, factor: np.ndarray, relight_weight: float = 1.0) -> np.ndarray:
+    """``apply_log_factor`` with the factor already exponentiated (as the browser's, resized, is)."""
     lit = np.maximum(render, 0) + EPS
     if relight_weight != 1.0:
         lit = lit ** np.float32(relight_weight)
-    return (lit * np.exp(log_factor) - EPS).astype(np.float32)
+    return (lit * factor - EPS).astype(np.float32)
 
 
 def capture_renders(model, train: TrainingSet) -> np.ndarray:
