@@ -338,7 +338,10 @@ def late_stage_commands(project: Path) -> dict[str, list[str]]:
     return {"stitching": ptl("stitch", project, "--quiet"),
             # the options of `ptl run`'s time-lapse (a caption), so that an incremental `ptl run` finds its parts
             "timelapse": ptl("timelapse", project, "--out", project / "timelapse.mp4", "--caption", "%Y-%m-%d %H:%M"),
-            "splat": ptl("splat", "train", project, "--iterations", SPLAT_STEPS, "--size", 128, "--gaussians", 2000)}
+            # one training, as every size was measured: the default's relight-weight choice trains a second model
+            # on 2/3 of the sessions (README, "How far to trust the model's light")
+            "splat": ptl("splat", "train", project, "--iterations", SPLAT_STEPS, "--size", 128, "--gaussians", 2000,
+                         "--relight-validation-every", 0)}
 
 
 def one_size(n: int, work: Path, incremental: bool, splat: bool, reuse_photos: bool = False,

@@ -21,15 +21,17 @@ them into the results file's earlier runs. ``--folds 8`` repeats the defaults fo
 (every frame held out once, the first and last included) and records the means over all frames ("folds"),
 with the frame-by-frame differences to each baseline (mean, standard error, frames better: "paired_vs_baselines").
 Beside the model's own renders, each run scores them corrected by the training captures' residuals
-(``splat_residual``, ``ptl_core.splat.residual``: regression kriging, beyond the paper).
+(``splat_residual``, ``ptl_core.splat.residual``: regression kriging, beyond the paper), made as
+``ptl splat train`` makes it (``select.fit_correction``: its relight weight chosen on every 3rd training
+session, with one more model trained without them).
 ``--oracle-gap`` (no model) records on the folds' splits where the oracle's frame ranks among the training
 frames by distance in the labels and in time, and the best PSNR among the ``k`` label-nearest frames: how
 far the labels can lead toward the oracle ("oracle_gap"). ``--detail-check`` (the defaults' fold models from
 ``--model-cache``) scores how much SSIM rests on detail under 2 px and whose fine detail scores best
 ("detail_check"; analysis, no method of the product). ``--relight-check`` (the same models) scores the
-residual correction at each ``relight_weight`` (how far it trusts the model's light; 1 is the default) and at
-the weight chosen on validation sessions of each training set (``ptl splat train
---relight-validation-every 6``), its model without them cached as any other ("relight_check").
+residual correction at each ``relight_weight`` (how far it trusts the model's light; 1: in full) and at
+the weight the defaults choose on validation sessions of each training set (``ptl splat train
+--relight-validation-every 3``), its model without them cached as any other ("relight_check").
 ``--model-cache DIR`` keeps each fitted model there under its set, options and held-out sessions and reuses
 it when all three match (training is deterministic: the same commit's training code gives the same model;
 the results file records which runs reused one).
@@ -189,6 +191,25 @@ def fitted(name: str, tr, held: list[int], change: dict) -> tuple[object, dict]:
     return model, {**report, "model_reused": False}
 
 
+def corrected(name: str, sessions: np.ndarray, tr, model, change: dict, report: dict
+              ) -> tuple[object, dict | None]:
+    """(the residual correction ``ptl splat train`` saves for ``model``, trained on ``tr`` with ``change`` as
+    ``fitted`` reported; its relight-weight choice or None): ``select.fit_correction`` with these options, the
+    model trained without the validation sessions from ``fitted`` (cached as any other). As in ``ptl splat
+    train``, that model is trained with what a variant's ``validation_every`` chose, not choosing again."""
+    from ptl_core.splat.select import fit_correction
+
+    inner = {k: v for k, v in change.items() if k != "validation_every"}
+    if report.get("selection"):
+        inner.update(report["selection"]["candidates"][report["selection"]["chosen"]])
+
+    def without(subset, opts, progress=False):  # the model trained without held-out and validation sessions
+        left_out = sorted(set(sessions.tolist()) - set(subset.sessions.tolist()))
+        return fitted(name, subset, left_out, inner)[0]
+
+    return fit_correction(model, tr, train.TrainOptions().replace(**change), fit_model=without)
+
+
 def run_set(name: str, variants: dict[str, dict], result: dict) -> None:
     """Train every variant on set ``name`` and score it; the results file is rewritten after each."""
     root, pipeline_seconds, data, twins = frames_of(name)
@@ -208,10 +229,13 @@ def run_set(name: str, variants: dict[str, dict], result: dict) -> None:
         out["pipeline_seconds"] = pipeline_seconds
     for label, change in variants.items():
         model, report = fitted(name, tr, held, change)
+        correction, choice = corrected(name, sessions, tr, model, change, report)
         scores = heldout_scores(model, tr, te, with_lpips=True, extended=True, gain=True, per_image=True,
-                                residual=True)
+                                residual=correction)
         out["runs"][label] = {"options_changed": change, **report, "load_average": os.getloadavg()[0],
-                              "gaussians": model.reflectance.count + model.shading.count, "heldout": scores}
+                              "gaussians": model.reflectance.count + model.shading.count,
+                              "relight_weight": correction.relight_weight, "relight_weight_choice": choice,
+                              "heldout": scores}
         print(_line(name, label, scores) + f"  (fit {report['fit_seconds']:.0f} s"
               + (", model reused)" if report["model_reused"] else ")"), flush=True)
         _save(result)
@@ -241,13 +265,15 @@ def run_folds(name: str, folds: int, result: dict, variant: str = "defaults") ->
         held = sessions[offset::folds].tolist()
         tr, te = data.split(held)
         model, report = fitted(name, tr, held, VARIANTS[variant])
+        correction, choice = corrected(name, sessions, tr, model, VARIANTS[variant], report)
         scores = heldout_scores(model, tr, te, with_lpips=True, extended=True, gain=True, per_image=True,
-                                residual=True)
+                                residual=correction)
         for method in SCORED:
             if method in scores:
                 per_method.setdefault(method, []).extend(scores[method]["per_image"])
         per_fold.append({"offset": offset, "heldout_sessions": held, "fit_seconds": report["fit_seconds"],
                          "model_reused": report["model_reused"], "residual_k": scores.get("residual_k"),
+                         "relight_weight": correction.relight_weight, "relight_weight_choice": choice,
                          **{m: {k: scores[m][k] for k in ("psnr", "ssim", "lpips")} for m in SCORED
                             if m in scores}})
         print(f"[{name}] fold {offset}: " + _line(name, variant, scores), flush=True)
@@ -393,52 +419,44 @@ def detail_check(name: str, folds: int, result: dict) -> None:
     _save(result)
 
 
-RELIGHT_VALIDATION_EVERY = 6  # ``relight_check``: every 6th training session validates the weight
-
-
 def relight_check(name: str, folds: int, result: dict) -> None:
     """How much of the corrected render's lead is the model's light (the defaults' fold models, so use
     ``--model-cache``): over every frame, the residual correction at each of ``residual.RELIGHT_WEIGHTS``
-    (``ResidualCorrection.relight_weight``: 1 is the correction as made by default, 0 keeps of the model only
-    its exposure estimates), and at the weight that ``select.choose_relight_weight`` picks on every
-    ``RELIGHT_VALIDATION_EVERY``-th training session (``ptl splat train --relight-validation-every``; its
-    model without them is cached as any other)."""
+    (``ResidualCorrection.relight_weight``: 1 trusts the model's light in full, 0 keeps of it only its exposure
+    estimates), and at the weight that the defaults choose (``select.choose_relight_weight`` on every
+    ``TrainOptions.relight_validation_every``-th training session; its model without them is cached as any
+    other)."""
     from ptl_core.splat.evaluate import render_like, score_image
     from ptl_core.splat.residual import RELIGHT_WEIGHTS, ResidualCorrection, capture_renders
-    from ptl_core.splat.select import choose_relight_weight
 
     _, _, data, _ = frames_of(name)
     sessions = np.sort(data.sessions)
-    options = train.TrainOptions().replace(relight_validation_every=RELIGHT_VALIDATION_EVERY)
     rows: dict[str, list[dict]] = {}
     choices = []
     for offset in range(folds):
         held = sessions[offset::folds].tolist()
         tr, te = data.split(held)
-
-        def without(subset, opts, progress=False):  # the model trained without held and validation sessions
-            left_out = sorted(set(sessions.tolist()) - set(subset.sessions.tolist()))
-            return fitted(name, subset, left_out, VARIANTS["defaults"])[0]
-
-        chosen, record = choose_relight_weight(tr, options, fit_model=without)
-        model, _ = fitted(name, tr, held, VARIANTS["defaults"])
+        model, report = fitted(name, tr, held, VARIANTS["defaults"])
+        chosen, record = corrected(name, sessions, tr, model, VARIANTS["defaults"], report)
         renders = capture_renders(model, tr)
         corrections = {f"weight_{a:g}": ResidualCorrection.from_renders(renders, tr, relight_weight=a)
                        for a in RELIGHT_WEIGHTS}
-        corrections["validation_choice"] = corrections[f"weight_{chosen:g}"]
+        corrections["validation_choice"] = chosen
         for i in range(len(te)):
             render = render_like(model, te, i)["image"]
             for label, c in corrections.items():
                 rows.setdefault(label, []).append(score_image(c.apply(render, te.shading_labels[i]), te.images[i],
                                                               te.masks[i], True, True))
-        choices.append({"offset": offset, **record})
-        print(f"[{name}] relight check, fold {offset}: validation sessions {record['validation_sessions']} chose "
-              f"{chosen:g} ({' '.join(f'{a}:{v:.2f}' for a, v in record['psnr'].items())})", flush=True)
+        choices.append({"offset": offset, **(record or {"chosen": chosen.relight_weight})})
+        print(f"[{name}] relight check, fold {offset}: chose {chosen.relight_weight:g}"
+              + (f" on validation sessions {record['validation_sessions']} "
+                 f"({' '.join(f'{a}:{v:.2f}' for a, v in record['psnr'].items())})" if record else ""), flush=True)
     metrics = ("psnr", "ssim", "lpips")
     mean = {m: {k: float(np.mean([r[k] for r in v])) for k in metrics} for m, v in rows.items()}
 
     result[name] = {"runs": {}, "relight_check": {
-        "folds": folds, "frames": len(rows["weight_1"]), "validation_every": RELIGHT_VALIDATION_EVERY,
+        "folds": folds, "frames": len(rows["weight_1"]),
+        "validation_every": train.TrainOptions().relight_validation_every,
         "mean": mean, "weight_1_vs_weight_0": paired_difference(rows["weight_1"], rows["weight_0"]),
         "validation_choice_vs_weight_1": paired_difference(rows["validation_choice"], rows["weight_1"]),
         "choices": choices}}

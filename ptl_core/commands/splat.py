@@ -95,7 +95,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--relight-validation-every", type=int, default=TrainOptions.relight_validation_every,
                    metavar="N", help="hold back every N-th session to choose how far the correction by the "
                                      "training sessions' residuals trusts the model's light (one more training); "
-                                     f"0: in full ({TrainOptions.relight_validation_every})")
+                                     "0: in full, without the second training (default "
+                                     f"{TrainOptions.relight_validation_every})")
     t.add_argument("--restart", action="store_true", help="ignore an existing checkpoint and start over")
     t.add_argument("--seed", type=int, default=TrainOptions.seed)
     t.add_argument("--threads", type=int, default=TrainOptions.threads,

@@ -235,10 +235,11 @@ class TrainOptions:
     # setting that scored worse on the held-out frames on both sets (``benchmarks/splat_real.py``).
     validation_every: int = 0
     # Hold back every n-th training session to choose how far the residual correction trusts the model's
-    # light (``ptl_core.splat.select.choose_relight_weight``; one more training). 0 (the default): in full.
-    # Off by default: on the real webcams of ``benchmarks/splat_real.py`` (every frame held out once) it gained
-    # 0.25 dB on the one whose time stamps are wrong and cost 0.05 dB on the other, for twice the training time.
-    relight_validation_every: int = 0
+    # light (``ptl_core.splat.select.choose_relight_weight``; one more training, on 2/3 of the sessions at 3);
+    # 0: in full, no second training. Every 3rd: on the real webcams of ``benchmarks/splat_real.py`` (every
+    # frame held out once) it chose 0 on every fold of the one whose time stamps are wrong and 0.25-0.5 on the
+    # other, where every 6th (4-6 validation frames) chose noisily.
+    relight_validation_every: int = 3
     model: ModelOptions = field(default_factory=ModelOptions)
     optim: OptimOptions = field(default_factory=OptimOptions)
     priors: PriorOptions = field(default_factory=PriorOptions)

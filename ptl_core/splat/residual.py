@@ -19,8 +19,9 @@ chosen by leave-one-out over the training captures' residuals (``tune_residual_k
 shrunk, because leave-one-out on residuals the model was fitted to would always ask for shrinkage (their
 residuals are smaller than a held-out moment's).
 
-``relight_weight`` (``a``, 1 by default) says how far the model's light is trusted: the residuals are taken
-against ``a log M`` and the render enters as ``a log M(l)``, so the prediction is::
+``relight_weight`` (``a``; 1 unless validation sessions chose another, ``select.fit_correction``) says how
+far the model's light is trusted: the residuals are taken against ``a log M`` and the render enters as
+``a log M(l)``, so the prediction is::
 
     log I(l) = sum_k w_k (log I_k - c_k) + a (log M(l) - sum_k w_k log M(l_k))
 

@@ -13,11 +13,11 @@ trained on every session. Held-out sessions a caller scores later are never look
 Measured on those two webcams (4 and 6 validation frames), the choice went the wrong way on both: validation
 differences of a few tenths of a dB are below what the choice of frames moves, so it is not the default.
 
-``choose_relight_weight`` (``TrainOptions.relight_validation_every``, off by default) chooses, the same way,
-how far the residual correction trusts the model's light (``residual.ResidualCorrection.relight_weight``):
-one model is trained without the validation sessions, and each weight corrects its renders of them. Leave-one-
-out on the training captures cannot choose it: the model was fitted to them, so its light always looks right
-there.
+``choose_relight_weight`` (``TrainOptions.relight_validation_every``, every 3rd session by default) chooses,
+the same way, how far the residual correction trusts the model's light (``residual.ResidualCorrection.
+relight_weight``): one model is trained without the validation sessions, and each weight corrects its renders
+of them. Leave-one-out on the training captures cannot choose it: the model was fitted to them, so its light
+always looks right there. ``fit_correction`` makes the correction as ``ptl splat train`` saves it.
 """
 
 from __future__ import annotations
@@ -131,3 +131,22 @@ def choose_relight_weight(data: TrainingSet, options: TrainOptions, weights=RELI
              {k: round(v, 2) for k, v in scores.items()}, chosen)
     return chosen, {"validation_sessions": held, "psnr": {f"{k:g}": v for k, v in scores.items()},
                     "chosen": chosen}
+
+
+def fit_correction(model, data: TrainingSet, options: TrainOptions, fit_model=fit, progress: bool = False
+                   ) -> tuple[ResidualCorrection, dict | None]:
+    """The residual correction of ``model`` (trained on ``data`` with ``options``) by ``data``'s captures, as
+    ``ptl splat train`` saves it: its ``relight_weight`` chosen by ``choose_relight_weight`` where
+    ``options.relight_validation_every`` is set and there are enough sessions, else 1.
+
+    Returns
+    -------
+    (correction, record)
+        ``record``: ``choose_relight_weight``'s, or None where no choice was made.
+    """
+    weight, record = 1.0, None
+    if options.relight_validation_every:
+        chosen = choose_relight_weight(data, options, fit_model=fit_model, progress=progress)
+        if chosen is not None:
+            weight, record = chosen
+    return ResidualCorrection.fit(model, data, relight_weight=weight), record

@@ -11,7 +11,9 @@ Files in ``PROJECT/splat/``: ``checkpoint.pt`` while training (a killed run resu
 ``ptl splat render --residuals`` and the scrubber correct renders with) and ``report.json`` (``train``: the
 ``TrainReport``; ``options``: every option under its flat name; ``holdout``; ``training_sessions``;
 ``residual_k`` and ``relight_weight`` of the correction, with ``relight_weight_choice`` where validation
-sessions chose it; ``heldout_scores`` where sessions were held out).
+sessions chose it (``TrainOptions.relight_validation_every``: every 3rd training session by default, with a
+second model trained without them; too few sessions, or 0: the model's light in full); ``heldout_scores``
+where sessions were held out).
 """
 
 from __future__ import annotations
@@ -28,8 +30,8 @@ from ptl_core.project import Project, as_project, atomic_write_json, writes_proj
 from ptl_core.splat import data as sdata
 from ptl_core.splat import evaluate, export
 from ptl_core.splat.model import save_model
-from ptl_core.splat.residual import RESIDUALS_FILE, ResidualCorrection, model_stamp
-from ptl_core.splat.select import choose_relight_weight
+from ptl_core.splat.residual import RESIDUALS_FILE, model_stamp
+from ptl_core.splat.select import fit_correction
 from ptl_core.splat.train import TrainingError, TrainOptions, TrainReport, fit, resolve_device
 
 
@@ -114,12 +116,10 @@ def train_project(project: Project | str | Path, options: TrainOptions | None = 
               "training_sessions": tr.sessions.tolist()}
     correction = None
     if len(tr) >= 2:  # what the model misses at its own captures, for renders corrected by them (residual.py)
-        weight = 1.0
-        if options.relight_validation_every:  # how far to trust the model's light: chosen on validation sessions
-            chosen = choose_relight_weight(tr, _as_trained(model, options), progress=progress)
-            if chosen is not None:
-                weight, report["relight_weight_choice"] = chosen
-        correction = ResidualCorrection.fit(model.cpu(), tr, relight_weight=weight)
+        # how far to trust the model's light: chosen on validation sessions (a second training)
+        correction, choice = fit_correction(model.cpu(), tr, _as_trained(model, options), progress=progress)
+        if choice is not None:
+            report["relight_weight_choice"] = choice
         correction.save(project.splat_dir / RESIDUALS_FILE, model=model_stamp(model_path))
         report["residual_k"], report["relight_weight"] = correction.k, correction.relight_weight
     if held is not None and len(held):

@@ -144,7 +144,8 @@ def test_train_flags_map_onto_the_option_groups_and_keep_their_defaults():
     assert opts.model.reflectance_labels == ("t", "cloud_cover") and opts.model.shading_channels == 3
     assert not opts.model.latent_cloud_cover and TrainOptions().model.latent_cloud_cover
     assert opts.validation_every == 6 and TrainOptions().validation_every == 0
-    assert opts.relight_validation_every == 5 and TrainOptions().relight_validation_every == 0
+    assert opts.relight_validation_every == 5 and TrainOptions().relight_validation_every == 3
+    assert train_options(_train_args("--relight-validation-every", "0")).relight_validation_every == 0
     assert opts.optim.lr_scale == 0.5 and opts.optim.ssim_weight == 0.5
     p = opts.priors
     assert (p.shading_chroma, p.reflectance_prior_days, p.reflectance_prior_lowpass, p.prior_decay) == \

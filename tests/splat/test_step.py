@@ -13,7 +13,8 @@ from ptl_core.splat.step import TrainResult, train_project
 
 
 def test_train_project_returns_what_it_wrote(project):
-    opts = TrainOptions(gaussians=100, iterations=10, long_side=32, checkpoint_every=0)
+    # relight_validation_every=0: the model's light in full, no second training (the next test has the choice)
+    opts = TrainOptions(gaussians=100, iterations=10, long_side=32, checkpoint_every=0, relight_validation_every=0)
     result = train_project(project, opts, holdout=[2], progress=False, project_id=project.identity())
     assert isinstance(result, TrainResult)
     assert result.model_path == project.splat_dir / "model.pt"
