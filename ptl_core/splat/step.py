@@ -65,11 +65,17 @@ class TrainResult:
         return self.report.get("heldout_scores")
 
     def summary(self) -> str:
-        """One line: steps, time, Gaussians, final loss (and where a resumed run started)."""
+        """One line: steps, time, Gaussians, final loss (and where a resumed run started), and the residual
+        correction's relight weight (and how many validation sessions chose it)."""
         r = self.train
-        return (f"trained {r.steps} steps in {r.seconds:.0f} s ({r.steps_per_second:.2f} steps/s), "
+        line = (f"trained {r.steps} steps in {r.seconds:.0f} s ({r.steps_per_second:.2f} steps/s), "
                 f"{r.n_reflectance} reflectance + {r.n_shading} shading Gaussians, final loss {r.final_loss:.4f}"
                 + (f" (resumed at step {r.resumed_from})" if r.resumed_from else ""))
+        if "relight_weight" in self.report:
+            choice = self.report.get("relight_weight_choice")
+            line += (f"; residual correction trusts the model's light by {self.report['relight_weight']:g}"
+                     + (f" (chosen on {len(choice['validation_sessions'])} validation sessions)" if choice else ""))
+        return line
 
 
 @writes_project("splat train", scope="splat")

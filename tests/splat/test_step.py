@@ -29,6 +29,7 @@ def test_train_project_returns_what_it_wrote(project):
     assert result.train.steps == 10
     assert result.summary().startswith("trained 10 steps in ") and "resumed" not in result.summary()
     assert f"{result.train.n_reflectance} reflectance + {result.train.n_shading} shading" in result.summary()
+    assert result.summary().endswith("; residual correction trusts the model's light by 1")
     # the training captures' residuals against this model, saved beside it; the report's k is theirs
     saved = load_residuals(project)
     assert saved is not None and saved.k == written["residual_k"] == result.heldout_scores["residual_k"]
@@ -56,6 +57,8 @@ def test_validation_sessions_choose_the_saved_relight_weight(project):
     assert saved.relight_weight == result.report["relight_weight"] == choice["chosen"] in RELIGHT_WEIGHTS
     assert len(saved.sessions) == len(result.report["training_sessions"])  # the final model's, on every session
     assert np.isfinite(result.heldout_scores["splat_residual"]["psnr"])
+    assert result.summary().endswith(f"by {choice['chosen']:g} (chosen on {len(choice['validation_sessions'])} "
+                                     "validation sessions)")
 
 
 def test_unreadable_panoramas_are_skipped_and_named(project):
