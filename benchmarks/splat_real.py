@@ -47,6 +47,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -210,6 +211,31 @@ def corrected(name: str, sessions: np.ndarray, tr, model, change: dict, report: 
     return fit_correction(model, tr, train.TrainOptions().replace(**change), fit_model=without)
 
 
+class Fold(NamedTuple):
+    """One hold-out offset of ``fold_fits``: its split, the model fitted to it and that model's correction."""
+
+    offset: int
+    held: list[int]
+    train: object
+    test: object
+    model: object
+    report: dict
+    correction: object
+    choice: dict | None
+
+
+def fold_fits(name: str, folds: int, change: dict):
+    """For each hold-out offset of every ``folds``-th frame of set ``name``: the ``Fold`` with the model trained
+    with ``change`` (``fitted``) and its residual correction as ``ptl splat train`` makes it (``corrected``)."""
+    _, _, data, _ = frames_of(name)
+    sessions = np.sort(data.sessions)
+    for offset in range(folds):
+        held = sessions[offset::folds].tolist()
+        tr, te = data.split(held)
+        model, report = fitted(name, tr, held, change)
+        yield Fold(offset, held, tr, te, model, report, *corrected(name, sessions, tr, model, change, report))
+
+
 def run_set(name: str, variants: dict[str, dict], result: dict) -> None:
     """Train every variant on set ``name`` and score it; the results file is rewritten after each."""
     root, pipeline_seconds, data, twins = frames_of(name)
@@ -257,15 +283,9 @@ def run_folds(name: str, folds: int, result: dict, variant: str = "defaults") ->
     defaults (or ``variant``'s options, stored under ``folds_<variant>``): each frame is scored once, the model
     and the baselines over all of them. Three to five held-out frames per set move a method's mean by tenths
     of a dB; this says what holds over every frame."""
-    _, _, data, _ = frames_of(name)
-    sessions = np.sort(data.sessions)
     per_method: dict[str, list[dict]] = {}
     per_fold = []
-    for offset in range(folds):
-        held = sessions[offset::folds].tolist()
-        tr, te = data.split(held)
-        model, report = fitted(name, tr, held, VARIANTS[variant])
-        correction, choice = corrected(name, sessions, tr, model, VARIANTS[variant], report)
+    for offset, held, tr, te, model, report, correction, choice in fold_fits(name, folds, VARIANTS[variant]):
         scores = heldout_scores(model, tr, te, with_lpips=True, extended=True, gain=True, per_image=True,
                                 residual=correction)
         for method in SCORED:
@@ -429,15 +449,9 @@ def relight_check(name: str, folds: int, result: dict) -> None:
     from ptl_core.splat.evaluate import render_like, score_image
     from ptl_core.splat.residual import RELIGHT_WEIGHTS, ResidualCorrection, capture_renders
 
-    _, _, data, _ = frames_of(name)
-    sessions = np.sort(data.sessions)
     rows: dict[str, list[dict]] = {}
     choices = []
-    for offset in range(folds):
-        held = sessions[offset::folds].tolist()
-        tr, te = data.split(held)
-        model, report = fitted(name, tr, held, VARIANTS["defaults"])
-        chosen, record = corrected(name, sessions, tr, model, VARIANTS["defaults"], report)
+    for offset, _, tr, te, model, _, chosen, record in fold_fits(name, folds, VARIANTS["defaults"]):
         renders = capture_renders(model, tr)
         corrections = {f"weight_{a:g}": ResidualCorrection.from_renders(renders, tr, relight_weight=a)
                        for a in RELIGHT_WEIGHTS}
